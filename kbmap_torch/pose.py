@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from . import so3 as _so3
 from ._batch import as_float_tensor
 
 __all__ = ["POSE_FEATURES", "pose_to_features", "features_to_pose", "project_to_so3"]
@@ -31,12 +32,12 @@ def pose_to_features(pose: Tensor) -> Tensor:
 
 
 def project_to_so3(m: Tensor) -> Tensor:
-    """Nearest rotation (Frobenius norm) to each ``m (..., 3, 3)``: ``U diag(1, 1, det) Vᵀ``."""
-    u, _, vh = torch.linalg.svd(m)
-    det = torch.det(u @ vh)
-    ones = torch.ones_like(det)
-    d = torch.stack([ones, ones, det], dim=-1)
-    return (u * d[..., None, :]) @ vh
+    """Nearest rotation (Frobenius norm) to each ``m (..., 3, 3)``: ``U diag(1, 1, det) Vᵀ``.
+
+    The same function as :func:`kbmap_torch.so3.project` (kept here, where the README shows it):
+    a proper rotation also for a reflection's neighbourhood, with a finite backward at rotations.
+    """
+    return _so3.project(m)
 
 
 def features_to_pose(features: Tensor, project: bool = True) -> Tensor:
