@@ -79,8 +79,9 @@ def check_last_dim(x: Tensor, size: int, name: str, what: str = "joints") -> Non
 
 
 def check_finite(x: Tensor, name: str) -> None:
-    """Raise ``ValueError`` if ``x`` holds NaN or inf (skipped under compile/vmap tracing)."""
-    if is_traced(x):
+    """Raise ``ValueError`` if ``x`` holds NaN or inf (skipped under compile/vmap tracing and
+    on the ``meta`` device, which has no values)."""
+    if x.device.type == "meta" or is_traced(x):
         return
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())

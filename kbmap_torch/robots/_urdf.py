@@ -65,7 +65,12 @@ def _decode(data: bytes) -> str:
 def _read_source(urdf: object) -> tuple[str, str]:
     """``(xml text, description for messages)`` from a path, bytes or an XML string."""
     if isinstance(urdf, (bytes, bytearray)):
+        if not bytes(urdf).strip():
+            raise ValueError("urdf: got empty bytes; expected the XML of a URDF")
         return _decode(bytes(urdf)), "<bytes>"
+    if isinstance(urdf, str) and not urdf.strip():
+        # Path("") is ".", which would be reported as "not a file: '.'".
+        raise ValueError("urdf: got an empty string; expected a URDF path or its XML text")
     if isinstance(urdf, str) and urdf.lstrip("\ufeff \t\r\n").startswith("<"):
         return urdf, "<string>"
     if isinstance(urdf, (str, os.PathLike)):
@@ -347,6 +352,33 @@ def _exact_serial_chain(raw: Any, path: list[_JointInfo], root: str, end: str) -
     return pk_chain.SerialChain(pk_chain.Chain(top, dtype=f64), end, root, dtype=f64)
 
 
+def _check_geometry(raw: Any, path: list[_JointInfo]) -> None:
+    """Each chain joint's origin finite and its axis finite and non-zero, naming the joint.
+
+    (A zero axis or a NaN origin would otherwise surface as NaN poses, or as a failed
+    cross-check that reads like an internal bug.)
+    """
+    for info in path:
+        j = raw.joint_map[info.name]
+        origin = j.origin
+        for part in ("xyz", "rpy"):
+            vals = [] if origin is None else [float(v) for v in getattr(origin, part, None) or []]
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError(
+                    f"joint {info.name!r}: <origin {part}=...> is not finite ({vals}); every "
+                    "origin must be finite numbers"
+                )
+        if info.type in MOVABLE and j.axis is not None:
+            axis = [float(v) for v in j.axis]
+            if not all(math.isfinite(v) for v in axis):
+                raise ValueError(f"joint {info.name!r}: <axis xyz=...> is not finite ({axis})")
+            if math.sqrt(sum(v * v for v in axis)) < 1e-12:
+                raise ValueError(
+                    f"joint {info.name!r}: <axis xyz=...> has zero length ({axis}); a "
+                    f"{info.type} joint needs a direction"
+                )
+
+
 def _cross_check(chain: Any, pk_chain: Any) -> None:
     """The float64 rebuild must agree with pytorch-kinematics' own (float32-origin) chain."""
     gen = torch.Generator().manual_seed(0)
@@ -448,8 +480,14 @@ def load_urdf(
     with quiet_urdf_parser():
         try:
             raw = URDF.from_xml_string(data)
-            pk_chain = pk.build_serial_chain_from_urdf(data, end_link, root)
         except Exception as exc:  # the parser raises assorted types; report them uniformly
+            raise ValueError(
+                f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
+            ) from exc
+        _check_geometry(raw, path)
+        try:
+            pk_chain = pk.build_serial_chain_from_urdf(data, end_link, root)
+        except Exception as exc:
             raise ValueError(
                 f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
             ) from exc
