@@ -6,7 +6,9 @@ for a full-pose model the 12 features ``x, y, z, R00, R01, R02, R10, ..., R22``)
 are ignored (the TIAGo mocap files in ``/work/shared/data/tiago-mocap`` carry timestamps and
 marker statistics, for instance).
 
-* CSV: a header line of column names, then one line per sample, comma separated.
+* CSV: a header line of column names, then one line per sample, comma separated. A header
+  without a comma but with semicolons (or tabs) makes the file ``;``- (or tab-) delimited;
+  numbers always use a decimal point (``0.5``; a decimal comma is refused, naming the cell).
 * NPZ: one 1-D array per column, the array's name being the column name (``numpy.savez``);
   read with ``allow_pickle=False``.
 
@@ -110,14 +112,26 @@ def _check_suffix(path: Path) -> str:
 
 
 # --------------------------------------------------------------------------------- raw tables
-def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int]:
-    """``(header, rows of strings, first data line number)``; validates the field counts."""
+def _delimiter(lines: list[str]) -> str:
+    """``","``, or ``";"``/tab when the header line has no comma but holds one of them."""
+    header = next((ln for ln in lines if ln.strip()), "")
+    if "," not in header:
+        for sep in (";", "\t"):
+            if sep in header:
+                return sep
+    return ","
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int, str]:
+    """``(header, rows of strings, first data line number, delimiter)``; validates the field
+    counts."""
     try:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ValueError(f"data file {str(path)!r} is not UTF-8 text: {exc}") from exc
     lines = text.splitlines()
-    reader = csv.reader(lines)
+    sep = _delimiter(lines)
+    reader = csv.reader(lines, delimiter=sep)
     header: list[str] | None = None
     rows: list[list[str]] = []
     first_line = 0
@@ -148,10 +162,17 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int]:
         rows.append(row)
     if header is None:
         raise ValueError(f"data file {str(path)!r} is empty (no header line)")
-    return header, rows, first_line
+    return header, rows, first_line, sep
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic == b"\x93NUMPY":
+        raise ValueError(
+            f"{path}: is a .npy file (one array), not an .npz archive of named columns; write "
+            "the columns with numpy.savez(path, q1=..., x=...) or kbmap_torch.data_files.write_data"
+        )
     try:
         with np.load(path, allow_pickle=False) as npz:
             cols = {k: np.asarray(npz[k]) for k in npz.files}
@@ -184,8 +205,9 @@ def _read_table(path: str | os.PathLike[str]) -> tuple[tuple[str, ...], int, _Co
     if not p.is_file():
         raise ValueError(f"data path is not a file: {str(p)!r}")
     if suffix == ".csv":
-        header, rows, first = _read_csv(p)
-        return tuple(header), len(rows), _Columns(p, header=header, rows=rows, first_line=first)
+        header, rows, first, sep = _read_csv(p)
+        access = _Columns(p, header=header, rows=rows, first_line=first, delimiter=sep)
+        return tuple(header), len(rows), access
     cols = _read_npz(p)
     n = next(iter(cols.values())).shape[0]
     return tuple(cols), n, _Columns(p, arrays=cols)
@@ -207,8 +229,10 @@ class _Columns:
         rows: list[list[str]] | None = None,
         first_line: int = 2,
         arrays: dict[str, np.ndarray] | None = None,
+        delimiter: str = ",",
     ) -> None:
         self.path = path
+        self.delimiter = delimiter
         self.header = header
         self.rows = rows
         self.first_line = first_line
@@ -237,7 +261,14 @@ class _Columns:
                 v = float(cell)
             except ValueError:
                 shown = cell if cell else "(empty)"
-                raise ValueError(f"{where}: {shown!r} is not a number") from None
+                hint = ""
+                if self.delimiter != "," and "," in cell:
+                    sep = "tab" if self.delimiter == "\t" else repr(self.delimiter)
+                    hint = (
+                        f" (the file is {sep}-delimited; decimal commas are not supported: "
+                        "write numbers with a decimal point)"
+                    )
+                raise ValueError(f"{where}: {shown!r} is not a number{hint}") from None
             if not math.isfinite(v):
                 raise ValueError(f"{where}: {cell!r} is not a finite number")
             out[i] = v
@@ -451,7 +482,12 @@ def write_data(
         raise ValueError(f"repeated column names in {names}")
     data = torch.cat([th, tg], dim=1).numpy()
     if suffix == ".npz":
-        np.savez(p, **{n: data[:, i].copy() for i, n in enumerate(names)})  # type: ignore[arg-type]
+        # The archive numpy.savez writes, built directly: savez(**columns) would take a column
+        # named "allow_pickle" (or "file") as its own argument.
+        with zipfile.ZipFile(p, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for i, n in enumerate(names):
+                with zf.open(f"{n}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, data[:, i].copy(), allow_pickle=False)
         return
     with open(p, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)

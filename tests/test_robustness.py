@@ -77,3 +77,51 @@ def test_mutating_robot_chain_does_not_break_the_robot() -> None:
     assert after.dtype == F64
     torch.testing.assert_close(after, before, atol=0, rtol=0)
     assert robot.jacobian(theta).dtype == F64
+
+
+# --------------------------------------------------------------------------------- data files
+@pytest.mark.parametrize("sep", [";", "\t"])
+def test_csv_with_semicolon_or_tab_delimiter_is_read(tmp_path, sep: str) -> None:
+    from kbmap_torch.data_files import read_data
+
+    path = tmp_path / "d.csv"
+    rows = [["q1", "q2", "x", "y", "z"], ["0.1", "0.2", "1", "2", "3"], ["0.3", "-0.4", "4", "5", "6"]]
+    path.write_text("\n".join(sep.join(r) for r in rows) + "\n")
+    table = read_data(path)
+    assert table.joint_columns == ("q1", "q2")
+    torch.testing.assert_close(table.theta, torch.tensor([[0.1, 0.2], [0.3, -0.4]], dtype=F64))
+    torch.testing.assert_close(table.target[1], torch.tensor([4.0, 5.0, 6.0], dtype=F64))
+
+
+def test_csv_with_decimal_commas_names_the_delimiter(tmp_path) -> None:
+    from kbmap_torch.data_files import read_data
+
+    path = tmp_path / "d.csv"
+    path.write_text("q1;q2;x;y;z\n0,1;0,2;1;2;3\n")
+    with pytest.raises(ValueError, match=r"';'-delimited.*decimal"):
+        read_data(path)
+
+
+@pytest.mark.parametrize("name", ["allow_pickle", "file", "args"])
+def test_write_data_keeps_columns_named_like_numpy_arguments(tmp_path, name: str) -> None:
+    from kbmap_torch.data_files import column_names, read_data, write_data
+
+    path = tmp_path / "d.npz"
+    theta = torch.rand(4, 2, dtype=F64)
+    target = torch.rand(4, 3, dtype=F64)
+    write_data(path, theta, target, joint_columns=[name, "q2"])
+    assert column_names(path) == (name, "q2", "x", "y", "z")
+    table = read_data(path, joint_columns=[name, "q2"])
+    torch.testing.assert_close(table.theta, theta, atol=0, rtol=0)
+
+
+def test_npy_file_renamed_npz_is_refused_clearly(tmp_path) -> None:
+    import numpy as np
+
+    from kbmap_torch.data_files import read_data
+
+    path = tmp_path / "d.npz"
+    with open(path, "wb") as fh:
+        np.save(fh, np.zeros((3, 5)))
+    with pytest.raises(ValueError, match=r"\.npy.*not an \.npz"):
+        read_data(path)
