@@ -13,7 +13,10 @@
   ``e_j / (1 - h_jj)`` (the hat matrix diagonal also comes from ``U``).
 
 Conditioning (MATH.md §5): ``W`` of a 6-DoF map sampled in a ±45° box has a condition number of
-~1e12, so everything here runs in float64 regardless of the model's dtype.
+~1e12, so everything here runs in float64 regardless of the model's dtype, and on the CPU
+whatever the inputs' device (LAPACK's ``gelsd``/``gelsy`` have no CUDA counterpart, and the
+small ridge-selection loops would be host-synchronised anyway); the caller copies the
+``(N, o)`` result back to its module's device.
 """
 
 from __future__ import annotations
@@ -147,8 +150,24 @@ def select_ridge(
     return float(fine[j]), sc_f
 
 
+_CPU = torch.device("cpu")
+
+
+def _check_finite_matrix(x: Tensor, name: str, what: str) -> None:
+    """``ValueError`` naming how many entries of ``x (m, k)`` are NaN/inf and in which rows
+    (LAPACK would otherwise fail with an "INTERNAL ASSERT FAILED ... report a bug")."""
+    bad = ~torch.isfinite(x)
+    if bool(bad.any()):
+        rows = torch.nonzero(bad.any(1)).flatten()
+        shown = rows[:8].tolist()
+        more = f", ... ({rows.numel()} rows)" if rows.numel() > 8 else ""
+        raise ValueError(
+            f"{name} holds {int(bad.sum())} NaN/inf value(s), in rows {shown}{more}: {what}"
+        )
+
+
 def _check_weights(sample_weight: Tensor, m: int) -> Tensor:
-    sw = as_float_tensor(sample_weight, "sample_weight").to(torch.float64)
+    sw = as_float_tensor(sample_weight, "sample_weight").to(device=_CPU, dtype=torch.float64)
     if sw.dim() == 2 and sw.shape[1] == 1:
         sw = sw[:, 0]
     if sw.dim() != 1 or sw.shape[0] != m:
@@ -171,7 +190,7 @@ def solve_least_squares(
     rcond: float | None = None,
     driver: str = "gelsd",
 ) -> tuple[Tensor, FitReport]:
-    """Solve ``min_G Σ_j w_j ||W_j G - P_j||² + λ ||G - G0||²`` in float64.
+    """Solve ``min_G Σ_j w_j ||W_j G - P_j||² + λ ||G - G0||²`` in float64 on the CPU.
 
     Args:
         w: ``(m, N)`` feature matrix.
@@ -187,12 +206,23 @@ def solve_least_squares(
             ~5x faster for a 7-DoF map; the report's condition number is then NaN: not computed).
 
     Returns:
-        ``(G (N, o) float64, FitReport)``. The report's errors are unweighted, over the samples
-        with positive weight.
+        ``(G (N, o) float64 on the CPU, FitReport)``. The report's errors are unweighted, over
+        the samples with positive weight.
+
+    Raises:
+        ValueError: NaN/inf in ``w`` (e.g. a basis evaluated far outside its range) or in
+            ``target``, bad ``ridge``/``driver``/``sample_weight``, or no samples.
     """
-    w = w.to(torch.float64)
-    p = target.to(torch.float64)
+    w = w.detach().to(device=_CPU, dtype=torch.float64)
+    p = target.detach().to(device=_CPU, dtype=torch.float64)
     m, n = w.shape
+    _check_finite_matrix(
+        w,
+        "the feature matrix W",
+        "the basis cannot represent these inputs (joint values far outside a prismatic "
+        "joint's limits, or an unusable basis parameter)",
+    )
+    _check_finite_matrix(p, "target", "every target must be a finite number")
     if m == 0:
         raise ValueError("cannot fit from 0 samples")
     if isinstance(ridge, str):
@@ -207,7 +237,7 @@ def solve_least_squares(
     if driver not in ("gelsd", "gelsy"):
         raise ValueError(f"driver must be 'gelsd' or 'gelsy', got {driver!r}")
     g0 = (
-        prior.to(torch.float64)
+        prior.detach().to(device=_CPU, dtype=torch.float64)
         if prior is not None
         else torch.zeros(n, p.shape[1], dtype=torch.float64)
     )
@@ -247,7 +277,13 @@ def solve_least_squares(
         sv = s
         dof = float((s**2 / (s**2 + lam)).sum()) if lam > 0 else float(significant.sum())
     else:
-        sol = torch.linalg.lstsq(ww, rw, rcond=cut, driver=driver)
+        try:
+            sol = torch.linalg.lstsq(ww, rw, rcond=cut, driver=driver)
+        except RuntimeError as exc:  # LAPACK argument errors surface as INTERNAL ASSERTs
+            raise ValueError(
+                f"least squares ({driver}) failed on a finite {m} x {n} system: "
+                f"{str(exc).splitlines()[0][:200]}"
+            ) from exc
         delta = sol.solution
         sv = sol.singular_values if driver == "gelsd" else torch.empty(0, dtype=torch.float64)
         lam, mode = 0.0, "fixed"

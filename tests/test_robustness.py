@@ -125,3 +125,38 @@ def test_npy_file_renamed_npz_is_refused_clearly(tmp_path) -> None:
         np.save(fh, np.zeros((3, 5)))
     with pytest.raises(ValueError, match=r"\.npy.*not an \.npz"):
         read_data(path)
+
+
+# --------------------------------------------------------------------------------- fitting
+def test_solve_least_squares_refuses_nonfinite_features_with_a_value_error() -> None:
+    from kbmap_torch.fit import solve_least_squares
+
+    w = torch.rand(20, 4, dtype=F64)
+    w[3, 1] = math.nan
+    w[5, 2] = math.inf
+    for ridge in (0.0, 1e-3, "gcv"):
+        with pytest.raises(ValueError, match=r"feature matrix.*2 NaN/inf.*rows \[3, 5\]"):
+            solve_least_squares(w, torch.rand(20, 3, dtype=F64), ridge=ridge)
+    with pytest.raises(ValueError, match="target"):
+        solve_least_squares(torch.rand(5, 2, dtype=F64), torch.full((5, 1), math.nan))
+
+
+def test_fit_exact_with_inf_features_is_a_value_error_not_an_internal_assert() -> None:
+    from kbmap_torch import KBMapLayer
+
+    layer = KBMapLayer("P", 3, prismatic="quadratic", dtype=F64)
+    theta = torch.rand(30, 1, dtype=F64)
+    theta[0, 0] = 1e200  # finite, far outside the limits (0, 1): the quadratic basis overflows
+    with pytest.raises(ValueError, match="NaN/inf"):
+        layer.fit_exact(theta, torch.rand(30, 3, dtype=F64))
+
+
+def test_solve_least_squares_works_in_cpu_float64_whatever_the_inputs() -> None:
+    from kbmap_torch.fit import solve_least_squares
+
+    w = torch.rand(30, 4)
+    target = torch.rand(30, 3)
+    g, report = solve_least_squares(w, target, prior=torch.zeros(4, 3), sample_weight=torch.ones(30))
+    assert g.dtype == F64 and g.device.type == "cpu" and report.rank == 4
+    ref = torch.linalg.lstsq(w.double(), target.double()).solution
+    torch.testing.assert_close(g, ref)
