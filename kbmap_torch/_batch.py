@@ -9,12 +9,22 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import os
+
 import torch
 from torch import Tensor
 
+MEMORY_LIMIT_ENV = "KBMAP_MAX_DENSE_BYTES"
+"""Environment variable: the largest single dense allocation (bytes) the library makes
+without refusing (default 2**30, 1 GiB); see :func:`check_memory`."""
+_DEFAULT_LIMIT = 1 << 30
+
 __all__ = [
     "KBMapDtypeError",
+    "MEMORY_LIMIT_ENV",
     "as_float_tensor",
+    "check_memory",
+    "memory_limit",
     "check_finite",
     "check_last_dim",
     "flatten",
@@ -68,6 +78,41 @@ def as_float_tensor(
     if dtype is not None or device is not None:
         t = t.to(dtype=dtype if dtype is not None else t.dtype, device=device)
     return t
+
+
+def _format_bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} bytes"
+
+
+def memory_limit() -> int:
+    """The allocation limit in bytes: ``$KBMAP_MAX_DENSE_BYTES`` or 2**30 (1 GiB)."""
+    raw = os.environ.get(MEMORY_LIMIT_ENV)
+    if raw is None or not raw.strip():
+        return _DEFAULT_LIMIT
+    try:
+        value = int(float(raw))
+    except ValueError:
+        raise ValueError(f"{MEMORY_LIMIT_ENV}={raw!r}: expected a number of bytes") from None
+    if value <= 0:
+        raise ValueError(f"{MEMORY_LIMIT_ENV}={raw!r}: expected a positive number of bytes")
+    return value
+
+
+def check_memory(n_elements: int, element_size: int, what: str, hint: str = "") -> None:
+    """``ValueError`` before allocating ``n_elements`` of ``element_size`` bytes for ``what``
+    if that exceeds :func:`memory_limit` (a dense KB-Map grows as ``3^d``: a 20-joint control
+    net is 42 GB; a failed or swapping allocation is no answer)."""
+    nbytes = int(n_elements) * int(element_size)
+    limit = memory_limit()
+    if nbytes > limit:
+        raise ValueError(
+            f"{what} needs {_format_bytes(nbytes)}, more than the allocation limit of "
+            f"{_format_bytes(limit)} (set {MEMORY_LIMIT_ENV} to raise it)"
+            + (f"; {hint}" if hint else "")
+        )
 
 
 def check_last_dim(x: Tensor, size: int, name: str, what: str = "joints") -> None:

@@ -29,7 +29,11 @@ filter (see the class docstring), so the covariance stays symmetric positive def
 
 Everything runs in float64 internally (the feature matrix of a 6-DoF map sampled locally has a
 condition number of ~1e12, MATH.md §5), whatever the model's dtype; the result is written back
-into ``model.control_net`` under ``torch.no_grad()``.
+into ``model.control_net`` under ``torch.no_grad()``. :class:`RecursiveLeastSquares` keeps its
+state on the CPU whatever the model's device (the per-sample scalar work is host-side anyway),
+and copies the net to the model after each update. An update that would write NaN/inf into the
+model raises instead and leaves the model as it was; a learner refuses, before allocating, a
+covariance larger than :func:`kbmap_torch._batch.memory_limit`.
 """
 
 from __future__ import annotations
@@ -40,7 +44,14 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from ._batch import KBMapDtypeError, as_float_tensor, check_finite, flatten, unflatten
+from ._batch import (
+    KBMapDtypeError,
+    as_float_tensor,
+    check_finite,
+    check_memory,
+    flatten,
+    unflatten,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from .layer import KBMapLayer
@@ -48,6 +59,8 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["RecursiveLeastSquares", "minibatch_nlms", "nlms_update"]
 
 F64 = torch.float64
+_CPU = torch.device("cpu")
+_ALPHA_MAX = 1e150
 # Feature rows computed at once: (rows x N) float64 entries per chunk (2^22 -> 32 MiB).
 _CHUNK_ENTRIES = 1 << 22
 # Recompute trace(P) = ||S||_F² exactly every this many updates (the O(N) recurrence drifts).
@@ -137,8 +150,26 @@ def _net_t(model: KBMapLayer) -> Tensor:
     return model.control_net.detach().T.to(F64).contiguous()
 
 
-def _write_back(model: KBMapLayer, g_t: Tensor) -> None:
-    """Copy the transposed float64 net ``g_t (out, N)`` into ``model.control_net`` (no_grad)."""
+def _check_no_grad(theta: Any, target: Any, where: str) -> None:
+    """Online updates are not differentiable: refuse inputs that expect a gradient."""
+    for name, x in (("theta", theta), ("target", target)):
+        if isinstance(x, Tensor) and x.requires_grad:
+            raise ValueError(
+                f"{where}: {name} requires grad, but an online update is not differentiable "
+                f"(the model is changed in place under no_grad); pass {name}.detach()"
+            )
+
+
+def _write_back(model: KBMapLayer, g_t: Tensor, check: bool = False) -> None:
+    """Copy the transposed float64 net ``g_t (out, N)`` into ``model.control_net`` (no_grad).
+
+    ``check``: refuse (``ValueError``, model unchanged) a net holding NaN/inf.
+    """
+    if check and not bool(torch.isfinite(g_t).all()):
+        raise ValueError(
+            "the update overflowed: the new control net would hold NaN/inf (targets too "
+            "large for float64?); the model was left unchanged"
+        )
     with torch.no_grad():
         model.control_net.copy_(g_t.T)
 
@@ -173,7 +204,7 @@ def nlms_update(model: KBMapLayer, theta: Tensor, target: Tensor, mu0: float = 1
     for s, w in _feature_chunks(model, t):
         b = w.shape[0]
         _nlms_pass(w, p[s : s + b], g_t, mu, errors[s : s + b])
-    _write_back(model, g_t)
+    _write_back(model, g_t, check=True)
     return unflatten(errors, batch)
 
 
@@ -225,7 +256,7 @@ def minibatch_nlms(
             eb = errors[s + b0 : s + b0 + wb.shape[0]]
             for r in range(repeats):
                 _nlms_pass(wb, pb, g_t, mu, eb if r == 0 else None)
-    _write_back(model, g_t)
+    _write_back(model, g_t, check=True)
     return unflatten(errors, batch)
 
 
@@ -240,11 +271,11 @@ class _FeatureRow:
     def __init__(self, model: KBMapLayer) -> None:
         from .layer import KBMapLayer
 
-        # A float64 layer of the same layout carries exactly derived float64 constants.
-        self._layer = KBMapLayer(**model.get_config(), dtype=F64).to(model.device)
+        # A float64 CPU layer of the same layout carries exactly derived float64 constants.
+        self._layer = KBMapLayer(**model.get_config(), dtype=F64)
         self._all_revolute = not self._layer._pri
         self._m_t = self._layer.basis_matrix.mT.contiguous()  # φ = [1, cos, sin] @ Mᵀ
-        self._ones = torch.ones(model.n_joints, dtype=F64, device=model.device)
+        self._ones = torch.ones(model.n_joints, dtype=F64)
 
     def __call__(self, theta: Tensor) -> Tensor:
         """``theta (d,)`` float64 -> ``(N,)``."""
@@ -333,11 +364,19 @@ class RecursiveLeastSquares:
         lam = float(forgetting)
         if not (0.0 < lam <= 1.0):
             raise ValueError(f"forgetting must lie in (0, 1], got {forgetting!r}")
+        n = model.num_control_points
+        check_memory(
+            n * n,
+            8,
+            f"RecursiveLeastSquares on {model.n_joints} joints: the ({n}, {n}) float64 "
+            "covariance factor",
+            "use nlms_update/minibatch_nlms (memory O(N)) or a TensorTrainKBMap for this many "
+            "joints",
+        )
         self.model = model
         self.forgetting = lam
         self._feat = _FeatureRow(model)
-        n = model.num_control_points
-        dev = model.device
+        dev = _CPU  # the state lives on the CPU in float64, whatever the model's device
         self._f = torch.empty(n, dtype=F64, device=dev)
         self._g = torch.empty(n, dtype=F64, device=dev)
         self._e = torch.empty(model.out_features, dtype=F64, device=dev)
@@ -365,7 +404,7 @@ class RecursiveLeastSquares:
             )
         self.prior_strength = delta
         self.max_covariance_trace = cap
-        dev = self.model.device
+        dev = _CPU
         self._net_t = _net_t(self.model)  # (out, N): contiguous rows for mv / addr_
         self._prior = self._net_t.T.clone()
         self._sqrt_p = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / math.sqrt(delta))
@@ -401,23 +440,39 @@ class RecursiveLeastSquares:
         """Learn one sample ``theta (n_joints,)``, ``target (out,)`` or a batch ``(..., n_joints)``.
 
         A batch is presented sample by sample in C order (so forgetting weights each sample).
-        Writes the new net into ``model.control_net``.
+        Writes the new net into ``model.control_net``. If a sample fails part way through a
+        batch (``FloatingPointError``: covariance wind-up), the samples before it stay learned
+        and the model holds exactly the learner's state (the message says how many). Inputs
+        that require grad are refused (``ValueError``): the update is not differentiable.
 
         Returns:
             The a-priori errors ``f(θ_j; G_{j-1}) - p_j``, shape ``(..., out_features)``
             (``(out_features,)`` for a single sample), float64.
         """
+        _check_no_grad(theta, target, "RecursiveLeastSquares.update")
         if isinstance(theta, Tensor) and theta.dim() == 1 and isinstance(target, Tensor):
             return self._update_one(theta, target)
         t, p, batch = _pairs(self.model, theta, target)
+        t, p = t.to(_CPU), p.to(_CPU)
         errors = torch.empty_like(p)
         rows = max(1, _CHUNK_ENTRIES // self.model.num_control_points)
-        for s in range(0, t.shape[0], rows):
-            w = self._feat.batch(t[s : s + rows])
-            for j in range(w.shape[0]):
-                self._step(w[j], p[s + j])
-                errors[s + j] = self._e
-        _write_back(self.model, self._net_t)
+        done = 0
+        try:
+            for s in range(0, t.shape[0], rows):
+                w = self._feat.batch(t[s : s + rows])
+                for j in range(w.shape[0]):
+                    self._step(w[j], p[s + j])
+                    errors[s + j] = self._e
+                    done += 1
+        except FloatingPointError as exc:
+            raise FloatingPointError(
+                f"{exc} (after {done} of {t.shape[0]} samples: the model holds the learner's "
+                "state after those)"
+            ) from exc
+        finally:
+            # Learner and model stay in sync even if a sample fails part way (a failing step
+            # changes nothing, so the state is the one after the last learned sample).
+            _write_back(self.model, self._net_t)
         return unflatten(errors, batch)
 
     def _update_one(self, theta: Tensor, target: Tensor) -> Tensor:
@@ -445,7 +500,9 @@ class RecursiveLeastSquares:
         s, f, g, lam = self._sqrt_p, self._f, self._g, self.forgetting
         torch.mv(s.T, w, out=f)
         alpha = lam + float(torch.dot(f, f))
-        if not math.isfinite(alpha):
+        # α = λ + wᵀPw; past ~1e150 the next products (g = P w) overflow to inf/NaN, and the
+        # learner's predictions mean nothing long before: refuse while the state is finite.
+        if not alpha < _ALPHA_MAX:
             raise FloatingPointError(
                 "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
                 "set max_covariance_trace or call reset()"

@@ -160,3 +160,67 @@ def test_solve_least_squares_works_in_cpu_float64_whatever_the_inputs() -> None:
     assert g.dtype == F64 and g.device.type == "cpu" and report.rank == 4
     ref = torch.linalg.lstsq(w.double(), target.double()).solution
     torch.testing.assert_close(g, ref)
+
+
+# --------------------------------------------------------------------------------- online
+def _rr_layer():
+    from kbmap_torch import KBMapLayer
+
+    layer = KBMapLayer("RR", 3, dtype=F64)
+    with torch.no_grad():
+        layer.control_net.normal_(generator=torch.Generator().manual_seed(0))
+    return layer
+
+
+def test_rls_update_with_requires_grad_inputs_is_refused_clearly() -> None:
+    from kbmap_torch.online import RecursiveLeastSquares
+
+    rls = RecursiveLeastSquares(_rr_layer())
+    theta = torch.rand(4, 2, dtype=F64, requires_grad=True)
+    target = torch.rand(4, 3, dtype=F64)
+    with pytest.raises(ValueError, match=r"requires grad.*detach"):
+        rls.update(theta, target)
+    with pytest.raises(ValueError, match=r"requires grad.*detach"):
+        rls.update(theta[0], target[0])
+    with pytest.raises(ValueError, match=r"requires grad.*detach"):
+        rls.update(theta.detach()[0], target[0].requires_grad_())
+    assert rls.n_updates == 0
+    rls.update(theta.detach(), target)  # detached data is learned
+    assert rls.n_updates == 4
+
+
+@pytest.mark.parametrize("fn", ["nlms_update", "minibatch_nlms"])
+def test_nlms_overflow_is_refused_and_leaves_the_model_unchanged(fn: str) -> None:
+    from kbmap_torch import online
+
+    layer = _rr_layer()
+    before = layer.control_net.detach().clone()
+    theta = torch.zeros(2, 2, dtype=F64)
+    target = torch.tensor([[1e308, 0.0, 0.0], [-1e308, 0.0, 0.0]], dtype=F64)
+    with pytest.raises(ValueError, match="overflow"):
+        getattr(online, fn)(layer, theta, target)
+    assert torch.equal(layer.control_net.detach(), before)
+
+
+def test_rls_batch_failing_halfway_keeps_learner_and_model_in_sync() -> None:
+    from kbmap_torch.online import RecursiveLeastSquares
+
+    layer = _rr_layer()
+    # λ = 0.01 without a covariance cap: the unexcited directions' covariance grows 100x per
+    # sample until it overflows, part way through the batch.
+    rls = RecursiveLeastSquares(layer, forgetting=0.01, max_covariance_trace=math.inf)
+    theta = torch.full((400, 2), 0.3, dtype=F64)
+    target = torch.rand(400, 3, dtype=F64)
+    with pytest.raises(FloatingPointError, match=r"after \d+ of 400 samples"):
+        rls.update(theta, target)
+    assert 0 < rls.n_updates < 400
+    torch.testing.assert_close(layer.control_net.detach(), rls.control_net, atol=0, rtol=0)
+
+
+def test_rls_on_ten_joints_is_refused_before_allocating() -> None:
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.online import RecursiveLeastSquares
+
+    layer = KBMapLayer("R" * 10, 3)
+    with pytest.raises(ValueError, match=r"27\.9 GB.*TensorTrainKBMap"):
+        RecursiveLeastSquares(layer)
