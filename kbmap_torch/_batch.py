@@ -7,9 +7,8 @@ restores the batch shape with :func:`unflatten`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import os
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor

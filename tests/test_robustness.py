@@ -5,14 +5,12 @@ One test (at least) per item of the issue; each failed before the change it test
 
 from __future__ import annotations
 
-import copy
 import math
-import warnings
 
 import pytest
 import torch
 
-from kbmap_torch.robots import dh_urdf, load, load_urdf
+from kbmap_torch.robots import load, load_urdf
 
 F64 = torch.float64
 
@@ -55,7 +53,9 @@ def test_robot_to_returns_a_converted_copy() -> None:
     assert r32.lower.dtype == torch.float32 and r32.chain is not robot.chain
     theta = torch.rand(5, 6, dtype=F64)
     assert r32.position(theta).dtype == torch.float32
-    torch.testing.assert_close(r32.position(theta).double(), robot.position(theta), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        r32.position(theta).double(), robot.position(theta), atol=1e-5, rtol=0
+    )
     assert robot.position(theta).dtype == F64  # the original is untouched
     meta = robot.to(device="meta")
     assert meta.device == torch.device("meta")
@@ -85,7 +85,11 @@ def test_csv_with_semicolon_or_tab_delimiter_is_read(tmp_path, sep: str) -> None
     from kbmap_torch.data_files import read_data
 
     path = tmp_path / "d.csv"
-    rows = [["q1", "q2", "x", "y", "z"], ["0.1", "0.2", "1", "2", "3"], ["0.3", "-0.4", "4", "5", "6"]]
+    rows = [
+        ["q1", "q2", "x", "y", "z"],
+        ["0.1", "0.2", "1", "2", "3"],
+        ["0.3", "-0.4", "4", "5", "6"],
+    ]
     path.write_text("\n".join(sep.join(r) for r in rows) + "\n")
     table = read_data(path)
     assert table.joint_columns == ("q1", "q2")
@@ -156,7 +160,9 @@ def test_solve_least_squares_works_in_cpu_float64_whatever_the_inputs() -> None:
 
     w = torch.rand(30, 4)
     target = torch.rand(30, 3)
-    g, report = solve_least_squares(w, target, prior=torch.zeros(4, 3), sample_weight=torch.ones(30))
+    g, report = solve_least_squares(
+        w, target, prior=torch.zeros(4, 3), sample_weight=torch.ones(30)
+    )
     assert g.dtype == F64 and g.device.type == "cpu" and report.rank == 4
     ref = torch.linalg.lstsq(w.double(), target.double()).solution
     torch.testing.assert_close(g, ref)
