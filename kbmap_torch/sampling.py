@@ -9,7 +9,8 @@
   the paper's "lengthen the last link" experiment (Sec. IV-B, ``a_6`` 200 -> 400 mm);
 * :func:`make_dataset`: all of the above in one call, returning a :class:`Dataset`.
 
-Every sampler takes an optional ``torch.Generator`` so that experiments are reproducible.
+Every sampler takes an optional ``torch.Generator`` so that experiments are reproducible;
+:func:`seeded_generator` makes one from an integer seed (checked: ``0 <= seed < 2**64``).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ __all__ = [
     "lengthen_last_link",
     "make_dataset",
     "position_noise",
+    "seeded_generator",
     "theta_in",
     "theta_out",
     "tool_offset",
@@ -92,6 +94,35 @@ def _check_dtype(dtype: object) -> torch.dtype:
     if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
         raise ValueError(f"dtype must be a floating torch dtype, got {dtype!r}")
     return dtype
+
+
+_SEED_LIMIT = 1 << 64
+
+
+def seeded_generator(seed: object, device: torch.device | str = "cpu") -> torch.Generator:
+    """A ``torch.Generator`` on ``device`` seeded with ``seed``.
+
+    Args:
+        seed: an int in ``[0, 2**64)`` (numpy integers too); torch's own ``manual_seed``
+            fails on larger ones with "Overflow when unpacking long long".
+        device: the generator's device.
+
+    Raises:
+        ValueError: ``seed`` is not an int (a bool or a float is refused) or out of range.
+    """
+    import operator
+
+    if isinstance(seed, bool):
+        raise ValueError(f"seed must be an int in [0, 2**64), got {seed!r}")
+    try:
+        value = operator.index(seed)  # type: ignore[call-overload]
+    except TypeError:
+        raise ValueError(
+            f"seed must be an int in [0, 2**64), got {type(seed).__name__} {seed!r}"
+        ) from None
+    if not 0 <= value < _SEED_LIMIT:
+        raise ValueError(f"seed must be an int in [0, 2**64), got {value}")
+    return torch.Generator(device=device).manual_seed(value)
 
 
 def _device(generator: torch.Generator | None) -> torch.device:

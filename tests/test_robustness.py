@@ -230,3 +230,21 @@ def test_rls_on_ten_joints_is_refused_before_allocating() -> None:
     layer = KBMapLayer("R" * 10, 3)
     with pytest.raises(ValueError, match=r"27\.9 GB.*TensorTrainKBMap"):
         RecursiveLeastSquares(layer)
+
+
+# --------------------------------------------------------------------------------- sampling
+def test_seeded_generator_checks_the_seed_range() -> None:
+    import numpy as np
+
+    from kbmap_torch.sampling import seeded_generator, theta_in
+
+    for bad in (2**70, 2**64, -1, 1.5, True, "3"):
+        with pytest.raises(ValueError, match=r"seed must be an int in \[0, 2\*\*64\)"):
+            seeded_generator(bad)
+    a = theta_in(1.0, 4, 2, seeded_generator(2**64 - 1))
+    b = theta_in(1.0, 4, 2, torch.Generator().manual_seed(2**64 - 1))
+    assert torch.equal(a, b)
+    assert torch.equal(
+        theta_in(1.0, 3, 2, seeded_generator(np.int64(7))),
+        theta_in(1.0, 3, 2, seeded_generator(7)),
+    )
