@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
@@ -123,6 +124,16 @@ def _short(exc: BaseException, limit: int = 300) -> str:
 
 
 # --------------------------------------------------------------------------------- saving
+def _file_mode(dest: Path) -> int:
+    """Permission bits for ``dest``: the existing file's, else ``0666 & ~umask``."""
+    try:
+        return stat.S_IMODE(dest.stat().st_mode)
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
 def save_model(
     model: nn.Module,
     path: str | os.PathLike[str],
@@ -178,10 +189,17 @@ def save_model(
     dest = Path(os.fspath(path))
     if dest.is_dir():
         raise ValueError(f"save_model: {str(dest)!r} is a directory; give a file name")
+    if dest.is_symlink():
+        # Write through the link (replacing the link itself would detach it from its target).
+        dest = Path(os.path.realpath(dest))
+        if dest.is_dir():
+            raise ValueError(f"save_model: {str(path)!r} links to a directory")
     if not dest.parent.exists():
         raise FileNotFoundError(f"save_model: directory {str(dest.parent)!r} does not exist")
+    mode = _file_mode(dest)
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     try:
+        os.fchmod(fd, mode)  # mkstemp makes 0600; keep the old file's mode (new: 0666 & ~umask)
         with os.fdopen(fd, "wb") as fh:
             torch.save(payload, fh)
         os.replace(tmp, dest)
@@ -271,26 +289,63 @@ def _read_payload(path: str | os.PathLike[str]) -> tuple[dict[str, Any], str]:
     return payload, where
 
 
-def _check_dense_size(config: dict[str, Any], params: Any, where: str) -> None:
-    """Compare the stored control net with the layout *before* allocating a layer for it, so a
-    corrupt file naming 22 joints fails fast instead of asking for a 3^22-point net."""
+def _int_field(config: dict[str, Any], key: str, default: int, where: str) -> int:
+    value = config.get(key, default)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{where}: the stored layout is invalid: {key} must be a positive int")
+    return value
+
+
+def _expected_shapes(kind: str, config: dict[str, Any], where: str) -> dict[str, tuple[int, ...]]:
+    """Parameter shapes the stored layout implies, computed without building the model."""
     if "alpha" in config and isinstance(config["alpha"], bool):
         raise ValueError(f"{where}: the stored layout is invalid: alpha must be a float")
     try:
         types = parse_joint_types(config["joint_types"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{where}: the stored layout is invalid: {_short(exc)}") from exc
-    per_p = 2 if config.get("prismatic", "affine") == "affine" else 3
-    n_ctrl = 1
-    for t in types:
-        n_ctrl *= 3 if t == "revolute" else per_p
-    net = params.get("control_net") if isinstance(params, dict) else None
-    if isinstance(net, Tensor) and (net.dim() != 2 or int(net.shape[0]) != n_ctrl):
+    out = _int_field(config, "out_features", 3, where)
+    if kind == "KBMapLayer":
+        per_p = 2 if config.get("prismatic", "affine") == "affine" else 3
+        n_ctrl = math.prod(3 if t == "revolute" else per_p for t in types)
+        return {"control_net": (n_ctrl, out)}
+    rank = _int_field(config, "rank", 4, where)
+    layout = config.get("layout", "auto")
+    if layout == "auto":
+        layout = "pose" if out == POSE_FEATURES else "vector"
+    p, q = (out, 1) if layout == "vector" else (3, 4) if layout == "pose" else (3, out // 3)
+    shapes: dict[str, tuple[int, ...]] = {"left": (p, rank)}
+    for k, t in enumerate(types):
+        shapes[f"cores.{k}"] = (3 if t == "revolute" else 2, rank, rank)
+    shapes["right"] = (rank, q)
+    return shapes
+
+
+def _check_stored_shapes(kind: str, config: dict[str, Any], params: Any, where: str) -> None:
+    """Compare the stored tensors with the layout *before* allocating a model for it, so a
+    crafted file (22 joints, ``out_features`` 4e7, a rank of 1e5, parameters removed) fails
+    fast instead of asking for gigabytes."""
+    if not isinstance(params, dict):
+        raise ValueError(f"{where}: 'parameters' must be a dict, got {type(params).__name__}")
+    shapes = _expected_shapes(kind, config, where)
+    missing = sorted(set(shapes) - set(params))
+    extra = sorted(set(params) - set(shapes))
+    if missing or extra:
         raise ValueError(
-            f"{where}: parameter 'control_net' has shape {tuple(net.shape)}, but the stored "
-            f"layout ({config.get('joint_types')!r}, out_features={config.get('out_features')}) "
-            f"needs ({n_ctrl}, {config.get('out_features')})"
+            f"{where}: parameters do not match a {kind} of layout {config.get('joint_types')!r}"
+            + (f"; missing {missing}" if missing else "")
+            + (f"; unexpected {extra}" if extra else "")
         )
+    for name, shape in shapes.items():
+        t = params[name]
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{where}: parameter {name!r} is not a tensor")
+        if tuple(t.shape) != shape:
+            raise ValueError(
+                f"{where}: parameter {name!r} has shape {tuple(t.shape)}, but the stored "
+                f"layout ({config.get('joint_types')!r}, out_features="
+                f"{config.get('out_features')}) needs {shape}"
+            )
 
 
 def _rebuild(payload: dict[str, Any], where: str, dtype: torch.dtype | None) -> nn.Module:
@@ -307,8 +362,7 @@ def _rebuild(payload: dict[str, Any], where: str, dtype: torch.dtype | None) -> 
     if dtype is not None and (not isinstance(dtype, torch.dtype) or not dtype.is_floating_point):
         raise ValueError(f"dtype must be a floating torch dtype, got {dtype!r}")
     build_dtype = dtype if dtype is not None else _DTYPES[stored]
-    if kind == "KBMapLayer":
-        _check_dense_size(config, payload.get("parameters"), where)
+    _check_stored_shapes(kind, config, payload.get("parameters"), where)
     try:
         model = kinds[kind](**config, dtype=build_dtype)
     except (TypeError, ValueError) as exc:

@@ -248,3 +248,100 @@ def test_seeded_generator_checks_the_seed_range() -> None:
         theta_in(1.0, 3, 2, seeded_generator(np.int64(7))),
         theta_in(1.0, 3, 2, seeded_generator(7)),
     )
+
+
+# --------------------------------------------------------------------------------- model files
+def _crafted(tmp_path, model, edit):
+    from kbmap_torch.io import save_model
+
+    path = tmp_path / "m.pt"
+    save_model(model, path)
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    torch.save(payload, path)
+    return path
+
+
+def _no_big_allocation(monkeypatch) -> None:
+    """Make any parameter allocation above 10 MB fail loudly (so a test cannot pass by
+    allocating first and validating later)."""
+    real = torch.zeros
+
+    def guarded(*size, **kw):
+        shape = size[0] if len(size) == 1 and isinstance(size[0], (tuple, list)) else size
+        if math.prod(int(s) for s in shape) > 1_250_000:
+            raise AssertionError(f"allocated {tuple(shape)} before validating")
+        return real(*size, **kw)
+
+    monkeypatch.setattr(torch, "zeros", guarded)
+
+
+def test_crafted_model_files_are_refused_before_allocating(tmp_path, monkeypatch) -> None:
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.io import load_model_file
+    from kbmap_torch.tensor_train import TensorTrainKBMap
+
+    def big_out(p):
+        p["config"]["out_features"] = 40_000_000
+
+    def no_params(p):
+        p["config"]["joint_types"] = "R" * 20
+        p["parameters"] = {}
+
+    def huge_rank(p):
+        p["config"]["rank"] = 100_000
+
+    dense = KBMapLayer("RRRRRR", 3, dtype=F64)
+    tt = TensorTrainKBMap("RRRRRR", 3, rank=4, dtype=F64)
+    cases = [
+        (dense, big_out, r"control_net.*\(729, 3\).*\(729, 40000000\)"),
+        (dense, no_params, r"missing.*control_net"),
+        (tt, huge_rank, r"left.*\(3, 4\).*\(3, 100000\)"),
+        (tt, big_out, r"left.*\(3, 4\).*\(40000000, 4\)"),
+    ]
+    paths = []
+    for i, (model, edit, _) in enumerate(cases):
+        (tmp_path / str(i)).mkdir()
+        paths.append(_crafted(tmp_path / str(i), model, edit))
+    _no_big_allocation(monkeypatch)
+    for path, (_, _, msg) in zip(paths, cases, strict=True):
+        with pytest.raises(ValueError, match=msg):
+            load_model_file(path)
+
+
+def test_save_keeps_the_file_mode_and_writes_through_symlinks(tmp_path) -> None:
+    import os
+    import stat
+
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.io import load_model, save_model
+
+    layer = KBMapLayer("RR", 3, dtype=F64)
+    old = os.umask(0o022)
+    try:
+        new = tmp_path / "new.pt"
+        save_model(layer, new)
+        assert stat.S_IMODE(new.stat().st_mode) == 0o644
+        os.chmod(new, 0o640)
+        save_model(layer, new)
+        assert stat.S_IMODE(new.stat().st_mode) == 0o640
+        real_dir = tmp_path / "store"
+        real_dir.mkdir()
+        real = real_dir / "model.pt"
+        save_model(layer, real)
+        os.chmod(real, 0o600)
+        link = tmp_path / "link.pt"
+        link.symlink_to(real)
+        with torch.no_grad():
+            layer.control_net.fill_(0.25)
+        save_model(layer, link)
+        assert link.is_symlink() and os.readlink(link) == str(real)
+        assert stat.S_IMODE(real.stat().st_mode) == 0o600
+        assert float(load_model(real).control_net[0, 0]) == 0.25
+        dangling = tmp_path / "dangling.pt"
+        dangling.symlink_to(real_dir / "later.pt")
+        save_model(layer, dangling)
+        assert dangling.is_symlink() and (real_dir / "later.pt").is_file()
+        assert sorted(p.name for p in real_dir.iterdir()) == ["later.pt", "model.pt"]
+    finally:
+        os.umask(old)
