@@ -115,7 +115,7 @@ def seeded_generator(seed: object, device: torch.device | str = "cpu") -> torch.
     if isinstance(seed, bool):
         raise ValueError(f"seed must be an int in [0, 2**64), got {seed!r}")
     try:
-        value = operator.index(seed)  # type: ignore[call-overload]
+        value = operator.index(seed)  # type: ignore[arg-type]
     except TypeError:
         raise ValueError(
             f"seed must be an int in [0, 2**64), got {type(seed).__name__} {seed!r}"
