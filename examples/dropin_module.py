@@ -17,14 +17,14 @@ B. the whole pipeline, end to end: the robot executes the IK solutions, and the 
 from __future__ import annotations
 
 import argparse
-from importlib import resources
+import math
 
 import torch
 from torch import Tensor, nn
 
 from kbmap_torch import KBMapLayer
 from kbmap_torch.ik import DampedLeastSquaresIK, IKResult
-from kbmap_torch.robots import Robot, load_urdf
+from kbmap_torch.robots import Robot, dh_urdf, load_urdf
 from kbmap_torch.sampling import uniform_in_limits
 
 
@@ -44,6 +44,29 @@ class ReachPipeline(nn.Module):
         return solver.solve(goals, differentiable=True)
 
 
+def reach_arm() -> Robot:
+    """The PUMA 560's first three joints, to its wrist centre (3 joints for 3-D goals).
+
+    The PUMA's ``link3`` origin lies on joint 3's axis (joint 3 does not move it), so that chain
+    has a rank-2 position Jacobian and a continuum of IK solutions. The wrist centre, ``d4 =
+    0.4318`` m further along (DH row 4 as a fixed transform), moves with all three joints:
+    its 3x3 position Jacobian is non-singular away from the arm's singular poses, so the IK
+    solutions are isolated points and their derivatives are well defined. Standard DH rows of
+    ``kbmap_torch.robots.load("puma560")``, with its first three joint limits.
+    """
+    deg = math.pi / 180
+    urdf = dh_urdf(
+        a=[0.0, 0.4318, 0.0203, 0.0],
+        d=[0.0, 0.0, 0.15005, 0.4318],
+        alpha=[math.pi / 2, 0.0, -math.pi / 2, math.pi / 2],
+        joint_types="RRRF",
+        name="puma560_wrist_centre",
+        lower=[-160 * deg, -45 * deg, -225 * deg],
+        upper=[160 * deg, 225 * deg, 45 * deg],
+    )
+    return load_urdf(urdf, end_link="tool0")
+
+
 def reach_error_mm(robot: Robot, pipe: ReachPipeline, goals: Tensor) -> Tensor:
     with torch.no_grad():
         return (robot.position(pipe(goals).q) - goals).norm(dim=-1) * 1000
@@ -55,15 +78,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(0)
-    # The PUMA 560's first three joints: 3 joints for 3-D goals, so IK solutions are isolated
-    # points and their derivatives are well defined.
-    urdf = resources.files("kbmap_torch.robots") / "data" / "puma560.urdf"
-    robot = load_urdf(urdf.read_bytes(), end_link="link3")
+    # The PUMA 560's first three joints to the wrist centre: 3 joints for 3-D goals, so IK
+    # solutions are isolated points and their derivatives are well defined (see reach_arm).
+    robot = reach_arm()
     pipe = ReachPipeline(robot)
 
     # ---- A. the KB-Map by SGD (Adam), mini-batches of robot measurements
     steps_a = 80 if args.quick else 150
-    opt = torch.optim.Adam(pipe.fk.parameters(), lr=0.05)
+    opt = torch.optim.Adam(pipe.fk.parameters(), lr=0.2)
     for _ in range(steps_a):
         theta = uniform_in_limits(robot, 64, 1.0, gen)
         loss = (pipe.fk(theta) - robot.position(theta)).pow(2).sum(-1).mean()

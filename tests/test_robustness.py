@@ -345,3 +345,32 @@ def test_save_keeps_the_file_mode_and_writes_through_symlinks(tmp_path) -> None:
         assert sorted(p.name for p in real_dir.iterdir()) == ["later.pt", "model.pt"]
     finally:
         os.umask(old)
+
+
+# --------------------------------------------------------------------------------- examples
+def test_dropin_example_arm_has_isolated_ik_solutions() -> None:
+    """The example claims IK solutions of its 3-joint arm are isolated points: its 3x3
+    position Jacobian must be non-singular over the sampled region (the PUMA's link-3 origin,
+    used before, does not move with joint 3, so that chain has rank 2 everywhere)."""
+    import importlib.util
+    from importlib import resources
+    from pathlib import Path
+
+    from kbmap_torch.sampling import uniform_in_limits
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "dropin_module.py"
+    spec = importlib.util.spec_from_file_location("dropin_module", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    robot = mod.reach_arm()
+    assert robot.n_joints == 3
+    gen = torch.Generator().manual_seed(0)
+    theta = uniform_in_limits(robot, 200, 0.8, gen)
+    sv = torch.linalg.svdvals(robot.jacobian(theta)[:, :3])
+    assert float(sv[:, -1].median()) > 1e-2
+
+    urdf = resources.files("kbmap_torch.robots") / "data" / "puma560.urdf"
+    old = load_urdf(urdf.read_bytes(), end_link="link3")
+    sv_old = torch.linalg.svdvals(old.jacobian(uniform_in_limits(old, 50, 0.8, gen))[:, :3])
+    assert float(sv_old[:, -1].max()) < 1e-12  # joint 3 does not move the link-3 origin
