@@ -6,6 +6,7 @@ One test (at least) per item of the issue; each failed before the change it test
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -374,3 +375,69 @@ def test_dropin_example_arm_has_isolated_ik_solutions() -> None:
     old = load_urdf(urdf.read_bytes(), end_link="link3")
     sv_old = torch.linalg.svdvals(old.jacobian(uniform_in_limits(old, 50, 0.8, gen))[:, :3])
     assert float(sv_old[:, -1].max()) < 1e-12  # joint 3 does not move the link-3 origin
+
+
+# --------------------------------------------------------------------------------- gradients
+def _fitted_pose_layer():
+    from kbmap_torch import KBMapLayer
+
+    robot = load("paper_6r")
+    gen = torch.Generator().manual_seed(1)
+    layer = KBMapLayer.from_robot(robot, outputs="pose", dtype=F64)
+    theta = (torch.rand(1200, 6, generator=gen, dtype=F64) * 2 - 1) * math.pi
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        layer.fit_exact(theta, robot.pose_features(theta))
+    return robot, layer
+
+
+def test_gradcheck_through_pose_at_a_fitted_model() -> None:
+    robot, layer = _fitted_pose_layer()
+    theta = torch.tensor([[0.3, -0.7, 1.1, 0.2, -0.4, 0.9]], dtype=F64, requires_grad=True)
+    # the fitted model is exact: its rotation block is a rotation (repeated singular values)
+    torch.testing.assert_close(
+        layer.pose(theta.detach()), robot.fk(theta.detach()), atol=1e-9, rtol=0
+    )
+    assert torch.autograd.gradcheck(lambda t: layer.pose(t), (theta,))
+    g = torch.autograd.grad(layer.pose(theta).sum(), layer.control_net)[0]
+    assert bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
+
+
+@pytest.mark.parametrize("fitted", [True, False])
+def test_adam_step_on_a_translation_loss_through_pose_stays_finite(fitted: bool) -> None:
+    from kbmap_torch import KBMapLayer
+
+    if fitted:
+        robot, layer = _fitted_pose_layer()
+    else:  # a fresh model: the rotation block is zero (all singular values equal)
+        robot, layer = load("paper_6r"), KBMapLayer("RRRRRR", 12, dtype=F64)
+    opt = torch.optim.Adam(layer.parameters(), lr=1e-3)
+    theta = torch.rand(16, 6, dtype=F64)
+    goal = robot.position(theta) + 0.01
+    for _ in range(2):
+        loss = (layer.pose(theta)[..., :3, 3] - goal).pow(2).sum()
+        opt.zero_grad()
+        loss.backward()
+        assert bool(torch.isfinite(layer.control_net.grad).all())
+        opt.step()
+    assert bool(torch.isfinite(layer.control_net).all())
+
+
+def test_rotation_helpers_live_only_in_so3() -> None:
+    """No module writes its own SO(3) projection/exp/skew (STYLE: so3.py is the one owner)."""
+    import re
+    from pathlib import Path
+
+    import kbmap_torch
+
+    root = Path(kbmap_torch.__file__).parent
+    own = re.compile(r"^def (_?project_so3|_so3_exp|_so3_log|_skew|_vee|_hat|_polar\w*)\(", re.M)
+    # Known leftovers in files other helpers own (issue 13 moves them to so3 too).
+    allowed = {"ik/_model.py", "ik/_common.py", "tensor_train.py", "tensor_train/_model.py"}
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel in ("so3.py", "pose.py") or rel in allowed:
+            continue
+        found += [f"{rel}: {m.group(0)}" for m in own.finditer(path.read_text())]
+    assert not found, found

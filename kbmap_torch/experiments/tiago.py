@@ -57,6 +57,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .. import so3
 from ..datasets.tiago_mocap import TiagoMocapSession, load_tiago_mocap, tiago_mocap_sessions
 from ..fit import UnderdeterminedFitWarning
 from ..layer import KBMapLayer
@@ -149,24 +150,6 @@ def load_tiago_robot(dtype: torch.dtype = F64) -> Any:
 
 
 # ------------------------------------------------------------------------------ registration
-def _so3_exp(w: Tensor) -> Tensor:
-    angle = w.norm()
-    k = torch.zeros(3, 3, dtype=w.dtype)
-    k[0, 1], k[0, 2], k[1, 2] = -w[2], w[1], -w[0]
-    k = k - k.T
-    if float(angle) < 1e-12:
-        return torch.eye(3, dtype=w.dtype) + k
-    a = float(angle)
-    return torch.eye(3, dtype=w.dtype) + math.sin(a) / a * k + (1 - math.cos(a)) / a**2 * (k @ k)
-
-
-def _project_so3(m: Tensor) -> Tensor:
-    u, _, vh = torch.linalg.svd(m)
-    s = torch.ones(3, dtype=m.dtype)
-    s[2] = torch.sign(torch.det(u @ vh))
-    return u @ torch.diag(s) @ vh
-
-
 def register_rigid(
     pose_model: TensorTrainKBMap, theta: Tensor, target: Tensor, *, iterations: int = 100
 ) -> TensorTrainKBMap:
@@ -202,7 +185,7 @@ def register_rigid(
     aff.fit(th, y, prior=pos, ridge=1e12, max_iterations=50)
     left, right = aff.left.detach().to(F64), aff.right.detach().to(F64)[:, 0]
     b = float(right[3])
-    rot = _project_so3(left[:, :3] * b)
+    rot = so3.project(left[:, :3] * b)
     tool = right[:3] / b
     trans = left[:, 3] * b
     for _ in range(iterations):
@@ -218,7 +201,7 @@ def register_rigid(
         jp = rot @ r_fk
         jac = torch.cat([jw, jt, jp], dim=2).reshape(-1, 9)
         step = torch.linalg.lstsq(jac, -e[:, None]).solution[:, 0]
-        rot = _so3_exp(step[:3]) @ rot
+        rot = so3.exp(step[:3]) @ rot
         trans = trans + step[3:6]
         tool = tool + step[6:]
         if float(step.norm()) < 1e-13:
