@@ -6,7 +6,8 @@ Modules (one idea each, data flowing one way: robot -> sampling -> basis/model -
 -> IK): :mod:`~kbmap_torch.basis`, :mod:`~kbmap_torch.layer`, :mod:`~kbmap_torch.fit`,
 :mod:`~kbmap_torch.pose`, :mod:`~kbmap_torch.robots`, :mod:`~kbmap_torch.sampling`,
 :mod:`~kbmap_torch.online`, :mod:`~kbmap_torch.calibration`, :mod:`~kbmap_torch.ik`,
-:mod:`~kbmap_torch.tensor_train`, :mod:`~kbmap_torch.io`.
+:mod:`~kbmap_torch.tensor_train`, :mod:`~kbmap_torch.io`, :mod:`~kbmap_torch.evaluation`
+(regions, error statistics, a model measured on a robot or a data file). See docs/ARCHITECTURE.md.
 """
 
 from __future__ import annotations
@@ -21,6 +22,16 @@ from .calibration import with_tool_offset as with_tool_offset
 from .data_files import DataTable as DataTable
 from .data_files import read_data as read_data
 from .data_files import write_data as write_data
+from .evaluation import ErrorStats as ErrorStats
+from .evaluation import RegionSpec as RegionSpec
+from .evaluation import check_model_for_robot as check_model_for_robot
+from .evaluation import error_stats as error_stats
+from .evaluation import evaluate_on_data as evaluate_on_data
+from .evaluation import evaluate_on_robot as evaluate_on_robot
+from .evaluation import load_robot as load_robot
+from .evaluation import parse_region as parse_region
+from .evaluation import position_rotation_errors as position_rotation_errors
+from .evaluation import sample_targets as sample_targets
 from .fit import FitReport as FitReport
 from .fit import UnderdeterminedFitWarning as UnderdeterminedFitWarning
 from .ik import ChainModel as ChainModel
@@ -52,6 +63,7 @@ __all__ = [
     "ChainModel",
     "DampedLeastSquaresIK",
     "DataTable",
+    "ErrorStats",
     "FitReport",
     "GradientIK",
     "IKModel",
@@ -60,25 +72,34 @@ __all__ = [
     "KBMapLayer",
     "ModelFile",
     "RecursiveLeastSquares",
+    "RegionSpec",
     "Robot",
     "TTFitReport",
     "TensorTrainKBMap",
     "UnderdeterminedFitWarning",
     "__version__",
+    "check_model_for_robot",
     "differentiable_ik",
+    "error_stats",
+    "evaluate_on_data",
+    "evaluate_on_robot",
     "features_to_pose",
     "fit_base_transform",
     "fit_tool_offset",
     "load_model",
     "load_model_file",
+    "load_robot",
     "load_urdf",
     "minibatch_nlms",
     "nlms_update",
     "parse_joint_types",
+    "parse_region",
     "pose_to_features",
+    "position_rotation_errors",
     "project_to_so3",
     "read_data",
     "robots",
+    "sample_targets",
     "sampling",
     "save_model",
     "with_base_transform",

@@ -3,8 +3,8 @@
 A data file is a table with one row per sample and named columns; some columns hold the joint
 values (radians for revolute joints, metres for prismatic ones), others the targets (metres;
 for a full-pose model the 12 features ``x, y, z, R00, R01, R02, R10, ..., R22``). Other columns
-are ignored (the TIAGo mocap files in ``/work/shared/data/tiago-mocap`` carry timestamps and
-marker statistics, for instance).
+are ignored (the TIAGo mocap files shipped as package data in
+:mod:`kbmap_torch.datasets.tiago_mocap` carry timestamps and marker statistics, for instance).
 
 * CSV: a header line of column names, then one line per sample, comma separated.
 * NPZ: one 1-D array per column, the array's name being the column name (``numpy.savez``);

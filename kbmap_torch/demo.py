@@ -26,7 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .cli import (
+from .evaluation import (
     ErrorStats,
     RegionSpec,
     error_stats,
@@ -113,7 +113,7 @@ def run_demo(
         quick: smaller evaluation and IK batches (the fit is the same: it needs 1.5 x the
             control points to be determined).
         region: training region (``"shrink:0.5"``, ``"in:45"``, ...; see
-            :func:`kbmap_torch.cli.parse_region`).
+            :func:`kbmap_torch.evaluation.parse_region`).
         joint_noise_deg: Gaussian noise on the training joint values (degrees); with noise the
             ridge λ is chosen by GCV.
         seed: seed of every random draw.

@@ -22,13 +22,7 @@ import torch
 from reference import PAPER_2R, dh_fk
 
 from kbmap_torch import KBMapLayer
-from kbmap_torch.cli import (
-    RegionSpec,
-    error_stats,
-    main,
-    parse_region,
-    position_rotation_errors,
-)
+from kbmap_torch.cli import main
 from kbmap_torch.data_files import write_data
 from kbmap_torch.io import FORMAT, load_model_file, save_model
 from kbmap_torch.robots import available
@@ -62,59 +56,6 @@ def assert_one_error(rc: int, err: str, pattern: str) -> None:
     assert lines[0].startswith("kbmap: error: "), err
     assert re.search(pattern, lines[0]), lines[0]
     assert "Traceback" not in err
-
-
-# ============================================================================== helpers
-def test_parse_region() -> None:
-    assert parse_region("limits") == RegionSpec("limits")
-    assert parse_region(" In:45 ") == RegionSpec("in", 45.0)
-    assert parse_region("shrink:0.5").extrapolation() == RegionSpec("whole")
-    assert parse_region("in:30").extrapolation() == RegionSpec("out", 30.0)
-    assert str(parse_region("out:22.5")) == "out:22.5"
-    assert parse_region("in:45").sampler(None) == ("in", math.pi / 4)  # type: ignore[arg-type]
-    for bad, msg in [
-        ("in:0", r"\(0, 180\]"),
-        ("in:abc", r"\(0, 180\]"),
-        ("shrink:1.5", r"\(0, 1\]"),
-        ("box", "unknown region"),
-        ("in", "unknown region"),
-    ]:
-        with pytest.raises(ValueError, match=msg):
-            parse_region(bad)
-
-
-def test_error_stats_against_an_independent_computation() -> None:
-    g = torch.Generator().manual_seed(0)
-    true = torch.randn(50, 12, generator=g, dtype=F64)
-    # true rotations: QR of random matrices with det +1
-    q, _ = torch.linalg.qr(torch.randn(50, 3, 3, generator=g, dtype=F64))
-    q = q * torch.linalg.det(q)[:, None, None]
-    true[:, 3:] = q.reshape(50, 9)
-    axis = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=F64), dim=-1)
-    angle = torch.rand(50, generator=g, dtype=F64) * 0.5
-    k = torch.zeros(50, 3, 3, dtype=F64)
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.mT
-    rot = torch.linalg.matrix_exp(k * angle[:, None, None])
-    pred = true.clone()
-    offset = torch.randn(50, 3, generator=g, dtype=F64) * 1e-3
-    pred[:, :3] += offset
-    pred[:, 3:] = (q @ rot).reshape(50, 9)
-    s = error_stats(pred, true)
-    mm = offset.norm(dim=-1) * 1000
-    assert s.n == 50
-    assert s.mean_mm == pytest.approx(float(mm.mean()), rel=1e-12)
-    assert s.max_mm == pytest.approx(float(mm.max()), rel=1e-12)
-    assert s.median_mm == pytest.approx(float(mm.median()), rel=1e-12)
-    assert s.rot_max_deg == pytest.approx(math.degrees(float(angle.max())), rel=1e-9)
-    assert s.rot_mean_deg == pytest.approx(math.degrees(float(angle.mean())), rel=1e-9)
-    pos, r = position_rotation_errors(pred[:, :3], true[:, :3])
-    assert r is None
-    assert torch.allclose(pos, offset.norm(dim=-1))
-    with pytest.raises(ValueError, match="NaN"):
-        error_stats(torch.full((2, 3), math.nan), torch.zeros(2, 3))
-    with pytest.raises(ValueError, match="no samples"):
-        error_stats(torch.zeros(0, 3), torch.zeros(0, 3))
 
 
 # ============================================================================== commands

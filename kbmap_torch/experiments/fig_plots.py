@@ -128,18 +128,59 @@ def _torus(res: ExperimentResult) -> Any:
     return res.data["robot"]
 
 
+# ------------------------------------------------------------------------------ panel helpers
+def _figure3d(title: str, lim: float | None = 200.0) -> tuple[Any, Any]:
+    """A one-panel 3-D figure (5 x 4.6 in), axes in mm within ``±lim``."""
+    fig = _plt().figure(figsize=(5, 4.6))
+    return fig, _axes3d(fig, 111, title, lim=lim)
+
+
+def _draw_model(ax: Any, model: Callable[[Tensor], Tensor], n: int = 37) -> None:
+    """A 2-joint model's surface over the whole torus [-π, π]² (green, ``n x n`` grid)."""
+    _draw_surface(ax, _surface_xyz(model, -math.pi, math.pi, n), color="tab:green", alpha=0.55)
+
+
+def _draw_torus_wire(ax: Any, fk: Callable[[Tensor], Tensor], color: str) -> None:
+    """The true surface ``fk`` over [-π, π]² as a grey 25 x 25 wireframe."""
+    _draw_wire(ax, _surface_xyz(fk, -math.pi, math.pi, 25), color=color)
+
+
+def _panel_row(n: int, width: float, height: float) -> tuple[Any, Any]:
+    """A figure with ``n`` 2-D panels side by side (``width x height`` in each); ``(fig, axes)``."""
+    fig, axes = _plt().subplots(1, n, figsize=(width * n, height), squeeze=False)
+    return fig, axes[0]
+
+
+def _style(
+    ax: Any, title: str, xlabel: str, ylabel: str, *, logx: bool = False, logy: bool = False
+) -> None:
+    """The 2-D panel finish every curve figure shares: scales, labels, title, grid, legend."""
+    if logx:
+        ax.set_xscale("log")
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _finish(fig: Any, path: str | Path) -> Path:
+    """Lay out ``fig`` and write it (:func:`_save`)."""
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 # ------------------------------------------------------------------------------ torus figures
 def plot_fig01(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 1: the KB-Map learned from 25 noise-free samples, whole torus, with its control net."""
-    plt = _plt()
-    fig = plt.figure(figsize=(5, 4.6))
-    ax = _axes3d(fig, 111, "Fig. 1: KB-Map from 25 noise-free samples in [0°,160°]²", lim=320.0)
+    fig, ax = _figure3d("Fig. 1: KB-Map from 25 noise-free samples in [0°,160°]²", lim=320.0)
     kb = res.data["kb1"]
-    _draw_surface(ax, _surface_xyz(kb, -math.pi, math.pi, 37), color="tab:green", alpha=0.55)
+    _draw_model(ax, kb)
     _draw_net(ax, kb.control_net)
     _points(ax, _torus(res).position(res.data["grid"]))
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_fig02(res: ExperimentResult, path: str | Path) -> Path:
@@ -155,56 +196,42 @@ def plot_fig02(res: ExperimentResult, path: str | Path) -> Path:
         ]
     ):
         ax = _axes3d(fig, 121 + k, f"Fig. 2: PSOM {title}", lim=lim)
-        _draw_wire(ax, _surface_xyz(rob.position, -math.pi, math.pi, 25), color="0.6")
+        _draw_torus_wire(ax, rob.position, "0.6")
         xyz = _surface_xyz(psom, a, b, 37)
         # Hide the faces beyond the display box instead of squashing them onto its walls.
         xyz = torch.where((xyz.abs() > lim).any(-1, keepdim=True), torch.nan, xyz)
         _draw_surface(ax, xyz, color="tab:orange", alpha=0.6)
         _points(ax, rob.position(res.data["grid"]))
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_fig05(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 5: the PSOM lattice over the whole torus, trained with σ = 2° angle noise."""
-    plt = _plt()
-    fig = plt.figure(figsize=(5, 4.6))
-    ax = _axes3d(fig, 111, "Fig. 5: PSOM 5x5 over the whole torus, σ = 2°")
+    fig, ax = _figure3d("Fig. 5: PSOM 5x5 over the whole torus, σ = 2°")
     psom = res.data["psom5"]
     xyz = _surface_xyz(lambda s: psom(s)[..., 2:], -math.pi, math.pi, 37)
     _draw_surface(ax, xyz.clamp(-250.0, 250.0), color="tab:orange", alpha=0.6)
     _points(ax, res.data["psom5_train"][1])
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_fig06(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 6: the KB-Map from 25 random noisy samples in the box, over the whole torus."""
-    plt = _plt()
-    fig = plt.figure(figsize=(5, 4.6))
-    ax = _axes3d(fig, 111, "Fig. 6: KB-Map, 25 random samples in [0°,160°]², σ = 2°", lim=320.0)
+    fig, ax = _figure3d("Fig. 6: KB-Map, 25 random samples in [0°,160°]², σ = 2°", lim=320.0)
     kb = res.data["kb6"]
-    _draw_surface(ax, _surface_xyz(kb, -math.pi, math.pi, 37), color="tab:green", alpha=0.55)
+    _draw_model(ax, kb)
     _draw_net(ax, kb.control_net)
     _points(ax, res.data["kb6_train"][1])
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_fig07(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 7: the model after one NLMS step; the new torus (a_2 = 100 mm) as a wireframe."""
-    plt = _plt()
-    fig = plt.figure(figsize=(5, 4.6))
-    ax = _axes3d(fig, 111, "Fig. 7: one NLMS step after the minor radius doubled", lim=220.0)
-    _draw_wire(
-        ax, _surface_xyz(res.data["new_robot"].position, -math.pi, math.pi, 25), color="0.55"
-    )
-    _draw_surface(
-        ax, _surface_xyz(res.data["model"], -math.pi, math.pi, 37), color="tab:green", alpha=0.55
-    )
+    fig, ax = _figure3d("Fig. 7: one NLMS step after the minor radius doubled", lim=220.0)
+    _draw_torus_wire(ax, res.data["new_robot"].position, "0.55")
+    _draw_model(ax, res.data["model"])
     _points(ax, res.data["x_star"], color="blue", s=70)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path)
 
 
 def plot_fig09(res: ExperimentResult, path: str | Path) -> Path:
@@ -219,7 +246,7 @@ def plot_fig09(res: ExperimentResult, path: str | Path) -> Path:
         layer = KBMapLayer("RR", 3, dtype=F64)
         with torch.no_grad():
             layer.control_net.copy_(net)
-        _draw_surface(ax, _surface_xyz(layer, -math.pi, math.pi, 25), color="tab:green", alpha=0.55)
+        _draw_model(ax, layer, n=25)
         _draw_net(ax, net)
     ax2 = fig.add_subplot(2, 3, 6)
     tab = [r for r in res.tables["fig09_online"] if r["n_samples"] > 0]
@@ -233,24 +260,23 @@ def plot_fig09(res: ExperimentResult, path: str | Path) -> Path:
     ax2.loglog(
         [r["n_samples"] for r in tab], [max(r["max"], 1e-12) for r in tab], "--", label="max"
     )
-    ax2.set_xlabel("samples learned (NLMS, μ0 = 1)")
-    ax2.set_ylabel("error on the whole torus [mm]")
-    ax2.set_title("Fig. 9: unfolding from a zero net", fontsize=9)
-    ax2.grid(True, which="both", alpha=0.3)
-    ax2.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+    _style(
+        ax2,
+        "Fig. 9: unfolding from a zero net",
+        "samples learned (NLMS, μ0 = 1)",
+        "error on the whole torus [mm]",
+    )
+    return _finish(fig, path)
 
 
 # ------------------------------------------------------------------------------ 6R figures
 def plot_fig11(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 11: error against the number of samples (mean, median, IQR), interpolation/extrapolation."""
-    plt = _plt()
     tab = res.tables["fig11_samples"]
     methods = list(dict.fromkeys(r["method"] for r in tab))
-    fig, axes = plt.subplots(1, len(methods), figsize=(5.2 * len(methods), 4.2), squeeze=False)
+    fig, axes = _panel_row(len(methods), 5.2, 4.2)
     nu = res.data["nu_mm"]
-    for ax, meth in zip(axes[0], methods, strict=True):
+    for ax, meth in zip(axes, methods, strict=True):
         rs = [r for r in tab if r["method"] == meth]
         m = [r["n_samples"] for r in rs]
         ax.fill_between(
@@ -274,15 +300,15 @@ def plot_fig11(res: ExperimentResult, path: str | Path) -> Path:
         ax.plot(m, [r["out_median"] for r in rs], "--", color="tab:blue", label="extrap. median")
         ax.axhline(nu, color="0.5", lw=1.2, label=f"ν = {nu:.1f} mm")
         ax.axvline(729, color="0.8", lw=0.8, ls=":")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("training samples m")
-        ax.set_ylabel("position error [mm]")
-        ax.set_title(f"Fig. 11: σ = 2°, Θ_in(45°), {meth}", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+        _style(
+            ax,
+            f"Fig. 11: σ = 2°, Θ_in(45°), {meth}",
+            "training samples m",
+            "position error [mm]",
+            logx=True,
+            logy=True,
+        )
+    return _finish(fig, path)
 
 
 def plot_fig12(res: ExperimentResult, path: str | Path) -> Path:
@@ -291,9 +317,9 @@ def plot_fig12(res: ExperimentResult, path: str | Path) -> Path:
     tab = res.tables["fig12_noise"]
     methods = list(dict.fromkeys(r["method"] for r in tab))
     sizes = sorted({r["n_samples"] for r in tab})
-    fig, axes = plt.subplots(1, len(methods), figsize=(5.2 * len(methods), 4.2), squeeze=False)
+    fig, axes = _panel_row(len(methods), 5.2, 4.2)
     cmap = plt.get_cmap("viridis")
-    for ax, meth in zip(axes[0], methods, strict=True):
+    for ax, meth in zip(axes, methods, strict=True):
         for i, m in enumerate(sizes):
             rs = sorted(
                 (r for r in tab if r["method"] == meth and r["n_samples"] == m),
@@ -308,49 +334,42 @@ def plot_fig12(res: ExperimentResult, path: str | Path) -> Path:
         # Linear axes show the proportionality; exploded fits (lstsq at m = 3^6) leave the chart.
         ax.set_ylim(0.0, 3.0 * max(max(nus.values()), 1e-3))
         ax.set_xlim(left=0.0)
-        ax.set_xlabel("joint noise σ [deg]")
-        ax.set_ylabel("mean position error [mm]")
-        ax.set_title(f"Fig. 12: Θ_in(90°), {meth} (dashed: Θ_out; clipped at 3 ν)", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+        _style(
+            ax,
+            f"Fig. 12: Θ_in(90°), {meth} (dashed: Θ_out; clipped at 3 ν)",
+            "joint noise σ [deg]",
+            "mean position error [mm]",
+        )
+    return _finish(fig, path)
 
 
 def plot_fig13(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 13: PSOM (3^6 lattice) vs KB-Maps against noise (solid interpolation, dashed extrapolation)."""
-    plt = _plt()
     tab = res.tables["fig13_psom"]
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, (ax,) = _panel_row(1, 6.4, 4.4)
     for i, name in enumerate(res.data["names"]):
         rs = sorted((r for r in tab if r["model"] == name), key=lambda r: r["sigma_deg"])
         c = f"C{i}"
         s = [r["sigma_deg"] for r in rs]
         ax.plot(s, [max(r["in_mean"], 1e-9) for r in rs], "-o", ms=3, color=c, label=name)
         ax.plot(s, [max(r["out_mean"], 1e-9) for r in rs], "--", color=c)
-    ax.set_yscale("log")
-    ax.set_ylim(bottom=1e-2)
-    ax.set_xlabel("joint noise σ [deg]")
-    ax.set_ylabel("mean position error [mm]")
-    ax.set_title(
+    _style(
+        ax,
         "Fig. 13: PSOM vs KB-Map, Θ_in(90°) (dashed: Θ_out(90°); below 0.01 mm not shown)",
-        fontsize=9,
+        "joint noise σ [deg]",
+        "mean position error [mm]",
+        logy=True,
     )
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+    ax.set_ylim(bottom=1e-2)
+    return _finish(fig, path)
 
 
 def plot_fig14(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 14: tool adaptation, error against samples per δ and learner; ν as a grey line."""
-    plt = _plt()
     rows = res.tables.get("fig14_tool", [])
     deltas = list(dict.fromkeys(r["delta_deg"] for r in rows))
-    fig, axes = plt.subplots(
-        1, max(1, len(deltas)), figsize=(4.2 * max(1, len(deltas)), 3.9), squeeze=False
-    )
-    for ax, dd in zip(axes[0], deltas, strict=False):
+    fig, axes = _panel_row(max(1, len(deltas)), 4.2, 3.9)
+    for ax, dd in zip(axes, deltas, strict=False):
         rs = [r for r in rows if r["delta_deg"] == dd]
         init = next(r for r in rs if r["method"] == "initial")
         methods = [m for m in dict.fromkeys(r["method"] for r in rs) if m != "initial"]
@@ -362,25 +381,24 @@ def plot_fig14(res: ExperimentResult, path: str | Path) -> Path:
                 ax.plot(n, [r["extrap_mean_mm"] for r in mr], "--", color=f"C{i}")
         ax.axhline(init["mean_mm"], color="k", lw=0.8, ls=":", label="initial")
         ax.axhline(init["noise_mm"], color="0.5", lw=1.5, label="ν (noise)")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("training samples")
-        ax.set_ylabel("mean position error [mm]")
-        ax.set_title(f"Fig. 14: tool a6 200->400 mm, δ = {dd:g}°", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+        _style(
+            ax,
+            f"Fig. 14: tool a6 200->400 mm, δ = {dd:g}°",
+            "training samples",
+            "mean position error [mm]",
+            logx=True,
+            logy=True,
+        )
+    return _finish(fig, path)
 
 
 def plot_fig15(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 15: NLMS from zero, Bézier (α = 45°, 60°) vs spline, per training region."""
-    plt = _plt()
     tab = res.tables["fig15_bezier_spline"]
     deltas = list(dict.fromkeys(r["delta_deg"] for r in tab))
-    fig, axes = plt.subplots(1, len(deltas), figsize=(4.2 * len(deltas), 3.9), squeeze=False)
+    fig, axes = _panel_row(len(deltas), 4.2, 3.9)
     colors = {"spline": "tab:red"}
-    for ax, dd in zip(axes[0], deltas, strict=True):
+    for ax, dd in zip(axes, deltas, strict=True):
         for i, lab in enumerate(res.data["labels"]):
             rs = [
                 r
@@ -395,15 +413,15 @@ def plot_fig15(res: ExperimentResult, path: str | Path) -> Path:
                 color=colors.get(lab, ("tab:blue", "tab:green", "tab:purple")[i % 3]),
                 label=lab,
             )
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("samples learned (NLMS from zero)")
-        ax.set_ylabel("mean position error [mm]")
-        ax.set_title(f"Fig. 15: Θ_in({dd:g}°)", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    return _save(fig, path)
+        _style(
+            ax,
+            f"Fig. 15: Θ_in({dd:g}°)",
+            "samples learned (NLMS from zero)",
+            "mean position error [mm]",
+            logx=True,
+            logy=True,
+        )
+    return _finish(fig, path)
 
 
 PLOTTERS: dict[str, list[tuple[str, Callable[[ExperimentResult, str | Path], Path]]]] = {
