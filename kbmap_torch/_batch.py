@@ -29,6 +29,7 @@ __all__ = [
     "flatten",
     "is_traced",
     "unflatten",
+    "validate_finite",
 ]
 
 
@@ -130,6 +131,60 @@ def check_finite(x: Tensor, name: str) -> None:
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name}: contains {bad} NaN/inf value(s)")
+
+
+def validate_finite(
+    x: Tensor,
+    name: str,
+    *,
+    columns: Sequence[int] | None = None,
+    low: Tensor | None = None,
+    high: Tensor | None = None,
+    what: str = "out of range",
+) -> None:
+    """A module's input check: NaN/inf anywhere in ``x (..., k)``, and (if ``columns`` is given)
+    ``x[..., columns]`` outside ``[low, high]`` (``(len(columns),)`` tensors), as one fused
+    reduction with one host read-back.
+
+    Unlike :func:`check_finite` it also runs under ``torch.compile`` (outside the graph, via
+    ``torch.compiler.disable``), so eager and compiled code refuse the same inputs; it is
+    skipped under ``torch.func`` transforms (``vmap``/``jacrev``: no data-dependent control
+    flow there), under ``torch.export`` and on the ``meta`` device.
+    """
+    if x.device.type == "meta" or torch.compiler.is_exporting():
+        return
+    _validate_eager(x, name, columns, low, high, what)
+
+
+@torch.compiler.disable  # type: ignore[misc]
+def _validate_eager(
+    x: Tensor,
+    name: str,
+    columns: Sequence[int] | None,
+    low: Tensor | None,
+    high: Tensor | None,
+    what: str,
+) -> None:
+    try:
+        if torch._C._functorch.is_functorch_wrapped_tensor(x):
+            return
+    except AttributeError:  # pragma: no cover - very old torch
+        pass
+    finite = torch.isfinite(x).all()
+    if columns is None or low is None or high is None:
+        if not bool(finite):
+            check_finite(x, name)  # the detailed message
+        return
+    sub = x[..., list(columns)]
+    lo, hi = low.to(sub), high.to(sub)
+    inside = ((sub >= lo) & (sub <= hi)).all()
+    if bool(finite & inside):  # the one host read-back
+        return
+    check_finite(x, name)
+    out = (sub < lo) | (sub > hi)
+    j = int(torch.nonzero(out.reshape(-1, len(columns)).any(0))[0])
+    v = float(sub.reshape(-1, len(columns))[:, j][out.reshape(-1, len(columns))[:, j]][0])
+    raise ValueError(f"{name}[..., {columns[j]}] = {v:.6g} is {what}")
 
 
 def flatten(x: Tensor, event_dims: int = 1) -> tuple[Tensor, torch.Size]:

@@ -25,14 +25,44 @@ import torch
 from torch import Tensor, nn
 
 from . import basis as _basis
-from ._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
+from ._batch import (
+    as_float_tensor,
+    check_finite,
+    check_last_dim,
+    check_memory,
+    flatten,
+    unflatten,
+    validate_finite,
+)
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
 if TYPE_CHECKING:  # pragma: no cover
     from os import PathLike
 
-__all__ = ["JointLayoutMixin", "KBMapLayer", "parse_joint_types"]
+__all__ = ["JointLayoutMixin", "KBMapLayer", "check_module_dtype", "parse_joint_types"]
+
+# Largest condition number of the Bézier change of basis M_α accepted: the features lose about
+# log10(cond) digits (cond ≈ 4.2 / α² for small α; α = 1e-8 gives NaN).
+_MAX_BASIS_COND = 1e6
+# A prismatic range is refused when its bounds are this many widths from zero (τ = (u - lo) /
+# (hi - lo) would lose the digits), and a forward input when it lies this many widths outside.
+_MAX_RANGE_OFFSET = 1e6
+_MAX_EXTRAPOLATION = 1e6
+_HALF = (torch.float16, torch.bfloat16)
+
+
+def check_module_dtype(dtype: torch.dtype, who: str) -> None:
+    """Refuse non-floating and half-precision module dtypes with a message saying why."""
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"{who}: dtype must be a floating dtype, got {dtype}")
+    if dtype in _HALF:
+        raise ValueError(
+            f"{who}: dtype {str(dtype).replace('torch.', '')} is not supported: the basis, the "
+            "pose projection and the IK's linear algebra need float32 or float64 (a float16 "
+            "net also rounds control points to ~1e-3 relative); use float32"
+        )
+
 
 _JOINT_ALIASES = {
     "r": "revolute",
@@ -81,6 +111,31 @@ def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     return out
 
 
+def check_layout_state(mine: Mapping[str, Any], state: Any, who: str) -> None:
+    """``ValueError`` naming the differing keys unless ``state`` (a state dict's extra state)
+    describes the layout ``mine`` (both from ``get_config()``)."""
+    if not isinstance(state, Mapping):
+        raise ValueError(f"{who}.load_state_dict: the layout (_extra_state) must be a dict")
+    diff = [
+        f"{k}: file {state.get(k)!r}, this module {mine.get(k)!r}"
+        for k in sorted(set(mine) | set(state))
+        if _plain(state.get(k)) != _plain(mine.get(k))
+    ]
+    if diff:
+        raise ValueError(
+            f"{who}.load_state_dict: the state was saved from a layer of another layout ("
+            + "; ".join(diff)
+            + "); build the module with that layout to load it"
+        )
+
+
+def _plain(x: Any) -> Any:
+    """Tuples as lists, so a layout read back from a file compares equal to get_config()."""
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    return x
+
+
 class JointLayoutMixin:
     """``joint_codes`` and ``n_joints`` from a ``joint_types`` tuple (shared by the model classes)."""
 
@@ -113,10 +168,27 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             τ ∈ [0, 1]. Default ``(0, 1)``.
         prismatic: ``"affine"`` (2 control points per prismatic joint, ``3^d_r · 2^d_p`` in all)
             or ``"quadratic"`` (degree 2 with equal weights, ``3^d``).
-        dtype: the module's floating dtype (default: ``torch.get_default_dtype()``).
+        dtype: the module's floating dtype (default: ``torch.get_default_dtype()``); float32
+            or float64 (float16/bfloat16 are refused, here and in ``.to()``).
+        device: where the parameter and buffers live (default: the current default device),
+            as for ``nn.Linear``; ``"meta"`` gives a shapes-only module.
+        validate: check every ``theta`` for NaN/inf (and prismatic values absurdly far outside
+            their limits) in ``forward``/``jacobian``/``pose``, raising ``ValueError``. The
+            check reads one flag back to the host per call; ``validate=False`` (or setting the
+            attribute later) skips it: no host synchronisation, so CUDA-graph capture works,
+            and NaN in gives NaN out. Eager and ``torch.compile``-d code behave the same either
+            way (compiled code runs the check outside the graph). Under ``torch.func``
+            transforms (``vmap``, ``jacrev``) and ``torch.export`` the check is skipped.
 
     Shapes: ``theta (..., n_joints) -> (..., out_features)``; any leading batch dims; theta of
     any floating dtype is cast to the module's dtype; revolute angles outside [-π, π] wrap.
+
+    The layout (:meth:`get_config`) travels in the state dict (``get_extra_state``):
+    ``load_state_dict`` refuses a state of another layout with a ``ValueError``.
+
+    Memory: the control net has ``3^d_r · n_p^d_p · out_features`` entries; a layout needing
+    more than :func:`kbmap_torch._batch.memory_limit` (1 GiB by default) is refused before
+    anything is allocated (use :class:`~kbmap_torch.tensor_train.TensorTrainKBMap`).
     """
 
     control_net: nn.Parameter
@@ -134,6 +206,8 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         prismatic_limits: Any = None,
         prismatic: str = "affine",
         dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+        validate: bool = True,
     ) -> None:
         super().__init__()
         self.joint_types: tuple[str, ...] = parse_joint_types(joint_types)
@@ -148,9 +222,22 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         alpha = float(alpha)
         if not (0.0 < alpha < math.pi):
             raise ValueError(f"alpha must lie in (0, pi), got {alpha}")
+        if basis == "bezier":
+            m_alpha = _basis.bezier_matrix(alpha, torch.float64).cpu()
+            finite = bool(torch.isfinite(m_alpha).all())
+            cond = float(torch.linalg.cond(m_alpha)) if finite else math.inf
+            if not cond <= _MAX_BASIS_COND:
+                raise ValueError(
+                    f"alpha={alpha:.6g}: the Bézier basis matrix has condition number "
+                    f"{cond:.3g} (> {_MAX_BASIS_COND:.0e}): the features would lose their "
+                    "precision (NaN for alpha near 0 or pi); use alpha in about [0.002, 3.139] "
+                    "(the paper: pi/3 to 2 pi/3) or basis='spline'"
+                )
         dtype = dtype if dtype is not None else torch.get_default_dtype()
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        check_module_dtype(dtype, "KBMapLayer")
+        if not isinstance(validate, bool):
+            raise ValueError(f"validate must be a bool, got {validate!r}")
+        self.validate = validate
         self.out_features = out_features
         self.basis = basis
         self.alpha = alpha
@@ -163,18 +250,27 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         n_p = 2 if prismatic == "affine" else 3
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
+        n_ctrl = math.prod(self.sizes)
+        check_memory(
+            n_ctrl * out_features,
+            torch.empty(0, dtype=dtype).element_size(),
+            f"KBMapLayer({self.joint_codes!r}, {out_features}): the ({n_ctrl}, {out_features}) "
+            f"control net",
+            "a dense KB-Map grows as 3^d; use TensorTrainKBMap (memory linear in the number "
+            "of joints) for this many joints",
+        )
         d = len(self.joint_types)
         self._split = (d + 1) // 2  # group A = joints [0, split): the larger half
         # Derived constants: buffers (they follow .to()/.cuda()) but not persistent, so a state
-        # dict carries only the control net and cannot contradict the configuration.
-        self.register_buffer("basis_matrix", torch.empty(3, 3, dtype=dtype), persistent=False)
+        # dict carries only the control net and cannot contradict the configuration (the layout
+        # itself travels as extra state, see get_extra_state).
+        kw: dict[str, Any] = {"dtype": dtype, "device": device}
+        self.register_buffer("basis_matrix", torch.empty(3, 3, **kw), persistent=False)
         n_p = len(self._pri)
-        self.register_buffer("prismatic_low", torch.empty(n_p, dtype=dtype), persistent=False)
-        self.register_buffer("prismatic_high", torch.empty(n_p, dtype=dtype), persistent=False)
+        self.register_buffer("prismatic_low", torch.empty(n_p, **kw), persistent=False)
+        self.register_buffer("prismatic_high", torch.empty(n_p, **kw), persistent=False)
         self._reset_constants()
-        self.control_net = nn.Parameter(
-            torch.zeros(math.prod(self.sizes), out_features, dtype=dtype)
-        )
+        self.control_net = nn.Parameter(torch.zeros(n_ctrl, out_features, **kw))
 
     # ------------------------------------------------------------------ configuration
     def _parse_limits(self, limits: Any) -> tuple[tuple[float, float], ...]:
@@ -217,6 +313,13 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 raise ValueError(
                     f"prismatic_limits for joint {k}: need finite low < high, got ({lo}, {hi})"
                 )
+            width = hi - lo
+            if not math.isfinite(width) or max(abs(lo), abs(hi)) > _MAX_RANGE_OFFSET * width:
+                raise ValueError(
+                    f"prismatic_limits for joint {k}: ({lo:.6g}, {hi:.6g}) is unusable: the "
+                    f"width {width:.3g} must be finite and at least 1e-6 of the bounds' "
+                    "magnitude (the joint value is mapped to (u - low) / (high - low))"
+                )
             out.append((lo, hi))
         return tuple(out)
 
@@ -248,6 +351,11 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         return cached  # type: ignore[return-value]
 
     def _apply(self, fn: Any, recurse: bool = True) -> KBMapLayer:  # type: ignore[override]
+        # Refuse a half-precision conversion before anything is converted (a probe tensor
+        # tells where ``fn`` sends a floating tensor).
+        probe = fn(torch.empty(0, dtype=self.control_net.dtype, device=self.control_net.device))
+        if isinstance(probe, Tensor) and probe.dtype in _HALF:
+            check_module_dtype(probe.dtype, "KBMapLayer")
         # A dtype change (``.double()``) would otherwise keep float32-rounded basis constants.
         super()._apply(fn, recurse)
         if self.basis_matrix.is_floating_point():
@@ -264,6 +372,14 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             "prismatic_limits": [list(p) for p in self.prismatic_limits],
             "prismatic": self.prismatic,
         }
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """The layout (:meth:`get_config`), stored in the state dict as ``_extra_state``."""
+        return self.get_config()
+
+    def set_extra_state(self, state: Any) -> None:
+        """Refuse (``ValueError``) a state dict written by a layer of another layout."""
+        check_layout_state(self.get_config(), state, type(self).__name__)
 
     @property
     def num_control_points(self) -> int:
@@ -313,9 +429,28 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
     def _prepare(self, theta: Any) -> tuple[Tensor, torch.Size]:
         t = as_float_tensor(theta, "theta")
         check_last_dim(t, self.n_joints, "theta")
-        check_finite(t, "theta")
+        if self.validate:
+            self._validate(t)
         t = t.to(dtype=self.dtype, device=self.device)
         return flatten(t)
+
+    def _validate(self, t: Tensor) -> None:
+        """NaN/inf in ``theta``, and prismatic values more than 1e6 widths outside the limits
+        (a quadratic basis would overflow): one fused reduction, one host read-back."""
+        if not self._pri:
+            validate_finite(t, "theta")
+            return
+        low, high = self.prismatic_low, self.prismatic_high
+        width = high - low
+        limits = ", ".join(f"({a:.6g}, {b:.6g})" for a, b in self.prismatic_limits)
+        validate_finite(
+            t,
+            "theta",
+            columns=self._pri,
+            low=low - _MAX_EXTRAPOLATION * width,
+            high=high + _MAX_EXTRAPOLATION * width,
+            what=f"more than 1e6 widths outside the prismatic limits [{limits}]",
+        )
 
     def _joint_bases(self, theta: Tensor, derivative: bool, exact: bool = False) -> list[Tensor]:
         """Per-joint vectors ``[(B, n_k)]``: the weights ``φ``, or ``dφ/dθ_k`` if ``derivative``."""
@@ -370,14 +505,27 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         also what fitting uses). Memory grows as ``B · 3^d``: for evaluation use ``forward``.
         """
         t, batch = self._prepare(theta)
+        check_memory(
+            t.shape[0] * self.num_control_points,
+            t.element_size(),
+            f"features: the ({t.shape[0]}, {self.num_control_points}) feature matrix",
+            "evaluate with forward(), which never builds it",
+        )
         return unflatten(_khatri_rao(self._bases(t, False)[0]), batch)
 
-    def _features_exact(self, theta: Any, dtype: torch.dtype = torch.float64) -> Tensor:
-        """``features`` computed in ``dtype`` with exactly derived constants: ``(B, N)``."""
+    def _features_exact(
+        self,
+        theta: Any,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | None = None,
+    ) -> Tensor:
+        """``features`` computed in ``dtype`` on ``device`` (default: the module's) with
+        exactly derived constants: ``(B, N)``."""
         t = as_float_tensor(theta, "theta")
         check_last_dim(t, self.n_joints, "theta")
         check_finite(t, "theta")
-        t = t.to(dtype=dtype, device=self.device).reshape(-1, self.n_joints)
+        dev = self.device if device is None else device
+        t = t.to(dtype=dtype, device=dev).reshape(-1, self.n_joints)
         return _khatri_rao(self._bases(t, False, exact=True)[0])
 
     def _group_products(
@@ -486,8 +634,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         th = as_float_tensor(theta, "theta")
         if th.dim() != 2:
             raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
-        w_mat = self._features_exact(th)
-        tgt = as_float_tensor(target, "target").to(torch.float64)
+        n = self.num_control_points
+        check_memory(
+            th.shape[0] * n,
+            8,
+            f"fit_exact: the ({th.shape[0]}, {n}) float64 feature matrix",
+            "fit from fewer samples, or use TensorTrainKBMap.fit (memory linear in the joints)",
+        )
+        if self.device.type == "meta":
+            raise ValueError("fit_exact: a module on the meta device has no values to fit")
+        # The fit runs in CPU float64 whatever the module's device, and is copied back.
+        w_mat = self._features_exact(th.detach().cpu(), device=torch.device("cpu"))
+        tgt = as_float_tensor(target, "target").detach().to(device="cpu", dtype=torch.float64)
         if tgt.dim() != 2 or tgt.shape[1] != self.out_features:
             raise ValueError(
                 f"target: expected shape (m, {self.out_features}), got {tuple(tgt.shape)}"

@@ -197,37 +197,40 @@ def check_values(device: torch.device, dtype: torch.dtype, quick: bool) -> list[
     return rows
 
 
-def check_meta(quick: bool) -> list[Row]:
-    """Shapes and dtypes only, on the ``meta`` device (no memory, no values)."""
-    del quick
+def _meta_rows(robot: Robot, dtype: torch.dtype) -> list[Row]:
     meta = torch.device("meta")
-    rows: list[Row] = []
-    robot = load("paper_6r")
-    for dtype in (torch.float32, F64):
-        dt = str(dtype).replace("torch.", "")
-        theta = torch.zeros(5, 6, dtype=dtype, device=meta)
-        layer = KBMapLayer.from_robot(robot, outputs="pose", dtype=dtype, device=meta)
-        tt = TensorTrainKBMap.from_robot(robot, "pose", dtype=dtype, device=meta)
-        checks: list[tuple[str, Callable[[], Tensor], tuple[int, ...]]] = [
-            ("forward", lambda: layer(theta), (5, 12)),
-            ("jacobian", lambda: layer.jacobian(theta), (5, 12, 6)),
-            ("pose", lambda: layer.pose(theta), (5, 4, 4)),
-            ("TensorTrainKBMap forward", lambda: tt(theta), (5, 12)),
-            ("Robot.to('meta').fk", lambda: robot.to(dtype, meta).fk(theta), (5, 4, 4)),
-        ]
-        for check, fn, shape in checks:
-            try:
-                out = fn()
-                _placed(out, meta, dtype, check)
-                if tuple(out.shape) != shape:
-                    raise AssertionError(f"shape {tuple(out.shape)}, expected {shape}")
-                rows.append(Row("meta", dt, check + " (shape/dtype)", 0.0, 0.0))
-            except Exception as exc:
-                msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
-                rows.append(Row("meta", dt, check + " (shape/dtype)", math.inf, 0.0, msg))
-        for check in ("fit_exact", "DampedLeastSquaresIK", "online updates"):
-            rows.append(Row("meta", dt, check, math.nan, 0.0, "skipped"))
+    dt = str(dtype).replace("torch.", "")
+    theta = torch.zeros(5, 6, dtype=dtype, device=meta)
+    layer = KBMapLayer.from_robot(robot, outputs="pose", dtype=dtype, device=meta)
+    tt = TensorTrainKBMap.from_robot(robot, "pose", dtype=dtype, device=meta)
+    robot_meta = robot.to(dtype, meta)
+    checks: list[tuple[str, Callable[[], Tensor], tuple[int, ...]]] = [
+        ("forward", lambda: layer(theta), (5, 12)),
+        ("jacobian", lambda: layer.jacobian(theta), (5, 12, 6)),
+        ("pose", lambda: layer.pose(theta), (5, 4, 4)),
+        ("TensorTrainKBMap forward", lambda: tt(theta), (5, 12)),
+        ("Robot.to('meta').fk", lambda: robot_meta.fk(theta), (5, 4, 4)),
+    ]
+    rows = []
+    for check, fn, shape in checks:
+        try:
+            out = fn()
+            _placed(out, meta, dtype, check)
+            if tuple(out.shape) != shape:
+                raise AssertionError(f"shape {tuple(out.shape)}, expected {shape}")
+            rows.append(Row("meta", dt, check + " (shape/dtype)", 0.0, 0.0))
+        except Exception as exc:
+            msg = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+            rows.append(Row("meta", dt, check + " (shape/dtype)", math.inf, 0.0, msg))
+    for check in ("fit_exact", "DampedLeastSquaresIK", "online updates"):
+        rows.append(Row("meta", dt, check + " (needs values)", math.nan, 0.0, "skipped"))
     return rows
+
+
+def check_meta() -> list[Row]:
+    """Shapes and dtypes only, on the ``meta`` device (no memory, no values)."""
+    robot = load("paper_6r")
+    return [r for dtype in (torch.float32, F64) for r in _meta_rows(robot, dtype)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -242,14 +245,16 @@ def main(argv: list[str] | None = None) -> int:
     for name in devices:
         device = torch.device(name)
         if device.type == "meta":
-            new = check_meta(args.quick)
+            new = check_meta()
         else:
             new = [r for dt in (torch.float32, F64) for r in check_values(device, dt, args.quick)]
         for r in new:
             print(r)
         rows += new
     failed = [r for r in rows if not r.ok and r.note != "skipped"]
-    print(f"{len(rows) - len(failed)} of {len(rows)} checks passed or skipped, {len(failed)} failed")
+    print(
+        f"{len(rows) - len(failed)} of {len(rows)} checks passed or skipped, {len(failed)} failed"
+    )
     return 1 if failed else 0
 
 

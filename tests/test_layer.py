@@ -243,11 +243,14 @@ def test_state_dict_roundtrip_and_buffers() -> None:
     assert torch.equal(a(theta), b(theta))
     assert [n for n, _ in a.named_parameters()] == ["control_net"]
     assert {n for n, _ in a.named_buffers()} == {"basis_matrix", "prismatic_low", "prismatic_high"}
-    # derived constants are not persistent: a state dict holds the control net only, so loading
-    # one from a layer with another basis cannot make forward and fit_exact disagree
-    assert list(a.state_dict()) == ["control_net"]
+    # derived constants are not persistent: a state dict holds the control net and the layout
+    # (extra state), so a layer with another basis refuses it (issue 13: it used to load and be
+    # off by decimetres) and forward and fit_exact cannot disagree
+    assert list(a.state_dict()) == ["control_net", "_extra_state"]
+    assert a.state_dict()["_extra_state"] == a.get_config()
     c = KBMapLayer("RPR", 3, prismatic_limits=[(0.1, 0.5)], basis="bezier", alpha=0.7, dtype=F64)
-    c.load_state_dict(a.state_dict())
+    with pytest.raises(ValueError, match="another layout"):
+        c.load_state_dict(a.state_dict())
     target = torch.randn(60, 3, generator=gen(4), dtype=F64)
     rep = c.fit_exact(whole_range(60, 3, seed=6), target)
     assert torch.allclose(
