@@ -210,6 +210,13 @@ def cmd_fit(args: argparse.Namespace) -> int:
     out_path = Path(args.output)
     if out_path.is_dir():
         raise ValueError(f"--output {args.output!r} is a directory; give a file name")
+    for flag in ("data", "urdf"):
+        given = getattr(args, flag, None)
+        if given is not None and _same_file(out_path, Path(given)):
+            raise ValueError(
+                f"--output {args.output!r} is also an input (--{flag} {given!r}): writing the "
+                "model there would destroy it; choose another file name"
+            )
     if not out_path.parent.exists():
         raise FileNotFoundError(f"--output: directory {str(out_path.parent)!r} does not exist")
     robot: Robot | None = None
@@ -249,6 +256,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         assert robot is not None
         layer = KBMapLayer.from_robot(robot, outputs, basis=args.basis, dtype=torch.float64)
         n = args.samples or math.ceil(1.5 * layer.num_control_points)
+        layer.check_fit_size(n)  # before drawing the samples (minutes for 14 joints)
         theta, target, _ = sample_targets(
             robot,
             n,
@@ -313,6 +321,16 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     return 0
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` name the same file (through links, ``..``, or hard links)."""
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return os.path.realpath(a) == os.path.realpath(b)
 
 
 def _load(args: argparse.Namespace) -> ModelFile:
@@ -769,6 +787,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # =============================================================================== entry point
+TRACEBACK_ENV = "KBMAP_TRACEBACK"
+
+
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     if isinstance(exc, KeyError):  # pragma: no cover - str(KeyError) is the quoted key
@@ -779,7 +800,8 @@ def _one_line(exc: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``kbmap`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
 
-    0 on success, 1 for bad input (one line ``kbmap: error: ...`` on stderr, no traceback),
+    0 on success, 1 for any error (one line ``kbmap: error: ...`` on stderr, no traceback;
+    an unexpected exception type is named in it, and ``KBMAP_TRACEBACK=1`` re-raises it),
     2 for command-line usage errors (argparse), 130 when interrupted.
     """
     parser = build_parser()
@@ -809,6 +831,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # anything else is still one line, never a traceback
+        if os.environ.get(TRACEBACK_ENV):
+            raise
+        print(
+            f"{PROG}: error: {type(exc).__name__}: {_one_line(exc)} (set {TRACEBACK_ENV}=1 "
+            "for the traceback)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

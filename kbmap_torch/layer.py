@@ -634,13 +634,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         th = as_float_tensor(theta, "theta")
         if th.dim() != 2:
             raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
-        n = self.num_control_points
-        check_memory(
-            th.shape[0] * n,
-            8,
-            f"fit_exact: the ({th.shape[0]}, {n}) float64 feature matrix",
-            "fit from fewer samples, or use TensorTrainKBMap.fit (memory linear in the joints)",
-        )
+        self.check_fit_size(th.shape[0])
         if self.device.type == "meta":
             raise ValueError("fit_exact: a module on the meta device has no values to fit")
         # The fit runs in CPU float64 whatever the module's device, and is copied back.
@@ -660,6 +654,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         with torch.no_grad():
             self.control_net.copy_(g.to(self.control_net))
         return report
+
+    def check_fit_size(self, n_samples: int) -> None:
+        """Refuse (``ValueError``) a :meth:`fit_exact` from ``n_samples`` whose ``(m, N)``
+        float64 feature matrix exceeds :func:`kbmap_torch._batch.memory_limit` (call it before
+        drawing the samples: a 14-joint layout would ask for 7 M samples and a 185 TB matrix)."""
+        n = self.num_control_points
+        check_memory(
+            int(n_samples) * n,
+            8,
+            f"fit_exact on {self.n_joints} joints: the ({n_samples}, {n}) float64 feature matrix",
+            "fit from fewer samples, or use TensorTrainKBMap.fit (memory linear in the joints)",
+        )
 
     def _prior_net(self, prior: Tensor | KBMapLayer | None) -> Tensor | None:
         if prior is None:

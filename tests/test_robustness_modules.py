@@ -190,3 +190,95 @@ def test_tt_from_robot_with_a_wrong_tool_shape() -> None:
         TensorTrainKBMap.from_robot(robot, "position", tool=torch.zeros(2))
     with pytest.raises(ValueError, match=r"tool"):
         TensorTrainKBMap.from_robot(robot, "points", tool=torch.zeros(4, 2))
+
+
+# --------------------------------------------------------------------------------- CLI
+def _one_error(capsys, argv, pattern: str) -> None:
+    import re
+
+    from kbmap_torch.cli import main
+
+    rc = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 1, err
+    assert len(lines) == 1 and lines[0].startswith("kbmap: error: "), err
+    assert re.search(pattern, lines[0]), lines[0]
+
+
+def test_cli_fit_refuses_an_output_that_is_an_input(tmp_path, capsys) -> None:
+    from kbmap_torch.data_files import write_data
+
+    data = tmp_path / "d.csv"
+    theta = torch.rand(40, 2, dtype=F64)
+    write_data(data, theta, torch.rand(40, 3, dtype=F64))
+    before = data.read_bytes()
+    _one_error(
+        capsys,
+        ["fit", "--data", data, "--joint-types", "RR", "-o", data],
+        r"--output .*d\.csv' is also an input \(--data '",
+    )
+    link = tmp_path / "link.csv"
+    link.symlink_to(data)
+    _one_error(
+        capsys,
+        ["fit", "--data", data, "--joint-types", "RR", "-o", link],
+        r"is also an input \(--data '",
+    )
+    assert data.read_bytes() == before
+    urdf = tmp_path / "arm.urdf"
+    from kbmap_torch.robots import dh_urdf
+
+    urdf.write_text(dh_urdf([0.1, 0.1], [0.0, 0.0], [0.0, 0.0]))
+    _one_error(capsys, ["fit", "--urdf", urdf, "--end-link", "tool0", "-o", urdf], r"\(--urdf '")
+
+
+def test_cli_fit_on_a_14_joint_urdf_refuses_early(tmp_path, capsys) -> None:
+    import time
+
+    from kbmap_torch.robots import dh_urdf
+
+    urdf = tmp_path / "long.urdf"
+    urdf.write_text(dh_urdf([0.1] * 14, [0.0] * 14, [math.pi / 2] * 14))
+    t0 = time.perf_counter()
+    _one_error(
+        capsys,
+        ["fit", "--urdf", urdf, "--end-link", "tool0", "-o", tmp_path / "m.pt"],
+        r"feature matrix.*TB.*TensorTrainKBMap",
+    )
+    assert time.perf_counter() - t0 < 20.0  # refused before drawing millions of samples
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_cli_turns_any_error_into_one_line(monkeypatch, capsys) -> None:
+    from kbmap_torch import cli
+
+    def boom(args):
+        raise RuntimeError("deep failure\nwith a second line")
+
+    monkeypatch.setattr(cli, "cmd_robots", boom)
+    parser = cli.build_parser
+    monkeypatch.setattr(
+        cli,
+        "build_parser",
+        lambda: _with_func(parser(), "robots", boom),
+    )
+    _one_error(capsys, ["robots"], r"RuntimeError: deep failure with a second line")
+    for exc in (MemoryError(), KeyError("x"), FloatingPointError("overflow"), AssertionError()):
+
+        def raise_it(args, exc=exc):
+            raise exc
+
+        monkeypatch.setattr(
+            cli, "build_parser", lambda f=raise_it: _with_func(parser(), "robots", f)
+        )
+        _one_error(capsys, ["robots"], type(exc).__name__)
+
+
+def _with_func(parser, command: str, func):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            action.choices[command].set_defaults(func=func)
+    return parser
