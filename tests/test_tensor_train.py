@@ -17,14 +17,8 @@ from reference import PAPER_6R, URDF_RRPR, box, dh_fk
 from kbmap_torch import KBMapDtypeError, KBMapLayer
 from kbmap_torch.robots import load, load_urdf
 from kbmap_torch.sampling import joint_noise, theta_in
-from kbmap_torch.tensor_train import (
-    _LM,
-    TensorTrainKBMap,
-    TTFitReport,
-    _Problem,
-    _single_thread,
-    benchmark_rows,
-)
+from kbmap_torch.tensor_train import TensorTrainKBMap, TTFitReport, benchmark_rows
+from kbmap_torch.tensor_train._fit import _LM, _Problem, _single_thread
 
 F64 = torch.float64
 
