@@ -7,7 +7,7 @@ to follow the change, from the cheapest to the most general:
    (``fit_tool_offset``) and the new model is exact control-net algebra (``with_tool_offset``);
 2. recursive least squares (``RecursiveLeastSquares``): exact online regression, prior = the
    old model, one sample at a time;
-3. normalised LMS (``model.nlms_update``, paper III-B): the paper's gradient rule.
+3. normalised LMS (``nlms_update``, paper III-B): the paper's gradient rule.
 
     python examples/online_tool_change.py [--quick]
 """
@@ -21,8 +21,8 @@ from importlib import resources
 import torch
 
 from kbmap_torch import KBMapLayer
-from kbmap_torch.calibration import fit_tool_offset
-from kbmap_torch.online import RecursiveLeastSquares
+from kbmap_torch.calibration import fit_tool_offset, with_tool_offset
+from kbmap_torch.online import RecursiveLeastSquares, nlms_update
 from kbmap_torch.robots import load, load_urdf
 from kbmap_torch.sampling import lengthen_last_link, theta_in
 
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     # 1. Structured: three observed tool positions determine the tool point t (3 numbers).
     th_obs = theta_in(delta, 3, d, gen)
     t = fit_tool_offset(pose_model, th_obs, new_positions(th_obs))
-    tool_model = pose_model.with_tool_offset(t)
+    tool_model = with_tool_offset(pose_model, t)
     print(
         f"1. fit_tool_offset from 3 samples: t = {[round(v, 6) for v in t.tolist()]} m, "
         f"max error {errors_mm(tool_model, theta_test, x_test)[1]:.2e} mm"
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> None:
     done = 0
     for c in checkpoints:
         rls.update(stream[done:c], x_stream[done:c])
-        nlms_model.nlms_update(stream[done:c], x_stream[done:c], mu0=1.0)
+        nlms_update(nlms_model, stream[done:c], x_stream[done:c], mu0=1.0)
         done = c
         r, n = errors_mm(rls_model, theta_test, x_test), errors_mm(nlms_model, theta_test, x_test)
         print(f"   {c:>7d}   {r[0]:>9.3g} / {r[1]:<9.3g}   {n[0]:>9.3g} / {n[1]:<9.3g}")

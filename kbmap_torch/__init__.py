@@ -14,6 +14,7 @@ from __future__ import annotations
 from . import robots as robots
 from . import sampling as sampling
 from ._batch import KBMapDtypeError as KBMapDtypeError
+from ._version import __version__ as __version__
 from .calibration import fit_base_transform as fit_base_transform
 from .calibration import fit_tool_offset as fit_tool_offset
 from .calibration import with_base_transform as with_base_transform
@@ -45,8 +46,6 @@ from .robots import Robot as Robot
 from .robots import load_urdf as load_urdf
 from .tensor_train import TensorTrainKBMap as TensorTrainKBMap
 from .tensor_train import TTFitReport as TTFitReport
-
-__version__ = "0.1.0"
 
 __all__ = [
     "ChainModel",

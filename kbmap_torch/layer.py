@@ -26,6 +26,9 @@ from torch import Tensor, nn
 
 from . import basis as _basis
 from ._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
+from ._joints import JointLayoutMixin as JointLayoutMixin
+from ._joints import parse_joint_types as parse_joint_types
+from ._model_file import read_model_file, write_model_file
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
@@ -33,40 +36,6 @@ if TYPE_CHECKING:  # pragma: no cover
     from os import PathLike
 
 __all__ = ["JointLayoutMixin", "KBMapLayer", "parse_joint_types"]
-
-_JOINT_ALIASES = {
-    "r": "revolute",
-    "revolute": "revolute",
-    "continuous": "revolute",
-    "p": "prismatic",
-    "prismatic": "prismatic",
-}
-
-
-def parse_joint_types(joint_types: str | Sequence[str]) -> tuple[str, ...]:
-    """``"RRP"`` or ``["revolute", "prismatic", ...]`` -> ``("revolute", "revolute", "prismatic")``.
-
-    ``"continuous"`` is accepted as revolute. Raises ``ValueError`` on anything else.
-    """
-    if isinstance(joint_types, str):
-        items: Sequence[str] = list(joint_types)
-    elif isinstance(joint_types, Sequence):
-        items = list(joint_types)
-    else:
-        raise TypeError(
-            f"joint_types: expected a string like 'RRP' or a sequence, got {type(joint_types).__name__}"
-        )
-    if len(items) == 0:
-        raise ValueError("joint_types: at least one joint is required")
-    out = []
-    for k, jt in enumerate(items):
-        if not isinstance(jt, str) or jt.lower() not in _JOINT_ALIASES:
-            raise ValueError(
-                f"joint_types[{k}] = {jt!r}: unknown joint type; expected 'R'/'revolute'/'continuous' "
-                "or 'P'/'prismatic'"
-            )
-        out.append(_JOINT_ALIASES[jt.lower()])
-    return tuple(out)
 
 
 def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
@@ -79,22 +48,6 @@ def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     for f in factors[1:]:
         out = (out[..., :, None] * f[..., None, :]).flatten(-2)
     return out
-
-
-class JointLayoutMixin:
-    """``joint_codes`` and ``n_joints`` from a ``joint_types`` tuple (shared by the model classes)."""
-
-    joint_types: tuple[str, ...]
-
-    @property
-    def joint_codes(self) -> str:
-        """The joint layout as a string, e.g. ``"RRPRRR"``."""
-        return "".join("R" if t == "revolute" else "P" for t in self.joint_types)
-
-    @property
-    def n_joints(self) -> int:
-        """Number of joints ``d``."""
-        return len(self.joint_types)
 
 
 class KBMapLayer(JointLayoutMixin, nn.Module):
@@ -520,28 +473,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         check_finite(p, "prior")
         return p
 
-    # ------------------------------------------------------------------ delegates
-    def nlms_update(self, theta: Tensor, target: Tensor, mu0: float = 1.0) -> Tensor:
-        """Normalised LMS (paper III-B); see :func:`kbmap_torch.online.nlms_update`."""
-        from .online import nlms_update
-
-        return nlms_update(self, theta, target, mu0=mu0)
-
-    def with_tool_offset(self, t: Tensor, *, outputs: str = "pose") -> KBMapLayer:
-        """The model of a tool point ``t (3,)`` in the end frame; see :mod:`kbmap_torch.calibration`."""
-        from .calibration import with_tool_offset
-
-        return with_tool_offset(self, t, outputs=outputs)
-
+    # ------------------------------------------------------------------ model files
     def save(self, path: str | PathLike[str]) -> None:
         """Write control net and layout metadata; see :func:`kbmap_torch.io.save_model`."""
-        from .io import save_model
-
-        save_model(self, path)
+        write_model_file(self, path, kinds={"KBMapLayer": KBMapLayer})
 
     @classmethod
     def load(cls, path: str | PathLike[str], *, dtype: torch.dtype | None = None) -> KBMapLayer:
-        """Read a model written by :meth:`save` (``weights_only=True``); see :mod:`kbmap_torch.io`."""
-        from .io import load_model
+        """Read a model written by :meth:`save` (``weights_only=True``); see :mod:`kbmap_torch.io`.
 
-        return load_model(path, dtype=dtype)
+        A file holding another kind of model (a ``TensorTrainKBMap``) is refused with a
+        ``ValueError``; read it with :func:`kbmap_torch.io.load_model_file`.
+        """
+        model = read_model_file(path, kinds={"KBMapLayer": KBMapLayer}, dtype=dtype).model
+        assert isinstance(model, KBMapLayer)
+        return model

@@ -98,8 +98,6 @@ def test_with_tool_offset_point_equals_the_tool_fk_on_the_whole_range(pose_model
     ref = pose12(tf).clone()
     ref[:, :3] = tool_pos  # same rotation, translated frame
     assert float((pred(full, test) - ref).abs().max()) < 1e-10
-    # delegate on the layer
-    torch.testing.assert_close(pose_model.with_tool_offset(t).control_net, full.control_net)
 
 
 def test_with_tool_transform_equals_fk_times_the_tool(pose_model) -> None:

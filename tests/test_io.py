@@ -165,6 +165,8 @@ def test_tensor_train_round_trip(tmp_path: Path) -> None:
         assert torch.equal(mf.model(th), model(th))
     with pytest.raises(ValueError, match="not a KBMapLayer"):
         load_model(tmp_path / "tt.pt")
+    with pytest.raises(ValueError, match="holds a TensorTrainKBMap, not a KBMapLayer"):
+        KBMapLayer.load(tmp_path / "tt.pt")
 
 
 # ============================================================================ malicious files

@@ -154,16 +154,6 @@ def test_nlms_on_a_float32_model_works_in_float64_and_writes_back() -> None:
     )
 
 
-def test_layer_nlms_update_delegates() -> None:
-    a, b = KBMapLayer("RR", 3, dtype=F64), KBMapLayer("RR", 3, dtype=F64)
-    theta = box(5, 2, 1.0, gen(13))
-    target = torch.randn(5, 3, generator=gen(14), dtype=F64)
-    torch.testing.assert_close(
-        a.nlms_update(theta, target, mu0=0.5), nlms_update(b, theta, target, 0.5)
-    )
-    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=0)
-
-
 # ----------------------------------------------------------------------------- mini-batch
 def test_minibatch_equals_blocks_of_repeated_nlms() -> None:
     theta = box(23, 3, 1.0, gen(15))

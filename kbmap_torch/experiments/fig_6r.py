@@ -22,6 +22,7 @@ from torch import Tensor
 
 from ..baselines.psom import PSOM
 from ..layer import KBMapLayer
+from ..online import nlms_update
 from ..sampling import theta_in, theta_out
 from .fig_common import (
     ExperimentResult,
@@ -665,7 +666,7 @@ def bezier_vs_spline(
         e0 = float(errors_mm(layer(tt), xt).mean())
         table.append({"delta_deg": dd, "variant": label, "n_samples": 0, "mean": e0})
         for n in cps:
-            layer.nlms_update(obs[prev:n], x[prev:n], mu0=mu0)
+            nlms_update(layer, obs[prev:n], x[prev:n], mu0=mu0)
             prev = n
             with torch.no_grad():
                 table.append(

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from ..baselines.psom import PSOM
 from ..layer import KBMapLayer
+from ..online import nlms_update
 from ..sampling import theta_out
 from .fig_common import ExperimentResult, Row, error_stats, errors_mm, fmt_mm, quiet_fits
 
@@ -326,7 +327,7 @@ def torus_one_step(
     before.load_state_dict(model.state_dict())
     ts = torch.tensor(theta_star_deg, dtype=F64) * DEG
     x_star = new.position(ts)
-    model.nlms_update(ts[None], x_star[None], mu0=mu0)
+    nlms_update(model, ts[None], x_star[None], mu0=mu0)
     regions: dict[str, Tensor] = {}
     for r in radii_deg:
         regions[f"±{r:g}°"] = (
@@ -436,7 +437,7 @@ def torus_online(
     snaps: dict[int, Tensor] = {}
     prev = 0
     for n in cps:
-        model.nlms_update(th_obs[prev:n], x[prev:n], mu0=mu0)
+        nlms_update(model, th_obs[prev:n], x[prev:n], mu0=mu0)
         prev = n
         table.append({"n_samples": n, **error_stats(errors_mm(model(t_test), x_test))})
         if n in snapshots:

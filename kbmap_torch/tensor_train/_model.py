@@ -20,7 +20,8 @@ from torch import Tensor, nn
 
 from .. import basis as _basis
 from .._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
-from ..layer import JointLayoutMixin, KBMapLayer, parse_joint_types
+from .._joints import JointLayoutMixin, parse_joint_types
+from ..layer import KBMapLayer
 from ..pose import POSE_FEATURES, features_to_pose
 from ._fit import TTFitReport, _fit_starts, _Problem, _single_thread
 from ._geometry import ChainGeometry, _chain_and_types, _joint_cores
