@@ -34,13 +34,17 @@ from ._batch import (
     unflatten,
     validate_finite,
 )
+from ._joints import HALF_DTYPES, check_layout_state, check_module_dtype
+from ._joints import JointLayoutMixin as JointLayoutMixin
+from ._joints import parse_joint_types as parse_joint_types
+from ._model_file import read_model_file, write_model_file
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
 if TYPE_CHECKING:  # pragma: no cover
     from os import PathLike
 
-__all__ = ["JointLayoutMixin", "KBMapLayer", "check_module_dtype", "parse_joint_types"]
+__all__ = ["JointLayoutMixin", "KBMapLayer", "parse_joint_types"]
 
 # Largest condition number of the Bézier change of basis M_α accepted: the features lose about
 # log10(cond) digits (cond ≈ 4.2 / α² for small α; α = 1e-8 gives NaN).
@@ -49,54 +53,6 @@ _MAX_BASIS_COND = 1e6
 # (hi - lo) would lose the digits), and a forward input when it lies this many widths outside.
 _MAX_RANGE_OFFSET = 1e6
 _MAX_EXTRAPOLATION = 1e6
-_HALF = (torch.float16, torch.bfloat16)
-
-
-def check_module_dtype(dtype: torch.dtype, who: str) -> None:
-    """Refuse non-floating and half-precision module dtypes with a message saying why."""
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise ValueError(f"{who}: dtype must be a floating dtype, got {dtype}")
-    if dtype in _HALF:
-        raise ValueError(
-            f"{who}: dtype {str(dtype).replace('torch.', '')} is not supported: the basis, the "
-            "pose projection and the IK's linear algebra need float32 or float64 (a float16 "
-            "net also rounds control points to ~1e-3 relative); use float32"
-        )
-
-
-_JOINT_ALIASES = {
-    "r": "revolute",
-    "revolute": "revolute",
-    "continuous": "revolute",
-    "p": "prismatic",
-    "prismatic": "prismatic",
-}
-
-
-def parse_joint_types(joint_types: str | Sequence[str]) -> tuple[str, ...]:
-    """``"RRP"`` or ``["revolute", "prismatic", ...]`` -> ``("revolute", "revolute", "prismatic")``.
-
-    ``"continuous"`` is accepted as revolute. Raises ``ValueError`` on anything else.
-    """
-    if isinstance(joint_types, str):
-        items: Sequence[str] = list(joint_types)
-    elif isinstance(joint_types, Sequence):
-        items = list(joint_types)
-    else:
-        raise TypeError(
-            f"joint_types: expected a string like 'RRP' or a sequence, got {type(joint_types).__name__}"
-        )
-    if len(items) == 0:
-        raise ValueError("joint_types: at least one joint is required")
-    out = []
-    for k, jt in enumerate(items):
-        if not isinstance(jt, str) or jt.lower() not in _JOINT_ALIASES:
-            raise ValueError(
-                f"joint_types[{k}] = {jt!r}: unknown joint type; expected 'R'/'revolute'/'continuous' "
-                "or 'P'/'prismatic'"
-            )
-        out.append(_JOINT_ALIASES[jt.lower()])
-    return tuple(out)
 
 
 def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
@@ -109,47 +65,6 @@ def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     for f in factors[1:]:
         out = (out[..., :, None] * f[..., None, :]).flatten(-2)
     return out
-
-
-def check_layout_state(mine: Mapping[str, Any], state: Any, who: str) -> None:
-    """``ValueError`` naming the differing keys unless ``state`` (a state dict's extra state)
-    describes the layout ``mine`` (both from ``get_config()``)."""
-    if not isinstance(state, Mapping):
-        raise ValueError(f"{who}.load_state_dict: the layout (_extra_state) must be a dict")
-    diff = [
-        f"{k}: file {state.get(k)!r}, this module {mine.get(k)!r}"
-        for k in sorted(set(mine) | set(state))
-        if _plain(state.get(k)) != _plain(mine.get(k))
-    ]
-    if diff:
-        raise ValueError(
-            f"{who}.load_state_dict: the state was saved from a layer of another layout ("
-            + "; ".join(diff)
-            + "); build the module with that layout to load it"
-        )
-
-
-def _plain(x: Any) -> Any:
-    """Tuples as lists, so a layout read back from a file compares equal to get_config()."""
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    return x
-
-
-class JointLayoutMixin:
-    """``joint_codes`` and ``n_joints`` from a ``joint_types`` tuple (shared by the model classes)."""
-
-    joint_types: tuple[str, ...]
-
-    @property
-    def joint_codes(self) -> str:
-        """The joint layout as a string, e.g. ``"RRPRRR"``."""
-        return "".join("R" if t == "revolute" else "P" for t in self.joint_types)
-
-    @property
-    def n_joints(self) -> int:
-        """Number of joints ``d``."""
-        return len(self.joint_types)
 
 
 class KBMapLayer(JointLayoutMixin, nn.Module):
@@ -354,7 +269,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         # Refuse a half-precision conversion before anything is converted (a probe tensor
         # tells where ``fn`` sends a floating tensor).
         probe = fn(torch.empty(0, dtype=self.control_net.dtype, device=self.control_net.device))
-        if isinstance(probe, Tensor) and probe.dtype in _HALF:
+        if isinstance(probe, Tensor) and probe.dtype in HALF_DTYPES:
             check_module_dtype(probe.dtype, "KBMapLayer")
         # A dtype change (``.double()``) would otherwise keep float32-rounded basis constants.
         super()._apply(fn, recurse)
@@ -684,28 +599,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         check_finite(p, "prior")
         return p
 
-    # ------------------------------------------------------------------ delegates
-    def nlms_update(self, theta: Tensor, target: Tensor, mu0: float = 1.0) -> Tensor:
-        """Normalised LMS (paper III-B); see :func:`kbmap_torch.online.nlms_update`."""
-        from .online import nlms_update
-
-        return nlms_update(self, theta, target, mu0=mu0)
-
-    def with_tool_offset(self, t: Tensor, *, outputs: str = "pose") -> KBMapLayer:
-        """The model of a tool point ``t (3,)`` in the end frame; see :mod:`kbmap_torch.calibration`."""
-        from .calibration import with_tool_offset
-
-        return with_tool_offset(self, t, outputs=outputs)
-
+    # ------------------------------------------------------------------ model files
     def save(self, path: str | PathLike[str]) -> None:
         """Write control net and layout metadata; see :func:`kbmap_torch.io.save_model`."""
-        from .io import save_model
-
-        save_model(self, path)
+        write_model_file(self, path, kinds={"KBMapLayer": KBMapLayer})
 
     @classmethod
     def load(cls, path: str | PathLike[str], *, dtype: torch.dtype | None = None) -> KBMapLayer:
-        """Read a model written by :meth:`save` (``weights_only=True``); see :mod:`kbmap_torch.io`."""
-        from .io import load_model
+        """Read a model written by :meth:`save` (``weights_only=True``); see :mod:`kbmap_torch.io`.
 
-        return load_model(path, dtype=dtype)
+        A file holding another kind of model (a ``TensorTrainKBMap``) is refused with a
+        ``ValueError``; read it with :func:`kbmap_torch.io.load_model_file`.
+        """
+        model = read_model_file(path, kinds={"KBMapLayer": KBMapLayer}, dtype=dtype).model
+        assert isinstance(model, KBMapLayer)
+        return model
