@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -24,6 +25,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from ..fit import UnderdeterminedFitWarning
 from ._geometry import _joint_cores, _random_rotation
 from ._kernels import _core_design, _evaluate, _states
 
@@ -67,6 +69,12 @@ class TTFitReport:
         n_parameters: free numbers in the model (cores and boundaries; the TT gauge makes
             ``n_parameters - (d + 1) · r²`` of them identifiable at most).
         time_s: wall-clock seconds of the whole fit.
+        notes: remarks on the fit.
+        underdetermined: fewer scalar equations (samples with positive weight times
+            ``out_features``) than :attr:`n_identifiable`: the data cannot determine the model
+            (an exact train fit then means nothing elsewhere); the fit also warns
+            (:class:`kbmap_torch.UnderdeterminedFitWarning`).
+        n_identifiable: ``n_parameters - (d + 1) · r²``, the identifiable parameters at most.
     """
 
     converged: bool
@@ -87,6 +95,8 @@ class TTFitReport:
     n_parameters: int
     time_s: float
     notes: tuple[str, ...] = field(default=())
+    underdetermined: bool = False
+    n_identifiable: int = 0
 
     def __str__(self) -> str:
         return (
@@ -94,7 +104,9 @@ class TTFitReport:
             f"train_rmse={self.train_rmse:.3g}, train_max={self.train_max_error:.3g}, "
             f"ridge={self.ridge:.3g}, restarts={self.restarts_tried} (best {self.best_restart}), "
             f"iterations={self.iterations}, stop={self.stop_reason}, m={self.n_samples}, "
-            f"params={self.n_parameters}, time={self.time_s:.2f}s)"
+            f"params={self.n_parameters}, time={self.time_s:.2f}s"
+            + (", UNDERDETERMINED" if self.underdetermined else "")
+            + ")"
         )
 
 
@@ -111,6 +123,18 @@ def _single_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def identifiability(model: TensorTrainKBMap, n_samples: int) -> tuple[int, bool]:
+    """``(identifiable parameters, underdetermined)`` for a fit from ``n_samples`` samples.
+
+    A tensor train has ``n_parameters - (d + 1) r²`` identifiable numbers at most (an
+    invertible ``r x r`` gauge on each of the ``d + 1`` bonds leaves ``f`` unchanged); fewer
+    scalar equations (``n_samples · out_features``) than that cannot determine the model.
+    """
+    d, r = model.n_joints, model.rank
+    n_ident = max(1, model.num_parameters - (d + 1) * r * r)
+    return n_ident, n_samples * model.out_features < n_ident
 
 
 def _fit_starts(
@@ -156,6 +180,16 @@ def _fit_starts(
     best = results[best_i]
     left, cores, right = problem.unpack(best.x, unscale=True)
     model._set_params(left, cores, right)
+    used = problem.m if problem.sqrt_w is None else int((problem.sqrt_w > 0).sum())
+    n_ident, under = identifiability(model, used)
+    if under:
+        warnings.warn(
+            f"underdetermined fit: {problem.m} samples x {model.out_features} outputs give fewer "
+            f"equations than the model's {n_ident} identifiable parameters; the train error "
+            "says nothing about the error elsewhere (use more samples, a prior, or a ridge)",
+            UnderdeterminedFitWarning,
+            stacklevel=4,
+        )
     return TTFitReport(
         converged=best.converged,
         reached_tol=best.weighted_rmse <= tol_eff,
@@ -174,6 +208,8 @@ def _fit_starts(
         n_samples=problem.m,
         n_parameters=model.num_parameters,
         time_s=time.perf_counter() - t0,
+        underdetermined=under,
+        n_identifiable=n_ident,
     )
 
 
@@ -207,7 +243,10 @@ class _Problem:
     ) -> None:
         self.model = model
         self.m = theta.shape[0]
-        self.scale = float(target.pow(2).mean().sqrt().clamp_min(1e-300))
+        rms = float(target.pow(2).mean().sqrt())
+        # All-zero (or denormal-small) targets: no scaling (1/scale² would divide by zero); the
+        # fit then finds the zero function with the target units' tolerance.
+        self.scale = rms if rms > 1e-100 else 1.0
         self.y = model._from_out(target / self.scale)  # (m, p, q)
         self.sqrt_w = None if sample_weight is None else sample_weight.sqrt()
         center = model.prismatic_center.to(F64).cpu()

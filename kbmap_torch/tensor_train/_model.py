@@ -19,8 +19,22 @@ import torch
 from torch import Tensor, nn
 
 from .. import basis as _basis
-from .._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
-from .._joints import JointLayoutMixin, parse_joint_types
+from .._batch import (
+    as_float_tensor,
+    check_finite,
+    check_last_dim,
+    check_memory,
+    flatten,
+    unflatten,
+    validate_finite,
+)
+from .._joints import (
+    HALF_DTYPES,
+    JointLayoutMixin,
+    check_layout_state,
+    check_module_dtype,
+    parse_joint_types,
+)
 from ..layer import KBMapLayer
 from ..pose import POSE_FEATURES, features_to_pose
 from ._fit import TTFitReport, _fit_starts, _Problem, _single_thread
@@ -76,6 +90,8 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         prismatic_limits: Any = None,
         layout: str = "auto",
         dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
+        validate: bool = True,
     ) -> None:
         super().__init__()
         self.joint_types: tuple[str, ...] = parse_joint_types(joint_types)
@@ -94,8 +110,10 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
                 f"layout='points' needs out_features = 3 * n_points, got {out_features}"
             )
         dtype = dtype if dtype is not None else torch.get_default_dtype()
-        if not dtype.is_floating_point:
-            raise ValueError(f"dtype must be a floating dtype, got {dtype}")
+        check_module_dtype(dtype, "TensorTrainKBMap")
+        if not isinstance(validate, bool):
+            raise ValueError(f"validate must be a bool, got {validate!r}")
+        self.validate = validate
         self.out_features = out_features
         self.rank = rank
         self.layout = layout
@@ -115,20 +133,29 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             # output 3 i + a  <->  M[a, i]  (flattened row-major: a * q + i)
             index = [a * self._q + i for i in range(self._q) for a in range(3)]
         self._identity_index = index == list(range(out_features))
-        self.register_buffer("out_index", torch.tensor(index, dtype=torch.long), persistent=False)
-        self.register_buffer(
-            "prismatic_center", torch.empty(len(self._pri), dtype=dtype), persistent=False
-        )
-        self.register_buffer(
-            "prismatic_half", torch.empty(len(self._pri), dtype=dtype), persistent=False
-        )
-        self._reset_constants()
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else 2 for t in self.joint_types)
-        self.left = nn.Parameter(torch.zeros(self._p, rank, dtype=dtype))
-        self.cores = nn.ParameterList(
-            [nn.Parameter(torch.zeros(n, rank, rank, dtype=dtype)) for n in self.sizes]
+        n_params = self._p * rank + sum(self.sizes) * rank * rank + rank * self._q
+        check_memory(
+            n_params,
+            torch.empty(0, dtype=dtype).element_size(),
+            f"TensorTrainKBMap({self.joint_codes!r}, {out_features}, rank={rank}): the "
+            f"{n_params} parameters",
+            "use a smaller rank",
         )
-        self.right = nn.Parameter(torch.zeros(rank, self._q, dtype=dtype))
+        kw: dict[str, Any] = {"dtype": dtype, "device": device}
+        self.register_buffer(
+            "out_index", torch.tensor(index, dtype=torch.long, device=device), persistent=False
+        )
+        self.register_buffer(
+            "prismatic_center", torch.empty(len(self._pri), **kw), persistent=False
+        )
+        self.register_buffer("prismatic_half", torch.empty(len(self._pri), **kw), persistent=False)
+        self._reset_constants()
+        self.left = nn.Parameter(torch.zeros(self._p, rank, **kw))
+        self.cores = nn.ParameterList(
+            [nn.Parameter(torch.zeros(n, rank, rank, **kw)) for n in self.sizes]
+        )
+        self.right = nn.Parameter(torch.zeros(rank, self._q, **kw))
 
     # ------------------------------------------------------------------ configuration
     def _parse_limits(self, limits: Any) -> tuple[tuple[float, float], ...]:
@@ -166,6 +193,11 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         self.prismatic_half = h.to(dtype=ref.dtype, device=ref.device)
 
     def _apply(self, fn: Any, recurse: bool = True) -> TensorTrainKBMap:  # type: ignore[override]
+        # Refuse a half-precision conversion before anything is converted (a probe tensor
+        # tells where ``fn`` sends a floating tensor).
+        probe = fn(torch.empty(0, dtype=self.left.dtype, device=self.left.device))
+        if isinstance(probe, Tensor) and probe.dtype in HALF_DTYPES:
+            check_module_dtype(probe.dtype, "TensorTrainKBMap")
         # A dtype change would otherwise keep float32-rounded prismatic constants.
         super()._apply(fn, recurse)
         if self.prismatic_center.is_floating_point():
@@ -181,6 +213,14 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             "prismatic_limits": [list(p) for p in self.prismatic_limits],
             "layout": self.layout,
         }
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """The layout (:meth:`get_config`), stored in the state dict as ``_extra_state``."""
+        return self.get_config()
+
+    def set_extra_state(self, state: Any) -> None:
+        """Refuse (``ValueError``) a state dict written by a module of another layout."""
+        check_layout_state(self.get_config(), state, type(self).__name__)
 
     @property
     def num_parameters(self) -> int:
@@ -207,7 +247,8 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
     def _prepare(self, theta: Any, dtype: torch.dtype | None = None) -> tuple[Tensor, torch.Size]:
         t = as_float_tensor(theta, "theta")
         check_last_dim(t, self.n_joints, "theta")
-        check_finite(t, "theta")
+        if self.validate:
+            validate_finite(t, "theta")
         t = t.to(dtype=dtype or self.dtype, device=self.device)
         return flatten(t)
 
@@ -432,6 +473,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         rank: int = 4,
         tool: Any = None,
         dtype: torch.dtype | None = None,
+        device: torch.device | str | None = None,
     ) -> TensorTrainKBMap:
         """The exact nominal model of a serial chain, as cores (the prior for calibration).
 
@@ -449,6 +491,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             rank: ≥ 4; extra bond dimensions are zero.
             tool: ``(3,)`` (position) or ``(n, 3)`` (points) tool point(s) in the end frame.
             dtype: the module's dtype (default: the default dtype).
+            device: the module's device (built in float64 on the CPU, then moved).
         """
         if outputs not in ("position", "pose", "points"):
             raise ValueError(f"outputs must be 'position', 'pose' or 'points', got {outputs!r}")
@@ -469,7 +512,15 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         if tool is None:
             tools = torch.zeros(1, 3, dtype=F64)
         else:
-            tools = as_float_tensor(tool, "tool").to(F64).reshape(-1, 3)
+            raw = as_float_tensor(tool, "tool").detach().to(device="cpu", dtype=F64)
+            want = "(3,)" if outputs == "position" else "(n, 3)"
+            if raw.dim() not in (1, 2) or raw.shape[-1] != 3 or raw.numel() == 0:
+                raise ValueError(
+                    f"tool: expected shape {want} (point(s) in the end frame, metres), got "
+                    f"{tuple(raw.shape)}"
+                )
+            check_finite(raw, "tool")
+            tools = raw.reshape(-1, 3)
         if outputs == "position":
             if tools.shape[0] != 1:
                 raise ValueError(
@@ -530,7 +581,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             gg[:, :4, :4] = g
             big.append(gg)
         model._set_params(left, big, right)
-        return model
+        return model.to(device) if device is not None else model
 
     @classmethod
     def from_geometry(
