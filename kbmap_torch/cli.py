@@ -232,7 +232,9 @@ def cmd_fit(args: argparse.Namespace) -> int:
     elif args.data is None:
         raise ValueError("give --robot NAME or --urdf PATH (and/or --data FILE)")
     outputs = "pose" if args.pose else "position"
-    gen = torch.Generator().manual_seed(args.seed)
+    from .sampling import seeded_generator
+
+    gen = seeded_generator(args.seed)
     region = args.region or RegionSpec("limits")
     if args.data is not None:
         for flag in ("joint_noise_deg", "position_noise_mm", "region"):
@@ -341,7 +343,6 @@ def _load(args: argparse.Namespace) -> ModelFile:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """``kbmap eval``: interpolation/extrapolation errors against a robot, or errors on data."""
-    import torch
 
     mf = _load(args)
     model = mf.model
@@ -362,7 +363,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             robot = found
         check_model_for_robot(model, robot, mf.metadata)
         region = args.region or parse_region(str(mf.metadata.get("region", "limits")))
-        gen = torch.Generator().manual_seed(args.seed)
+        from .sampling import seeded_generator
+
+        gen = seeded_generator(args.seed)
         show = not args.no_progress
         _say(args, f"robot: {robot.name}; training region: {region.label}")
         interp = evaluate_on_robot(

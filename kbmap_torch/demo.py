@@ -36,6 +36,7 @@ from .evaluation import (
 )
 from .io import save_model
 from .layer import KBMapLayer
+from .sampling import seeded_generator
 
 __all__ = ["DemoReport", "IKSummary", "plot_demo", "run_demo"]
 
@@ -136,7 +137,7 @@ def run_demo(
     n_targets = n_targets if n_targets is not None else (20 if quick else 100)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    gen = torch.Generator().manual_seed(seed)
+    gen = seeded_generator(seed)
 
     arm = load(robot)
     layer = KBMapLayer.from_robot(arm, "pose", dtype=torch.float64)

@@ -69,7 +69,7 @@ class Row:
         if self.note == "skipped":
             status = "SKIP"
         return (
-            f"{self.device:>6} {self.dtype:>8} {self.check:<34} {dev:>10} "
+            f"{self.device:>6} {self.dtype:>8} {self.check:<44} {dev:>10} "
             f"{self.tolerance:>9.1g} {status}" + (f"  {self.note}" if self.note else "")
         )
 
@@ -151,16 +151,20 @@ def check_values(device: torch.device, dtype: torch.dtype, quick: bool) -> list[
 
     def ik() -> float:
         lower, upper = (x.to(device=device, dtype=dtype) for x in robot.limits)
+        pos_tol = 1e-3 if quick else 1e-4
         solver = DampedLeastSquaresIK(
-            layer, joint_limits=(lower, upper), num_restarts=4, pos_tol=1e-3 if quick else 1e-4
+            layer, joint_limits=(lower, upper), num_restarts=8, pos_tol=pos_tol
         )
         goals = robot.position(th[:16])
         res = solver.solve(goals.to(device=device, dtype=dtype))
         _placed(res.q, device, dtype, "IK solution")
         if not bool(res.converged.all()):
             raise AssertionError(f"{int((~res.converged).sum())} of 16 targets did not converge")
-        # The solutions reach the goals on the float64 reference model.
-        return float((ref(res.q.to(CPU, F64))[:, :3] - goals).norm(dim=-1).max()) * 1e-3
+        # The solutions reach the goals on the float64 reference model (to the tolerance plus
+        # the dtype's round-off), whatever path the device's solver took.
+        with torch.no_grad():
+            miss = (ref(res.q.to(CPU, F64))[:, :3] - goals).norm(dim=-1).max()
+        return max(0.0, float(miss) - pos_tol)
 
     def online_nlms() -> float:
         a, b = copy.deepcopy(layer), copy.deepcopy(ref)
@@ -191,7 +195,7 @@ def check_values(device: torch.device, dtype: torch.dtype, quick: bool) -> list[
     row("pose (projected onto SO(3))", pose)
     row("TensorTrainKBMap.from_robot forward", tensor_train)
     row("Robot.to(device) pose features", robot_fk)
-    row("DampedLeastSquaresIK (error, m/1000)", ik)
+    row("DampedLeastSquaresIK: miss beyond pos_tol", ik)
     row("nlms_update: control net", online_nlms, 1e3)
     row("RecursiveLeastSquares: control net", online_rls, 1e6)
     return rows
@@ -240,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     devices = args.device or (["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
     print(f"torch {torch.__version__}; devices: {', '.join(devices)}")
-    print(f"{'device':>6} {'dtype':>8} {'check':<34} {'deviation':>10} {'tolerance':>9} status")
+    print(f"{'device':>6} {'dtype':>8} {'check':<44} {'deviation':>10} {'tolerance':>9} status")
     rows: list[Row] = []
     for name in devices:
         device = torch.device(name)

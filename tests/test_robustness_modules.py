@@ -282,3 +282,43 @@ def _with_func(parser, command: str, func):
         if isinstance(action, argparse._SubParsersAction):
             action.choices[command].set_defaults(func=func)
     return parser
+
+
+# --------------------------------------------------------------------------------- check_device
+@pytest.mark.parametrize("device", ["cpu", "meta"])
+def test_check_device_script(device: str) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "check_device.py"
+    proc = subprocess.run(
+        [sys.executable, str(script), "--device", device, "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith(device)]
+    assert len(rows) >= 16 and all(
+        ln.split()[-1] in ("PASS", "SKIP") or "SKIP" in ln for ln in rows
+    )
+    assert "0 failed" in proc.stdout
+    if device == "cpu":
+        assert sum("PASS" in ln for ln in rows) == 18  # every check ran, for float32 and float64
+
+
+@pytest.mark.parametrize("cls", [KBMapLayer, TensorTrainKBMap])
+def test_export_still_works_with_validation_on(cls) -> None:
+    model = cls("RRP", 3, dtype=F64)
+    theta = torch.rand(4, 3, dtype=F64)
+    program = torch.export.export(model, (theta,))
+    assert torch.equal(program.module()(theta), model(theta))
+
+
+def test_cli_refuses_a_seed_outside_the_generator_range(tmp_path, capsys) -> None:
+    _one_error(
+        capsys,
+        ["fit", "--robot", "paper_2r", "--seed", 2**70, "-o", tmp_path / "m.pt"],
+        r"seed must be an int in \[0, 2\*\*64\), got 1180591620717411303424",
+    )

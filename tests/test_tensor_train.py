@@ -186,7 +186,8 @@ def test_dtype_casting_and_module_plumbing() -> None:
     assert back.prismatic_center.dtype == F64
     assert back.prismatic_center.item() == (0.3048 + 1.27) / 2  # re-derived, not float32-rounded
     state = m64.state_dict()
-    assert set(state) == {"left", "right"} | {f"cores.{k}" for k in range(6)}
+    # parameters plus the layout (extra state, refused on mismatch: issue 13)
+    assert set(state) == {"left", "right", "_extra_state"} | {f"cores.{k}" for k in range(6)}
     fresh = TensorTrainKBMap(**m64.get_config(), dtype=F64)
     fresh.load_state_dict(state)
     assert (fresh(th) - m64(th)).abs().max() == 0
