@@ -74,7 +74,9 @@ class TTFitReport:
             ``out_features``) than :attr:`n_identifiable`: the data cannot determine the model
             (an exact train fit then means nothing elsewhere); the fit also warns
             (:class:`kbmap_torch.UnderdeterminedFitWarning`).
-        n_identifiable: ``n_parameters - (d + 1) · r²``, the identifiable parameters at most.
+        n_identifiable: the parameters the data must determine: ``n_parameters - (d + 1) · r²``
+            (the identifiable ones at most), or with a prior and a ridge > 0 the unpenalised
+            boundaries only.
     """
 
     converged: bool
@@ -125,15 +127,23 @@ def _single_thread() -> Iterator[None]:
         torch.set_num_threads(n)
 
 
-def identifiability(model: TensorTrainKBMap, n_samples: int) -> tuple[int, bool]:
-    """``(identifiable parameters, underdetermined)`` for a fit from ``n_samples`` samples.
+def identifiability(
+    model: TensorTrainKBMap, n_samples: int, problem: _Problem | None = None
+) -> tuple[int, bool]:
+    """``(parameters the data must determine, underdetermined)`` for a fit from ``n_samples``.
 
     A tensor train has ``n_parameters - (d + 1) r²`` identifiable numbers at most (an
-    invertible ``r x r`` gauge on each of the ``d + 1`` bonds leaves ``f`` unchanged); fewer
-    scalar equations (``n_samples · out_features``) than that cannot determine the model.
+    invertible ``r x r`` gauge on each of the ``d + 1`` bonds leaves ``f`` unchanged). With a
+    prior and a ridge > 0 the cores are held by the prior (calibration), so only the unpenalised
+    boundaries are left to the data. Fewer scalar equations (``n_samples · out_features``) than
+    that cannot determine the model.
     """
     d, r = model.n_joints, model.rank
-    n_ident = max(1, model.num_parameters - (d + 1) * r * r)
+    if problem is not None and problem.has_prior and problem.lam > 0:
+        n_ident = int((problem.pen == 0).sum())
+    else:
+        n_ident = model.num_parameters - (d + 1) * r * r
+    n_ident = max(1, n_ident)
     return n_ident, n_samples * model.out_features < n_ident
 
 
@@ -181,7 +191,7 @@ def _fit_starts(
     left, cores, right = problem.unpack(best.x, unscale=True)
     model._set_params(left, cores, right)
     used = problem.m if problem.sqrt_w is None else int((problem.sqrt_w > 0).sum())
-    n_ident, under = identifiability(model, used)
+    n_ident, under = identifiability(model, used, problem)
     if under:
         warnings.warn(
             f"underdetermined fit: {problem.m} samples x {model.out_features} outputs give fewer "
