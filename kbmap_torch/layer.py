@@ -13,19 +13,35 @@ product is formed (``(B, N_a)`` and ``(B, N_b)``), and
 
 is one GEMM plus a small contraction. The Jacobian (Appendix IV: replace ``φ_k`` by ``φ_k'``)
 reuses the same GEMM with the derivative rows stacked beside the value row.
+
+Evaluation paths (all tested against the literal :meth:`KBMapLayer._contract_reference`, the
+dense features and ``torch.func.jacrev`` in float64):
+
+* *few-kernel* (forward at any B, Jacobian at B ≤ 2048): every joint's ``φ`` and ``φ'`` are
+  affine in ``(cos θ, sin θ)`` (prismatic: ``(τ, τ²)``), so one ``addmm`` gives a table of all
+  of them and one gather + product gives every Khatri-Rao row; then two GEMMs and two ``bmm``.
+  About 10 kernels for the value, 14 with the Jacobian, whatever ``d``: small batches are
+  dispatch-bound, so the kernel count is the cost.
+* *block* (Jacobian at B > 2048, d ≥ 6): per block of ≤ 3 joints one GEMM with an inner
+  dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~3x below peak) and the
+  block's derivative rows; see :meth:`KBMapLayer._contract_blocks`.
+
+A 2-D input of the module's dtype skips conversion; its finiteness is checked by one reduction.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
 
 from . import basis as _basis
-from ._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
+from ._batch import as_float_tensor, check_finite, check_last_dim, flatten, is_traced, unflatten
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
@@ -79,6 +95,125 @@ def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     for f in factors[1:]:
         out = (out[..., :, None] * f[..., None, :]).flatten(-2)
     return out
+
+
+# Batches up to this size take the few-kernel path (one gather for every Khatri-Rao row); larger
+# ones the block path (large-K GEMMs, progressive Khatri-Rao products), see `KBMapLayer._contract`.
+_SMALL_BATCH = 2048
+# The block path aims at GEMMs with an inner dimension of at least this many control points.
+_BLOCK_MIN_K = 81
+_TABLE_COLS = 7  # per joint: φ (3, zero-padded), φ' (3), 1
+_ONE = 6  # flat table position of a constant 1 (joint 0's last column)
+
+
+@dataclass(frozen=True)
+class _EvalConstants:
+    """Constants of the fast evaluation paths in one dtype/device (derived from the config)."""
+
+    all_revolute: bool
+    weight: Tensor  # (2d, 7d) block-diagonal: x = (x1, x2) per joint -> table row
+    bias: Tensor  # (7d,)
+    low: Tensor  # (d,) prismatic τ = (u - low) · scale (0 / 1 for revolute joints)
+    scale: Tensor  # (d,)
+    revolute: Tensor  # (d,) bool
+    da: int
+    db: int
+    na: int
+    nb: int
+    n_factors: int
+    index_val: Tensor  # flat gather index (n_factors · (N_a + N_b),)
+    index_jac: Tensor  # (n_factors · ((1 + d_a) N_a + (1 + d_b) N_b),)
+    blocks: tuple[tuple[int, int], ...] | None  # joint blocks [lo, hi) of the block path
+    block_index: tuple[Tensor, ...]  # per block: gather index of [F_D; F_D'] rows
+
+    @staticmethod
+    def rows(sizes: Sequence[int], lo: int, hi: int, n_factors: int, derivatives: bool) -> Tensor:
+        """Gather index ``(n_factors, (1 + [hi - lo]) · N_g)`` of the Khatri-Rao rows of joints
+        ``[lo, hi)`` (C order): the value row, then (if asked) one row per joint with ``φ'``."""
+        multi = list(itertools.product(*(range(n) for n in sizes[lo:hi])))
+        n_rows = 1 + (hi - lo if derivatives else 0)
+        idx = torch.full((n_factors, n_rows, len(multi)), _ONE, dtype=torch.long)
+        for col, m in enumerate(multi):
+            for f, i in enumerate(m):
+                k = lo + f
+                idx[f, :, col] = _TABLE_COLS * k + i
+                if derivatives:
+                    idx[f, 1 + f, col] = _TABLE_COLS * k + 3 + i
+        return idx.reshape(n_factors, -1)
+
+    @classmethod
+    def build(cls, layer: KBMapLayer, dtype: torch.dtype, device: torch.device) -> _EvalConstants:
+        d, sizes = layer.n_joints, layer.sizes
+        m = _basis.revolute_matrix(layer.basis, layer.alpha, torch.float64)
+        f64 = torch.float64
+        weight = torch.zeros(2 * d, _TABLE_COLS * d, dtype=f64)
+        bias = torch.zeros(_TABLE_COLS * d, dtype=f64)
+        low = torch.zeros(d, dtype=f64)
+        scale = torch.ones(d, dtype=f64)
+        limits = dict(zip(layer._pri, layer.prismatic_limits, strict=True))
+        for k in range(d):
+            c = _TABLE_COLS * k
+            if k in limits:  # φ = m0 + τ m1 + τ² m2, φ' = (m1 + 2τ m2) / (hi - lo)
+                lo, hi = limits[k]
+                low[k], scale[k] = lo, 1.0 / (hi - lo)
+                if layer.prismatic == "affine":
+                    cols = torch.tensor([[1.0, 0, 0], [-1.0, 1, 0], [0.0, 0, 0]], dtype=f64)
+                else:
+                    cols = torch.tensor([[1.0, 0, 0], [-2.0, 2, 0], [1.0, -2, 1]], dtype=f64)
+                m0, m1, m2 = cols
+                bias[c + 3 : c + 6] = m1 * scale[k]
+                weight[2 * k, c + 3 : c + 6] = 2.0 * m2 * scale[k]
+            else:  # φ = m0 + cos m1 + sin m2, φ' = -sin m1 + cos m2
+                m0, m1, m2 = m.T
+                weight[2 * k, c + 3 : c + 6] = m2
+                weight[2 * k + 1, c + 3 : c + 6] = -m1
+            bias[c : c + 3] = m0
+            weight[2 * k, c : c + 3] = m1
+            weight[2 * k + 1, c : c + 3] = m2
+            bias[c + 6] = 1.0
+        split = layer._split
+        da, db = split, d - split
+        nf = max(da, db, 1)
+        val = [cls.rows(sizes, 0, split, nf, False), cls.rows(sizes, split, d, nf, False)]
+        jac = [cls.rows(sizes, 0, split, nf, True), cls.rows(sizes, split, d, nf, True)]
+        n = math.prod(sizes)
+        blocks: tuple[tuple[int, int], ...] | None = None
+        if d >= 6:
+            # Block size s: the GEMM of each block has K = N / N_D >= _BLOCK_MIN_K; s <= 3.
+            s = max(1, min(3, int(math.log(max(n / _BLOCK_MIN_K, 1.0), 3) + 1e-9)))
+            nb_blocks = -(-d // s)
+            base, extra = divmod(d, nb_blocks)
+            edges = [0]
+            for i in range(nb_blocks):
+                edges.append(edges[-1] + base + (1 if i < extra else 0))
+            blocks = tuple(zip(edges[:-1], edges[1:], strict=True))
+        block_index = tuple(
+            cls.rows(sizes, lo, hi, hi - lo, True).reshape(-1).to(device) for lo, hi in blocks or ()
+        )
+        return cls(
+            all_revolute=not layer._pri,
+            weight=weight.to(dtype=dtype, device=device),
+            bias=bias.to(dtype=dtype, device=device),
+            low=low.to(dtype=dtype, device=device),
+            scale=scale.to(dtype=dtype, device=device),
+            revolute=torch.tensor(
+                [t == "revolute" for t in layer.joint_types], dtype=torch.bool, device=device
+            ),
+            da=da,
+            db=db,
+            na=math.prod(sizes[:split]),
+            nb=math.prod(sizes[split:]),
+            n_factors=nf,
+            index_val=torch.cat(val, dim=1).reshape(-1).to(device),
+            index_jac=torch.cat(jac, dim=1).reshape(-1).to(device),
+            blocks=blocks,
+            block_index=block_index,
+        )
+
+
+def _kr_t(a: Tensor, b: Tensor) -> Tensor:
+    """Khatri-Rao product in feature-major layout: ``a (n_a, B), b (n_b, B) -> (n_a · n_b, B)``."""
+    return (a[:, None, :] * b[None, :, :]).reshape(-1, a.shape[-1])
 
 
 class JointLayoutMixin:
@@ -162,6 +297,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         )
         n_p = 2 if prismatic == "affine" else 3
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
+        self._eval_cache: dict[tuple[torch.dtype, torch.device], _EvalConstants] = {}
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
         d = len(self.joint_types)
         self._split = (d + 1) // 2  # group A = joints [0, split): the larger half
@@ -311,6 +447,22 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
 
     # ------------------------------------------------------------------ evaluation
     def _prepare(self, theta: Any) -> tuple[Tensor, torch.Size]:
+        net = self.control_net
+        if (
+            isinstance(theta, Tensor)
+            and theta.dtype == net.dtype
+            and theta.dim() == 2
+            and theta.shape[1] == len(self.joint_types)
+            and theta.device == net.device
+        ):
+            # Fast path (a 2-D tensor of the right dtype): one reduction checks finiteness; only
+            # if it is not finite (NaN/inf, or an overflowing sum) does the full check run.
+            if not is_traced(theta):
+                with torch.no_grad():
+                    total = float(theta.sum())
+                if not math.isfinite(total):
+                    check_finite(theta, "theta")
+            return theta, theta.shape[:1]
         t = as_float_tensor(theta, "theta")
         check_last_dim(t, self.n_joints, "theta")
         check_finite(t, "theta")
@@ -401,9 +553,136 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         rows = _khatri_rao(factors)  # (B, 1 + n, N_g)
         return rows[:, 0], rows[:, 1 : 1 + n]
 
+    # ------------------------------------------------------------------ fast evaluation
+    # The per-joint vectors of every joint are affine in two features ``x = (x1, x2)``:
+    # ``(cos θ, sin θ)`` for a revolute joint, ``(τ, τ²)`` for a prismatic one. So are their
+    # derivatives (revolute: ``φ' = -x2 M₁ + x1 M₂``; prismatic: ``φ' = (M₁ + 2 x1 M₂)/(hi - lo)``).
+    # One ``addmm`` with a constant block-diagonal ``(2d, 7d)`` matrix therefore gives the table
+    # ``T (B, d, 7) = [φ (3, zero-padded), φ' (3), 1]`` of all joints at once, and every
+    # Khatri-Rao row (value or derivative, either group) is one gather from ``T`` and a product
+    # over the joints: a constant number of kernels whatever ``d``.
+    def _eval_constants(self, dtype: torch.dtype, device: torch.device) -> _EvalConstants:
+        """The table matrix/bias and the gather indices in ``dtype``/``device`` (cached)."""
+        key = (dtype, device)
+        cached = self._eval_cache.get(key)
+        if cached is None:
+            cached = _EvalConstants.build(self, dtype, device)
+            self._eval_cache[key] = cached
+        return cached
+
+    @staticmethod
+    def _features_x(theta: Tensor, c: _EvalConstants) -> Tensor:
+        """``theta (B, d) -> (B, 2d)``: ``(cos θ, sin θ)`` per revolute, ``(τ, τ²)`` per prismatic joint."""
+        if c.all_revolute:
+            x = torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1)
+        else:
+            tau = (theta - c.low) * c.scale
+            x = torch.stack(
+                [
+                    torch.where(c.revolute, torch.cos(theta), tau),
+                    torch.where(c.revolute, torch.sin(theta), tau * tau),
+                ],
+                dim=-1,
+            )
+        return x.reshape(theta.shape[0], -1)
+
+    def _contract_small(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        """Few-kernel evaluation (the small-batch path); same contraction as :meth:`_contract_reference`.
+
+        ``G`` viewed as ``(N_a, N_b, out)``; one gather + product gives ``F_A``, ``F_B`` and,
+        with the Jacobian, the derivative rows ``F_A' (B, d_a, N_a)``, ``F_B' (B, d_b, N_b)``.
+        Value and group-B Jacobian: ``[F_B; F_B'] · (F_A @ G)``; group A: ``F_A' · (F_B @ Gᵀ)``.
+        """
+        c = self._eval_constants(theta.dtype, theta.device)
+        bsz = theta.shape[0]
+        # Feature-major table (7d, B): the gather copies whole rows of length B and the product
+        # reduces over the outer dim (both vectorise over B); at B = 1 the transposes are free.
+        table_t = torch.addmm(c.bias[:, None], c.weight.T, self._features_x(theta, c).T)
+        idx = c.index_jac if with_jacobian else c.index_val
+        rows = table_t.index_select(0, idx).view(c.n_factors, -1, bsz).prod(0).T.contiguous()
+        na, nb, out, da, db = c.na, c.nb, self.out_features, c.da, c.db
+        g = self.control_net
+        ta = (rows[:, :na] @ g.view(na, nb * out)).view(bsz, nb, out)
+        if not with_jacobian:
+            return torch.bmm(rows[:, None, na : na + nb], ta)[:, 0], None
+        off = (1 + da) * na
+        rows_b = rows[:, off:].view(bsz, 1 + db, nb)
+        vb = torch.bmm(rows_b, ta)  # (B, 1 + d_b, out): value, then group-B derivatives
+        g_t = g.view(na, nb, out).transpose(0, 1).reshape(nb, na * out)
+        h = (rows_b[:, 0] @ g_t).view(bsz, na, out)
+        jac_a = torch.bmm(rows[:, na:off].view(bsz, da, na), h)
+        return vb[:, 0], torch.cat([jac_a, vb[:, 1:]], dim=1).transpose(1, 2)
+
+    def _contract_blocks(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """Value and Jacobian for large batches, without a small-inner-dimension GEMM.
+
+        The joints are cut into blocks ``D`` of at most 3 (``_EvalConstants.blocks``). For each
+        block, the Khatri-Rao features ``F_C (B, N_C)`` of the *other* joints (a prefix product
+        times a suffix product) contract ``G`` permuted to ``(N_C, N_D · out)`` in one GEMM with
+        ``K = N_C ≥ 81``; the block's value and derivative rows ``[F_D; F_D'] (B, 1 + |D|, N_D)``
+        then finish value and ``∂f/∂θ_D`` by a small ``bmm``. Cost: one ``B · N · out`` GEMM per
+        block (3 for d = 7) — more flops than :meth:`_contract_small`'s two GEMMs, but one of
+        those has ``K = 27``, which runs ~3x below peak, and its ``(B, N_a, out)`` intermediate
+        and derivative rows are what made the Jacobian slow at large ``B``.
+        """
+        c = self._eval_constants(theta.dtype, theta.device)
+        assert c.blocks is not None
+        bsz, d, out = theta.shape[0], self.n_joints, self.out_features
+        # Feature-major layout ``(rows, B)``: every Khatri-Rao multiply, gather and product below
+        # runs over a contiguous last dim of length B (a last dim of 3 defeats vectorisation),
+        # and the GEMMs take the transposed operand for free.
+        table_t = torch.addmm(c.bias[:, None], c.weight.T, self._features_x(theta, c).T)
+        phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+        starts = {lo for lo, _ in c.blocks}
+        ends = {hi for _, hi in c.blocks}
+        prefix: dict[int, Tensor] = {}
+        suffix: dict[int, Tensor] = {}
+        acc: Tensor | None = None
+        for k in range(max(starts)):
+            acc = phis[k] if acc is None else _kr_t(acc, phis[k])
+            if k + 1 in starts:
+                prefix[k + 1] = acc  # F_[0, k] (rows, B)
+        acc = None
+        for k in range(d - 1, min(ends) - 1, -1):
+            acc = phis[k] if acc is None else _kr_t(phis[k], acc)
+            if k in ends:
+                suffix[k] = acc  # F_[k, d)
+        g = self.control_net.view(*self.sizes, out)
+        value: Tensor | None = None
+        jacs = []
+        for (lo, hi), idx in zip(c.blocks, c.block_index, strict=True):
+            pre, suf = prefix.get(lo), suffix.get(hi)
+            fc = pre if suf is None else (suf if pre is None else _kr_t(pre, suf))
+            assert fc is not None
+            n_d = math.prod(self.sizes[lo:hi])
+            g_perm = g.permute([*range(lo), *range(hi, d), *range(lo, hi), d])
+            td = (fc.T @ g_perm.reshape(-1, n_d * out)).view(bsz, n_d, out)
+            rows = table_t.index_select(0, idx).view(hi - lo, -1, bsz).prod(0)
+            od = torch.bmm(rows.T.contiguous().view(bsz, 1 + hi - lo, n_d), td)
+            if value is None:
+                value = od[:, 0]
+            jacs.append(od[:, 1:])
+        assert value is not None
+        return value, torch.cat(jacs, dim=1).transpose(1, 2)
+
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
 
+        Dispatches to the few-kernel path (small batches, any Jacobian-free call) or the block
+        path (large batches with the Jacobian, ``d >= 6``). Both are tested against
+        :meth:`_contract_reference` and ``torch.func.jacrev``.
+        """
+        if with_jacobian and theta.shape[0] > _SMALL_BATCH:
+            if self._eval_constants(theta.dtype, theta.device).blocks is not None:
+                return self._contract_blocks(theta)
+        return self._contract_small(theta, with_jacobian)
+
+    def _contract_reference(
+        self, theta: Tensor, with_jacobian: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        """The literal factorised contraction (reference for the fast paths).
+
+        Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
         ``G`` viewed as ``(N_a, N_b, out)``. Value: ``T_A = F_A @ G`` (GEMM), then ``F_B · T_A``.
         Jacobian, group B joints: ``F_B' · T_A``; group A joints: ``F_A' · H`` with
         ``H = F_B @ Gᵀ`` (a second GEMM). So the Jacobian costs two forward GEMMs, not d.

@@ -165,6 +165,102 @@ def test_jacobian_matches_jacrev_and_finite_differences(types: str, basis: str) 
     assert torch.allclose(value, layer(theta)) and torch.allclose(jac2, jac)
 
 
+LAYOUTS = [
+    ("R", "affine", "spline"),
+    ("RPR", "quadratic", "bezier"),
+    ("PRRRP", "affine", "spline"),
+    ("RRRRRR", "affine", "bezier"),
+    ("RRRRRRR", "affine", "spline"),
+    ("RRPRRRRR", "quadratic", "spline"),
+]
+
+
+def _random_layer(types: str, prismatic: str, basis: str, out: int = 12) -> KBMapLayer:
+    limits = [(-0.3, 0.7)] * types.count("P")
+    layer = KBMapLayer(
+        types, out, basis=basis, alpha=1.1, prismatic=prismatic, prismatic_limits=limits, dtype=F64
+    )
+    with torch.no_grad():
+        layer.control_net.normal_(generator=gen(5))
+    return layer
+
+
+@pytest.mark.parametrize(("types", "prismatic", "basis"), LAYOUTS)
+def test_fast_paths_equal_the_literal_contraction(types: str, prismatic: str, basis: str) -> None:
+    # The few-kernel path (small batches) and the block path (large batches, d >= 6) against
+    # the literal factorised contraction and the dense features, float64, angles beyond ±π.
+    layer = _random_layer(types, prismatic, basis)
+    for n in (1, 7, 40):
+        theta = box(n, len(types), 4.0, gen(n))
+        v_ref, j_ref = layer._contract_reference(theta, True)
+        v_dense = layer.features(theta) @ layer.control_net
+        assert torch.allclose(v_ref, v_dense, rtol=0, atol=1e-12)
+        v, j = layer._contract_small(theta, True)
+        v_only, none = layer._contract_small(theta, False)
+        assert none is None
+        for got, want in ((v, v_ref), (v_only, v_ref), (j, j_ref)):
+            assert torch.allclose(got, want, rtol=0, atol=1e-12)
+        if layer._eval_constants(F64, theta.device).blocks is not None:
+            vb, jb = layer._contract_blocks(theta)
+            assert torch.allclose(vb, v_ref, rtol=0, atol=1e-12)
+            assert torch.allclose(jb, j_ref, rtol=0, atol=1e-12)
+
+
+def test_large_batches_take_the_block_path_and_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    import kbmap_torch.layer as layer_mod
+
+    layer = _random_layer("RRRRRRR", "affine", "spline")
+    theta = whole_range(30, 7, seed=3)
+    small = layer.forward_and_jacobian(theta)
+    called = []
+    monkeypatch.setattr(layer_mod, "_SMALL_BATCH", 8)
+    orig = layer_mod.KBMapLayer._contract_blocks
+    monkeypatch.setattr(
+        layer_mod.KBMapLayer, "_contract_blocks", lambda s, t: called.append(1) or orig(s, t)
+    )
+    big = layer.forward_and_jacobian(theta)
+    assert called  # the dispatch really used the block path
+    for a, b in zip(small, big, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-12)
+    ref = torch.func.vmap(torch.func.jacrev(layer))(theta)
+    assert torch.allclose(big[1], ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(("types", "prismatic", "basis"), LAYOUTS[:4])
+@pytest.mark.parametrize("shape", [(), (1,), (3, 1, 2)])
+def test_fast_jacobian_matches_jacrev_for_any_batch_shape(
+    types: str, prismatic: str, basis: str, shape: tuple[int, ...]
+) -> None:
+    layer = _random_layer(types, prismatic, basis, out=5)
+    d = len(types)
+    theta = box(max(1, math.prod(shape)), d, 3.5, gen(9)).reshape(*shape, d)
+    value, jac = layer.forward_and_jacobian(theta)
+    assert value.shape == shape + (5,) and jac.shape == shape + (5, d)
+    flat = theta.reshape(-1, d)
+    ref = torch.func.vmap(torch.func.jacrev(layer))(flat).reshape(shape + (5, d))
+    assert torch.allclose(jac, ref, rtol=0, atol=1e-12)
+    assert torch.allclose(layer.jacobian(theta), ref, rtol=0, atol=1e-12)
+    ref_v = (layer.features(flat) @ layer.control_net).reshape(shape + (5,))
+    assert torch.allclose(value, ref_v, rtol=0, atol=1e-12)
+    assert torch.allclose(layer(theta), ref_v, rtol=0, atol=1e-12)
+
+
+def test_fast_input_path_still_refuses_bad_values() -> None:
+    layer = KBMapLayer("RRR", 3, dtype=F64)
+    for bad in (math.nan, math.inf, -math.inf):
+        theta = torch.zeros(4, 3, dtype=F64)
+        theta[2, 1] = bad
+        with pytest.raises(ValueError, match="NaN/inf"):
+            layer(theta)
+        with pytest.raises(ValueError, match="NaN/inf"):
+            layer.forward_and_jacobian(theta)
+    # finite values whose sum overflows are accepted (the cheap check falls back to the full one)
+    huge = torch.full((2, 3), 1e308, dtype=F64)
+    assert torch.isfinite(layer(huge)).all()
+    with pytest.raises(ValueError, match="expected shape"):
+        layer(torch.zeros(4, 2, dtype=F64))
+
+
 @pytest.mark.parametrize("shape", [(), (1,), (3, 1, 2)])
 def test_any_leading_batch_dims(shape: tuple[int, ...]) -> None:
     layer = KBMapLayer("RPR", 5, dtype=F64)
