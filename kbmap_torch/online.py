@@ -52,6 +52,8 @@ F64 = torch.float64
 _CHUNK_ENTRIES = 1 << 22
 # Recompute trace(P) = ||S||_F² exactly every this many updates (the O(N) recurrence drifts).
 _TRACE_REFRESH = 4096
+# Potter rank-1 corrections of S kept pending before one GEMM folds them in (see `_step`).
+_PENDING = 32
 
 
 # --------------------------------------------------------------------------- input handling
@@ -284,8 +286,10 @@ class RecursiveLeastSquares:
         G <- G - g eᵀ / α                                    (gain k = g / α)
         S <- (S - β g fᵀ) / √λ,   β = 1 / (α + √(λ α))       (Potter 1963)
 
-    One sample costs three passes over ``S`` (two matrix-vector products and one rank-1
-    update, ``3 N²`` flops). ``P = S Sᵀ`` is symmetric positive semi-definite by construction,
+    One sample costs two read passes over ``S`` (the matrix-vector products; ``4 N²`` flops):
+    the rank-1 updates of ``S`` are kept pending, ``S = σ (S_b - Uᵀ V)`` with up to 32 rows
+    in ``U``, ``V`` (``O(N)`` extra work per pending row), and folded into ``S_b`` by one GEMM
+    every 32 samples (amortised ``2 N²`` flops at GEMM speed). Same recursion, re-associated. ``P = S Sᵀ`` is symmetric positive semi-definite by construction,
     and ``I - β f fᵀ`` has the eigenvalue ``√(λ/α) > 0``, so ``S`` stays non-singular: no
     round-off loss of symmetry or definiteness over long runs, unlike the covariance form
     ``P <- (P - k wᵀ P)/λ``. All outputs share one ``S`` (they share the features).
@@ -303,7 +307,7 @@ class RecursiveLeastSquares:
 
     Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
     validation, computes one feature row from cached float64 constants and reuses its buffers;
-    the three passes over ``S`` dominate (``N = 729``: 4.3 MB, cache resident; ``N = 2187``:
+    the two passes over ``S`` dominate (``N = 729``: 4.3 MB, cache resident; ``N = 2187``:
     38 MB, memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other
     work, prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads
     competing with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
@@ -340,6 +344,10 @@ class RecursiveLeastSquares:
         dev = model.device
         self._f = torch.empty(n, dtype=F64, device=dev)
         self._g = torch.empty(n, dtype=F64, device=dev)
+        self._rank = min(_PENDING, n)
+        self._u = torch.empty(self._rank, n, dtype=F64, device=dev)
+        self._v = torch.empty(self._rank, n, dtype=F64, device=dev)
+        self._x = torch.empty(self._rank, dtype=F64, device=dev)
         self._e = torch.empty(model.out_features, dtype=F64, device=dev)
         self._inv_sqrt_lam = 1.0 / math.sqrt(lam)
         self.prior_strength = 1.0
@@ -369,6 +377,8 @@ class RecursiveLeastSquares:
         self._net_t = _net_t(self.model)  # (out, N): contiguous rows for mv / addr_
         self._prior = self._net_t.T.clone()
         self._sqrt_p = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / math.sqrt(delta))
+        self._sigma = 1.0  # S = σ (S_b - Uᵀ V) with r pending rows in U, V (see `_step`)
+        self._pending = 0
         self._trace = n / delta
         self.n_updates = 0
         # The trace recurrence is only needed when λ < 1 with a finite cap (with λ = 1 the trace
@@ -389,12 +399,26 @@ class RecursiveLeastSquares:
     @property
     def sqrt_covariance(self) -> Tensor:
         """The square-root factor ``S (N, N)`` with ``P = S Sᵀ`` (a copy)."""
+        self._flush()
         return self._sqrt_p.clone()
 
     @property
     def covariance(self) -> Tensor:
         """``P = S Sᵀ (N, N)``: the inverse of the (weighted, regularised) information matrix."""
+        self._flush()
         return self._sqrt_p @ self._sqrt_p.T
+
+    def _flush(self) -> None:
+        """Fold the pending corrections into the stored factor: ``S_b <- σ (S_b - Uᵀ V)``, σ = 1."""
+        r = self._pending
+        if r == 0 and self._sigma == 1.0:
+            return
+        sig = self._sigma
+        if r:
+            self._sqrt_p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
+        else:
+            self._sqrt_p.mul_(sig)
+        self._sigma, self._pending = 1.0, 0
 
     # ------------------------------------------------------------------ learning
     def update(self, theta: Tensor, target: Tensor) -> Tensor:
@@ -441,16 +465,33 @@ class RecursiveLeastSquares:
         return self._e.clone()
 
     def _step(self, w: Tensor, p: Tensor) -> None:
-        """One Potter update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc)."""
+        """One Potter update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc).
+
+        ``S`` is kept as ``σ (S_b - Uᵀ V)`` with up to ``_PENDING`` rank-1 corrections pending
+        (rows of ``U``, ``V``), so one sample reads ``S_b`` twice (``S_bᵀ w``, ``S_b f``) instead
+        of reading it twice and rewriting it; every ``_PENDING`` samples one GEMM folds the
+        corrections in. The arithmetic is the Potter recursion re-associated, not an
+        approximation (tested against the batch fit and the literal step).
+        """
         s, f, g, lam = self._sqrt_p, self._f, self._g, self.forgetting
+        r, sig = self._pending, self._sigma
+        u, v, x = self._u[:r], self._v[:r], self._x[:r]
         torch.mv(s.T, w, out=f)
+        if r:
+            torch.mv(u, w, out=x)
+            f.addmv_(v.T, x, alpha=-1.0)
+        f.mul_(sig)  # f = Sᵀ w
         alpha = lam + float(torch.dot(f, f))
         if not math.isfinite(alpha):
             raise FloatingPointError(
                 "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
                 "set max_covariance_trace or call reset()"
             )
-        torch.mv(s, f, out=g)  # g = S Sᵀ w = P w
+        torch.mv(s, f, out=g)
+        if r:
+            torch.mv(v, f, out=x)
+            g.addmv_(u.T, x, alpha=-1.0)
+        g.mul_(sig)  # g = S f = P w
         torch.mv(self._net_t, w, out=self._e).sub_(p)  # a-priori error e = Gᵀ w - p
         self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)  # G <- G - g eᵀ / α
         beta = 1.0 / (alpha + math.sqrt(lam * alpha))
@@ -462,10 +503,37 @@ class RecursiveLeastSquares:
                 scale *= math.sqrt(self.max_covariance_trace / tr)
                 tr = self.max_covariance_trace
             self._trace = tr
-        s.addr_(g, f, beta=scale, alpha=-beta * scale)
+        # S_new = scale (S - β g fᵀ) = scale σ (S_b - Uᵀ V - (β/σ) g fᵀ)
+        torch.mul(g, beta / sig, out=self._u[r])
+        self._v[r].copy_(f)
+        self._pending = r + 1
+        self._sigma = sig * scale
+        if self._pending == self._rank:
+            self._flush()
         self.n_updates += 1
         if self._track_trace and self.n_updates % _TRACE_REFRESH == 0:
+            self._flush()
             self._trace = float(s.pow(2).sum())
+
+    def _step_reference(self, w: Tensor, p: Tensor) -> None:
+        """The literal Potter step on a materialised ``S`` (reference for :meth:`_step`)."""
+        self._flush()
+        s, lam = self._sqrt_p, self.forgetting
+        f = s.T @ w
+        alpha = lam + float(f @ f)
+        g = s @ f
+        self._e.copy_(self._net_t @ w - p)
+        self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)
+        beta = 1.0 / (alpha + math.sqrt(lam * alpha))
+        scale = self._inv_sqrt_lam
+        if self._track_trace:
+            tr = (self._trace - float(g @ g) / alpha) / lam
+            if tr > self.max_covariance_trace:
+                scale *= math.sqrt(self.max_covariance_trace / tr)
+                tr = self.max_covariance_trace
+            self._trace = tr
+        s.addr_(g, f, beta=scale, alpha=-beta * scale)
+        self.n_updates += 1
 
     def __repr__(self) -> str:
         return (

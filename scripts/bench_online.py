@@ -3,7 +3,9 @@
 
 Usage: python scripts/bench_online.py [--quick] [--threads 1 2] [--json PATH]
 
-Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
+Part 0 times the RLS single-sample update against the literal Potter step (the previous
+implementation, kept as ``RecursiveLeastSquares._step_reference``), interleaved sample by sample
+in this process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
 2187), every update timed on its own (median, p90, max over many updates), for each requested
 torch thread count. Part 2 runs the paper's Fig. 14 protocol (tool change a_6 200 -> 400 mm,
 σ = 2° joint noise on the training angles, noise-free test set from Θ_in(δ)); errors in mm.
@@ -13,11 +15,42 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 
 import torch
 
+from kbmap_torch import KBMapLayer
 from kbmap_torch.experiments.tool_adaptation import format_table, tool_adaptation, update_timings
+from kbmap_torch.online import RecursiveLeastSquares
+
+
+def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
+    """Median ms of ``update(theta (d,), p (3,))``: current step vs the literal Potter step."""
+    gen = torch.Generator().manual_seed(n_joints)
+    theta = (
+        torch.rand(warmup + n_updates, n_joints, generator=gen, dtype=torch.float64) - 0.5
+    ) * 1.5
+    target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
+    fast = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
+    literal = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
+    literal._step = literal._step_reference  # type: ignore[method-assign]
+    times: dict[str, list[float]] = {"fast": [], "literal": []}
+    for j in range(warmup + n_updates):
+        for name, rls in (("fast", fast), ("literal", literal)):
+            t0 = time.perf_counter()
+            rls.update(theta[j], target[j])
+            if j >= warmup:
+                times[name].append(time.perf_counter() - t0)
+    diff = float((fast.control_net - literal.control_net).abs().max())
+    return {
+        "n_joints": n_joints,
+        "num_control_points": 3**n_joints,
+        "n_updates": n_updates,
+        "median_ms": statistics.median(times["fast"]) * 1e3,
+        "literal_median_ms": statistics.median(times["literal"]) * 1e3,
+        "max_net_difference": diff,
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -39,6 +72,23 @@ def main(argv: list[str] | None = None) -> None:
     warmup = 3 if args.quick else 20
 
     print(f"torch {torch.__version__}, default threads {default_threads}")
+    print("== RLS single-sample update: current vs literal Potter step (1 thread, interleaved) ==")
+    print(
+        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'literal ms':>11} {'speed-up':>8} {'max |ΔG|':>9}"
+    )
+    torch.set_num_threads(1)
+    versus = []
+    for d in (6, 7):
+        r = rls_versus_literal(
+            d, n_updates=n_updates if d == 6 else max(n_updates // 2, 10), warmup=warmup
+        )
+        versus.append(r)
+        print(
+            f"{d:>2} {r['num_control_points']:>5} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
+            f"{r['literal_median_ms']:>11.3f} {r['literal_median_ms'] / r['median_ms']:>8.2f} "
+            f"{r['max_net_difference']:>9.1e}"
+        )
+    torch.set_num_threads(default_threads)
     print("== single-sample update time (float64 position model) ==")
     print(
         f"{'d':>2} {'N':>5} {'method':>6} {'threads':>7} {'n':>5} {'median ms':>10} {'p90 ms':>8} {'max ms':>8}"
@@ -68,7 +118,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"timings": timing_rows, "tool_adaptation": rows}, fh, indent=1)
+            json.dump(
+                {"rls_versus_literal": versus, "timings": timing_rows, "tool_adaptation": rows},
+                fh,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

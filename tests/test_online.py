@@ -220,6 +220,34 @@ def test_feature_row_matches_the_layer_features() -> None:
         torch.testing.assert_close(fr.batch(theta), ref, rtol=1e-13, atol=1e-15)
 
 
+@pytest.mark.parametrize(
+    ("forgetting", "cap"), [(1.0, None), (0.97, None), (0.97, math.inf), (0.999, 50.0)]
+)
+def test_rls_pending_corrections_equal_the_literal_potter_step(
+    forgetting: float, cap: float | None
+) -> None:
+    # The fast step keeps S = σ (S_b - Uᵀ V) with corrections pending; the literal step updates
+    # S at once. 150 samples cross several folds (every 32); reading S mid-way folds early.
+    model_a, model_b = KBMapLayer("RRRR", 3, dtype=F64), KBMapLayer("RRRR", 3, dtype=F64)
+    random_net(model_a)
+    model_b.load_state_dict(model_a.state_dict())
+    kw = dict(forgetting=forgetting, prior_strength=1e-3, max_covariance_trace=cap)
+    fast, literal = RecursiveLeastSquares(model_a, **kw), RecursiveLeastSquares(model_b, **kw)
+    literal._step = literal._step_reference  # type: ignore[method-assign]
+    theta = box(150, 4, 1.0, gen(50))
+    target = torch.randn(150, 3, generator=gen(51), dtype=F64)
+    for j in range(150):
+        ea, eb = fast.update(theta[j], target[j]), literal.update(theta[j], target[j])
+        torch.testing.assert_close(ea, eb, rtol=1e-9, atol=1e-9)
+        if j == 70:  # a read in the middle of a pending run
+            torch.testing.assert_close(
+                fast.sqrt_covariance, literal.sqrt_covariance, rtol=1e-9, atol=1e-9
+            )
+    torch.testing.assert_close(fast.control_net, literal.control_net, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(fast.covariance, literal.covariance, rtol=1e-9, atol=1e-6)
+    assert fast._trace == pytest.approx(literal._trace, rel=1e-9)
+
+
 @pytest.mark.parametrize("delta", [1e-3, 1e-8])
 def test_rls_equals_the_batch_ridge_fit_toward_the_prior(delta: float) -> None:
     model = KBMapLayer("RRR", 3, dtype=F64)
