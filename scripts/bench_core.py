@@ -1,10 +1,15 @@
 #!/usr/bin/env python
 """Core benchmark: KB-Map forward/Jacobian throughput beside pytorch-kinematics, and fit times.
 
-Usage: python scripts/bench_core.py [--quick] [--robot iiwa14] [--json PATH]
+Usage: python scripts/bench_core.py [--quick] [--robot iiwa14] [--threads 1] [--json PATH]
 
-Both sides are timed interleaved in this process on the same chain (medians over repeats);
-the ratio column is KB-Map throughput / pytorch-kinematics throughput.
+Every candidate is timed interleaved in this process on the same chain (medians over
+repeats); the ratio column is throughput / pytorch-kinematics throughput. Anchors: pytorch-
+kinematics (always) and pinocchio (``pip install pin``, the ``bench`` extra; float64 C++, one
+call per sample in a Python loop, as a user would call it): a missing anchor is skipped with a
+note. "KB-Map pose (literal)" is the literal factorised contraction
+(``KBMapLayer._contract_reference``, the evaluation before the few-kernel and block paths),
+timed in the same run as the before/after comparison.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import json
 import math
 import time
 import warnings
+from typing import Any
 
 import torch
 
@@ -41,9 +47,64 @@ def learned_models(robot_name: str) -> dict[str, KBMapLayer]:
     return models
 
 
+def pinocchio_anchor(robot_name: str) -> tuple[object, object, int] | None:
+    """``(model, data, frame id)`` of the shipped URDF in pinocchio, or None (not installed)."""
+    try:
+        import pinocchio as pin  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    from importlib import resources
+
+    from kbmap_torch.robots._catalog import CATALOG
+
+    xml = (resources.files("kbmap_torch.robots") / "data" / f"{robot_name}.urdf").read_text()
+    model = pin.buildModelFromXML(xml)
+    return model, model.createData(), model.getFrameId(CATALOG[robot_name].end_link)
+
+
+def pinocchio_fns(anchor: tuple, theta: torch.Tensor) -> dict:
+    """FK (end-frame placement) and the 6 x d frame Jacobian, one pinocchio call per sample."""
+    import pinocchio as pin
+
+    model, data, fid = anchor
+    qs = list(theta.double().numpy())
+    frame = pin.LOCAL_WORLD_ALIGNED
+
+    def fk() -> None:
+        for q in qs:
+            pin.framesForwardKinematics(model, data, q)
+            _ = data.oMf[fid].homogeneous  # the 4 x 4 pose, as a user would read it
+
+    def jac() -> None:
+        for q in qs:
+            pin.framesForwardKinematics(model, data, q)
+            pin.computeFrameJacobian(model, data, q, fid, frame)
+
+    return {"pin_fk": fk, "pin_jac": jac}
+
+
+def pinocchio_agreement(anchor: tuple, robot: Robot) -> float:
+    """Max |pinocchio FK - robot FK| over random joint vectors (the anchors model the same arm)."""
+    import pinocchio as pin
+
+    model, data, fid = anchor
+    theta = uniform_in_limits(robot, 20, torch.Generator().manual_seed(1))
+    ref = robot.fk(theta)
+    err = 0.0
+    for q, t in zip(theta.numpy(), ref, strict=True):
+        pin.framesForwardKinematics(model, data, q)
+        err = max(err, float(abs(data.oMf[fid].homogeneous - t.numpy()).max()))
+    return err
+
+
 def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool) -> list[dict]:
     robot = load(robot_name)
     models = learned_models(robot_name)
+    anchor = pinocchio_anchor(robot_name)
+    if anchor is None:
+        print("note: pinocchio not installed (pip install pin): its rows are skipped")
+    else:
+        print(f"pinocchio FK agrees with the chain to {pinocchio_agreement(anchor, robot):.1e}")
     ttm = None
     if tt:
         try:
@@ -62,23 +123,33 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
             theta = uniform_in_limits(robot, b, generator=torch.Generator().manual_seed(b)).to(
                 dtype
             )
-            fns = {
+            fns: dict[str, Any] = {
                 "pk_fk": lambda c=chain, x=theta: c.forward_kinematics(x).get_matrix(),
                 "pk_jac": lambda c=chain, x=theta: c.jacobian(x),
             }
+            if anchor is not None:
+                fns.update(pinocchio_fns(anchor, theta))
             for outputs, layer in models.items():
                 lay = layer.to(dtype)
                 fns[f"kb_{outputs}_fk"] = lambda lay=lay, x=theta: lay(x)
                 fns[f"kb_{outputs}_jac"] = lambda lay=lay, x=theta: lay.forward_and_jacobian(x)
+                if outputs == "pose":
+                    fns["lit_pose_fk"] = lambda lay=lay, x=theta: lay._contract_reference(x, False)
+                    fns["lit_pose_jac"] = lambda lay=lay, x=theta: lay._contract_reference(x, True)
                 if ttm is not None:
                     t = ttm[outputs].to(dtype)
                     fns[f"tt_{outputs}_fk"] = lambda t=t, x=theta: t(x)
                     fns[f"tt_{outputs}_jac"] = lambda t=t, x=theta: t.forward_and_jacobian(x)
-            res = compare(fns, repeats=repeats)
+            res = compare(fns, repeats=repeats, min_time=0.02 if b < 1000 else 0.05)
             for outputs in models:
                 for kind in ("fk", "jac"):
                     base = res[f"pk_{kind}"].rate(b)
-                    for prefix, label in (("kb", "KB-Map"), ("tt", "TT-KB-Map")):
+                    pin = res.get(f"pin_{kind}")
+                    for prefix, label in (
+                        ("kb", "KB-Map"),
+                        ("lit", "KB-Map (literal)"),
+                        ("tt", "TT-KB-Map"),
+                    ):
                         key = f"{prefix}_{outputs}_{kind}"
                         if key not in res:
                             continue
@@ -89,9 +160,11 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
                                 "op": "forward" if kind == "fk" else "forward+jacobian",
                                 "dtype": str(dtype).replace("torch.", ""),
                                 "B": b,
+                                "us_per_call": res[key].median * 1e6,
                                 "ours_per_s": rate,
                                 "pk_per_s": base,
                                 "ratio": rate / base,
+                                "pin_per_s": pin.rate(b) if pin is not None else None,
                             }
                         )
         robot.chain.to(dtype=torch.float64)
@@ -134,25 +207,48 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--robot", default="iiwa14", help="a shipped 7-DoF arm (default iiwa14)")
     ap.add_argument("--no-tt", action="store_true", help="skip tensor-train rows")
     ap.add_argument("--json", help="also write the results as JSON here")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: small batches are "
+        "dispatch-bound, and extra OpenMP threads on shared cores only add noise)",
+    )
     args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    batches = [1, 100] if args.quick else [1, 100, 10_000]
+    batches = [1, 100] if args.quick else [1, 10, 100, 10_000]
     repeats = 3 if args.quick else 9
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, robot {args.robot}")
     thr = throughput_rows(args.robot, batches, repeats, tt=not args.no_tt)
-    print("\nThroughput (samples/s, medians; ratio = ours / pytorch-kinematics on the same chain):")
+    print(
+        "\nThroughput (samples/s, medians; ratio = ours / pytorch-kinematics on the same chain; "
+        "pinocchio: float64, one call per sample):"
+    )
     print(
         format_table(
-            ["model", "op", "dtype", "B", "ours /s", "pytorch-kinematics /s", "ratio"],
+            [
+                "model",
+                "op",
+                "dtype",
+                "B",
+                "µs / call",
+                "ours /s",
+                "pytorch-kinematics /s",
+                "ratio",
+                "pinocchio /s",
+            ],
             [
                 [
                     r["model"],
                     r["op"],
                     r["dtype"],
                     r["B"],
+                    r["us_per_call"],
                     r["ours_per_s"],
                     r["pk_per_s"],
                     r["ratio"],
+                    "-" if r["pin_per_s"] is None else r["pin_per_s"],
                 ]
                 for r in thr
             ],
