@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 import warnings
 from typing import Any
@@ -220,6 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
     batches = [1, 100] if args.quick else [1, 10, 100, 10_000]
     repeats = 3 if args.quick else 9
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, robot {args.robot}")
+    if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
+        print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     thr = throughput_rows(args.robot, batches, repeats, tt=not args.no_tt)
     print(
         "\nThroughput (samples/s, medians; ratio = ours / pytorch-kinematics on the same chain; "

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -72,6 +73,8 @@ def main(argv: list[str] | None = None) -> None:
     warmup = 3 if args.quick else 20
 
     print(f"torch {torch.__version__}, default threads {default_threads}")
+    if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
+        print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print("== RLS single-sample update: current vs literal Potter step (1 thread, interleaved) ==")
     print(
         f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'literal ms':>11} {'speed-up':>8} {'max |ΔG|':>9}"
