@@ -216,7 +216,15 @@ def main(argv: list[str] | None = None) -> dict:
         "dispatch-bound, and extra OpenMP threads on shared cores only add noise)",
     )
     args = ap.parse_args(argv)
+    old_threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
+    try:
+        return _run(args)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _run(args: argparse.Namespace) -> dict:
     torch.manual_seed(0)
     batches = [1, 100] if args.quick else [1, 10, 100, 10_000]
     repeats = 3 if args.quick else 9
