@@ -13,7 +13,8 @@ rotations in PyTorch:
 
 :func:`polar_newton_schulz` is the cheap projection for matrices already close to a rotation
 (a learned model's rotation block), used in the IK's inner loop where an SVD per iteration
-would dominate the cost.
+would dominate the cost; :func:`log_fast` is :func:`log` for a flat batch without validation,
+in fewer (fused) operations, for the same loop (tested against :func:`log`).
 
 Shapes follow the library's idiom: any leading batch dims ``...``.
 """
@@ -24,7 +25,16 @@ import roma
 import torch
 from torch import Tensor
 
-__all__ = ["project", "exp", "log", "skew", "vee", "angle_between", "polar_newton_schulz"]
+__all__ = [
+    "project",
+    "exp",
+    "log",
+    "log_fast",
+    "skew",
+    "vee",
+    "angle_between",
+    "polar_newton_schulz",
+]
 
 
 def _check_matrix(m: Tensor, name: str) -> None:
@@ -109,3 +119,59 @@ def polar_newton_schulz(m: Tensor, iterations: int = 3) -> Tensor:
     for _ in range(iterations):
         x = 1.5 * x - 0.5 * (x @ (x.mT @ x))
     return x
+
+
+_SHEPPERD: dict[tuple[torch.dtype, torch.device], Tensor] = {}
+
+
+def _shepperd_map(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(10, 16)``: ``[1, vec(m)] @ S`` is Shepperd's ``4 x 4`` candidate matrix ``K`` whose
+    row ``i`` is ``4 q_i q`` (quaternion ``q = [w, x, y, z]``) and diagonal ``4 q_i²``."""
+    key = (dtype, device)
+    out = _SHEPPERD.get(key)
+    if out is None:
+        s = torch.zeros(10, 4, 4, dtype=torch.float64)
+        e = {(i, j): 1 + 3 * i + j for i in range(3) for j in range(3)}  # column of m_ij
+        for i, signs in enumerate(((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))):
+            s[0, i, i] = 1.0  # diag4_i = 1 ± m00 ± m11 ± m22
+            for j in range(3):
+                s[e[j, j], i, i] = signs[j]
+        # off-diagonal: w-x: m21 - m12, w-y: m02 - m20, w-z: m10 - m01,
+        # x-y: m10 + m01, x-z: m02 + m20, y-z: m12 + m21
+        pairs = {
+            (0, 1): ((2, 1), (1, 2), -1), (0, 2): ((0, 2), (2, 0), -1),
+            (0, 3): ((1, 0), (0, 1), -1), (1, 2): ((1, 0), (0, 1), 1),
+            (1, 3): ((0, 2), (2, 0), 1), (2, 3): ((1, 2), (2, 1), 1),
+        }  # fmt: skip
+        for (i, j), (pa, pb, sign) in pairs.items():
+            for a, b in ((i, j), (j, i)):
+                s[e[pa], a, b] += 1.0
+                s[e[pb], a, b] += sign
+        out = _SHEPPERD[key] = s.reshape(10, 16).to(dtype=dtype, device=device)
+    return out
+
+
+def log_fast(m: Tensor) -> Tensor:
+    """:func:`log` for a flat batch ``m (B, 3, 3)`` -> ``(B, 3)``, no validation (hot loops).
+
+    Through the quaternion, taking for each row the best-conditioned of Shepperd's four
+    candidates (accurate near 0 and near π, where ``vee(m - mᵀ) / 2 = sin φ · axis`` loses
+    the axis); angle in ``[0, π]``. The candidates are one product with a constant matrix, so
+    this costs a handful of batched operations (about a quarter of :func:`log`'s at small
+    batches); equal to :func:`log` to round-off (``tests/test_so3.py``).
+    """
+    b = m.shape[0]
+    mv = torch.nn.functional.pad(m.reshape(b, 9), (1, 0), value=1.0)  # [1, vec(m)]
+    cand = (mv @ _shepperd_map(m.dtype, m.device)).reshape(b, 4, 4)  # row i: 4 q_i q
+    diag4 = cand.diagonal(dim1=-2, dim2=-1)  # 4 q_i²
+    best = diag4.argmax(dim=-1, keepdim=True)  # the largest |q_i|: best conditioned
+    row = torch.take_along_dim(cand, best[:, :, None], dim=1)[:, 0]  # (B, 4)
+    quat = row * torch.rsqrt(torch.clamp(4.0 * torch.take_along_dim(diag4, best, 1), min=0.01))
+    quat = torch.where(quat[:, :1] < 0, -quat, quat)  # w >= 0: angle in [0, π]
+    qv, qw = quat[:, 1:], quat[:, :1]
+    vn = torch.linalg.vector_norm(qv, dim=-1, keepdim=True)
+    # angle / |v| = 2 atan2(|v|, w) / |v| -> 2 / w as |v| -> 0 (w -> 1)
+    scale = torch.where(
+        vn > 1e-12, 2.0 * torch.atan2(vn, qw) / vn.clamp(min=1e-30), 2.0 / qw.clamp(min=1e-30)
+    )
+    return qv * scale

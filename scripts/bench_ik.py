@@ -1,10 +1,12 @@
 #!/usr/bin/env python
-"""IK benchmark: DampedLeastSquaresIK on a learned KB-Map vs pytorch-kinematics PseudoInverseIK.
+"""IK benchmark: DampedLeastSquaresIK on a learned KB-Map vs pytorch-kinematics PseudoInverseIK
+and the Robotics Toolbox's C++ ik_LM, batch and per-call latency (cold and tracking).
 
-Prints a markdown table; see :mod:`kbmap_torch.ik.benchmark` for the protocol.
+Prints markdown tables; see :mod:`kbmap_torch.ik.benchmark` for the protocol. ik_LM needs the
+``bench`` extra (``pip install -e .[bench]``); without it its rows are skipped with a note.
 
-    .venv/bin/python scripts/bench_ik.py            # panda + iiwa14, 1000 targets, 3 repeats
-    .venv/bin/python scripts/bench_ik.py --quick    # paper_6r, 50 targets, 1 repeat (seconds)
+    .venv/bin/python scripts/bench_ik.py            # panda + iiwa14, 1000 targets, 1 thread
+    .venv/bin/python scripts/bench_ik.py --quick    # paper_6r, 50 targets, 1 round (seconds)
 """
 
 from __future__ import annotations
@@ -15,43 +17,68 @@ import sys
 
 import torch
 
-from kbmap_torch.ik.benchmark import format_rows, rows_as_dicts, run_benchmark
+from kbmap_torch.ik.benchmark import (
+    format_latency_rows,
+    format_rows,
+    rows_as_dicts,
+    run_benchmark,
+    run_latency,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="paper_6r, 50 targets, 1 repeat")
+    p.add_argument("--quick", action="store_true", help="paper_6r, 50 targets, 1 round")
     p.add_argument("--robots", default=None, help="comma-separated shipped arms")
     p.add_argument("--targets", type=int, default=None, help="targets per arm (default 1000)")
-    p.add_argument("--restarts", type=int, default=8)
-    p.add_argument("--repeats", type=int, default=None, help="timing repeats (default 3)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--restarts", type=int, default=16, help="restarts of the batch rows")
+    p.add_argument("--latency-restarts", type=int, default=8, help="restarts, one-target calls")
+    p.add_argument("--latency-targets", type=int, default=None, help="calls per latency row")
+    p.add_argument("--repeats", type=int, default=None, help="interleaved rounds (default 5)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--no-rtb", action="store_true", help="skip the Robotics Toolbox rows")
     p.add_argument("--json", default=None, help="also write the rows as JSON to this path")
     args = p.parse_args(argv)
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
     robots = (
         args.robots.split(",")
         if args.robots
         else (["paper_6r"] if args.quick else ["panda", "iiwa14"])
     )
     n = args.targets if args.targets is not None else (50 if args.quick else 1000)
-    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
+    n_lat = args.latency_targets if args.latency_targets is not None else (5 if args.quick else 100)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 5)
     print(
-        f"# IK benchmark: {n} random reachable targets per arm, {args.restarts} restarts, "
-        f"tol 1 mm / 0.01 rad, torch {torch.__version__}, {torch.get_num_threads()} threads",
+        f"# IK benchmark: {n} random reachable targets per arm, {args.restarts} restarts (ours, "
+        f"pk; ik_LM: 100 searches), tol 1 mm / 0.01 rad, medians of {repeats} interleaved "
+        f"rounds, torch {torch.__version__}, {torch.get_num_threads()} thread(s)",
         flush=True,
     )
+
+    def log(s: str) -> None:
+        print("#", s, flush=True)
+
     rows = run_benchmark(
         robots, n_targets=n, restarts=args.restarts, repeats=repeats,
-        log=lambda s: print("#", s, file=sys.stderr, flush=True),
+        with_rtb=not args.no_rtb, log=log,
     )  # fmt: skip
     print(format_rows(rows))
+    print(
+        f"\n# latency: pose targets, one per call; cold = {args.latency_restarts} restarts, "
+        f"{n_lat} random targets; tracking = a path moving <= 1 cm / 2 deg per step, q0 = the "
+        "previous solution",
+        flush=True,
+    )
+    lat = run_latency(
+        robots[:1], latency_targets=n_lat, tracking_steps=4 * n_lat if not args.quick else n_lat,
+        restarts=args.latency_restarts, repeats=repeats, with_rtb=not args.no_rtb, log=log,
+    )  # fmt: skip
+    print(format_latency_rows(lat))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(rows_as_dicts(rows), fh, indent=2)
+            json.dump({"batch": rows_as_dicts(rows), "latency": rows_as_dicts(lat)}, fh, indent=2)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

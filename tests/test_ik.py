@@ -16,11 +16,13 @@ from kbmap_torch.ik import (
     IKModel,
     IKResult,
     JointLimits,
+    Stopping,
     differentiable_ik,
     geodesic_angle,
 )
-from kbmap_torch.ik._common import pose_step_terms, rotation_log
+from kbmap_torch.ik._common import pose_step_terms
 from kbmap_torch.robots import dh_urdf, load, load_urdf
+from kbmap_torch.so3 import log_fast
 
 F64 = torch.float64
 
@@ -116,7 +118,7 @@ def test_pose_step_terms_omega_is_the_geometric_jacobian(arm6):
     )
 
 
-def test_rotation_log_inverts_matrix_exp_near_zero_and_pi():
+def test_log_fast_inverts_matrix_exp_near_zero_and_pi():
     g = torch.Generator().manual_seed(4)
     axis = torch.nn.functional.normalize(torch.randn(6, 3, generator=g, dtype=F64), dim=-1)
     angles = torch.tensor([0.0, 1e-9, 0.3, 2.0, math.pi - 1e-7, math.pi - 1e-3], dtype=F64)
@@ -124,7 +126,7 @@ def test_rotation_log_inverts_matrix_exp_near_zero_and_pi():
     skew = torch.zeros(6, 3, 3, dtype=F64)
     skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
     r = torch.linalg.matrix_exp(skew - skew.mT)
-    torch.testing.assert_close(rotation_log(r), w, rtol=0, atol=1e-7)
+    torch.testing.assert_close(log_fast(r), w, rtol=0, atol=1e-7)
 
 
 def test_exact_rotation_error_matches_svd_projection():
@@ -202,7 +204,9 @@ def test_dls_on_the_true_chain_adapter(arm6):
 
 
 def test_unreachable_targets_do_not_converge_and_stay_finite_in_limits(arm4, pos4):
-    solver = DampedLeastSquaresIK(pos4, joint_limits=arm4, num_restarts=3, max_iterations=30)
+    solver = DampedLeastSquaresIK(
+        pos4, joint_limits=arm4, num_restarts=3, stopping=Stopping(max_iterations=30)
+    )
     target = torch.tensor([[3.0, 0.0, 0.0], [0.0, -2.0, 5.0]], dtype=F64)  # reach is < 1 m
     res = solver.solve(target)
     assert not bool(res.converged.any())

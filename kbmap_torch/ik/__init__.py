@@ -11,7 +11,9 @@ learned model numerically with its analytic Jacobian.
   parameters (implicit function theorem at the solution);
 * :class:`IKModel`: the protocol a model must satisfy (``KBMapLayer`` does);
   :class:`ChainModel` gives a pytorch-kinematics chain the same interface;
-* :class:`IKResult`: solutions, convergence and errors, best and per restart.
+* :class:`IKResult`: solutions, convergence and errors, best and per restart;
+* :class:`Damping`, :class:`Stopping`, :class:`Batching`, :class:`GradientStopping`: the
+  solvers' option groups (frozen, keyword-only dataclasses).
 """
 
 from __future__ import annotations
@@ -24,14 +26,22 @@ from ._gradient import GradientIK as GradientIK
 from ._implicit import differentiable_ik as differentiable_ik
 from ._model import ChainModel as ChainModel
 from ._model import IKModel as IKModel
+from ._options import Batching as Batching
+from ._options import Damping as Damping
+from ._options import GradientStopping as GradientStopping
+from ._options import Stopping as Stopping
 
 __all__ = [
+    "Batching",
     "ChainModel",
     "DampedLeastSquaresIK",
+    "Damping",
     "GradientIK",
+    "GradientStopping",
     "IKModel",
     "IKResult",
     "JointLimits",
+    "Stopping",
     "differentiable_ik",
     "geodesic_angle",
 ]

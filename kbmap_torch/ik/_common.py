@@ -10,20 +10,21 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .. import so3
 from .._batch import as_float_tensor, check_finite
-from ..pose import POSE_FEATURES, project_to_so3
+from ..pose import POSE_FEATURES
 
 __all__ = [
     "IKResult",
     "JointLimits",
     "Task",
     "check_model",
+    "check_seed",
     "finish",
     "geodesic_angle",
     "initial_configs",
     "model_dtype_device",
     "pose_step_terms",
-    "rotation_log",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -249,18 +250,9 @@ class Task:
                 )
             self.batch = t.shape[:-2]
             flat = t.reshape(-1, 4, 4)
-            check_finite(flat, "targets")
             rot = flat[:, :3, :3]
-            eye = torch.eye(3, dtype=dtype, device=device)
-            ortho = (rot.mT @ rot - eye).detach().abs().amax(dim=(-2, -1))
-            if flat.shape[0] and float(ortho.max()) > _ROTATION_TOL:
-                k = int(ortho.argmax())
-                raise ValueError(
-                    f"targets: the rotation of target {k} is not orthonormal "
-                    f"(max |RᵀR - I| = {float(ortho.max()):.3g})"
-                )
-            if flat.shape[0] and bool((torch.linalg.det(rot.detach()) <= 0).any()):
-                raise ValueError("targets: a target rotation has det <= 0 (a reflection)")
+            if flat.shape[0]:
+                _check_poses(flat.detach())
             self.y = torch.cat([flat[:, :3, 3], rot.reshape(-1, 9)], dim=-1)
             self.rot: Tensor | None = rot
         elif t.dim() >= 1 and t.shape[-1] == 3:
@@ -307,7 +299,7 @@ class Task:
             return err_pos, torch.zeros_like(err_pos)
         rot_t = self.rot if index is None else self.rot[index]
         m = f[:, 3:12].reshape(-1, 3, 3)
-        r = _polar_newton_schulz(m, iterations=3 if exact else 2)
+        r = so3.polar_newton_schulz(m, iterations=3 if exact else 2)
         if exact:
             # Newton-Schulz converged (orthonormal to round-off, det > 0) equals the SVD polar
             # factor; the SVD handles the rest (blocks far from orthonormal).
@@ -316,8 +308,35 @@ class Task:
             bad = ~(off <= 1e3 * torch.finfo(r.dtype).eps) | ~(torch.linalg.det(r) > 0)
             if bool(bad.any()):
                 r = r.clone()
-                r[bad] = project_to_so3(m[bad])
+                r[bad] = so3.project(m[bad])
         return err_pos, geodesic_angle(r, rot_t)
+
+
+def _check_poses(flat: Tensor) -> None:
+    """``ValueError`` unless every ``flat (N, 4, 4)`` is finite, has the bottom row
+    ``[0, 0, 0, 1]`` and a proper rotation block (one host sync when all is well)."""
+    rot = flat[:, :3, :3]
+    eye = torch.eye(3, dtype=flat.dtype, device=flat.device)
+    ortho = (rot.mT @ rot - eye).abs().amax(dim=(-2, -1))
+    off_row = (flat[:, 3, :] - eye.new_tensor([0.0, 0.0, 0.0, 1.0])).abs().amax(dim=-1)
+    det = torch.linalg.det(rot)
+    fine = (ortho <= _ROTATION_TOL) & (off_row <= _ROTATION_TOL) & (det > 0)
+    if bool(fine.all()):  # NaN fails every comparison: caught here too
+        return
+    check_finite(flat, "targets")
+    if float(off_row.max()) > _ROTATION_TOL:
+        k = int(off_row.argmax())
+        raise ValueError(
+            f"targets: pose target {k} has bottom row {flat[k, 3].tolist()}, not [0, 0, 0, 1]: "
+            "not a homogeneous transform (a transposed matrix?)"
+        )
+    if float(ortho.max()) > _ROTATION_TOL:
+        k = int(ortho.argmax())
+        raise ValueError(
+            f"targets: the rotation of target {k} is not orthonormal "
+            f"(max |RᵀR - I| = {float(ortho.max()):.3g})"
+        )
+    raise ValueError("targets: a target rotation has det <= 0 (a reflection)")
 
 
 def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
@@ -328,20 +347,6 @@ def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
     """
     dist = torch.linalg.matrix_norm(r1 - r2)
     return 2.0 * torch.asin(torch.clamp(dist / math.sqrt(8.0), max=1.0))
-
-
-def _polar_newton_schulz(m: Tensor, iterations: int = 3) -> Tensor:
-    """Orthonormal polar factor of near-orthonormal ``m (B, 3, 3)``: ``X ← X (3I - XᵀX) / 2``.
-
-    Converges quadratically when the singular values lie in ``(0, √3)``; a learned model's
-    rotation block inside its training region is orthonormal to ~1e-6, so two steps are exact
-    to round-off. (Far from orthonormal the result is meaningless, which only makes a
-    convergence test fail; reported errors use the SVD.)
-    """
-    x = m
-    for _ in range(iterations):
-        x = 1.5 * x - 0.5 * (x @ (x.mT @ x))
-    return x
 
 
 # ---------------------------------------------------------------------------------------------
@@ -389,23 +394,58 @@ class IKResult:
 
 
 class TaskMixin:
-    """The residual definition both solvers share (:meth:`task`, used by ``differentiable_ik``)."""
+    """What both solvers share: the residual definition (:meth:`task`, used by
+    ``differentiable_ik``) and the working dtype, device and joint limits, read from the model
+    at every call (so ``model.double()`` or ``model.to(device)`` after construction works)."""
 
+    model: Any
+    n_joints: int
     out_features: int
     position_weight: float
     orientation_weight: float
-    dtype: torch.dtype
-    device: torch.device
+
+    def _init_limits(self, joint_limits: Any, joint_types: Any) -> None:
+        types = joint_types if joint_types is not None else getattr(self.model, "joint_types", None)
+        if types is None:
+            types = getattr(joint_limits, "joint_types", None)
+        self._limits_args = (joint_limits, types)
+        dtype, device = model_dtype_device(self.model)
+        self._limits_cache: dict[tuple[torch.dtype, torch.device], JointLimits] = {}
+        self._limits_cache[(dtype, device)] = JointLimits(
+            joint_limits, self.n_joints, types, dtype=dtype, device=device
+        )
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The model's working dtype, now."""
+        return model_dtype_device(self.model)[0]
+
+    @property
+    def device(self) -> torch.device:
+        """The model's device, now."""
+        return model_dtype_device(self.model)[1]
+
+    @property
+    def limits(self) -> JointLimits:
+        """The joint limits in the model's current dtype and device."""
+        key = model_dtype_device(self.model)
+        lim = self._limits_cache.get(key)
+        if lim is None:
+            joint_limits, types = self._limits_args
+            lim = JointLimits(joint_limits, self.n_joints, types, dtype=key[0], device=key[1])
+            self._limits_cache[key] = lim
+        return lim
 
     def task(self, targets: Any, keep_graph: bool = False) -> Task:
         """The residual definition for ``targets`` (used by :func:`differentiable_ik`)."""
+        dtype, device = model_dtype_device(self.model)
         return Task(
             targets,
             self.out_features,
             position_weight=self.position_weight,
             orientation_weight=self.orientation_weight,
-            dtype=self.dtype,
-            device=self.device,
+            dtype=dtype,
+            device=device,
             keep_graph=keep_graph,
         )
 
@@ -469,6 +509,15 @@ def check_tolerances(pos_tol: float, rot_tol: float) -> None:
             raise ValueError(f"{name} must be a positive finite float, got {v!r}")
 
 
+def check_seed(seed: object) -> int:
+    """``seed`` as an int in ``[0, 2⁶⁴)`` (what ``torch.Generator.manual_seed`` takes)."""
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    if not 0 <= seed < 2**64:
+        raise ValueError(f"seed must be in [0, 2**64), got {seed}")
+    return seed
+
+
 def check_positive_int(v: object, name: str) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or v < 1:
         raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -495,38 +544,19 @@ def initial_configs(
 
 # ---------------------------------------------------------------------------------------------
 # rotation residuals
-def rotation_log(m: Tensor) -> Tensor:
-    """Rotation vector ``axis · angle`` of rotations ``m (B, 3, 3)`` -> ``(B, 3)``, angle in [0, π].
+_LEVI_CIVITA: dict[tuple[torch.dtype, torch.device], Tensor] = {}
 
-    Through the quaternion, taking for each row the best-conditioned of the four Shepperd
-    candidates, so it is accurate near 0 and near π (where ``vee(m - mᵀ) / 2 = sin φ · axis``
-    loses the axis).
-    """
-    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.reshape(-1, 9).unbind(-1)
-    diag4 = torch.stack(
-        [1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1
-    )
-    q_abs = torch.sqrt(torch.clamp(diag4, min=0.0))
-    # rows: 4·q·q_i for i = w, x, y, z (each row is the quaternion scaled by 2 q_abs[i])
-    cand = torch.stack(
-        [
-            torch.stack([diag4[:, 0], m21 - m12, m02 - m20, m10 - m01], -1),
-            torch.stack([m21 - m12, diag4[:, 1], m10 + m01, m02 + m20], -1),
-            torch.stack([m02 - m20, m10 + m01, diag4[:, 2], m12 + m21], -1),
-            torch.stack([m10 - m01, m20 + m02, m21 + m12, diag4[:, 3]], -1),
-        ],
-        dim=1,
-    )
-    best = q_abs.argmax(dim=-1)
-    rows = torch.arange(m.shape[0], device=m.device)
-    quat = cand[rows, best] / (2.0 * q_abs[rows, best, None]).clamp(min=0.1)
-    quat = quat * torch.where(quat[:, :1] < 0, -1.0, 1.0)  # w >= 0: angle in [0, π]
-    v = quat[:, 1:]
-    vn = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    angle = 2.0 * torch.atan2(vn, quat[:, :1])
-    # angle / |v| -> 2 / w as |v| -> 0 (w -> 1)
-    scale = torch.where(vn > 1e-12, angle / vn.clamp(min=1e-30), 2.0 / quat[:, :1].clamp(min=1e-30))
-    return v * scale
+
+def _half_levi_civita(dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(3, 9)``: ``E[a, 3c + b] = ½ ε_abc`` (cached per dtype and device)."""
+    key = (dtype, device)
+    e = _LEVI_CIVITA.get(key)
+    if e is None:
+        e = torch.zeros(3, 3, 3, dtype=dtype)
+        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            e[a, c, b], e[a, b, c] = 0.5, -0.5
+        e = _LEVI_CIVITA[key] = e.reshape(3, 9).to(device)
+    return e
 
 
 def pose_step_terms(
@@ -544,15 +574,12 @@ def pose_step_terms(
     if rot_t is None:
         return e_p, jac[:, :3], err_pos, torch.zeros_like(err_pos)
     mrows, d = f.shape[0], jac.shape[-1]
-    r_hat = _polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=2)
-    e_r = rotation_log(rot_t @ r_hat.mT)
-    d_rot = jac[:, 3:12].reshape(mrows, 3, 3, d)  # (M, i, l, k) = ∂R_il/∂q_k
-    r0, r1, r2 = (r_hat[:, i, :, None] for i in range(3))  # (M, 3, 1) rows of R̂
-    d0, d1, d2 = d_rot.unbind(1)  # (M, 3, d) rows of ∂R
-    # vee(skew(∂R R̂ᵀ)): ω_x = ½ Σ_l (∂R_2l R̂_1l - ∂R_1l R̂_2l), etc.
-    omega = 0.5 * torch.stack(
-        [(d2 * r1 - d1 * r2).sum(1), (d0 * r2 - d2 * r0).sum(1), (d1 * r0 - d0 * r1).sum(1)], 1
-    )  # (M, 3, d)
+    r_hat = so3.polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=2)
+    e_r = so3.log_fast(rot_t @ r_hat.mT)
+    # ω_a = ½ ε_abc (∂R R̂ᵀ)_cb = vee(skew(∂R R̂ᵀ)): one batched product, one constant map
+    d_rot = jac[:, 3:12].reshape(mrows, 3, 3, d)  # (M, c, l, k) = ∂R_cl/∂q_k
+    m_cb = r_hat[:, None] @ d_rot  # (M, c, b, k) = Σ_l R̂_bl ∂R_cl/∂q_k
+    omega = _half_levi_civita(f.dtype, f.device) @ m_cb.reshape(mrows, 9, d)  # (M, 3, d)
     e = torch.cat([e_p, e_r], dim=-1)
     j_e = torch.cat([jac[:, :3], omega], dim=1)
     return e, j_e, err_pos, torch.linalg.vector_norm(e_r, dim=-1)

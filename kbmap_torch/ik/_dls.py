@@ -1,8 +1,16 @@
 r"""Damped-least-squares (Levenberg-Marquardt) IK on a learned or true forward model.
 
 The paper's third way to use a KB-Map (Introduction; Appendix IV gives the Jacobian): invert
-the learned model numerically. Every target/restart pair is one row of a single batch; the
-small ``d x d`` systems are solved batched.
+the learned model numerically. Every running target/restart pair is one row (*slot*) of a
+single fixed-size batch; the small ``d x d`` systems are solved batched.
+
+Cost per iteration on ``m`` slots: one ``forward_and_jacobian`` of the model on ``(m, d)``,
+two batched ``d x d`` LU solves and ``O(m k d²)`` elementwise work (``k = 3`` or ``6``
+residual rows); no host synchronisation and no data-dependent shape (finished slots are masked,
+a slot whose restart gave up loads the next restart in place). The batch is looked at on the
+host only every :attr:`Batching.compact_every` iterations (every iteration for a batch of at
+most :attr:`Batching.fill_batch` rows, where latency is what counts), to stop, to drop dead
+slots and to launch all remaining restarts at once when few rows remain.
 """
 
 from __future__ import annotations
@@ -20,13 +28,14 @@ from ._common import (
     TaskMixin,
     check_model,
     check_positive_int,
+    check_seed,
     check_tolerances,
     finish,
     initial_configs,
-    model_dtype_device,
     pose_step_terms,
 )
 from ._model import evaluate
+from ._options import Batching, Damping, Stopping
 
 __all__ = ["DampedLeastSquaresIK"]
 
@@ -53,9 +62,9 @@ class DampedLeastSquaresIK(TaskMixin):
         accept if  r(q')ᵀ W r(q') < r(q)ᵀ W r(q):  q ← q',  λ ← max(λ · λ_down, λ_min)
         else:                                               λ ← λ · λ_up
 
-    so the damping ``λ`` adapts per target and restart (Marquardt's scaling ``diag(A)`` makes
-    it unit-free; ``μ = damping_floor + 100 eps · max diag(A)`` keeps the system definite when
-    a joint has no effect, also in float32). A failed solve (non-zero ``info`` or a non-finite
+    so the damping ``λ`` adapts per target and restart (see :class:`~kbmap_torch.ik.Damping`;
+    Marquardt's scaling ``diag(A)`` makes it unit-free, ``μ`` keeps the system definite when a
+    joint has no effect, also in float32). A failed solve (non-zero ``info`` or a non-finite
     step) counts as a rejected step and in :attr:`IKResult.linear_solve_failures`; non-finite
     model outputs are rejected too, so no NaN ever reaches ``q``. One
     ``forward_and_jacobian`` call per iteration serves both the acceptance test at ``q'`` and
@@ -63,19 +72,18 @@ class DampedLeastSquaresIK(TaskMixin):
 
     Convergence: ``err_pos <= pos_tol`` (metres) and ``err_rot <= rot_tol`` (radians, the
     geodesic angle between the target rotation and the model rotation projected onto SO(3)).
-    A target stops as soon as any of its restarts converged. A restart gives up after
-    ``max_iterations`` iterations, when ``λ`` exceeds ``max_damping``, or when the cost fell by
-    less than ``stall_tol`` (relative) for ``stall_patience`` iterations in a row (a local
-    minimum); the target's next restart then takes its place. ``parallel_restarts`` restarts per
-    target run at the same time, all in one ``(rows, d)`` batch: most targets converge from
-    their first restarts, so launching the others only when needed saves most of the work
-    (``parallel_restarts = num_restarts`` runs them all at once). When fewer than
-    ``fill_batch`` rows remain, every remaining restart of the targets still running is
-    launched at once (an iteration on a few rows costs its fixed overhead whatever its size).
+    A target stops as soon as any of its restarts converged; a restart gives up by the rules
+    of :class:`~kbmap_torch.ik.Stopping` and the target's next restart takes its slot.
+    :attr:`Batching.parallel_restarts` restarts per target run at the same time (slot ``j``
+    of a target runs its restarts ``j, j + c, j + 2c, ...``); a problem of at most
+    :attr:`Batching.fill_batch` rows (one target with 8 restarts, say) runs all its restarts
+    at once, and so does a large one once fewer rows than that remain.
 
     Args:
         model: an :class:`~kbmap_torch.ik.IKModel` (3 or 12 outputs), e.g. a ``KBMapLayer``
-            or a :class:`~kbmap_torch.ik.ChainModel`. The solver works in the model's dtype.
+            or a :class:`~kbmap_torch.ik.ChainModel`. The solver works in the model's dtype
+            and on its device, read at every :meth:`solve` (``model.double()`` or
+            ``model.to(device)`` after construction is fine).
         joint_limits: ``(lower, upper)`` ``(d,)`` tensors, a ``(d, 2)`` tensor, or anything
             with ``.lower``/``.upper`` (a Robot). See :class:`~kbmap_torch.ik.JointLimits` for
             continuous joints.
@@ -83,19 +91,13 @@ class DampedLeastSquaresIK(TaskMixin):
             ``torch.Generator`` seeded with ``seed`` at every :meth:`solve` call.
         pos_tol: position tolerance (metres, model units).
         rot_tol: rotation tolerance (radians).
-        max_iterations: iterations per restart.
-        seed: restart seed.
+        seed: restart seed, an int in ``[0, 2⁶⁴)``.
         position_weight: ``w_p``.
         orientation_weight: ``w_o`` (pose targets only; must be > 0 for them).
-        parallel_restarts: restarts per target run concurrently (default 2).
-        initial_damping: ``λ`` of a fresh restart.
-        damping_decrease, damping_increase: ``λ_down`` (< 1), ``λ_up`` (> 1).
-        min_damping, max_damping: ``λ_min``; ``λ_max`` (a restart whose ``λ`` passes it gives
-            up).
-        damping_floor: the absolute part of ``μ`` (> 0, in the units of ``A``).
-        stall_tol, stall_patience: the local-minimum test above.
         joint_types: per-joint types overriding ``model.joint_types`` (for wrapping).
-        fill_batch: see above.
+        damping: the damping schedule (:class:`~kbmap_torch.ik.Damping`).
+        stopping: when a restart gives up (:class:`~kbmap_torch.ik.Stopping`).
+        batching: how restarts share the batch (:class:`~kbmap_torch.ik.Batching`).
     """
 
     def __init__(
@@ -106,70 +108,32 @@ class DampedLeastSquaresIK(TaskMixin):
         num_restarts: int = 8,
         pos_tol: float = 1e-3,
         rot_tol: float = 1e-2,
-        max_iterations: int = 50,
         seed: int = 0,
         position_weight: float = 1.0,
         orientation_weight: float = 1.0,
-        parallel_restarts: int = 2,
-        initial_damping: float = 0.1,
-        damping_decrease: float = 0.3,
-        damping_increase: float = 3.0,
-        min_damping: float = 1e-9,
-        max_damping: float = 1e6,
-        damping_floor: float = 1e-9,
-        stall_tol: float = 1e-2,
-        stall_patience: int = 5,
         joint_types: Any = None,
-        fill_batch: int = 256,
+        damping: Damping | None = None,
+        stopping: Stopping | None = None,
+        batching: Batching | None = None,
     ) -> None:
         self.n_joints, self.out_features = check_model(model)
         self.model = model
-        self.dtype, self.device = model_dtype_device(model)
-        types = joint_types if joint_types is not None else getattr(model, "joint_types", None)
-        if types is None:
-            types = getattr(joint_limits, "joint_types", None)
-        self.limits = JointLimits(
-            joint_limits, self.n_joints, types, dtype=self.dtype, device=self.device
-        )
+        self._init_limits(joint_limits, joint_types)
         self.num_restarts = check_positive_int(num_restarts, "num_restarts")
-        self.max_iterations = check_positive_int(max_iterations, "max_iterations")
-        self.parallel_restarts = check_positive_int(parallel_restarts, "parallel_restarts")
-        self.stall_patience = check_positive_int(stall_patience, "stall_patience")
         check_tolerances(pos_tol, rot_tol)
         self.pos_tol, self.rot_tol = float(pos_tol), float(rot_tol)
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         self.position_weight = float(position_weight)
         self.orientation_weight = float(orientation_weight)
-        for name, v in (
-            ("initial_damping", initial_damping),
-            ("min_damping", min_damping),
-            ("max_damping", max_damping),
-            ("stall_tol", stall_tol),
-        ):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a non-negative finite float, got {v!r}")
-        if not (math.isfinite(damping_floor) and damping_floor > 0):
-            raise ValueError(
-                f"damping_floor must be a positive finite float, got {damping_floor!r}"
-            )
-        if not (0 < damping_decrease < 1 < damping_increase):
-            raise ValueError("need 0 < damping_decrease < 1 < damping_increase")
-        if not (min_damping <= initial_damping < max_damping):
-            raise ValueError("need min_damping <= initial_damping < max_damping")
-        self.initial_damping = float(initial_damping)
-        self.damping_decrease = float(damping_decrease)
-        self.damping_increase = float(damping_increase)
-        self.min_damping = float(min_damping)
-        self.max_damping = float(max_damping)
-        self.damping_floor = float(damping_floor)
-        self.stall_tol = float(stall_tol)
-        self.fill_batch = int(fill_batch)
+        self.damping = _option(damping, Damping, "damping")
+        self.stopping = _option(stopping, Stopping, "stopping")
+        self.batching = _option(batching, Batching, "batching")
 
     def __repr__(self) -> str:
         return (
             f"DampedLeastSquaresIK(n_joints={self.n_joints}, out_features={self.out_features}, "
             f"num_restarts={self.num_restarts}, pos_tol={self.pos_tol}, rot_tol={self.rot_tol}, "
-            f"max_iterations={self.max_iterations}, dtype={self.dtype})"
+            f"dtype={self.dtype}, {self.damping}, {self.stopping}, {self.batching})"
         )
 
     def solve(self, targets: Any, q0: Any = None, *, differentiable: bool = False) -> IKResult:
@@ -177,13 +141,14 @@ class DampedLeastSquaresIK(TaskMixin):
 
         Args:
             targets: ``(..., 3)`` positions, or ``(..., 4, 4)`` poses for a 12-output model (a
-                pytorch-kinematics ``Transform3d`` works too). A 12-output model given
-                positions solves position-only.
+                pytorch-kinematics ``Transform3d`` works too; the bottom row must be
+                ``[0, 0, 0, 1]``). A 12-output model given positions solves position-only.
             q0: optional ``(..., d)`` warm start, used as the first restart of each target
-                (projected into the limits).
+                (projected into the limits); returned when it converges.
             differentiable: return ``q`` differentiable w.r.t. ``targets`` (and the model's
                 parameters) by the implicit function theorem; see
-                :func:`~kbmap_torch.ik.differentiable_ik`.
+                :func:`~kbmap_torch.ik.differentiable_ik` (targets that did not converge get
+                a zero derivative, with a warning).
 
         Returns:
             An :class:`~kbmap_torch.ik.IKResult`. Runs under ``torch.no_grad()`` (unless
@@ -199,105 +164,14 @@ class DampedLeastSquaresIK(TaskMixin):
 
     # ------------------------------------------------------------------ the solver
     def _solve(self, task: Task, q0: Any) -> IKResult:
-        n, big_r, d = task.n, self.num_restarts, self.n_joints
-        lim, dev, dt = self.limits, self.device, self.dtype
+        n, big_r = task.n, self.num_restarts
+        lim = self.limits
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
         q_all = q_init.clone()
-        c = min(self.parallel_restarts, big_r)
-        ke = 6 if task.pose else 3  # geometric residual rows
-        w = task.weight_geometric
-        rel_floor = 100.0 * torch.finfo(dt).eps  # keeps H definite in float32
-        lam_min = max(self.min_damping, rel_floor)
-        next_r = torch.full((n,), c, dtype=torch.long, device=dev)  # next restart to launch
-        done = torch.zeros(n, dtype=torch.bool, device=dev)
-        st = _RowState.empty(d, ke, dt, dev)
-        st = st.append(
-            torch.arange(n, device=dev).repeat_interleave(c),
-            torch.arange(c, device=dev).repeat(n),
-            q_init,
-            self.initial_damping,
-        )
-        failures = loops = 0
-        max_loops = (self.max_iterations + 1) * big_r
-        while st.m and loops < max_loops:
-            loops += 1
-            # ---- damped Gauss-Newton step (fresh rows have e = 0, J = 0, hence Δq = 0)
-            jw = st.je * w[:, None]
-            a_mat = st.je.mT @ jw  # (m, d, d) JᵀWJ
-            g = (jw * st.e[:, :, None]).sum(1)  # (m, d) JᵀWe = -½ ∇cost
-            diag = a_mat.diagonal(dim1=-2, dim2=-1)
-            floor = self.damping_floor + rel_floor * diag.amax(dim=-1, keepdim=True)
-            h = a_mat + torch.diag_embed(st.lam[:, None] * diag + floor)
-            rhs = g[:, :, None]
-            sol, info = torch.linalg.solve_ex(h, rhs)
-            fresh = torch.isinf(st.cost)
-            ok = (info == 0) & torch.isfinite(sol).all(dim=(1, 2))
-            if not bool(ok.all()):
-                failures += int((~ok & ~fresh).sum())
-            dq = sol[:, :, 0]
-            dq = torch.where(ok[:, None], dq, torch.zeros_like(dq))
-            if lim.bounded:
-                dq, bad = self._hold_active_bounds(st.q, dq, h, rhs)
-                failures += bad
-            q_try = lim.project(st.q + dq)
-            # ---- evaluate the trial point (its Jacobian is the next step's if accepted)
-            f_try, j_try = evaluate(self.model, q_try)
-            rot_t = task.rot[st.tidx] if task.rot is not None else None
-            e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, task.y[st.tidx], rot_t)
-            cost_try = (e_try * e_try * w).sum(-1)
-            accept = ok & torch.isfinite(cost_try) & (cost_try < st.cost)
-            rel = torch.where(fresh, math.inf, (st.cost - cost_try) / st.cost)
-            st.q = torch.where(accept[:, None], q_try, st.q)
-            st.e = torch.where(accept[:, None], e_try, st.e)
-            st.je = torch.where(accept[:, None, None], je_try, st.je)
-            st.ep = torch.where(accept, ep_try, st.ep)
-            st.er = torch.where(accept, er_try, st.er)
-            st.cost = torch.where(accept, cost_try, st.cost)
-            lam = torch.where(
-                accept,
-                torch.clamp(st.lam * self.damping_decrease, min=lam_min),
-                st.lam * self.damping_increase,
-            )
-            st.lam = torch.where(fresh, self.initial_damping, lam)
-            slow = ~accept | (rel < self.stall_tol)
-            st.stall = torch.where(slow & ~fresh, st.stall + 1, torch.zeros_like(st.stall))
-            st.it = st.it + (~fresh).long()
-            # ---- convergence, giving up, launching further restarts
-            conv = (st.ep <= self.pos_tol) & (st.er <= self.rot_tol) & torch.isfinite(st.cost)
-            if bool(conv.any()):
-                done[st.tidx[conv]] = True
-            target_done = done[st.tidx]
-            failed = ~conv & (
-                (st.it >= self.max_iterations)
-                | (st.lam > self.max_damping)
-                | (st.stall >= self.stall_patience)
-                | (fresh & ~accept)  # the model is not finite at the restart's start
-            )
-            finished = target_done | failed
-            if not bool(finished.any()):
-                continue
-            q_all[st.tidx[finished], st.ridx[finished]] = st.q[finished]
-            t_new, r_new = _next_restarts(st.tidx[failed & ~target_done], next_r, big_r)
-            st = st.select(~finished)
-            if st.m + t_new.numel() < self.fill_batch:
-                # Few problems left: iterations cost almost nothing more with more rows, so
-                # launch every remaining restart of the targets still running at once.
-                live = torch.unique(torch.cat([st.tidx, t_new]))
-                live = live[next_r[live] < big_r]
-                if live.numel():
-                    count = big_r - next_r[live]
-                    t_fill = live.repeat_interleave(count)
-                    start = torch.repeat_interleave(next_r[live], count)
-                    offs = torch.arange(t_fill.numel(), device=dev) - torch.repeat_interleave(
-                        torch.cumsum(count, 0) - count, count
-                    )
-                    next_r[live] = big_r
-                    t_new = torch.cat([t_new, t_fill])
-                    r_new = torch.cat([r_new, start + offs])
-            if t_new.numel():
-                st = st.append(t_new, r_new, q_init, self.initial_damping)
-        if st.m:  # out of iterations: record where the remaining rows are
-            q_all[st.tidx, st.ridx] = st.q
+        loops = 0
+        failures = torch.zeros((), dtype=torch.long, device=q_init.device)
+        if n:
+            loops = self._run(task, lim, q_init, q_all, failures)
         return finish(
             self.model,
             task,
@@ -305,96 +179,242 @@ class DampedLeastSquaresIK(TaskMixin):
             pos_tol=self.pos_tol,
             rot_tol=self.rot_tol,
             iterations=loops,
-            linear_solve_failures=failures,
+            linear_solve_failures=int(failures),
             prefer_first=q0 is not None,
         )
 
-    def _hold_active_bounds(
-        self, q: Tensor, dq: Tensor, h: Tensor, rhs: Tensor
-    ) -> tuple[Tensor, int]:
-        """Active set: a joint on a bound whose step points outward is held there and the step
-        re-solved for the other joints (clamping the full step stalls along the boundary).
-        Returns the new step and the number of failed solves (their step is zero)."""
-        lim = self.limits
-        held = ((q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
-            (q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+    def _run(
+        self, task: Task, lim: JointLimits, q_init: Tensor, q_all: Tensor, failures: Tensor
+    ) -> int:
+        """The iterations; writes every restart's final ``q`` into ``q_all (n, R, d)``."""
+        n, big_r, d = q_init.shape
+        bt, stop = self.batching, self.stopping
+        small = n * big_r <= bt.fill_batch
+        c = big_r if small else min(bt.parallel_restarts, big_r)
+        check_every = 1 if small else bt.compact_every
+        ctx = _Context(self, task, lim, q_init, q_all)
+        s = ctx.launch(
+            torch.arange(n, device=q_init.device).repeat_interleave(c),
+            torch.arange(c, device=q_init.device).repeat(n),
+            stride=c,
         )
-        if not bool(held.any()):
-            return dq, 0
-        rows = held.any(-1)
-        free = (~held[rows]).to(dq.dtype)
-        h_r = h[rows] * free[:, :, None] * free[:, None, :] + torch.diag_embed(1.0 - free)
-        sol, info_r = torch.linalg.solve_ex(h_r, rhs[rows] * free[:, :, None])
-        ok_r = (info_r == 0) & torch.isfinite(sol).all(dim=(1, 2))
-        dq_r = sol[:, :, 0]
-        dq = dq.clone()
-        dq[rows] = torch.where(ok_r[:, None], dq_r * free, torch.zeros_like(dq_r))
-        return dq, int((~ok_r).sum())
+        filled = c == big_r
+        ctx.reloads = not filled
+        loops = 0
+        max_loops = (stop.max_iterations + 1) * big_r
+        while loops < max_loops:
+            self._iterate(s, ctx, failures, first=loops == 0)
+            loops += 1
+            if loops % check_every:
+                continue
+            m_live = int(s.live.sum())
+            if m_live == 0:
+                break
+            if not filled and m_live < bt.fill_batch:
+                # Few problems left: an iteration costs almost nothing more with more rows, so
+                # launch every remaining restart of the targets still running at once.
+                s = ctx.fill(s)
+                filled, ctx.reloads = True, False
+            elif s.m - m_live >= 32 and 2 * m_live <= s.m:
+                s = ctx.select(s, s.live)
+        return loops
+
+    def _iterate(self, s: _Slots, ctx: _Context, failures: Tensor, first: bool) -> None:
+        """One damped Gauss-Newton iteration on every slot (fixed shapes, no host sync)."""
+        lim, dmp = ctx.lim, self.damping
+        if first:  # every slot is fresh: evaluate the initial configurations only
+            ok = torch.ones_like(s.live)
+            q_try = s.q
+        else:
+            dq, ok = _damped_step(s, ctx)
+            failures += (~ok & ~s.fresh & s.live).sum()
+            q_try = lim.project(s.q + dq)
+        f_try, j_try = evaluate(self.model, q_try)
+        e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, s.y, s.rot)
+        cost_try = (e_try * e_try * ctx.w).sum(-1)
+        # a NaN cost compares False: never accepted, so no NaN reaches q
+        accept = ok & (cost_try < s.cost) & s.live
+        rel = (s.cost - cost_try) / s.cost  # NaN for fresh slots (masked below)
+        a1 = accept[:, None]
+        s.q = torch.where(a1, q_try, s.q)
+        s.e = torch.where(a1, e_try, s.e)
+        s.je = torch.where(a1[:, :, None], je_try, s.je)
+        s.ep = torch.where(accept, ep_try, s.ep)
+        s.er = torch.where(accept, er_try, s.er)
+        s.cost = torch.where(accept, cost_try, s.cost)
+        lam = torch.where(
+            accept, torch.clamp(s.lam * dmp.decrease, min=ctx.lam_min), s.lam * dmp.increase
+        )
+        s.lam = torch.where(s.fresh, dmp.initial, lam)
+        slow = ~accept | (rel < self.stopping.stall_tol)
+        s.stall = torch.where(slow & ~s.fresh, s.stall + 1, 0)
+        s.it = s.it + (~s.fresh).long()
+        # ---- convergence, giving up, loading the next restart
+        conv = (s.ep <= self.pos_tol) & (s.er <= self.rot_tol) & s.live
+        ctx.hits.index_add_(0, s.tidx, conv.to(ctx.hits.dtype))
+        target_done = ctx.hits[s.tidx] > 0
+        failed = ~conv & (
+            (s.it >= self.stopping.max_iterations)
+            | (s.lam > dmp.maximum)
+            | (s.stall >= self.stopping.stall_patience)
+            | (s.fresh & ~accept)  # the model is not finite at the restart's start
+        )
+        ctx.q_all_flat.index_copy_(0, s.fi, s.q)  # every slot's restart as it stands
+        if not ctx.reloads:  # every restart has its own slot: a slot that ends stays dead
+            s.live = s.live & ~target_done & ~failed
+            s.fresh = torch.zeros_like(s.fresh)
+            return
+        nxt = s.fi + s.stride
+        reload = s.live & failed & ~target_done & (nxt < s.fi_end)
+        s.live = (s.live & ~target_done & ~failed) | reload
+        s.fi = torch.where(reload, nxt, s.fi)
+        r1 = reload[:, None]
+        s.q = torch.where(r1, ctx.q_init_flat[s.fi], s.q)
+        s.cost = torch.where(reload, math.inf, s.cost)
+        s.ep = torch.where(reload, math.inf, s.ep)
+        s.er = torch.where(reload, math.inf, s.er)
+        s.lam = torch.where(reload, dmp.initial, s.lam)
+        s.it = torch.where(reload, 0, s.it)
+        s.stall = torch.where(reload, 0, s.stall)
+        s.fresh = reload
 
 
-def _next_restarts(t_failed: Tensor, next_r: Tensor, big_r: int) -> tuple[Tensor, Tensor]:
-    """Restart indices for the failed rows' targets (several may fail at once): ``(t, r)``."""
-    if t_failed.numel() == 0:
-        return t_failed, t_failed
-    ts, _ = torch.sort(t_failed)
-    uniq, counts = torch.unique_consecutive(ts, return_counts=True)
-    rank = torch.arange(ts.numel(), device=ts.device) - torch.repeat_interleave(
-        torch.cumsum(counts, 0) - counts, counts
-    )
-    r = next_r[ts] + rank
-    next_r[uniq] = torch.clamp(next_r[uniq] + counts, max=big_r)
-    keep = r < big_r
-    return ts[keep], r[keep]
+def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
+    """``(Δq (m, d), ok (m,))``: the damped step with the active set (zero where not ok)."""
+    lim = ctx.lim
+    jw = s.je * ctx.w[:, None]
+    a_mat = s.je.mT @ jw  # (m, d, d) JᵀWJ
+    g = (jw.mT @ s.e[:, :, None])[:, :, 0]  # (m, d) JᵀWe = -½ ∇cost
+    diag = a_mat.diagonal(dim1=-2, dim2=-1)
+    floor = ctx.floor + ctx.rel_floor * diag.amax(dim=-1, keepdim=True)
+    h = a_mat + torch.diag_embed(s.lam[:, None] * diag + floor)
+    sol, info = torch.linalg.solve_ex(h, g[:, :, None])
+    dq = sol[:, :, 0]
+    if lim.bounded:
+        # Active set: a joint on a bound whose step points outward is held there and the step
+        # re-solved for the other joints (clamping the full step stalls along the boundary).
+        # Re-solved for every slot: with nothing held the system and the answer are the same.
+        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
+            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+        )
+        free = (~held).to(dq.dtype)
+        h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+        sol_r, info_r = torch.linalg.solve_ex(h_r, (g * free)[:, :, None])
+        ok = (info == 0) & (info_r == 0)
+        dq = sol_r[:, :, 0] * free
+    else:
+        ok = info == 0
+    ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
+    return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
 
 
-class _RowState:
-    """The solver's per-row state (one row = one target/restart pair), compacted as rows end."""
+class _Slots:
+    """The solver's per-slot state (one slot = one running target/restart pair)."""
 
-    def __init__(self, **tensors: Tensor) -> None:
-        self.tidx: Tensor = tensors["tidx"]  # (m,) target
-        self.ridx: Tensor = tensors["ridx"]  # (m,) restart
-        self.q: Tensor = tensors["q"]  # (m, d)
-        self.e: Tensor = tensors["e"]  # (m, k) geometric residual at q
-        self.je: Tensor = tensors["je"]  # (m, k, d) its Jacobian
-        self.ep: Tensor = tensors["ep"]  # (m,) position error at q
-        self.er: Tensor = tensors["er"]  # (m,) rotation error at q
-        self.cost: Tensor = tensors["cost"]  # (m,) eᵀWe; inf marks a fresh (unevaluated) row
-        self.lam: Tensor = tensors["lam"]  # (m,) λ
-        self.it: Tensor = tensors["it"]  # (m,) iterations of this restart
-        self.stall: Tensor = tensors["stall"]  # (m,) consecutive slow iterations
+    tidx: Tensor  # (m,) target
+    fi: Tensor  # (m,) flat restart index target · R + restart
+    fi_end: Tensor  # (m,) (target + 1) · R: one past the target's last restart
+    stride: Tensor  # (m,) restarts between two launches of this slot
+    y: Tensor  # (m, k) the target's features
+    rot: Tensor | None  # (m, 3, 3) the target's rotation (pose targets)
+    q: Tensor  # (m, d)
+    e: Tensor  # (m, ke) geometric residual at q
+    je: Tensor  # (m, ke, d) its Jacobian
+    ep: Tensor  # (m,) position error at q
+    er: Tensor  # (m,) rotation error at q
+    cost: Tensor  # (m,) eᵀWe; inf for a fresh (unevaluated) slot
+    lam: Tensor  # (m,) λ
+    it: Tensor  # (m,) iterations of this restart
+    stall: Tensor  # (m,) consecutive slow iterations
+    fresh: Tensor  # (m,) bool: loaded, not yet evaluated
+    live: Tensor  # (m,) bool: running
 
-    _FIELDS = ("tidx", "ridx", "q", "e", "je", "ep", "er", "cost", "lam", "it", "stall")
+    FIELDS = (
+        "tidx", "fi", "fi_end", "stride", "y", "rot", "q", "e", "je", "ep", "er", "cost", "lam",
+        "it", "stall", "fresh", "live",
+    )  # fmt: skip
 
     @property
     def m(self) -> int:
         return int(self.tidx.shape[0])
 
-    @classmethod
-    def empty(cls, d: int, k: int, dtype: torch.dtype, device: torch.device) -> _RowState:
-        z = torch.zeros(0, dtype=dtype, device=device)
-        i = torch.zeros(0, dtype=torch.long, device=device)
-        return cls(
-            tidx=i, ridx=i, q=z.reshape(0, d), e=z.reshape(0, k), je=z.reshape(0, k, d),
-            ep=z, er=z, cost=z, lam=z, it=i, stall=i,
-        )  # fmt: skip
 
-    def select(self, keep: Tensor) -> _RowState:
-        return _RowState(**{k: getattr(self, k)[keep] for k in self._FIELDS})
+class _Context:
+    """What the iterations share: the task, the limits, the restart table, the results."""
 
-    def append(self, t: Tensor, r: Tensor, q_init: Tensor, lam0: float) -> _RowState:
-        k = t.numel()
-        q = q_init[t, r]
-        new = {
-            "tidx": t,
-            "ridx": r,
-            "q": q,
-            "e": q.new_zeros(k, self.e.shape[1]),
-            "je": q.new_zeros(k, self.je.shape[1], self.je.shape[2]),
-            "ep": q.new_full((k,), math.inf),
-            "er": q.new_full((k,), math.inf),
-            "cost": q.new_full((k,), math.inf),
-            "lam": q.new_full((k,), lam0),
-            "it": torch.zeros(k, dtype=torch.long, device=q.device),
-            "stall": torch.zeros(k, dtype=torch.long, device=q.device),
-        }
-        return _RowState(**{f: torch.cat([getattr(self, f), new[f]]) for f in self._FIELDS})
+    def __init__(
+        self, solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, q_init: Tensor,
+        q_all: Tensor,
+    ) -> None:  # fmt: skip
+        n, big_r, d = q_init.shape
+        self.task, self.lim, self.big_r = task, lim, big_r
+        self.q_init_flat = q_init.reshape(n * big_r, d)
+        self.q_all_flat = q_all.view(n * big_r, d)
+        self.w = task.weight_geometric
+        self.ke = 6 if task.pose else 3
+        dt = q_init.dtype
+        self.rel_floor = 100.0 * torch.finfo(dt).eps  # keeps H definite in float32
+        self.lam_min = max(solver.damping.minimum, self.rel_floor)
+        self.floor = solver.damping.floor
+        self.lam0 = solver.damping.initial
+        self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts
+        self.reloads = True  # some slot may still load a later restart
+
+    def launch(self, t: Tensor, r: Tensor, stride: int | Tensor) -> _Slots:
+        """Fresh slots for targets ``t`` and restarts ``r`` (``(k,)`` each)."""
+        s = _Slots()
+        k, dev, dt = t.numel(), t.device, self.q_init_flat.dtype
+        d = self.q_init_flat.shape[1]
+        s.tidx = t
+        s.fi = t * self.big_r + r
+        s.fi_end = (t + 1) * self.big_r
+        s.stride = torch.as_tensor(stride, device=dev).expand(k).clone()
+        s.y = self.task.y[t]
+        s.rot = self.task.rot[t] if self.task.rot is not None else None
+        s.q = self.q_init_flat[s.fi]
+        s.e = torch.zeros(k, self.ke, dtype=dt, device=dev)
+        s.je = torch.zeros(k, self.ke, d, dtype=dt, device=dev)
+        s.ep = torch.full((k,), math.inf, dtype=dt, device=dev)
+        s.er = torch.full((k,), math.inf, dtype=dt, device=dev)
+        s.cost = torch.full((k,), math.inf, dtype=dt, device=dev)
+        s.lam = torch.full((k,), self.lam0, dtype=dt, device=dev)
+        s.it = torch.zeros(k, dtype=torch.long, device=dev)
+        s.stall = torch.zeros(k, dtype=torch.long, device=dev)
+        s.fresh = torch.ones(k, dtype=torch.bool, device=dev)
+        s.live = torch.ones(k, dtype=torch.bool, device=dev)
+        return s
+
+    @staticmethod
+    def select(s: _Slots, keep: Tensor) -> _Slots:
+        out = _Slots()
+        for f in _Slots.FIELDS:
+            v = getattr(s, f)
+            setattr(out, f, v[keep] if v is not None else None)
+        return out
+
+    def fill(self, s: _Slots) -> _Slots:
+        """Live slots plus a fresh slot for every restart not launched yet of a target still
+        running; no slot reloads afterwards."""
+        big_r = self.big_r
+        running = (self.hits[s.tidx] == 0) & (s.stride < big_r)
+        k = torch.arange(1, big_r + 1, device=s.fi.device)
+        nxt = s.fi[:, None] + s.stride[:, None] * k  # later restarts of each slot
+        todo = running[:, None] & (nxt < s.fi_end[:, None])
+        t_new = s.tidx[:, None].expand_as(nxt)[todo]
+        fi_new = nxt[todo]
+        kept = self.select(s, s.live)
+        new = self.launch(t_new, fi_new - t_new * big_r, stride=big_r)
+        kept.stride = torch.full_like(kept.stride, big_r)
+        out = _Slots()
+        for f in _Slots.FIELDS:
+            a, b = getattr(kept, f), getattr(new, f)
+            setattr(out, f, torch.cat([a, b]) if a is not None else None)
+        return out
+
+
+def _option(value: Any, cls: type, name: str) -> Any:
+    if value is None:
+        return cls()
+    if not isinstance(value, cls):
+        raise TypeError(f"{name}: expected a kbmap_torch.ik.{cls.__name__}, got {value!r}")
+    return value

@@ -16,11 +16,12 @@ from ._common import (
     TaskMixin,
     check_model,
     check_positive_int,
+    check_seed,
     check_tolerances,
     finish,
     initial_configs,
-    model_dtype_device,
 )
+from ._options import GradientStopping
 
 __all__ = ["GradientIK"]
 
@@ -52,13 +53,15 @@ class GradientIK(TaskMixin):
       rows settle instead of oscillating at ``lr``. Simple but slow to reach 1 mm / 0.01 rad on
       pose targets (hundreds of iterations); prefer L-BFGS or DLS there.
 
-    Stopping: without an extra cost a target stops as soon as one of its restarts meets the
-    tolerances. With one, convergence alone is not enough (the extra term keeps improving the
-    posture): a restart stops when it is within tolerance and its best objective has not
-    improved by ``ftol`` (relative) for ``patience`` iterations; any restart stops when its best
-    objective (or error) has not improved for ``patience`` iterations. Each restart returns its
-    best iterate (within tolerance first, then lowest objective), and among a target's converged
-    restarts the one with the lowest objective is chosen.
+    Stopping (:class:`~kbmap_torch.ik.GradientStopping`): without an extra cost a target stops
+    as soon as one of its restarts meets the tolerances. With one, convergence alone is not
+    enough (the extra term keeps improving the posture): a restart stops when it is within
+    tolerance and its best objective has not improved by ``ftol`` (relative) for ``patience``
+    iterations; any restart stops when its best objective (or error) has not improved for
+    ``patience`` iterations. Each restart returns its best iterate (within tolerance first, then
+    lowest objective), and among a target's converged restarts the one with the lowest
+    objective is chosen. An extra cost that is not finite where the task cost is raises a
+    ``ValueError`` (it would otherwise silently stop the restart).
 
     Args:
         model: an :class:`~kbmap_torch.ik.IKModel` whose ``forward`` is differentiable.
@@ -67,14 +70,13 @@ class GradientIK(TaskMixin):
         num_restarts: restarts per target (uniform in the limits, seeded per call).
         lr: step size (Adam, default 0.3 rad) or initial step scale without curvature history
             (L-BFGS, default 1.0).
-        max_iterations: iterations (default 1000 for Adam, 100 for L-BFGS).
         pos_tol, rot_tol: tolerances (metres, radians).
-        seed: restart seed.
+        seed: restart seed, an int in ``[0, 2⁶⁴)``.
         extra_cost: default extra cost (overridden by ``solve(..., extra_cost=...)``).
         position_weight, orientation_weight: ``w_p``, ``w_o``.
-        patience, ftol: the stopping rule above (patience default 100 for Adam, 20 for
-            L-BFGS).
         joint_types: per-joint types overriding ``model.joint_types``.
+        stopping: iterations and the stopping rule above
+            (:class:`~kbmap_torch.ik.GradientStopping`).
     """
 
     def __init__(
@@ -85,50 +87,42 @@ class GradientIK(TaskMixin):
         optimizer: str = "lbfgs",
         num_restarts: int = 8,
         lr: float | None = None,
-        max_iterations: int | None = None,
         pos_tol: float = 1e-3,
         rot_tol: float = 1e-2,
         seed: int = 0,
         extra_cost: ExtraCost | None = None,
         position_weight: float = 1.0,
         orientation_weight: float = 1.0,
-        patience: int | None = None,
-        ftol: float = 1e-4,
         joint_types: Any = None,
+        stopping: GradientStopping | None = None,
     ) -> None:
         if optimizer not in ("adam", "lbfgs"):
             raise ValueError(f"optimizer must be 'adam' or 'lbfgs', got {optimizer!r}")
         self.n_joints, self.out_features = check_model(model)
         self.model = model
         self.optimizer = optimizer
-        self.dtype, self.device = model_dtype_device(model)
-        types = joint_types if joint_types is not None else getattr(model, "joint_types", None)
-        if types is None:
-            types = getattr(joint_limits, "joint_types", None)
-        self.limits = JointLimits(
-            joint_limits, self.n_joints, types, dtype=self.dtype, device=self.device
-        )
+        self._init_limits(joint_limits, joint_types)
         self.num_restarts = check_positive_int(num_restarts, "num_restarts")
-        default_it = 1000 if optimizer == "adam" else 100
-        self.max_iterations = check_positive_int(
-            default_it if max_iterations is None else max_iterations, "max_iterations"
-        )
-        self.lr = float(lr if lr is not None else (0.3 if optimizer == "adam" else 1.0))
+        if stopping is None:
+            stopping = GradientStopping()
+        if not isinstance(stopping, GradientStopping):
+            raise TypeError(
+                f"stopping: expected a kbmap_torch.ik.GradientStopping, got {stopping!r}"
+            )
+        self.stopping = stopping
+        adam = optimizer == "adam"
+        self.max_iterations = stopping.max_iterations or (1000 if adam else 100)
+        self.patience = stopping.patience or (100 if adam else 20)
+        self.ftol = float(stopping.ftol)
+        self.lr = float(lr if lr is not None else (0.3 if adam else 1.0))
         if not (math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a positive float, got {lr!r}")
         check_tolerances(pos_tol, rot_tol)
         self.pos_tol, self.rot_tol = float(pos_tol), float(rot_tol)
-        self.seed = int(seed)
+        self.seed = check_seed(seed)
         self.extra_cost = _check_callable(extra_cost)
         self.position_weight = float(position_weight)
         self.orientation_weight = float(orientation_weight)
-        default_patience = 100 if optimizer == "adam" else 20
-        self.patience = check_positive_int(
-            default_patience if patience is None else patience, "patience"
-        )
-        if not (math.isfinite(ftol) and ftol >= 0):
-            raise ValueError(f"ftol must be a non-negative float, got {ftol!r}")
-        self.ftol = float(ftol)
 
     def __repr__(self) -> str:
         return (
@@ -190,14 +184,22 @@ class GradientIK(TaskMixin):
                     f"extra_cost must return a tensor of shape ({q.shape[0]},) (one cost per "
                     f"row of q), got {tuple(ec.shape) if isinstance(ec, Tensor) else type(ec)}"
                 )
-            total = cost + ec.to(cost)
+            ec = ec.to(cost)
+            bad = ~torch.isfinite(ec) & torch.isfinite(cost)
+            if bool(bad.any()):
+                k = int(torch.nonzero(bad)[0, 0])
+                raise ValueError(
+                    f"extra_cost returned {float(ec[k])} for row {k} (q = {q[k].tolist()}): it "
+                    "must be finite wherever the model is"
+                )
+            total = cost + ec
         return total, cost, f
 
     def _solve(
         self, task: Task, q_init: Tensor, extra: ExtraCost | None, prefer_first: bool = False
     ) -> IKResult:
         n, big_r, d = task.n, self.num_restarts, self.n_joints
-        lim, dev = self.limits, self.device
+        lim, dev = self.limits, task.y.device
         m = n * big_r
         tidx = torch.arange(n, device=dev).repeat_interleave(big_r)
         q = q_init.reshape(m, d).clone()

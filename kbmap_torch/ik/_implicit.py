@@ -11,6 +11,10 @@ condition is ``F(q, y, G) = Jᵀ W (y - f(q; G)) = 0``. Differentiating it (Gaus
 ``ε`` a tiny ridge (a redundant arm's ``JᵀWJ`` is singular; with it the derivative is the
 minimum-norm joint change). Joints held on a bound by the solver get a zero derivative.
 
+Targets the solver did not converge on (unreachable, stuck on a joint bound, out of
+iterations) are not a solution of anything, so the formula above would give a meaningless
+number there: their ``q`` gets a zero derivative and a ``RuntimeWarning`` names how many.
+
 Implementation: with ``H = JᵀWJ + εI`` and ``J`` taken at ``q*`` as constants,
 ``δ = H⁻¹ Jᵀ W (y - f(q*; G))`` has value ~0 at the solution and exactly the derivatives
 above w.r.t. ``y`` and ``G``; ``q = q* + δ - δ.detach()`` keeps the value ``q*`` and carries
@@ -22,6 +26,7 @@ if anyone wants them.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from typing import Any
 
 import torch
@@ -49,7 +54,8 @@ def differentiable_ik(
         the module docstring; exact at a zero-residual solution, the Gauss-Newton
         approximation otherwise). The pose derivative is that of the 12-feature residual; for a
         target perturbation that stays on SE(3) and a reachable target this is the same as for
-        any other rotation residual.
+        any other rotation residual. Targets that did not converge (``res.converged`` False)
+        get a zero derivative and a ``RuntimeWarning``.
     """
     if getattr(solver, "extra_cost", None) is not None:
         raise ValueError(
@@ -77,6 +83,16 @@ def differentiable_ik(
         h = h + eps[:, None, None] * torch.eye(d, dtype=h.dtype, device=h.device)
         h_inv = torch.linalg.inv(h)  # (N, d, d): d is small, and it is reused in backward
         op = (h_inv * free[:, None, :]) @ (jw.mT * free[:, :, None])  # (N, d, k) = H⁻¹JᵀW
+        conv = res.converged.reshape(-1)
+        n_bad = int((~conv).sum())
+        if n_bad:
+            warnings.warn(
+                f"differentiable_ik: {n_bad} of {conv.numel()} targets did not converge; their "
+                "solutions get a zero derivative (there is no solution to differentiate)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            op = op * conv[:, None, None].to(op.dtype)
     with torch.enable_grad():
         r = task.y - model.forward(q_star)[:, : task.k]
         delta = (op @ r[:, :, None])[:, :, 0]

@@ -13,6 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import Tensor
 
+from .. import so3
 from .._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
 from ..pose import POSE_FEATURES
 
@@ -54,20 +55,6 @@ def evaluate(model: Any, theta: Tensor) -> tuple[Tensor, Tensor]:
         f, jac = fj(theta)
         return f, jac
     return model.forward(theta), model.jacobian(theta)
-
-
-def _skew(w: Tensor) -> Tensor:
-    """``w (..., 3) -> [w]× (..., 3, 3)``."""
-    zero = torch.zeros_like(w[..., 0])
-    wx, wy, wz = w.unbind(-1)
-    return torch.stack(
-        [
-            torch.stack([zero, -wz, wy], dim=-1),
-            torch.stack([wz, zero, -wx], dim=-1),
-            torch.stack([-wy, wx, zero], dim=-1),
-        ],
-        dim=-2,
-    )
 
 
 class ChainModel:
@@ -181,7 +168,7 @@ class ChainModel:
         else:
             rot = m[:, :3, :3]
             omega = jac6[:, 3:].transpose(1, 2)  # (B, d, 3)
-            drot = _skew(omega) @ rot[:, None]  # (B, d, 3, 3): [ω_k]× R
+            drot = so3.skew(omega) @ rot[:, None]  # (B, d, 3, 3): [ω_k]× R
             jac = torch.cat([jac6[:, :3], drot.reshape(-1, self._d, 9).transpose(1, 2)], dim=1)
         return unflatten(f, batch), unflatten(jac, batch)
 

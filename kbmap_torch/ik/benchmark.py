@@ -1,4 +1,5 @@
-"""IK benchmark: :class:`DampedLeastSquaresIK` on a learned KB-Map vs pytorch-kinematics.
+"""IK benchmark: :class:`DampedLeastSquaresIK` on a learned KB-Map vs pytorch-kinematics and the
+Robotics Toolbox's C++ ``ik_LM``.
 
 What ``scripts/bench_ik.py`` prints (and its test runs in ``quick`` mode). For each arm:
 
@@ -6,12 +7,24 @@ What ``scripts/bench_ik.py`` prints (and its test runs in ``quick`` mode). For e
    samples uniform in the joint limits; the position model is its first three output columns
    (least squares is column-wise, so this is the 3-output fit from the same data);
 2. draw random reachable targets: the TRUE chain's FK of uniform random ``q`` in the limits;
-3. solve them with our solver on the learned model (float32 and float64 copies) and with
-   ``pk.PseudoInverseIK`` on the true chain (float32, its normal mode; same number of
-   restarts, tolerances and joint limits, ``early_stopping_any_converged=True``), timed
-   interleaved in the same process (medians over ``repeats``);
-4. check every returned solution on the TRUE chain: position/rotation error, success, limit
-   violations.
+3. solve them, timed interleaved in the same process (medians over ``repeats`` rounds):
+
+   * ours on the learned model (float32 and float64 copies, ``restarts`` restarts);
+   * ``pk.PseudoInverseIK`` on the true chain (float32, its normal mode; the same restarts,
+     tolerances and joint limits, ``early_stopping_any_converged=True``);
+   * Robotics Toolbox ``ETS.ik_LM`` (C++ Levenberg-Marquardt, one call per target, 100 searches
+     of 30 iterations, ``joint_limits=True``) on the SAME URDF file (their FK agrees with ours
+     to the printed ``fk_agreement``), stopping at ``E = ½ eᵀe <= ½ (1 mm)²`` (so ``|e| <= 1 mm``
+     in metres and radians together; position targets: the position mask ``[1, 1, 1, 0, 0, 0]``);
+     skipped with a printed note when ``roboticstoolbox`` is not installed (``bench`` extra);
+
+4. check every returned solution on the TRUE chain with the limits enforced: position/rotation
+   error, success, limit violations.
+
+Two latency rows per arm (pose targets, ``latency_targets`` of them, medians per call over
+interleaved rounds): *cold* — one target per call, ``restarts`` restarts (float32); *tracking* —
+a target path moving at most 1 cm and 2° per step, each call warm-started with the previous
+solution (``q0`` for ours, ``q0`` for ``ik_LM``).
 
 Position-only targets: our solver gets ``(N, 3)`` targets; pk has no position-only mode, so
 it runs with ``orientation_weight=0`` and ``rot_tolerance=1e9`` (so that its convergence test
@@ -25,6 +38,7 @@ import functools
 import math
 import statistics
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -36,7 +50,17 @@ from ..layer import KBMapLayer
 from ._common import geodesic_angle
 from ._dls import DampedLeastSquaresIK
 
-__all__ = ["BenchRow", "format_rows", "learn_models", "rows_as_dicts", "run_benchmark"]
+__all__ = [
+    "BenchRow",
+    "LatencyRow",
+    "format_latency_rows",
+    "format_rows",
+    "learn_models",
+    "rows_as_dicts",
+    "run_benchmark",
+    "run_latency",
+    "tracking_path",
+]
 
 
 @dataclass(frozen=True)
@@ -154,10 +178,16 @@ def run_benchmark(
     samples: int | None = None,
     seed: int = 0,
     with_pk: bool = True,
+    with_rtb: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> list[BenchRow]:
-    """Run the benchmark described in the module docstring; returns one row per solver."""
+    """Run the benchmark described in the module docstring; returns one row per solver.
+
+    ``with_rtb``: add ``ik_LM`` rows when ``roboticstoolbox`` is installed (else a note goes to
+    ``log``)."""
     from ..robots import load
+
+    rtb_ok = with_rtb and _rtb_available(log)
 
     rows: list[BenchRow] = []
     for name in robots:
@@ -172,6 +202,7 @@ def run_benchmark(
             n_targets, robot.n_joints, generator=gen, dtype=lo.dtype
         )
         target = robot.fk(q_true)
+        ets = rtb_chain(name, robot, log) if rtb_ok else None
         for kind in ("pose", "position"):
             tg = target if kind == "pose" else target[:, :3, 3]
             fns: dict[str, Callable[[], Any]] = {}
@@ -188,6 +219,10 @@ def run_benchmark(
             if with_pk:
                 fns["pk"] = _pk_solver(
                     name, kind, n_targets, restarts, pos_tol, rot_tol, target, seed
+                )
+            if ets is not None:
+                fns["rtb"] = functools.partial(
+                    _rtb_solve_all, ets, target, kind, pos_tol=pos_tol, seed=seed
                 )
             times: dict[str, list[float]] = {k: [] for k in fns}
             last: dict[str, Any] = {}
@@ -211,9 +246,263 @@ def run_benchmark(
                     _row(robot, name, kind, "pk PseudoInverseIK (true)", torch.float32, q_pk,
                          conv_pk, target, times["pk"], last["pk"].iterations, pos_tol, rot_tol)
                 )  # fmt: skip
+            if ets is not None:
+                q_rtb, conv_rtb, it_rtb = last["rtb"]
+                rows.append(
+                    _row(robot, name, kind, "rtb ik_LM (true, C++)", torch.float64, q_rtb,
+                         conv_rtb, target, times["rtb"], it_rtb, pos_tol, rot_tol)
+                )  # fmt: skip
             if log:
                 log(f"{name} {kind}: done")
     return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Robotics Toolbox anchor
+def _rtb_available(log: Callable[[str], None] | None) -> bool:
+    try:
+        import roboticstoolbox  # noqa: F401
+    except ImportError:
+        if log:
+            log(
+                "roboticstoolbox not installed (pip install kbmap_torch[bench]): ik_LM rows skipped"
+            )
+        return False
+    return True
+
+
+def rtb_chain(name: str, robot: Any, log: Callable[[str], None] | None = None) -> Any:
+    """The Robotics Toolbox ``ETS`` of the shipped URDF ``name`` (the same file our robot comes
+    from), root to ``robot.end_link``; logs the FK agreement with ``robot.fk``."""
+    from importlib import resources
+
+    import numpy as np
+    import roboticstoolbox as rtb
+
+    path = resources.files("kbmap_torch.robots") / "data" / f"{name}.urdf"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with resources.as_file(path) as p:
+            ets = rtb.Robot.URDF(str(p)).ets(end=robot.end_link)
+    q = robot.lower + (robot.upper - robot.lower) * torch.rand(
+        20, robot.n_joints, generator=torch.Generator().manual_seed(7), dtype=torch.float64
+    )
+    ours = robot.fk(q.to(robot.dtype)).double().numpy()
+    agree = max(
+        float(np.abs(ets.fkine(qi.numpy()).A - t).max()) for qi, t in zip(q, ours, strict=True)
+    )
+    if log:
+        log(f"{name}: Robotics Toolbox FK agrees with ours to {agree:.1e} (max |ΔT| over 20 q)")
+    if not agree < 1e-9:
+        raise RuntimeError(f"{name}: Robotics Toolbox FK disagrees with ours by {agree:.3g}")
+    return ets
+
+
+def _rtb_solve(ets: Any, t: Any, kind: str, pos_tol: float, q0: Any = None) -> Any:
+    mask = [1.0, 1.0, 1.0, 0.0, 0.0, 0.0] if kind == "position" else None
+    # E = ½ eᵀ e <= ½ tol²: |e| <= tol (metres and radians together)
+    return ets.ik_LM(
+        t, q0=q0, ilimit=30, slimit=100, tol=0.5 * pos_tol**2, mask=mask, joint_limits=True
+    )
+
+
+def _rtb_solve_all(
+    ets: Any, target: Tensor, kind: str, *, pos_tol: float, seed: int
+) -> tuple[Tensor, Tensor, int]:
+    """``ik_LM`` per target: ``(q (N, d), success (N,), max iterations)``."""
+    import numpy as np
+
+    np.random.seed(seed)  # ik_LM draws its searches' starts from numpy's global RNG
+    tn = target.double().numpy()
+    qs, ok, its = [], [], 0
+    for t in tn:
+        sol = _rtb_solve(ets, t, kind, pos_tol)
+        qs.append(np.asarray(sol.q, dtype=np.float64))
+        ok.append(bool(sol.success))
+        its = max(its, int(sol.iterations))
+    q = torch.from_numpy(np.stack(qs)) if qs else torch.zeros(0, target.shape[-1])
+    return q, torch.tensor(ok, dtype=torch.bool), its
+
+
+# ---------------------------------------------------------------------------------------------
+# latency: one target per call, and warm-started tracking
+@dataclass(frozen=True)
+class LatencyRow:
+    """Per-call latency of one solver on one arm. ``mode``: ``"cold"`` (one random pose target
+    per call, all restarts) or ``"tracking"`` (a path moving ≤ 1 cm / 2° per step, warm-started
+    with the previous solution). Success is re-checked on the TRUE chain."""
+
+    robot: str
+    mode: str
+    solver: str
+    dtype: str
+    calls: int
+    success_true: float
+    limit_violations: int
+    median_ms: float
+    p90_ms: float
+
+
+def tracking_path(
+    robot: Any, steps: int, *, seed: int = 0, max_move: float = 0.01, max_turn_deg: float = 2.0
+) -> tuple[Tensor, Tensor]:
+    """``(q (steps, d), poses (steps, 4, 4))``: a smooth joint-space path (a random walk of
+    waypoints, linearly interpolated, inside the limits with a 5 % margin) whose end effector
+    moves at most ``max_move`` metres and ``max_turn_deg`` degrees between consecutive steps
+    (checked on the true chain)."""
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = robot.lower.double(), robot.upper.double()
+    span = hi - lo
+    lo_m, hi_m = lo + 0.05 * span, hi - 0.05 * span
+    way = lo_m + (hi_m - lo_m) * torch.rand(max(2, steps // 50 + 2), robot.n_joints,
+                                            generator=gen, dtype=torch.float64)  # fmt: skip
+    dense = []
+    for a, b in zip(way[:-1], way[1:], strict=True):
+        t = torch.linspace(0.0, 1.0, 400, dtype=torch.float64)[:-1, None]
+        dense.append(a + t * (b - a))
+    q_dense = torch.cat(dense)
+    poses = robot.fk(q_dense.to(robot.dtype)).double()
+    # walk the dense path, taking the farthest next sample within the step bounds
+    keep = [0]
+    cur = 0
+    while len(keep) < steps and cur < len(q_dense) - 1:
+        nxt = cur + 1
+        while nxt + 1 < len(q_dense):
+            dp = float((poses[nxt + 1, :3, 3] - poses[cur, :3, 3]).norm())
+            dr = math.degrees(float(geodesic_angle(poses[nxt + 1, :3, :3], poses[cur, :3, :3])))
+            if dp > max_move or dr > max_turn_deg:
+                break
+            nxt += 1
+        keep.append(nxt)
+        cur = nxt
+    idx = torch.tensor(keep)
+    return q_dense[idx], poses[idx]
+
+
+def run_latency(
+    robots: Sequence[str] = ("panda",),
+    *,
+    latency_targets: int = 100,
+    tracking_steps: int = 200,
+    restarts: int = 8,
+    repeats: int = 3,
+    pos_tol: float = 1e-3,
+    rot_tol: float = 1e-2,
+    samples: int | None = None,
+    seed: int = 0,
+    with_rtb: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> list[LatencyRow]:
+    """The cold and tracking latency rows of the module docstring (float32 model)."""
+    import numpy as np
+
+    from ..robots import load
+
+    rtb_ok = with_rtb and _rtb_available(log)
+    rows: list[LatencyRow] = []
+    for name in robots:
+        robot = load(name)
+        pose64, _ = learn_models(robot, samples=samples, seed=seed)
+        model = copy.deepcopy(pose64).float()
+        solver = DampedLeastSquaresIK(
+            model, joint_limits=robot, num_restarts=restarts, pos_tol=pos_tol, rot_tol=rot_tol
+        )
+        ets = rtb_chain(name, robot, log) if rtb_ok else None
+        gen = torch.Generator().manual_seed(seed + 2)
+        lo, hi = robot.lower.double(), robot.upper.double()
+        q_rand = lo + (hi - lo) * torch.rand(latency_targets, robot.n_joints, generator=gen,
+                                             dtype=torch.float64)  # fmt: skip
+        cold_t = robot.fk(q_rand.to(robot.dtype)).double()
+        q_path, path_t = tracking_path(robot, tracking_steps, seed=seed + 3)
+
+        def ours(t: Tensor, q0: Tensor | None, solver: Any = solver) -> Tensor:
+            return solver.solve(t.float(), q0).q  # type: ignore[no-any-return]
+
+        def rtb(t: Tensor, q0: Tensor | None, ets: Any = ets) -> Tensor:
+            q0n = q0.double().numpy() if q0 is not None else None
+            sol = _rtb_solve(ets, t.double().numpy(), "pose", pos_tol, q0=q0n)
+            return torch.from_numpy(np.asarray(sol.q, dtype=np.float64).copy())
+
+        fns: dict[tuple[str, str], Callable[[], tuple[Tensor, list[float]]]] = {}
+        for sname, one in (("kbmap DLS (learned)", ours), ("rtb ik_LM (true, C++)", rtb)):
+            if sname.startswith("rtb") and ets is None:
+                continue
+            fns[("cold", sname)] = functools.partial(_per_call, one, cold_t, None, seed)
+            fns[("tracking", sname)] = functools.partial(_per_call, one, path_t, q_path[0], seed)
+        per_call: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
+        all_calls: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
+        last: dict[tuple[str, str], Tensor] = {}
+        with torch.no_grad():
+            for fn in fns.values():  # warm-up
+                fn()
+            for _ in range(repeats):
+                for k, fn in fns.items():
+                    last[k], ts = fn()
+                    per_call[k].append(statistics.median(ts))
+                    all_calls[k].extend(ts)
+        for mode, sname in fns:
+            tg = cold_t if mode == "cold" else path_t
+            q = last[(mode, sname)].double()
+            ep, er = _true_errors(robot, torch.nan_to_num(q), tg)
+            viol = int(((q < lo - 1e-6) | (q > hi + 1e-6)).any(-1).sum())
+            ok = (ep <= pos_tol) & (er <= rot_tol) & ~torch.isnan(q).any(-1)
+            ok &= ~((q < lo - 1e-6) | (q > hi + 1e-6)).any(-1)
+            allt = sorted(all_calls[(mode, sname)])
+            rows.append(
+                LatencyRow(
+                    robot=name,
+                    mode=mode,
+                    solver=sname,
+                    dtype="float32" if sname.startswith("kbmap") else "float64",
+                    calls=int(q.shape[0]),
+                    success_true=float(ok.double().mean()),
+                    limit_violations=viol,
+                    median_ms=1e3 * statistics.median(per_call[(mode, sname)]),
+                    p90_ms=1e3 * allt[int(0.9 * (len(allt) - 1))],
+                )
+            )
+        if log:
+            log(f"{name} latency: done")
+    return rows
+
+
+def _per_call(
+    solve_one: Callable[[Tensor, Tensor | None], Tensor],
+    targets: Tensor,
+    q_start: Tensor | None,
+    seed: int,
+) -> tuple[Tensor, list[float]]:
+    """One call per target, timed: cold (``q_start`` None) or warm-started with the previous
+    solution (tracking). Returns ``(solutions (N, d), seconds per call)``."""
+    import numpy as np
+
+    np.random.seed(seed)  # ik_LM's search starts
+    q = q_start
+    qs, ts = [], []
+    for t in targets:
+        t0 = time.perf_counter()
+        sol = solve_one(t, q)
+        ts.append(time.perf_counter() - t0)
+        qs.append(sol.double())
+        if q_start is not None:
+            q = sol
+    return torch.stack(qs), ts
+
+
+def format_latency_rows(rows: Sequence[LatencyRow]) -> str:
+    """The latency table (GitHub markdown)."""
+    headers = [
+        "robot", "mode", "solver", "dtype", "calls", "success (true chain)", "limit viol.",
+        "median per call [ms]", "p90 [ms]",
+    ]  # fmt: skip
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    for r in rows:
+        cells = [
+            r.robot, r.mode, r.solver, r.dtype, str(r.calls), f"{100 * r.success_true:.1f}%",
+            str(r.limit_violations), f"{r.median_ms:.3f}", f"{r.p90_ms:.3f}",
+        ]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _pk_solver(
@@ -254,12 +543,18 @@ def format_rows(rows: Sequence[BenchRow]) -> str:
     headers = [
         "robot", "targets", "solver", "dtype", "success (reported)", "success (true chain)",
         "pos err med/max [mm]", "rot err med/max [mrad]", "limit viol.", "NaN", "time [s]",
-        "iters", "pk time / ours",
+        "iters", "pk time / ours", "ik_LM time / ours",
     ]  # fmt: skip
     pk_time = {(r.robot, r.targets): r.time_s for r in rows if r.solver.startswith("pk")}
+    rtb_time = {(r.robot, r.targets): r.time_s for r in rows if r.solver.startswith("rtb")}
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     for r in rows:
-        ratio = pk_time.get((r.robot, r.targets))
+        ours = r.solver.startswith("kbmap")
+
+        def ratio(table: dict[tuple[str, str], float], r: BenchRow = r, ours: bool = ours) -> str:
+            t = table.get((r.robot, r.targets))
+            return "-" if t is None or not ours else f"{t / r.time_s:.2f}x"
+
         cells = [
             r.robot,
             r.targets,
@@ -275,11 +570,12 @@ def format_rows(rows: Sequence[BenchRow]) -> str:
             str(r.nan_solutions),
             f"{r.time_s:.3f}",
             str(r.iterations),
-            "-" if ratio is None or r.solver.startswith("pk") else f"{ratio / r.time_s:.2f}x",
+            ratio(pk_time),
+            ratio(rtb_time),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def rows_as_dicts(rows: Sequence[BenchRow]) -> list[dict[str, Any]]:
+def rows_as_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:
     return [asdict(r) for r in rows]
