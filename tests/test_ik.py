@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import pytest
 import torch
 
-from kbmap_torch import KBMapLayer
+from kbmap_torch import KBMapLayer, so3
 from kbmap_torch.ik import (
+    Batching,
     ChainModel,
     DampedLeastSquaresIK,
+    Damping,
     GradientIK,
     IKModel,
     IKResult,
@@ -20,7 +23,7 @@ from kbmap_torch.ik import (
     differentiable_ik,
     geodesic_angle,
 )
-from kbmap_torch.ik._common import pose_step_terms
+from kbmap_torch.ik._common import initial_configs, pose_step_terms
 from kbmap_torch.robots import dh_urdf, load, load_urdf
 from kbmap_torch.so3 import log_fast
 
@@ -427,7 +430,8 @@ def test_bench_script_quick(capsys):
     spec.loader.exec_module(mod)
     assert mod.main(["--quick", "--robots", "paper_2r", "--targets", "10"]) == 0
     out = capsys.readouterr().out
-    assert out.count("| paper_2r |") == 6  # pose/position x (float32, float64, pk)
+    # pose/position x (float32, float64, pk, ik_LM if installed) + cold/tracking x solvers
+    assert out.count("| paper_2r |") in (8, 12)
 
 
 def test_benchmark_quick_runs_and_reports(arm6):
@@ -450,3 +454,205 @@ def test_gradient_ik_returns_the_converged_warm_start(arm4, pos4):
     first = res.converged_all[:, 0]
     assert bool(first.any())
     assert torch.equal(res.q[first], res.q_all[first, 0])
+
+
+# ---------------------------------------------------------------------------------------------
+# the fast solver loop against a plain one-restart-at-a-time reference
+def _reference_restart(solver, y, rot, q):
+    """Plain Levenberg-Marquardt on ONE restart with the documented rules (Python control flow,
+    one row, no masks): ``(q, converged)`` where the restart stops."""
+    lim, dmp, stop = solver.limits, solver.damping, solver.stopping
+    task_w = torch.tensor([1.0] * 3 + ([1.0] * 3 if rot is not None else []), dtype=q.dtype)
+    rel_floor = 100.0 * torch.finfo(q.dtype).eps
+    lam_min = max(dmp.minimum, rel_floor)
+
+    @torch.no_grad()
+    def terms(qq):
+        f, jac = solver.model.forward_and_jacobian(qq[None])
+        e, je, ep, er = pose_step_terms(f, jac, y[None], None if rot is None else rot[None])
+        return e[0], je[0], float(ep[0]), float(er[0]), float((e[0] ** 2 * task_w).sum())
+
+    e, je, ep, er, cost = terms(q)
+    if not math.isfinite(cost):
+        return q, False
+    lam, it, stall = dmp.initial, 0, 0
+    while True:
+        if ep <= solver.pos_tol and er <= solver.rot_tol:
+            return q, True
+        if it >= stop.max_iterations or lam > dmp.maximum or stall >= stop.stall_patience:
+            return q, False
+        a = je.T @ (je * task_w[:, None])
+        g = je.T @ (task_w * e)
+        dg = torch.diagonal(a)
+        h = a + torch.diag(lam * dg + dmp.floor + rel_floor * dg.max())
+        dq = torch.linalg.solve(h, g)
+        held = ((q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
+            (q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+        )
+        if bool(held.any()):
+            free = (~held).double().to(q.dtype)
+            h_r = h * free[:, None] * free[None, :] + torch.diag(1.0 - free)
+            dq = torch.linalg.solve(h_r, g * free) * free
+        q_try = lim.project(q + dq)
+        e_t, je_t, ep_t, er_t, cost_t = terms(q_try)
+        accepted = cost_t < cost
+        rel = (cost - cost_t) / cost
+        if accepted:
+            q, e, je, ep, er, cost = q_try, e_t, je_t, ep_t, er_t, cost_t
+            lam = max(lam * dmp.decrease, lam_min)
+        else:
+            lam = lam * dmp.increase
+        stall = stall + 1 if (not accepted or rel < stop.stall_tol) else 0
+        it += 1
+
+
+@pytest.mark.parametrize(
+    "case, batching",
+    [
+        ("pose6", None),  # a small problem: every restart at once
+        ("pose6", Batching(parallel_restarts=2, fill_batch=4, compact_every=2)),  # reloads
+        ("pos4", Batching(parallel_restarts=1, fill_batch=6, compact_every=1)),  # fill, compact
+    ],
+)
+def test_fast_loop_matches_a_plain_reference_per_restart(arm6, pose6, arm4, pos4, case, batching):
+    """Every restart that ended converged, and every restart of a target that never converged
+    (all ran to the end), is where the one-restart reference loop puts it."""
+    arm, model = (arm6, pose6) if case == "pose6" else (arm4, pos4)
+    targets = (
+        arm.fk(_uniform(arm, 8, 40)) if case == "pose6" else arm.position(_uniform(arm, 8, 40))
+    )
+    if case == "pos4":
+        targets[-2:] = torch.tensor([[0.9, 0.0, 0.1], [0.0, -0.2, 0.95]], dtype=F64)  # far out
+    solver = DampedLeastSquaresIK(
+        model, joint_limits=arm, num_restarts=4, seed=5, batching=batching,
+        stopping=Stopping(max_iterations=25),
+    )  # fmt: skip
+    res = solver.solve(targets)
+    task = solver.task(targets)
+    q_init = initial_configs(solver.limits, task.n, 4, 5, None, task.batch)
+    checked = 0
+    for t in range(task.n):
+        rot = task.rot[t] if task.rot is not None else None
+        for r in range(4):
+            if not (bool(res.converged_all[t, r]) or not bool(res.converged_all[t].any())):
+                continue  # interrupted when another restart of its target converged
+            q_ref, conv_ref = _reference_restart(solver, task.y[t], rot, q_init[t, r])
+            assert conv_ref == bool(res.converged_all[t, r])
+            torch.testing.assert_close(res.q_all[t, r], q_ref, rtol=0, atol=1e-9)
+            checked += 1
+    assert checked >= 8
+    if case == "pos4":
+        assert not bool(res.converged[-2:].any())  # the far targets exercised the failures
+
+
+# ---------------------------------------------------------------------------------------------
+# converged means converged: checked independently of the solver's own report
+def _independent_errors(model, q, targets):
+    f = model.forward(q.reshape(-1, q.shape[-1]))
+    if targets.shape[-2:] == (4, 4):
+        t = targets.reshape(-1, 4, 4)
+        ep = torch.linalg.vector_norm(f[:, :3] - t[:, :3, 3], dim=-1)
+        r = so3.project(f[:, 3:12].reshape(-1, 3, 3))
+        return ep, so3.angle_between(r, t[:, :3, :3])
+    ep = torch.linalg.vector_norm(f[:, :3] - targets.reshape(-1, 3), dim=-1)
+    return ep, torch.zeros_like(ep)
+
+
+@pytest.mark.parametrize("solver_cls", ["dls", "gradient"])
+def test_every_reported_convergence_meets_the_tolerance(arm6, pose6, solver_cls):
+    target = arm6.fk(_uniform(arm6, 30, 41))
+    pos_tol, rot_tol = 1e-3, 1e-2
+    for model in (pose6, ChainModel(arm6, "pose")):
+        if solver_cls == "dls":
+            solver = DampedLeastSquaresIK(
+                model, joint_limits=arm6, pos_tol=pos_tol, rot_tol=rot_tol
+            )
+        else:
+            solver = GradientIK(model, joint_limits=arm6, pos_tol=pos_tol, rot_tol=rot_tol)
+        res = solver.solve(target)
+        assert res.success_rate >= 0.9
+        # on the model the solver ran on, every restart the solver calls converged ...
+        ep, er = _independent_errors(model, res.q_all, target.repeat_interleave(8, 0))
+        conv_all = res.converged_all.reshape(-1)
+        assert bool((ep[conv_all] <= pos_tol).all()) and bool((er[conv_all] <= rot_tol).all())
+        # ... and the reported errors are those errors
+        torch.testing.assert_close(res.err_pos_all.reshape(-1), ep, rtol=0, atol=1e-9)
+        torch.testing.assert_close(res.err_rot_all.reshape(-1), er, rtol=0, atol=1e-7)
+        # on the true chain (the learned model is exact to ~1e-9 m)
+        ep_t, er_t = _true_errors(arm6, res.q, target)
+        c = res.converged
+        assert bool((ep_t[c] <= pos_tol + 1e-7).all()) and bool((er_t[c] <= rot_tol + 1e-7).all())
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 13: dtype/device at solve time, refusals, non-converged gradients
+def test_solver_follows_the_models_dtype_after_construction(arm6, pose6):
+    model = copy.deepcopy(pose6).float()
+    solver = DampedLeastSquaresIK(model, joint_limits=arm6)
+    target = arm6.fk(_uniform(arm6, 5, 42))
+    assert solver.solve(target).q.dtype == torch.float32
+    model.double()
+    res = solver.solve(target)
+    assert res.q.dtype == F64 and solver.dtype == F64 and res.success_rate >= 0.8
+    g = GradientIK(model, joint_limits=arm6)
+    model.float()
+    assert g.solve(target).q.dtype == torch.float32
+
+
+def test_transposed_pose_target_is_refused(arm6, pose6):
+    solver = DampedLeastSquaresIK(pose6, joint_limits=arm6)
+    t = arm6.fk(_uniform(arm6, 3, 43))
+    with pytest.raises(ValueError, match=r"bottom row .* not \[0, 0, 0, 1\]"):
+        solver.solve(t.mT)
+    with pytest.raises(ValueError, match="bottom row"):
+        GradientIK(pose6, joint_limits=arm6).solve(t[0].T)
+
+
+def test_bad_seed_and_options_are_refused(arm6, pose6):
+    with pytest.raises(ValueError, match="seed must be in"):
+        DampedLeastSquaresIK(pose6, joint_limits=arm6, seed=2**70)
+    with pytest.raises(ValueError, match="seed must be in"):
+        GradientIK(pose6, joint_limits=arm6, seed=-1)
+    with pytest.raises(TypeError, match="seed must be an int"):
+        DampedLeastSquaresIK(pose6, joint_limits=arm6, seed=1.5)
+    with pytest.raises(ValueError, match="decrease"):
+        Damping(decrease=2.0)
+    with pytest.raises(ValueError, match="max_iterations"):
+        Stopping(max_iterations=0)
+    with pytest.raises(ValueError, match="fill_batch"):
+        Batching(fill_batch=0)
+    with pytest.raises(TypeError, match="Damping"):
+        DampedLeastSquaresIK(pose6, joint_limits=arm6, damping=Stopping())
+    with pytest.raises(TypeError):
+        Damping(0.1)  # keyword-only
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        Damping().initial = 1.0  # type: ignore[misc]
+
+
+def test_nan_extra_cost_is_not_ignored(arm4, pos4):
+    target = arm4.position(_uniform(arm4, 4, 44))
+    solver = GradientIK(pos4, joint_limits=arm4)
+    with pytest.raises(ValueError, match="extra_cost returned nan"):
+        solver.solve(target, extra_cost=lambda q: torch.full((q.shape[0],), math.nan, dtype=F64))
+
+
+def test_differentiable_ik_zeroes_gradients_of_unconverged_targets(arm4, pos4):
+    q_true = _uniform(arm4, 2, 45)
+    y = torch.cat([arm4.position(q_true), torch.tensor([[3.0, 0.0, 0.0]], dtype=F64)])
+    y.requires_grad_(True)
+    solver = DampedLeastSquaresIK(pos4, joint_limits=arm4, pos_tol=1e-9)
+    with pytest.warns(RuntimeWarning, match="1 of 3 targets did not converge"):
+        res = solver.solve(y, differentiable=True)
+    assert res.converged.tolist() == [True, True, False]
+    (gy,) = torch.autograd.grad(res.q.sum(), y)
+    assert bool((gy[2] == 0).all()) and bool((gy[:2] != 0).any())
+
+
+def test_log_fast_matches_the_roma_log():
+    g = torch.Generator().manual_seed(46)
+    axis = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=F64), dim=-1)
+    angle = math.pi * torch.rand(400, 1, generator=g, dtype=F64)
+    angle[:4] = torch.tensor([[0.0], [1e-10], [math.pi - 1e-9], [math.pi - 1e-4]], dtype=F64)
+    r = so3.exp(axis * angle)
+    torch.testing.assert_close(log_fast(r), so3.log(r), rtol=0, atol=1e-9)
+    torch.testing.assert_close(log_fast(r.float()), so3.log(r).float(), rtol=0, atol=1e-5)
