@@ -437,7 +437,7 @@ def test_bench_script_quick(capsys):
 def test_benchmark_quick_runs_and_reports(arm6):
     from kbmap_torch.ik.benchmark import format_rows, run_benchmark
 
-    rows = run_benchmark(("paper_2r",), n_targets=20, repeats=1, dtypes=(F64,))
+    rows = run_benchmark(("paper_2r",), n_targets=20, repeats=1, dtypes=(F64,), with_rtb=False)
     assert {(r.targets, r.solver.split()[0]) for r in rows} == {
         ("pose", "kbmap"), ("pose", "pk"), ("position", "kbmap"), ("position", "pk")
     }  # fmt: skip
@@ -656,3 +656,30 @@ def test_log_fast_matches_the_roma_log():
     r = so3.exp(axis * angle)
     torch.testing.assert_close(log_fast(r), so3.log(r), rtol=0, atol=1e-9)
     torch.testing.assert_close(log_fast(r.float()), so3.log(r).float(), rtol=0, atol=1e-5)
+
+
+def test_tracking_path_moves_at_most_1cm_and_2deg_per_step(arm6):
+    from kbmap_torch.ik.benchmark import tracking_path
+
+    q, poses = tracking_path(arm6, 60, seed=3)
+    assert q.shape == (60, 6) and poses.shape == (60, 4, 4)
+    torch.testing.assert_close(arm6.fk(q), poses)
+    dp = (poses[1:, :3, 3] - poses[:-1, :3, 3]).norm(dim=-1)
+    dr = torch.rad2deg(geodesic_angle(poses[1:, :3, :3], poses[:-1, :3, :3]))
+    assert float(dp.max()) <= 0.01 and float(dr.max()) <= 2.0
+    assert float(dp.mean()) > 0.002  # it does move
+    assert int(JointLimits(arm6, 6).violations(q).sum()) == 0
+
+
+def test_latency_rows_quick(arm6):
+    from kbmap_torch.ik.benchmark import format_latency_rows, run_latency
+
+    rows = run_latency(
+        ("paper_2r",), latency_targets=4, tracking_steps=6, repeats=1, with_rtb=False
+    )
+    assert [(r.mode, r.solver.split()[0]) for r in rows] == [
+        ("cold", "kbmap"),
+        ("tracking", "kbmap"),
+    ]
+    assert all(r.success_true == 1.0 and r.median_ms > 0 and r.limit_violations == 0 for r in rows)
+    assert "| robot | mode | solver |" in format_latency_rows(rows)
