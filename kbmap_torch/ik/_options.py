@@ -88,7 +88,8 @@ class Batching:
     gives up loads its target's next restart in place and a finished slot is masked, so an
     iteration has no data-dependent shapes and no host synchronisation. Only every
     ``compact_every`` iterations the solver looks at the batch on the host: it stops when no
-    slot is live and drops dead slots when fewer than half are live.
+    slot is live and drops dead slots when at most half are live (and at least 32 are dead:
+    below that an iteration costs the same with or without them).
     """
 
     parallel_restarts: int = 2
