@@ -7,6 +7,7 @@ restores the batch shape with :func:`unflatten`.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 
@@ -170,11 +171,15 @@ def _validate_eager(
             return
     except AttributeError:  # pragma: no cover - very old torch
         pass
-    finite = torch.isfinite(x).all()
     if columns is None or low is None or high is None:
-        if not bool(finite):
+        # One reduction: the sum is finite iff every entry is (or the sum overflowed, which
+        # the detailed check below then clears).
+        with torch.no_grad():
+            total = float(x.sum())
+        if not math.isfinite(total):
             check_finite(x, name)  # the detailed message
         return
+    finite = torch.isfinite(x).all()
     sub = x[..., list(columns)]
     lo, hi = low.to(sub), high.to(sub)
     inside = ((sub >= lo) & (sub <= hi)).all()
