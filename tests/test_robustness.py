@@ -432,12 +432,10 @@ def test_rotation_helpers_live_only_in_so3() -> None:
 
     root = Path(kbmap_torch.__file__).parent
     own = re.compile(r"^def (_?project_so3|_so3_exp|_so3_log|_skew|_vee|_hat|_polar\w*)\(", re.M)
-    # Known leftovers in files other helpers own (issue 13 moves them to so3 too).
-    allowed = {"ik/_model.py", "ik/_common.py"}
     found = []
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root).as_posix()
-        if rel in ("so3.py", "pose.py") or rel in allowed:
+        if rel in ("so3.py", "pose.py"):
             continue
         found += [f"{rel}: {m.group(0)}" for m in own.finditer(path.read_text())]
     assert not found, found
