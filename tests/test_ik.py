@@ -683,3 +683,123 @@ def test_latency_rows_quick(arm6):
     ]
     assert all(r.success_true == 1.0 and r.median_ms > 0 and r.limit_violations == 0 for r in rows)
     assert "| robot | mode | solver |" in format_latency_rows(rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 14: the small-problem (latency / tracking) loop against the general loop
+def _both(model, arm, **kw):
+    """The same solver twice: the lean small-problem loop and the general loop (reference)."""
+    fast = DampedLeastSquaresIK(model, joint_limits=arm, **kw)
+    general = DampedLeastSquaresIK(
+        model, joint_limits=arm, batching=Batching(small_rows=0), **kw
+    )
+    return fast, general
+
+
+def _at_bounds(arm, q):
+    """``q`` with its first and third non-continuous joints put on their upper/lower limits."""
+    q = q.clone()
+    q[:, 0] = arm.upper[0]
+    q[:, 2] = arm.lower[2]
+    return q
+
+
+@pytest.mark.parametrize("case", ["pose6", "pose6_two", "pos4", "pos4_far", "pose6_bounds"])
+def test_small_path_matches_the_general_loop_cold(arm6, pose6, arm4, pos4, case):
+    """Cold: the same restarts, the same iteration, so the same answer to round-off."""
+    if case.startswith("pose6"):
+        arm, model, n = arm6, pose6, (2 if case == "pose6_two" else 1)
+        q = _uniform(arm6, n, 50)
+        target = arm6.fk(_at_bounds(arm6, q) if case == "pose6_bounds" else q)
+    else:
+        arm, model = arm4, pos4
+        target = arm4.position(_at_bounds(arm4, _uniform(arm4, 1, 51)))
+        if case == "pos4_far":
+            target = torch.tensor([[0.9, 0.0, 0.1]], dtype=F64)  # out of reach: every restart fails
+    fast, general = _both(model, arm, num_restarts=8, seed=7, stopping=Stopping(max_iterations=30))
+    a, b = fast.solve(target), general.solve(target)
+    assert torch.equal(a.converged, b.converged) and torch.equal(a.converged_all, b.converged_all)
+    torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-9)
+    torch.testing.assert_close(a.q, b.q, rtol=0, atol=1e-9)
+    assert a.iterations == b.iterations
+    assert a.linear_solve_failures == b.linear_solve_failures
+    assert int(fast.limits.violations(a.q_all).sum()) == 0 and bool(torch.isfinite(a.q_all).all())
+    if case == "pos4_far":
+        assert not bool(a.converged_all.any())
+    else:
+        assert bool(a.converged.all())
+    # every field of the result, with the same shapes and dtypes
+    for f in dataclasses.fields(IKResult):
+        va, vb = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(va, torch.Tensor):
+            assert va.shape == vb.shape and va.dtype == vb.dtype, f.name
+
+
+@pytest.mark.parametrize("model_name", ["pose6", "pos4"])
+def test_small_path_warm_start_tracking(arm6, pose6, arm4, pos4, model_name):
+    """Warm start: q0 runs alone first; converged it is returned, on the general loop's branch;
+    a bad q0 falls back to the restarts."""
+    arm, model = (arm6, pose6) if model_name == "pose6" else (arm4, pos4)
+    fk = arm.fk if model_name == "pose6" else arm.position
+    fast, general = _both(model, arm, num_restarts=8, seed=2)
+    q_true = _uniform(arm, 6, 52)
+    q_true[3] = _at_bounds(arm, q_true[3:4])[0]
+    for k in range(q_true.shape[0]):
+        q0 = q_true[k] + 0.03
+        target = fk(q_true[k : k + 1])[0]
+        a, b = fast.solve(target, q0), general.solve(target, q0)
+        assert bool(a.converged) and bool(b.converged)
+        assert bool(a.converged_all[0])  # the warm start itself
+        assert torch.equal(a.q, a.q_all[0])
+        torch.testing.assert_close(a.q, b.q, rtol=0, atol=1e-9)  # restart 0's trajectory
+        assert int(fast.limits.violations(a.q_all).sum()) == 0
+        assert a.iterations <= b.iterations
+    # a warm start far from the solution: its few iterations give up, the restarts take over
+    target = fk(q_true[:1])[0]
+    bad_q0 = _at_bounds(arm, q_true[:1] * 0 + arm.lower)[0]  # a corner of the joint box
+    fast1, _ = _both(model, arm, num_restarts=8, seed=2, stopping=Stopping(max_iterations=3))
+    res = fast1.solve(target, bad_q0)
+    assert not bool(res.converged_all[0])  # 3 iterations from a corner are not enough
+    assert bool(torch.isfinite(res.q_all).all())
+    assert not torch.equal(res.q_all[1:], initial_configs(
+            fast1.limits, 1, 8, 2, bad_q0, ()
+        )[0, 1:])  # fmt: skip
+    # determinism per seed
+    a2 = fast.solve(fk(q_true[:1])[0], q_true[0] + 0.03)
+    a3 = fast.solve(fk(q_true[:1])[0], q_true[0] + 0.03)
+    assert torch.equal(a2.q_all, a3.q_all) and a2.iterations == a3.iterations
+
+
+def test_small_path_reported_convergence_is_independently_true(arm6, pose6):
+    """The independent check of test_every_reported_convergence_meets_the_tolerance, one target
+    per call (the small-problem loop), on the learned model and the true chain."""
+    targets = arm6.fk(_uniform(arm6, 6, 53))
+    for model in (pose6, ChainModel(arm6, "pose")):
+        solver = DampedLeastSquaresIK(model, joint_limits=arm6, num_restarts=8)
+        hits = 0
+        for t in targets:
+            res = solver.solve(t)
+            ep, er = _independent_errors(model, res.q_all, t.expand(8, 4, 4))
+            c = res.converged_all
+            assert bool((ep[c] <= 1e-3).all()) and bool((er[c] <= 1e-2).all())
+            torch.testing.assert_close(res.err_pos_all, ep, rtol=0, atol=1e-9)
+            torch.testing.assert_close(res.err_rot_all, er, rtol=0, atol=1e-7)
+            hits += int(res.converged)
+        assert hits >= 5
+
+
+def test_small_path_float32_learned_pose_model(arm6, pose6):
+    model = copy.deepcopy(pose6).float()
+    fast, general = _both(model, arm6, num_restarts=8, seed=1)
+    for t in arm6.fk(_uniform(arm6, 3, 54)).float():
+        a, b = fast.solve(t), general.solve(t)
+        assert torch.equal(a.converged_all, b.converged_all)
+        torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-4)
+        assert a.q.dtype == torch.float32
+
+
+def test_batching_small_rows_is_validated():
+    with pytest.raises(ValueError, match="small_rows"):
+        Batching(small_rows=-1)
+    with pytest.raises(ValueError, match="small_rows"):
+        Batching(small_rows=True)

@@ -36,6 +36,7 @@ from ._common import (
 )
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
+from ._small import run_small
 
 __all__ = ["DampedLeastSquaresIK"]
 
@@ -170,7 +171,10 @@ class DampedLeastSquaresIK(TaskMixin):
         q_all = q_init.clone()
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
-        if n:
+        if n and n * big_r <= self.batching.small_rows:
+            loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
+            failures += fl
+        elif n:
             loops = self._run(task, lim, q_init, q_all, failures)
         return finish(
             self.model,

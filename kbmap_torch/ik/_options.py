@@ -104,7 +104,16 @@ class Batching:
     ``fill_batch`` rows is checked every iteration: there a check costs less than the
     iteration it may save)."""
 
+    small_rows: int = 16
+    """A problem of at most this many rows (targets x restarts) runs the lean small-problem
+    loop (``ik/_small.py``: same iteration and answer, the fewest operators per iteration, a
+    warm start run alone first); ``0`` always uses the general loop."""
+
     def __post_init__(self) -> None:
+        if isinstance(self.small_rows, bool) or not isinstance(self.small_rows, int) or (
+            self.small_rows < 0
+        ):
+            raise ValueError(f"Batching.small_rows must be an int >= 0, got {self.small_rows!r}")
         _posint("Batching.parallel_restarts", self.parallel_restarts)
         _posint("Batching.fill_batch", self.fill_batch)
         _posint("Batching.compact_every", self.compact_every)

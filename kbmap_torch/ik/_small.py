@@ -1,0 +1,148 @@
+r"""The small-problem (latency / tracking) path of :class:`~kbmap_torch.ik.DampedLeastSquaresIK`.
+
+Same Levenberg-Marquardt iteration, same rules and the same answer as the general loop of
+``_dls.py`` (tested against it), written for a problem of a few rows (one target with its
+restarts, a warm-started tracking step), where every torch operator costs its fixed dispatch
+overhead whatever the batch size. So the loop keeps the fewest operators per iteration: all
+restarts of a target start together (one Python iteration count for every row, no reloads, no
+restart table, no per-iteration scatter into the result), the host looks at the batch every
+iteration (on the CPU a sync is cheaper than an iteration it may save), and the active-set
+re-solve runs only when some joint is actually held.
+
+Cost per iteration on ``m`` rows: one ``forward_and_jacobian`` on ``(m, d)``, one batched
+``d x d`` LU solve (two when a joint is held at a bound), ``O(m k d²)`` elementwise work, about
+30 operators outside the model plus one host sync.
+
+A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
+launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
+iterations, and the warm start is returned (as by the general loop: a converged restart 0
+wins).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ._common import JointLimits, Task, pose_step_terms
+from ._model import evaluate
+
+__all__ = ["run_small"]
+
+
+def run_small(
+    solver: Any, task: Task, lim: JointLimits, q_init: Tensor, q_all: Tensor, warm: bool
+) -> tuple[int, int]:
+    """Writes every restart's final ``q`` into ``q_all (n, R, d)``; ``(iterations, failures)``.
+
+    ``warm``: restart 0 is a warm start, run alone first (the others only for the targets whose
+    warm start gave up).
+    """
+    n, big_r, d = q_init.shape
+    loops = failures = 0
+    todo: Tensor | None = None  # targets still to solve (None: all)
+    r0 = 0
+    if warm:
+        q, conv, it, fl = _lean(solver, task, lim, q_init[:, 0], None, 1)
+        q_all[:, 0] = q
+        loops, failures, r0 = it, fl, 1
+        if big_r == 1 or bool(conv.all()):
+            return loops, failures
+        todo = torch.nonzero(~conv).flatten()
+    rows = q_init[:, r0:] if todo is None else q_init[todo, r0:]
+    m_t = rows.shape[0]
+    q, _, it, fl = _lean(solver, task, lim, rows.reshape(-1, d), todo, big_r - r0)
+    q = q.reshape(m_t, big_r - r0, d)
+    if todo is None:
+        q_all[:, r0:] = q
+    else:
+        q_all[todo, r0:] = q
+    return loops + it, failures + fl
+
+
+def _lean(
+    solver: Any, task: Task, lim: JointLimits, q: Tensor, todo: Tensor | None, per: int
+) -> tuple[Tensor, Tensor, int, int]:
+    """LM on rows ``q (t·per, d)``: ``per`` restarts of each target ``todo`` (``None``: all,
+    in order), target-major. Returns ``(q, converged per target (t,), iterations, failures)``;
+    a target stops when one of its rows converged, a row when it gives up."""
+    dmp, stop = solver.damping, solver.stopping
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    m, d = q.shape
+    t_n = m // per
+    y = task.y if todo is None else task.y[todo]
+    rot = task.rot if (task.rot is None or todo is None) else task.rot[todo]
+    if per > 1:
+        y = y.repeat_interleave(per, 0)
+        rot = rot.repeat_interleave(per, 0) if rot is not None else None
+    w = task.weight_geometric
+    wcol = w[:, None]
+    rel_floor = 100.0 * torch.finfo(q.dtype).eps
+    lam_min = max(dmp.minimum, rel_floor)
+    bounded = lim.bounded
+    if bounded:
+        lo_b = lim.clamp_lo + lim.bound_tol
+        hi_b = lim.clamp_hi - lim.bound_tol
+
+    def terms(qq: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        f, jac = evaluate(solver.model, qq)
+        e, je, ep, er = pose_step_terms(f, jac, y, rot)
+        return e, je, ep, er, (e * e * w).sum(-1)
+
+    e, je, ep, er, cost = terms(q)
+    live = cost < math.inf  # a non-finite start gives up at once (NaN compares False)
+    lam = torch.full((m,), dmp.initial, dtype=q.dtype, device=q.device)
+    stall = torch.zeros(m, dtype=torch.long, device=q.device)
+    fails = torch.zeros((), dtype=torch.long, device=q.device)
+    conv_t = torch.zeros(t_n, dtype=torch.bool, device=q.device)
+    it = 0
+    while True:
+        conv = (ep <= pos_tol) & (er <= rot_tol) & live
+        failed = ~conv & ((lam > dmp.maximum) | (stall >= stop.stall_patience))
+        if it >= stop.max_iterations:
+            failed = ~conv
+        if per == 1:
+            conv_t = conv_t | conv
+            live = live & ~conv & ~failed
+        else:
+            conv_t = conv_t | conv.view(t_n, per).any(1)
+            live = live & ~conv_t.repeat_interleave(per) & ~failed
+        if not bool(live.any()):
+            break
+        # ---- the damped step (as _dls._damped_step)
+        jw = je * wcol
+        a_mat = je.mT @ jw  # JᵀWJ
+        g = jw.mT @ e[:, :, None]  # (m, d, 1) JᵀWe
+        diag = a_mat.diagonal(dim1=-2, dim2=-1)
+        floor = dmp.floor + rel_floor * diag.amax(dim=-1, keepdim=True)
+        h = a_mat + torch.diag_embed(lam[:, None] * diag + floor)
+        sol, info = torch.linalg.solve_ex(h, g)
+        dq = sol[:, :, 0]
+        if bounded:
+            held = ((q <= lo_b) & (dq < 0)) | ((q >= hi_b) & (dq > 0))
+            if bool(held.any()):
+                free = (~held).to(dq.dtype)
+                h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+                sol_r, info_r = torch.linalg.solve_ex(h_r, g * free[:, :, None])
+                info = info | info_r
+                dq = sol_r[:, :, 0] * free
+        ok = (info == 0) & torch.isfinite(dq).all(dim=-1)
+        fails += (~ok & live).sum()
+        q_try = lim.project(q + torch.where(ok[:, None], dq, 0.0))
+        e_t, je_t, ep_t, er_t, cost_t = terms(q_try)
+        accept = ok & (cost_t < cost) & live
+        rel = (cost - cost_t) / cost
+        a1 = accept[:, None]
+        q = torch.where(a1, q_try, q)
+        e = torch.where(a1, e_t, e)
+        je = torch.where(a1[:, :, None], je_t, je)
+        ep = torch.where(accept, ep_t, ep)
+        er = torch.where(accept, er_t, er)
+        cost = torch.where(accept, cost_t, cost)
+        lam = torch.where(accept, torch.clamp(lam * dmp.decrease, min=lam_min), lam * dmp.increase)
+        stall = torch.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
+        it += 1
+    return q, conv_t, it + 1, int(fails)
