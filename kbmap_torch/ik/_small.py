@@ -46,7 +46,10 @@ def run_small(
     todo: Tensor | None = None  # targets still to solve (None: all)
     r0 = 0
     if warm:
-        q, conv, it, fl = _lean(solver, task, lim, q_init[:, 0], None, 1)
+        if n == 1:
+            q, conv, it, fl = _lean_one(solver, task, lim, q_init[:, 0])
+        else:
+            q, conv, it, fl = _lean(solver, task, lim, q_init[:, 0], None, 1)
         q_all[:, 0] = q
         loops, failures, r0 = it, fl, 1
         if big_r == 1 or bool(conv.all()):
@@ -61,6 +64,79 @@ def run_small(
     else:
         q_all[todo, r0:] = q
     return loops + it, failures + fl
+
+
+def _lean_one(
+    solver: Any, task: Task, lim: JointLimits, q: Tensor
+) -> tuple[Tensor, Tensor, int, int]:
+    """:func:`_lean` for one row ``q (1, d)`` of target 0 (a tracking step's warm start): the
+    damping, the counters and the acceptance test are Python scalars (one host sync per
+    iteration reads ``err_pos, err_rot, cost`` at once), the state is replaced, not masked."""
+    dmp, stop = solver.damping, solver.stopping
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    y, rot = task.y, task.rot
+    w = task.weight_geometric
+    wcol = w[:, None]
+    rel_floor = 100.0 * torch.finfo(q.dtype).eps
+    lam_min = max(dmp.minimum, rel_floor)
+    bounded = lim.bounded
+    if bounded:
+        lo_b = lim.clamp_lo + lim.bound_tol
+        hi_b = lim.clamp_hi - lim.bound_tol
+
+    def terms(qq: Tensor) -> tuple[Tensor, Tensor, float, float, float]:
+        f, jac = evaluate(solver.model, qq)
+        e, je, ep, er = pose_step_terms(f, jac, y, rot)
+        ep_f, er_f, cost_f = torch.cat([ep, er, (e * e * w).sum(-1)]).tolist()
+        return e, je, ep_f, er_f, cost_f
+
+    def on_bound(qq: Tensor) -> bool:  # is any clamped joint on a bound (to round-off)?
+        return bounded and bool(((qq <= lo_b) | (qq >= hi_b)).any())
+
+    e, je, ep, er, cost = terms(q)
+    conv = False
+    it = fails = 0
+    if cost < math.inf:  # else: a non-finite start gives up at once (NaN compares False)
+        lam, stall = dmp.initial, 0
+        at_bound = on_bound(q)
+        while True:
+            if ep <= pos_tol and er <= rot_tol:
+                conv = True
+                break
+            if it >= stop.max_iterations or lam > dmp.maximum or stall >= stop.stall_patience:
+                break
+            jw = je * wcol
+            a_mat = je.mT @ jw  # JᵀWJ
+            g = jw.mT @ e[:, :, None]  # JᵀWe
+            diag = a_mat.diagonal(dim1=-2, dim2=-1)
+            floor = dmp.floor + rel_floor * diag.amax(dim=-1, keepdim=True)
+            h = a_mat + torch.diag_embed(lam * diag + floor)
+            sol, info = torch.linalg.solve_ex(h, g)
+            dq = sol[:, :, 0]
+            if at_bound:
+                held = ((q <= lo_b) & (dq < 0)) | ((q >= hi_b) & (dq > 0))
+                if bool(held.any()):
+                    free = (~held).to(dq.dtype)
+                    h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+                    sol_r, info_r = torch.linalg.solve_ex(h_r, g * free[:, :, None])
+                    info = info | info_r
+                    dq = sol_r[:, :, 0] * free
+            it += 1
+            if not bool((info == 0) & torch.isfinite(dq).all()):
+                fails += 1
+                lam, stall = lam * dmp.increase, stall + 1  # a rejected step
+                continue
+            q_try = lim.project(q + dq)
+            e_t, je_t, ep_t, er_t, cost_t = terms(q_try)
+            if cost_t < cost:
+                rel = (cost - cost_t) / cost
+                q, e, je, ep, er, cost = q_try, e_t, je_t, ep_t, er_t, cost_t
+                lam = max(lam * dmp.decrease, lam_min)
+                stall = stall + 1 if rel < stop.stall_tol else 0
+                at_bound = on_bound(q)
+            else:
+                lam, stall = lam * dmp.increase, stall + 1
+    return q, torch.tensor([conv], device=q.device), it + 1, fails
 
 
 def _lean(
