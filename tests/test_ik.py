@@ -431,7 +431,8 @@ def test_bench_script_quick(capsys):
     assert mod.main(["--quick", "--robots", "paper_2r", "--targets", "10"]) == 0
     out = capsys.readouterr().out
     # pose/position x (float32, float64, pk, ik_LM if installed) + cold/tracking x solvers
-    assert out.count("| paper_2r |") in (8, 12)
+    # (ours: small-problem and general loop)
+    assert out.count("| paper_2r |") in (10, 14)
 
 
 def test_benchmark_quick_runs_and_reports(arm6):
@@ -677,11 +678,17 @@ def test_latency_rows_quick(arm6):
     rows = run_latency(
         ("paper_2r",), latency_targets=4, tracking_steps=6, repeats=1, with_rtb=False
     )
-    assert [(r.mode, r.solver.split()[0]) for r in rows] == [
-        ("cold", "kbmap"),
-        ("tracking", "kbmap"),
+    assert [(r.mode, r.solver) for r in rows] == [
+        ("cold", "kbmap DLS (learned)"),
+        ("tracking", "kbmap DLS (learned)"),
+        ("cold", "kbmap DLS (learned, general loop)"),
+        ("tracking", "kbmap DLS (learned, general loop)"),
     ]
     assert all(r.success_true == 1.0 and r.median_ms > 0 and r.limit_violations == 0 for r in rows)
+    # operators counted, some of them in the model, fewer on the small-problem loop
+    assert all(r.ops_per_call and 0 < r.model_op_share < 1 for r in rows)
+    assert rows[0].ops_per_call < rows[2].ops_per_call
+    assert rows[1].ops_per_call < rows[3].ops_per_call
     assert "| robot | mode | solver |" in format_latency_rows(rows)
 
 

@@ -21,10 +21,14 @@ What ``scripts/bench_ik.py`` prints (and its test runs in ``quick`` mode). For e
 4. check every returned solution on the TRUE chain with the limits enforced: position/rotation
    error, success, limit violations.
 
-Two latency rows per arm (pose targets, ``latency_targets`` of them, medians per call over
-interleaved rounds): *cold* — one target per call, ``restarts`` restarts (float32); *tracking* —
-a target path moving at most 1 cm and 2° per step, each call warm-started with the previous
-solution (``q0`` for ours, ``q0`` for ``ik_LM``).
+Two latency rows per arm and solver (pose targets, ``latency_targets`` of them, medians per
+call over interleaved rounds): *cold* — one target per call, ``restarts`` restarts (float32);
+*tracking* — a target path moving at most 1 cm and 2° per step, each call warm-started with the
+previous solution (``q0`` for ours, ``q0`` for ``ik_LM``). Ours runs twice: the small-problem
+loop it picks for such calls and the general loop (``Batching(small_rows=0)``), the reference
+the small one is measured against in the same run; for both the aten operators per call
+(median over the first calls, counted by ``torch.profiler``: a measure independent of the
+machine's load) and the share of them inside the model's ``forward_and_jacobian``/``forward``.
 
 Position-only targets: our solver gets ``(N, 3)`` targets; pk has no position-only mode, so
 it runs with ``orientation_weight=0`` and ``rot_tolerance=1e9`` (so that its convergence test
@@ -49,6 +53,7 @@ from torch import Tensor
 from ..layer import KBMapLayer
 from ._common import geodesic_angle
 from ._dls import DampedLeastSquaresIK
+from ._options import Batching
 
 __all__ = [
     "BenchRow",
@@ -341,6 +346,8 @@ class LatencyRow:
     limit_violations: int
     median_ms: float
     p90_ms: float
+    ops_per_call: float | None = None
+    model_op_share: float | None = None
 
 
 def tracking_path(
@@ -407,6 +414,10 @@ def run_latency(
         solver = DampedLeastSquaresIK(
             model, joint_limits=robot, num_restarts=restarts, pos_tol=pos_tol, rot_tol=rot_tol
         )
+        general = DampedLeastSquaresIK(
+            model, joint_limits=robot, num_restarts=restarts, pos_tol=pos_tol, rot_tol=rot_tol,
+            batching=Batching(small_rows=0),
+        )  # fmt: skip
         ets = rtb_chain(name, robot, log) if rtb_ok else None
         gen = torch.Generator().manual_seed(seed + 2)
         lo, hi = robot.lower.double(), robot.upper.double()
@@ -418,17 +429,29 @@ def run_latency(
         def ours(t: Tensor, q0: Tensor | None, solver: Any = solver) -> Tensor:
             return solver.solve(t.float(), q0).q  # type: ignore[no-any-return]
 
+        def ours_general(t: Tensor, q0: Tensor | None, solver: Any = general) -> Tensor:
+            return solver.solve(t.float(), q0).q  # type: ignore[no-any-return]
+
         def rtb(t: Tensor, q0: Tensor | None, ets: Any = ets) -> Tensor:
             q0n = q0.double().numpy() if q0 is not None else None
             sol = _rtb_solve(ets, t.double().numpy(), "pose", pos_tol, q0=q0n)
             return torch.from_numpy(np.asarray(sol.q, dtype=np.float64).copy())
 
         fns: dict[tuple[str, str], Callable[[], tuple[Tensor, list[float]]]] = {}
-        for sname, one in (("kbmap DLS (learned)", ours), ("rtb ik_LM (true, C++)", rtb)):
+        ops: dict[tuple[str, str], tuple[float, float]] = {}
+        for sname, one in (
+            ("kbmap DLS (learned)", ours),
+            ("kbmap DLS (learned, general loop)", ours_general),
+            ("rtb ik_LM (true, C++)", rtb),
+        ):
             if sname.startswith("rtb") and ets is None:
                 continue
             fns[("cold", sname)] = functools.partial(_per_call, one, cold_t, None, seed)
             fns[("tracking", sname)] = functools.partial(_per_call, one, path_t, q_path[0], seed)
+            if sname.startswith("kbmap"):
+                with torch.no_grad():
+                    ops[("cold", sname)] = _ops_per_call(one, cold_t[:5], None)
+                    ops[("tracking", sname)] = _ops_per_call(one, path_t[:6], q_path[0])
         per_call: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
         all_calls: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
         last: dict[tuple[str, str], Tensor] = {}
@@ -459,6 +482,8 @@ def run_latency(
                     limit_violations=viol,
                     median_ms=1e3 * statistics.median(per_call[(mode, sname)]),
                     p90_ms=1e3 * allt[int(0.9 * (len(allt) - 1))],
+                    ops_per_call=ops[(mode, sname)][0] if (mode, sname) in ops else None,
+                    model_op_share=ops[(mode, sname)][1] if (mode, sname) in ops else None,
                 )
             )
         if log:
@@ -489,17 +514,67 @@ def _per_call(
     return torch.stack(qs), ts
 
 
+def _ops_per_call(
+    solve_one: Callable[[Tensor, Tensor | None], Tensor],
+    targets: Tensor,
+    q_start: Tensor | None,
+) -> tuple[float, float]:
+    """``(median aten operators per call, median share of them inside the model)`` over the calls
+    ``targets[1:]`` (the first call warms caches up), counted by ``torch.profiler``: top-level
+    aten operators, and those below a ``forward_and_jacobian``/``forward`` of the model."""
+    from torch.profiler import profile, record_function
+
+    counts, shares = [], []
+    q = q_start
+    orig_fj, orig_fwd = KBMapLayer.forward_and_jacobian, KBMapLayer.forward
+
+    def fj(self: Any, theta: Tensor) -> Any:
+        with record_function("model"):
+            return orig_fj(self, theta)
+
+    def fwd(self: Any, theta: Tensor) -> Any:
+        with record_function("model"):
+            return orig_fwd(self, theta)
+
+    try:
+        KBMapLayer.forward_and_jacobian = fj  # type: ignore[method-assign]
+        KBMapLayer.forward = fwd  # type: ignore[method-assign]
+        for i, t in enumerate(targets):
+            with profile() as prof:
+                sol = solve_one(t, q)
+            if q_start is not None:
+                q = sol
+            if i == 0:
+                continue
+            top = model = 0
+            for e in prof.events():
+                if not e.name.startswith("aten::"):
+                    continue
+                p = e.cpu_parent
+                if p is None or not p.name.startswith("aten::"):
+                    top += 1
+                    model += int(p is not None and p.name == "model")
+            counts.append(top)
+            shares.append(model / max(top, 1))
+    finally:
+        KBMapLayer.forward_and_jacobian = orig_fj  # type: ignore[method-assign]
+        KBMapLayer.forward = orig_fwd  # type: ignore[method-assign]
+    return float(statistics.median(counts)), float(statistics.median(shares))
+
+
 def format_latency_rows(rows: Sequence[LatencyRow]) -> str:
     """The latency table (GitHub markdown)."""
     headers = [
         "robot", "mode", "solver", "dtype", "calls", "success (true chain)", "limit viol.",
-        "median per call [ms]", "p90 [ms]",
+        "median per call [ms]", "p90 [ms]", "aten ops / call", "in the model",
     ]  # fmt: skip
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     for r in rows:
         cells = [
             r.robot, r.mode, r.solver, r.dtype, str(r.calls), f"{100 * r.success_true:.1f}%",
             str(r.limit_violations), f"{r.median_ms:.3f}", f"{r.p90_ms:.3f}",
+            "-" if r.ops_per_call is None else f"{r.ops_per_call:.0f}",
+            "-" if r.model_op_share is None else f"{100 * r.model_op_share:.0f}%",
         ]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
