@@ -37,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=None, help="interleaved rounds (default 5)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--no-rtb", action="store_true", help="skip the Robotics Toolbox rows")
+    p.add_argument("--latency-only", action="store_true", help="only the latency rows")
     p.add_argument("--json", default=None, help="also write the rows as JSON to this path")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -58,11 +59,13 @@ def main(argv: list[str] | None = None) -> int:
     def log(s: str) -> None:
         print("#", s, flush=True)
 
-    rows = run_benchmark(
-        robots, n_targets=n, restarts=args.restarts, repeats=repeats,
-        with_rtb=not args.no_rtb, log=log,
-    )  # fmt: skip
-    print(format_rows(rows))
+    rows = []
+    if not args.latency_only:
+        rows = run_benchmark(
+            robots, n_targets=n, restarts=args.restarts, repeats=repeats,
+            with_rtb=not args.no_rtb, log=log,
+        )  # fmt: skip
+        print(format_rows(rows))
     print(
         f"\n# latency: pose targets, one per call; cold = {args.latency_restarts} restarts, "
         f"{n_lat} random targets; tracking = a path moving <= 1 cm / 2 deg per step, q0 = the "
