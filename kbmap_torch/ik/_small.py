@@ -156,6 +156,7 @@ def _lean(
         rot = rot.repeat_interleave(per, 0) if rot is not None else None
     w = task.weight_geometric
     wcol = w[:, None]
+    pose = task.rot is not None
     rel_floor = 100.0 * torch.finfo(q.dtype).eps
     lam_min = max(dmp.minimum, rel_floor)
     bounded = lim.bounded
@@ -176,16 +177,19 @@ def _lean(
     conv_t = torch.zeros(t_n, dtype=torch.bool, device=q.device)
     it = 0
     while True:
-        conv = (ep <= pos_tol) & (er <= rot_tol) & live
-        failed = ~conv & ((lam > dmp.maximum) | (stall >= stop.stall_patience))
+        conv = (ep <= pos_tol) & live
+        if pose:
+            conv = conv & (er <= rot_tol)
         if it >= stop.max_iterations:
-            failed = ~conv
+            go = torch.zeros_like(live)
+        else:  # running on: live, not converged, not given up
+            go = live & ~conv & (lam <= dmp.maximum) & (stall < stop.stall_patience)
         if per == 1:
             conv_t = conv_t | conv
-            live = live & ~conv & ~failed
+            live = go
         else:
             conv_t = conv_t | conv.view(t_n, per).any(1)
-            live = live & ~conv_t.repeat_interleave(per) & ~failed
+            live = (go.view(t_n, per) & ~conv_t[:, None]).view(m)
         if not bool(live.any()):
             break
         # ---- the damped step (as _dls._damped_step)
@@ -206,8 +210,10 @@ def _lean(
                 info = info | info_r
                 dq = sol_r[:, :, 0] * free
         ok = (info == 0) & torch.isfinite(dq).all(dim=-1)
-        fails += (~ok & live).sum()
-        q_try = lim.project(q + torch.where(ok[:, None], dq, 0.0))
+        if not bool(ok.all()):  # a failed solve: a rejected step (counted on live rows)
+            fails += (~ok & live).sum()
+            dq = torch.where(ok[:, None], dq, 0.0)
+        q_try = lim.project(q + dq)
         e_t, je_t, ep_t, er_t, cost_t = terms(q_try)
         accept = ok & (cost_t < cost) & live
         rel = (cost - cost_t) / cost
