@@ -110,8 +110,10 @@ class Batching:
     warm start run alone first); ``0`` always uses the general loop."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.small_rows, bool) or not isinstance(self.small_rows, int) or (
-            self.small_rows < 0
+        if (
+            isinstance(self.small_rows, bool)
+            or not isinstance(self.small_rows, int)
+            or (self.small_rows < 0)
         ):
             raise ValueError(f"Batching.small_rows must be an int >= 0, got {self.small_rows!r}")
         _posint("Batching.parallel_restarts", self.parallel_restarts)
