@@ -9,9 +9,12 @@ restart table, no per-iteration scatter into the result), the host looks at the 
 iteration (on the CPU a sync is cheaper than an iteration it may save), and the active-set
 re-solve runs only when some joint is actually held.
 
-Cost per iteration on ``m`` rows: one ``forward_and_jacobian`` on ``(m, d)``, one batched
-``d x d`` LU solve (two when a joint is held at a bound), ``O(m k d²)`` elementwise work, about
-30 operators outside the model plus one host sync.
+Cost per iteration on ``m`` rows: one ``forward_and_jacobian`` on ``(m, d)``, the geometric
+residual and its Jacobian (``pose_step_terms``), one batched ``d x d`` LU solve (two when a joint
+is held at a bound), ``O(m k d²)`` elementwise work and the acceptance masks (no gather, scatter
+or concatenation in the loop), plus one or two host syncs; a single warm-started row keeps its
+damping, counters and acceptance test as Python scalars (no masks at all). Operator counts per
+call beside the general loop's: ``scripts/bench_ik.py`` (latency rows).
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
@@ -209,13 +212,16 @@ def _lean(
                 sol_r, info_r = torch.linalg.solve_ex(h_r, g * free[:, :, None])
                 info = info | info_r
                 dq = sol_r[:, :, 0] * free
-        ok = (info == 0) & torch.isfinite(dq).all(dim=-1)
-        if not bool(ok.all()):  # a failed solve: a rejected step (counted on live rows)
+        accept = live
+        if bool(info.any()) or not bool(torch.isfinite(dq).all()):
+            # a failed solve: a rejected step (counted on live rows)
+            ok = (info == 0) & torch.isfinite(dq).all(dim=-1)
             fails += (~ok & live).sum()
             dq = torch.where(ok[:, None], dq, 0.0)
+            accept = accept & ok
         q_try = lim.project(q + dq)
         e_t, je_t, ep_t, er_t, cost_t = terms(q_try)
-        accept = ok & (cost_t < cost) & live
+        accept = accept & (cost_t < cost)
         rel = (cost - cost_t) / cost
         a1 = accept[:, None]
         q = torch.where(a1, q_try, q)
