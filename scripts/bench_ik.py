@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import torch
@@ -77,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         restarts=args.latency_restarts, repeats=repeats, with_rtb=not args.no_rtb, log=log,
     )  # fmt: skip
     print(format_latency_rows(lat))
+    if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
+        print("# load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"batch": rows_as_dicts(rows), "latency": rows_as_dicts(lat)}, fh, indent=2)
