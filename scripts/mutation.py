@@ -1,0 +1,173 @@
+#!/usr/bin/env python
+"""Mutation testing of the core modules with mutmut 3, one module group at a time.
+
+Usage: python scripts/mutation.py [GROUP ...] [--max-children N] [--out PATH] [--list]
+
+mutmut reads one ``[tool.mutmut]`` table, so one plain ``mutmut run`` would try every mutant
+against every test that reaches the mutated function (a basis mutant against the whole IK
+suite). Here each group of ``[tool.mutmut.groups]`` in pyproject.toml names its modules and
+the fast tests that are meant to check them; each group runs in its own ``mutants/<group>``
+copy with that test selection (mutmut's own per-function coverage then narrows it further).
+The base ``[tool.mutmut]`` keys (source paths, pytest arguments, timeouts) apply to all groups.
+
+Prints, per module, killed / total and the surviving mutants (``mutmut show NAME`` inside
+``mutants/<group>`` shows a diff; run ``mutmut`` there with ``--mutants-dir`` unsupported, so
+use this script's ``--show``). Torch runs one thread per worker (the workers are the
+parallelism). Cost: minutes per group; the whole set about 30 minutes on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+ROOT = Path(__file__).resolve().parent.parent
+# exit code -> status, as mutmut.stats.status_by_exit_code (restated: read without importing
+# mutmut, whose import loads its configuration)
+KILLED = {1, 3, 36, -24, 24, 152, 255, 37}  # killed, timeout (counted as killed), type check
+SURVIVED = {0}
+NO_TESTS = {5, 33}
+
+
+def load_groups() -> dict[str, dict[str, list[str]]]:
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text("utf-8"))
+    groups = data["tool"]["mutmut"]["groups"]
+    for name, g in groups.items():
+        if not g.get("modules") or not g.get("tests"):
+            raise SystemExit(f"[tool.mutmut.groups.{name}] needs 'modules' and 'tests'")
+    return groups
+
+
+def run_child(group: str, max_children: int, show: list[str]) -> int:
+    """Inside the child process: configure mutmut for one group and run it (or show mutants)."""
+    import mutmut.configuration as mc
+
+    g = load_groups()[group]
+    base = mc._load_config()
+    mutants_dir = Path("mutants") / group
+    cfg = dataclasses.replace(
+        base,
+        only_mutate=list(g["modules"]),
+        pytest_add_cli_args_test_selection=list(g["tests"]) + list(g.get("pytest_args", [])),
+        mutants_dir=mutants_dir,
+        resolved_mutated_source_paths=[
+            (Path.cwd().resolve() / mutants_dir / p).resolve() for p in base.source_paths
+        ],
+        log_file_path=str(mutants_dir / "mutmut-debug.log"),
+    )
+    mc._config = cfg
+    from mutmut.__main__ import cli
+
+    if show:
+        for name in show:
+            cli(["show", name], standalone_mode=False)
+        return 0
+    cli(["run", "--max-children", str(max_children)], standalone_mode=False)
+    return 0
+
+
+def summarise(group: str, modules: list[str]) -> list[dict[str, object]]:
+    rows = []
+    for meta in sorted((ROOT / "mutants" / group).rglob("*.py.meta")):
+        rel = meta.relative_to(ROOT / "mutants" / group).as_posix()[: -len(".meta")]
+        codes = json.loads(meta.read_text("utf-8"))["exit_code_by_key"]
+        killed = sorted(k for k, c in codes.items() if c in KILLED)
+        survived = sorted(k for k, c in codes.items() if c in SURVIVED)
+        no_tests = sorted(k for k, c in codes.items() if c in NO_TESTS)
+        other = sorted(
+            f"{k} ({c})" for k, c in codes.items() if c not in KILLED | SURVIVED | NO_TESTS
+        )
+        rows.append(
+            {
+                "group": group,
+                "module": rel,
+                "total": len(codes),
+                "killed": len(killed),
+                "survived": survived,
+                "no_tests": no_tests,
+                "other": other,
+            }
+        )
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("groups", nargs="*", help="groups to run (default: all)")
+    ap.add_argument("--max-children", type=int, default=2)
+    ap.add_argument("--out", type=Path, help="also write the summary here")
+    ap.add_argument("--list", action="store_true", help="list the groups and exit")
+    ap.add_argument("--summary-only", action="store_true", help="summarise earlier runs")
+    ap.add_argument("--show", nargs="+", metavar="MUTANT", help="diff of mutants (one group)")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    os.chdir(ROOT)
+    if args.child:
+        return run_child(args.child, args.max_children, args.show or [])
+    groups = load_groups()
+    if args.list:
+        for name, g in groups.items():
+            print(f"{name}: {' '.join(g['modules'])}  <-  {' '.join(g['tests'])}")
+        return 0
+    chosen = args.groups or list(groups)
+    unknown = [g for g in chosen if g not in groups]
+    if unknown:
+        raise SystemExit(f"unknown group(s) {unknown}; known: {list(groups)}")
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    if args.show:
+        if len(chosen) != 1:
+            raise SystemExit("--show needs exactly one group")
+        cmd = [sys.executable, __file__, "--child", chosen[0], "--show", *args.show]
+        return subprocess.call(cmd, env=env)
+    seconds: dict[str, float] = {}
+    for name in chosen:
+        if args.summary_only:
+            continue
+        t0 = time.perf_counter()
+        cmd = [sys.executable, __file__, "--child", name, "--max-children", str(args.max_children)]
+        print(f"== {name}: {' '.join(groups[name]['modules'])}", flush=True)
+        rc = subprocess.call(cmd, env=env)
+        seconds[name] = time.perf_counter() - t0
+        if rc != 0:
+            print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr)
+            return rc
+    lines = ["module                          killed / total   score  survived  no tests"]
+    details = []
+    for name in chosen:
+        for r in summarise(name, groups[name]["modules"]):
+            total, killed = int(r["total"]), int(r["killed"])  # type: ignore[call-overload]
+            surv, nt = r["survived"], r["no_tests"]
+            assert isinstance(surv, list) and isinstance(nt, list)
+            tested = total - len(nt)
+            score = 100.0 * killed / tested if tested else float("nan")
+            lines.append(
+                f"{r['module']:<32}{killed:>6} / {total:<6}{score:>7.1f}%{len(surv):>9}{len(nt):>10}"
+            )
+            if surv or nt or r["other"]:
+                details.append(f"\n{r['module']} (group {name}):")
+                details += [f"  survived: {k}" for k in surv]
+                details += [f"  no tests: {k}" for k in nt]
+                details += [f"  other:    {k}" for k in r["other"]]  # type: ignore[attr-defined]
+    if seconds:
+        lines.append("wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in seconds.items()))
+    text = "\n".join(lines + details) + "\n"
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text, "utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
