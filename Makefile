@@ -38,5 +38,13 @@ test: lint typecheck pytest
 demo: $(STAMP)
 	$(PY) -m kbmap_torch.cli demo --out $(DEMO_OUT)
 
+# Mutation testing of the core modules (about 30 min on two cores; not part of `make test`).
+# `make mutation GROUPS=fit` runs one group (scripts/mutation.py --list names them); the
+# summary goes to mutants/summary.txt (docs/benchmarks/mutation.txt is a judged copy).
+.PHONY: mutation
+mutation: $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[mutation]"
+	nice -n 10 $(PY) scripts/mutation.py $(GROUPS) --out mutants/summary.txt
+
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .mypy_cache .ruff_cache

@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Mutation testing of the core modules with mutmut 3, one module group at a time.
 
-Usage: python scripts/mutation.py [GROUP ...] [--max-children N] [--out PATH] [--list]
+Usage: python scripts/mutation.py [GROUP ...] [--max-children N] [--out PATH] [--keep]
+       python scripts/mutation.py --list | --summary-only | GROUP --show MUTANT ...
 
 mutmut reads one ``[tool.mutmut]`` table, so one plain ``mutmut run`` would try every mutant
 against every test that reaches the mutated function (a basis mutant against the whole IK
@@ -10,10 +11,11 @@ the fast tests that are meant to check them; each group runs in its own ``mutant
 copy with that test selection (mutmut's own per-function coverage then narrows it further).
 The base ``[tool.mutmut]`` keys (source paths, pytest arguments, timeouts) apply to all groups.
 
-Prints, per module, killed / total and the surviving mutants (``mutmut show NAME`` inside
-``mutants/<group>`` shows a diff; run ``mutmut`` there with ``--mutants-dir`` unsupported, so
-use this script's ``--show``). Torch runs one thread per worker (the workers are the
-parallelism). Cost: minutes per group; the whole set about 30 minutes on two cores.
+Prints, per module, killed / total and the surviving mutants (``GROUP --show NAME`` prints
+one as a diff). Each group starts from a fresh copy unless ``--keep`` (then mutmut resumes and
+keeps earlier results). Timeouts count as killed. Torch runs one thread per worker (the
+workers are the parallelism). Cost: minutes per group; the whole set about 30 minutes on two
+cores.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -109,6 +112,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, help="also write the summary here")
     ap.add_argument("--list", action="store_true", help="list the groups and exit")
     ap.add_argument("--summary-only", action="store_true", help="summarise earlier runs")
+    ap.add_argument("--keep", action="store_true", help="resume in the existing mutants/ copy")
     ap.add_argument("--show", nargs="+", metavar="MUTANT", help="diff of mutants (one group)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -134,6 +138,8 @@ def main() -> int:
     for name in chosen:
         if args.summary_only:
             continue
+        if not args.keep:
+            shutil.rmtree(ROOT / "mutants" / name, ignore_errors=True)
         t0 = time.perf_counter()
         cmd = [sys.executable, __file__, "--child", name, "--max-children", str(args.max_children)]
         print(f"== {name}: {' '.join(groups[name]['modules'])}", flush=True)
