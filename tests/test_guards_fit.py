@@ -5,9 +5,9 @@ Here the scores are computed from scratch (no code shared with kbmap_torch/fit.p
 an explicit solve of the normal equations gives the hat matrix ``H = W (WᵀW + λI)⁻¹ Wᵀ``, the
 GCV score is ``m ||(I - H) P||² / (m - tr H)²`` and the leave-one-out score refits without each
 sample in turn. The candidates are the documented ones: λ = 0 and ``s_max² · 10^k`` for 81
-values of ``k`` evenly spaced in ``[-30, 0]``, then a refinement between the best point's two
-neighbours. So the chosen λ must lie between those neighbours and score no worse than the best
-grid point.
+values of ``k`` evenly spaced in ``[-30, 0]``, then a refinement on 21 log-spaced points between
+the best grid point's two neighbours. So the chosen λ must be one of those 21 points, and the
+best of them by the brute-force score.
 """
 
 from __future__ import annotations
@@ -111,6 +111,10 @@ def test_chosen_ridge_is_the_brute_force_minimum(mode: str, weighted: bool) -> N
     assert rep.ridge_mode == ("loo" if mode == "loo" else "gcv")
     assert lams[i - 1] * (1 - 1e-9) <= lam <= lams[i + 1] * (1 + 1e-9), (lams[i], lam)
     assert score(w, r, lam) <= scores[i] * (1 + 1e-9)
+    lo, hi = math.log10(lams[i - 1]), math.log10(lams[i + 1])
+    fine = [10.0 ** (lo + (hi - lo) * k / 20) for k in range(21)]
+    assert min(abs(math.log10(lam) - math.log10(f)) for f in fine) < 1e-9, "not a refinement point"
+    assert score(w, r, lam) <= min(score(w, r, f) for f in fine) * (1 + 1e-9)
     # and the written control net is the ridge solution at that λ (explicit solve)
     ref = prior + _fit_g(w, r, lam)
     assert torch.allclose(layer.control_net.detach(), ref, atol=1e-9)
@@ -136,3 +140,75 @@ def test_noise_free_data_choose_lambda_zero_and_stay_exact(mode: str) -> None:
     test = box(200, 2, math.pi, gen(6))
     err = (layer(test).detach() - dh_fk(test, **PAPER_2R)[..., :3, 3]).norm(dim=-1).max()
     assert float(err) <= 1e-10
+
+
+def test_column_weights_and_wrong_weights() -> None:
+    theta, target, weights = _noisy_problem(seed=11)
+    a, b = KBMapLayer("RR", 3, dtype=F64), KBMapLayer("RR", 3, dtype=F64)
+    a.fit_exact(theta, target, ridge="auto", sample_weight=weights)
+    b.fit_exact(theta, target, ridge="auto", sample_weight=weights[:, None])  # (m, 1) accepted
+    assert torch.equal(a.control_net, b.control_net)
+    # float32 weights are used as given, in float64 (not square-rooted in float32)
+    w32 = weights.float()
+    a.fit_exact(theta, target, ridge=1e-3, sample_weight=w32)
+    b.fit_exact(theta, target, ridge=1e-3, sample_weight=w32.double())
+    assert torch.allclose(a.control_net, b.control_net, rtol=1e-13, atol=1e-15)
+    layer = KBMapLayer("RR", 3, dtype=F64)
+    for bad in (weights[:-1], weights[:, None].expand(-1, 2), weights[None, :]):
+        with pytest.raises(ValueError, match=r"^sample_weight: expected shape \(40,\)"):
+            layer.fit_exact(theta, target, sample_weight=bad)
+    bad = weights.clone()
+    bad[3] = float("nan")
+    with pytest.raises(ValueError, match="^sample_weight"):
+        layer.fit_exact(theta, target, sample_weight=bad)
+    bad[3] = -1.0
+    with pytest.raises(ValueError, match="^sample_weight: weights must be non-negative$"):
+        layer.fit_exact(theta, target, sample_weight=bad)
+    with pytest.raises(ValueError, match="^sample_weight: all weights are zero$"):
+        layer.fit_exact(theta, target, sample_weight=torch.zeros(40, dtype=F64))
+    with pytest.raises(TypeError, match="sample_weight"):
+        layer.fit_exact(theta, target, sample_weight=torch.ones(40, dtype=torch.long))
+
+
+def test_select_ridge_cut_off_defaults_and_zero_matrix() -> None:
+    from kbmap_torch.fit import select_ridge
+
+    q, _ = torch.linalg.qr(torch.randn(30, 4, generator=gen(1), dtype=F64))
+    r = torch.randn(30, 2, generator=gen(2), dtype=F64)
+    s = torch.tensor([2.0, 1.0, 0.5, 0.1], dtype=F64)
+    # the default cut-off is 0 (keep every non-zero singular value)
+    assert select_ridge(q, s, r)[0] == select_ridge(q, s, r, rcond=0.0)[0]
+    # singular values at or below rcond · s_max are dropped: the same as not passing them
+    dropped = select_ridge(q, s, r, rcond=0.25)  # 0.5 = 0.25 · 2 exactly: dropped
+    kept = select_ridge(q[:, :2], s[:2], r)
+    assert dropped[0] == kept[0] and torch.equal(dropped[1], kept[1])
+    assert select_ridge(q, s, r, rcond=0.2)[0] == select_ridge(q[:, :3], s[:3], r)[0]
+    # an exactly zero singular value counts as zero with the default cut-off
+    s0 = torch.tensor([2.0, 1.0, 0.5, 0.0], dtype=F64)
+    lam0, sc0 = select_ridge(q, s0, r)
+    assert lam0 == select_ridge(q[:, :3], s0[:3], r)[0] and torch.isfinite(sc0).all()
+    for zero in (torch.zeros(4, dtype=F64), torch.zeros(0, dtype=F64)):
+        with pytest.raises(ValueError, match="^cannot choose a ridge: the feature matrix is zero"):
+            select_ridge(q[:, : zero.numel()], zero, r)
+
+
+def test_fit_report_str() -> None:
+    from kbmap_torch.fit import FitReport
+
+    kw = dict(
+        n_samples=40,
+        num_control_points=9,
+        rank=9,
+        condition_number=280.0,
+        ridge=0.0125,
+        ridge_mode="gcv",
+        train_rmse=0.001234,
+        train_max_error=0.5,
+        effective_dof=7.5,
+    )
+    text = (
+        "FitReport(m=40, N=9, rank=9, cond=280, ridge=0.0125 (gcv), "
+        "train_rmse=0.00123, train_max=0.5"
+    )
+    assert str(FitReport(underdetermined=False, **kw)) == text + ")"  # type: ignore[arg-type]
+    assert str(FitReport(underdetermined=True, **kw)) == text + ", UNDERDETERMINED)"  # type: ignore[arg-type]
