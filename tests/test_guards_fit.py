@@ -212,3 +212,77 @@ def test_fit_report_str() -> None:
     )
     assert str(FitReport(underdetermined=False, **kw)) == text + ")"  # type: ignore[arg-type]
     assert str(FitReport(underdetermined=True, **kw)) == text + ", UNDERDETERMINED)"  # type: ignore[arg-type]
+
+
+def _svd_design(s: list[float], m: int = 30, seed: int = 0) -> torch.Tensor:
+    """``W = U diag(s) Vᵀ (m, len(s))`` with random orthonormal ``U``, ``V``."""
+    n = len(s)
+    u, _ = torch.linalg.qr(torch.randn(m, n, generator=gen(seed), dtype=F64))
+    v, _ = torch.linalg.qr(torch.randn(n, n, generator=gen(seed + 1), dtype=F64))
+    return u @ torch.diag(torch.tensor(s, dtype=F64)) @ v.mT
+
+
+def test_solve_least_squares_defaults_and_dtypes() -> None:
+    from kbmap_torch.fit import solve_least_squares
+
+    w = torch.randn(30, 6, generator=gen(0), dtype=F64)
+    t = torch.randn(30, 2, generator=gen(1), dtype=F64)
+    g, rep = solve_least_squares(w, t)  # ridge=0, gelsd
+    assert torch.allclose(g, torch.linalg.pinv(w) @ t, atol=1e-12)
+    assert rep.ridge == 0.0 and rep.ridge_mode == "fixed" and rep.rank == 6
+    assert math.isfinite(rep.condition_number)  # gelsd computes it; gelsy would not
+    _, rep_fixed = solve_least_squares(w, t, ridge=0.1)
+    assert rep_fixed.ridge_mode == "fixed"
+    # float32 inputs are solved in float64
+    w32, t32 = w.float(), t.float()
+    g32, _ = solve_least_squares(w32, t32)
+    g64, _ = solve_least_squares(w32.double(), t32.double())
+    assert g32.dtype == F64 and torch.allclose(g32, g64, rtol=0, atol=1e-12)
+    prior = 0.1 * torch.randn(6, 2, generator=gen(2), dtype=F64)
+    gp32, _ = solve_least_squares(w, t, ridge=0.1, prior=prior.float())
+    gp64, _ = solve_least_squares(w, t, ridge=0.1, prior=prior.float().double())
+    assert torch.allclose(gp32, gp64, rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="^cannot fit from 0 samples$"):
+        solve_least_squares(w[:0], t[:0])
+    with pytest.warns(UserWarning, match="underdetermined"):
+        g1, rep1 = solve_least_squares(w[:1], t[:1])  # one sample is a (poor) fit, not an error
+    assert rep1.rank == 1 and torch.allclose(w[:1] @ g1, t[:1], atol=1e-12)
+
+
+def test_rank_cut_off_default_and_explicit() -> None:
+    from kbmap_torch.fit import solve_least_squares
+
+    # one exactly zero singular value next to a large s_max: the default cut-off
+    # eps · max(m, N) · s_max drops it (its computed value is ~eps · s_max, not 0)
+    w = _svd_design([1e3, 1.0, 0.5, 0.2, 0.1, 0.0])
+    t = torch.randn(30, 2, generator=gen(3), dtype=F64)
+    ref = torch.linalg.pinv(w, rtol=1e-10) @ t  # minimum-norm solution on the rank-5 part
+    for ridge in (0.0, "auto"):
+        with pytest.warns(UserWarning, match="underdetermined"):
+            g, rep = solve_least_squares(w, t, ridge=ridge)
+        assert rep.rank == 5
+        if rep.ridge == 0.0:
+            assert torch.allclose(g, ref, atol=1e-9)
+        assert float(g.norm()) < 10 * float(ref.norm())  # no 1/s blow-up on the zero direction
+    # an explicit rcond is used: 0.3 · s_max cuts everything but s_max
+    with pytest.warns(UserWarning, match="underdetermined"):
+        _, rep = solve_least_squares(w, t, rcond=0.3)
+    assert rep.rank == 1
+    # a tiny but real singular value (1e-16 relative) is below the default cut-off too
+    with pytest.warns(UserWarning, match="underdetermined"):
+        _, rep = solve_least_squares(_svd_design([1.0, 1.0, 1.0, 1.0, 1.0, 1e-16]), t)
+    assert rep.rank == 5
+
+
+def test_auto_ridge_is_exactly_zero_for_exact_data_and_warnings_point_at_the_caller() -> None:
+    theta = box(30, 2, 1.0, gen(5))
+    target = dh_fk(theta, **PAPER_2R)[..., :3, 3]
+    rep = KBMapLayer("RR", 3, dtype=F64).fit_exact(theta, target, ridge="auto")
+    assert rep.ridge == 0.0 and rep.effective_dof == 9.0
+    with pytest.warns(UserWarning, match=r"rank 9: no residual degrees of freedom") as rec:
+        KBMapLayer("RR", 3, dtype=F64).fit_exact(theta[:9], target[:9], ridge="auto")
+    assert [r.category for r in rec.list] == [UserWarning]
+    assert rec.list[0].filename == __file__  # stacklevel: the user's call, not the library
+    with pytest.warns(UserWarning, match="underdetermined") as rec:
+        KBMapLayer("RR", 3, dtype=F64).fit_exact(theta[:5], target[:5])
+    assert rec.list[0].filename == __file__
