@@ -155,8 +155,7 @@ def main() -> int:
             total, killed = int(r["total"]), int(r["killed"])  # type: ignore[call-overload]
             surv, nt = r["survived"], r["no_tests"]
             assert isinstance(surv, list) and isinstance(nt, list)
-            tested = total - len(nt)
-            score = 100.0 * killed / tested if tested else float("nan")
+            score = 100.0 * killed / total if total else float("nan")  # no tests = not killed
             lines.append(
                 f"{r['module']:<32}{killed:>6} / {total:<6}{score:>7.1f}%{len(surv):>9}{len(nt):>10}"
             )

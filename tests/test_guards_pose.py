@@ -16,8 +16,8 @@ import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk, pose12
 
-from kbmap_torch import KBMapLayer, features_to_pose
-from kbmap_torch.pose import project_to_so3
+from kbmap_torch import KBMapLayer, features_to_pose, so3
+from kbmap_torch.pose import pose_to_features, project_to_so3
 
 F64 = torch.float64
 C = torch.diag(torch.tensor([1.0, 0.6, -0.3], dtype=F64))
@@ -93,3 +93,72 @@ def test_low_precision_projection_is_a_proper_rotation(dtype: torch.dtype) -> No
     tol = 1e-5 if dtype == torch.float32 else 5e-3
     assert torch.allclose(r, ref, atol=tol)
     assert bool((torch.det(r) > 0.99).all())
+
+
+def test_batch_shapes_through_pose_and_so3() -> None:
+    f = _reflection_features(10, 4).reshape(2, 5, 12)
+    t = features_to_pose(f)
+    assert t.shape == (2, 5, 4, 4)
+    assert torch.allclose(t, features_to_pose(f.reshape(10, 12)).reshape(2, 5, 4, 4), atol=0)
+    assert torch.equal(pose_to_features(t), torch.cat([f[..., :3], t[..., :3, :3].flatten(-2)], -1))
+    assert torch.equal(pose_to_features(t[..., :3, :]), pose_to_features(t))  # (..., 3, 4)
+    w = torch.randn(2, 5, 3, generator=gen(5), dtype=F64)
+    k = so3.skew(w)
+    assert k.shape == (2, 5, 3, 3)
+    v = torch.randn(2, 5, 3, generator=gen(6), dtype=F64)
+    assert torch.allclose((k @ v[..., None])[..., 0], torch.linalg.cross(w, v), atol=1e-15)
+    assert torch.allclose(so3.vee(k), w, atol=0)
+    r1, r2 = so3.exp(w), so3.exp(v)
+    ang = so3.angle_between(r1, r2)
+    assert ang.shape == (2, 5)
+    ref = torch.arccos(
+        ((torch.diagonal(r1 @ r2.mT, dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    )
+    assert torch.allclose(ang, ref, atol=1e-7)
+    # a single vector (..., 3) with no batch dims
+    assert so3.exp(w[0, 0]).shape == (3, 3) and so3.skew(w[0, 0]).shape == (3, 3)
+    assert torch.allclose(so3.exp(w[0, 0]), r1[0, 0], atol=0)
+
+
+def test_low_precision_project_keeps_the_dtype() -> None:
+    m = _reflection_features(4, 7)[:, 3:].reshape(4, 3, 3)
+    for dtype in (torch.float16, torch.bfloat16):
+        out = so3.project(m.to(dtype))
+        assert out.dtype == dtype
+        assert bool((torch.det(out.double()) > 0.95).all())
+
+
+def test_bad_input_names_the_argument() -> None:
+    good = torch.eye(3, dtype=F64)
+    bad_m, bad_w = torch.zeros(3, 4), torch.zeros(2, 4)
+    cases = [
+        (lambda: so3.project(bad_m), "m"),
+        (lambda: so3.log(bad_m), "r"),
+        (lambda: so3.vee(bad_m), "m"),
+        (lambda: so3.angle_between(bad_m, good), "r1"),
+        (lambda: so3.angle_between(good, bad_m), "r2"),
+        (lambda: so3.exp(bad_w), "w"),
+        (lambda: so3.skew(bad_w), "w"),
+        (lambda: so3.exp(torch.tensor(1.0)), "w"),
+    ]
+    for call, name in cases:
+        with pytest.raises(ValueError, match=rf"^{name}: expected shape \(\.\.\., 3"):
+            call()
+    with pytest.raises(TypeError, match=r"^m: expected a torch\.Tensor, got list$"):
+        so3.project([[1.0, 0.0, 0.0]] * 3)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"^w: expected a torch\.Tensor, got tuple$"):
+        so3.exp((0.0, 0.0, 0.0))  # type: ignore[arg-type]
+    with pytest.raises(
+        ValueError, match=r"^features: expected shape \(\.\.\., 12\), got \(2, 11\)$"
+    ):
+        features_to_pose(torch.zeros(2, 11))
+    with pytest.raises(ValueError, match=r"^features:"):
+        features_to_pose(torch.zeros(2, 12, dtype=torch.long))
+    with pytest.raises(
+        ValueError, match=r"^pose: expected shape \(\.\.\., 4, 4\), got \(2, 4, 3\)$"
+    ):
+        pose_to_features(torch.zeros(2, 4, 3))
+    with pytest.raises(ValueError, match=r"^pose: expected shape"):
+        pose_to_features(torch.zeros(4))
+    with pytest.raises(ValueError, match=r"^pose:"):
+        pose_to_features(torch.zeros(2, 4, 4, dtype=torch.long))
