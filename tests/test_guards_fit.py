@@ -264,6 +264,12 @@ def test_rank_cut_off_default_and_explicit() -> None:
         if rep.ridge == 0.0:
             assert torch.allclose(g, ref, atol=1e-9)
         assert float(g.norm()) < 10 * float(ref.norm())  # no 1/s blow-up on the zero direction
+    # exact data in W's range: "auto" keeps λ = 0, and the zero direction stays at zero
+    t_exact = w @ torch.randn(6, 2, generator=gen(4), dtype=F64)
+    with pytest.warns(UserWarning, match="underdetermined"):
+        g, rep = solve_least_squares(w, t_exact, ridge="auto")
+    assert rep.ridge == 0.0 and rep.rank == 5 and rep.effective_dof == 5.0
+    assert torch.allclose(g, torch.linalg.pinv(w, rtol=1e-10) @ t_exact, atol=1e-9)
     # an explicit rcond is used: 0.3 · s_max cuts everything but s_max
     with pytest.warns(UserWarning, match="underdetermined"):
         _, rep = solve_least_squares(w, t, rcond=0.3)
