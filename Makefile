@@ -39,7 +39,8 @@ test: lint typecheck pytest
 demo: $(STAMP)
 	$(PY) -m kbmap_torch.cli demo --out $(DEMO_OUT)
 
-# Mutation testing of the core modules (about 30 min on two cores; not part of `make test`).
+# Mutation testing of the core modules (long: docs/benchmarks/mutation.txt has the measured
+# times; not part of `make test`).
 # `make mutation GROUPS=fit` runs one group (scripts/mutation.py --list names them); the
 # summary goes to mutants/summary.txt (docs/benchmarks/mutation.txt is a judged copy).
 .PHONY: mutation

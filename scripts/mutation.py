@@ -14,8 +14,8 @@ The base ``[tool.mutmut]`` keys (source paths, pytest arguments, timeouts) apply
 Prints, per module, killed / total and the surviving mutants (``GROUP --show NAME`` prints
 one as a diff). Each group starts from a fresh copy unless ``--keep`` (then mutmut resumes and
 keeps earlier results). Timeouts count as killed. Torch runs one thread per worker (the
-workers are the parallelism). Cost: minutes per group; the whole set about 30 minutes on two
-cores.
+workers are the parallelism). Cost: the wall time per group is printed (and measured in
+docs/benchmarks/mutation.txt).
 """
 
 from __future__ import annotations
@@ -88,8 +88,11 @@ def summarise(group: str, modules: list[str]) -> list[dict[str, object]]:
         killed = sorted(k for k, c in codes.items() if c in KILLED)
         survived = sorted(k for k, c in codes.items() if c in SURVIVED)
         no_tests = sorted(k for k, c in codes.items() if c in NO_TESTS)
+        unchecked = sorted(k for k, c in codes.items() if c is None)
         other = sorted(
-            f"{k} ({c})" for k, c in codes.items() if c not in KILLED | SURVIVED | NO_TESTS
+            f"{k} ({c})"
+            for k, c in codes.items()
+            if c is not None and c not in KILLED | SURVIVED | NO_TESTS
         )
         rows.append(
             {
@@ -99,6 +102,7 @@ def summarise(group: str, modules: list[str]) -> list[dict[str, object]]:
                 "killed": len(killed),
                 "survived": survived,
                 "no_tests": no_tests,
+                "unchecked": unchecked,
                 "other": other,
             }
         )
@@ -148,16 +152,20 @@ def main() -> int:
         if rc != 0:
             print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr)
             return rc
-    lines = ["module                          killed / total   score  survived  no tests"]
+    lines = [
+        "module                          killed / checked  score  survived  no tests  unchecked"
+    ]
     details = []
     for name in chosen:
         for r in summarise(name, groups[name]["modules"]):
             total, killed = int(r["total"]), int(r["killed"])  # type: ignore[call-overload]
-            surv, nt = r["survived"], r["no_tests"]
-            assert isinstance(surv, list) and isinstance(nt, list)
-            score = 100.0 * killed / total if total else float("nan")  # no tests = not killed
+            surv, nt, un = r["survived"], r["no_tests"], r["unchecked"]
+            assert isinstance(surv, list) and isinstance(nt, list) and isinstance(un, list)
+            checked = total - len(un)  # a run stopped early leaves mutants unchecked
+            score = 100.0 * killed / checked if checked else float("nan")  # no tests = not killed
             lines.append(
-                f"{r['module']:<32}{killed:>6} / {total:<6}{score:>7.1f}%{len(surv):>9}{len(nt):>10}"
+                f"{r['module']:<32}{killed:>6} / {checked:<7}{score:>6.1f}%{len(surv):>9}"
+                f"{len(nt):>10}{len(un):>11}"
             )
             if surv or nt or r["other"]:
                 details.append(f"\n{r['module']} (group {name}):")
