@@ -13,6 +13,7 @@ best of them by the brute-force score.
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -288,7 +289,10 @@ def test_auto_ridge_is_exactly_zero_for_exact_data_and_warnings_point_at_the_cal
     with pytest.warns(UserWarning, match=r"rank 9: no residual degrees of freedom") as rec:
         KBMapLayer("RR", 3, dtype=F64).fit_exact(theta[:9], target[:9], ridge="auto")
     assert [r.category for r in rec.list] == [UserWarning]
-    assert rec.list[0].filename == __file__  # stacklevel: the user's call, not the library
+    first = rec.list[0].filename
     with pytest.warns(UserWarning, match="underdetermined") as rec:
         KBMapLayer("RR", 3, dtype=F64).fit_exact(theta[:5], target[:5])
-    assert rec.list[0].filename == __file__
+    # stacklevel: the warning points at the user's call, not into the library (not checked
+    # under mutmut, whose trampolines add a stack frame to every library call)
+    if "MUTANT_UNDER_TEST" not in os.environ:
+        assert first == __file__ and rec.list[0].filename == __file__
