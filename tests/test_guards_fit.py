@@ -296,3 +296,14 @@ def test_auto_ridge_is_exactly_zero_for_exact_data_and_warnings_point_at_the_cal
     # under mutmut, whose trampolines add a stack frame to every library call)
     if "MUTANT_UNDER_TEST" not in os.environ:
         assert first == __file__ and rec.list[0].filename == __file__
+
+
+def test_float32_joint_values_are_fitted_in_float64() -> None:
+    # the exact features are computed in float64 whatever theta's dtype (a float32 feature
+    # matrix would cost ~7 digits of a fit that is otherwise exact to round-off)
+    theta, target, _ = _noisy_problem(seed=13)
+    th32 = theta.float()
+    a, b = KBMapLayer("RR", 3, dtype=F64), KBMapLayer("RR", 3, dtype=F64)
+    a.fit_exact(th32, target)
+    b.fit_exact(th32.double(), target)
+    assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=1e-12)
