@@ -1,0 +1,164 @@
+"""Projection onto SO(3) through every public path: features_to_pose and the models' pose().
+
+Issue 16: a projection without the determinant correction (the plain polar factor ``U Vᵀ``,
+a reflection when ``det(m) < 0``) passed every test. The ground truths here are independent:
+an SVD written out in the test, and the true chain's rotation (closed-form DH).
+
+The model test uses a rotation block ``R(θ) C`` with ``C = diag(1, 0.6, -0.3)``: multilinear
+in the joints' trigonometric terms like any chain's rotation, so a 12-output KB-Map fits it
+exactly, and its SVD is ``(R diag(1, 1, -1)) diag(1, 0.6, 0.3) Iᵀ``. The nearest orthogonal
+matrix is the reflection ``R diag(1, 1, -1)``; the nearest *rotation* is ``R`` itself.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from reference import PAPER_2R, box, dh_fk, pose12
+
+from kbmap_torch import KBMapLayer, features_to_pose, so3
+from kbmap_torch.pose import pose_to_features, project_to_so3
+
+F64 = torch.float64
+C = torch.diag(torch.tensor([1.0, 0.6, -0.3], dtype=F64))
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def _special_procrustes_reference(m: torch.Tensor) -> torch.Tensor:
+    u, _, vh = torch.linalg.svd(m)
+    d = torch.ones(m.shape[:-1], dtype=m.dtype)
+    d[..., 2] = torch.det(u @ vh)
+    return (u * d[..., None, :]) @ vh
+
+
+def _reflection_features(n: int, seed: int) -> torch.Tensor:
+    """12 pose features whose 3x3 block has a negative determinant (distinct singular values)."""
+    g = gen(seed)
+    m = torch.randn(n, 3, 3, generator=g, dtype=F64)
+    m = -m * torch.sign(torch.det(m))[:, None, None]
+    p = torch.randn(n, 3, generator=g, dtype=F64)
+    return torch.cat([p, m.flatten(-2)], dim=-1)
+
+
+def _assert_proper_rotation(r: torch.Tensor) -> None:
+    eye = torch.eye(3, dtype=r.dtype).expand_as(r)
+    assert torch.allclose(r.mT @ r, eye, atol=1e-10)
+    assert torch.allclose(torch.det(r), torch.ones(r.shape[:-2], dtype=r.dtype), atol=1e-10)
+
+
+def test_features_to_pose_projects_a_reflection_block_onto_a_proper_rotation() -> None:
+    f = _reflection_features(50, 0)
+    t = features_to_pose(f)  # project=True is the default
+    assert t.shape == (50, 4, 4)
+    _assert_proper_rotation(t[:, :3, :3])
+    m = f[:, 3:].reshape(50, 3, 3)
+    assert torch.allclose(t[:, :3, :3], _special_procrustes_reference(m), atol=1e-10)
+    assert torch.equal(t[:, :3, 3], f[:, :3])
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).expand(50, 4)
+    assert torch.equal(t[:, 3], bottom)
+    assert torch.allclose(project_to_so3(m), t[:, :3, :3], atol=1e-12)
+    # without projection the block is passed through untouched
+    raw = features_to_pose(f, project=False)
+    assert torch.equal(raw[:, :3, :3], m)
+
+
+def test_layer_pose_returns_the_nearest_rotation_not_the_nearest_reflection() -> None:
+    theta = box(30, 2, 1.0, gen(1))
+    t_true = dh_fk(theta, **PAPER_2R)
+    target = pose12(t_true).clone()
+    target[:, 3:] = (t_true[:, :3, :3] @ C).flatten(-2)
+    layer = KBMapLayer("RR", 12, dtype=F64)
+    layer.fit_exact(theta, target)
+    test = box(100, 2, 1.5, gen(2))
+    t_test = dh_fk(test, **PAPER_2R)
+    pose = layer.pose(test)
+    _assert_proper_rotation(pose[:, :3, :3])
+    assert torch.allclose(pose[:, :3, :3], t_test[:, :3, :3], atol=1e-8)
+    assert torch.allclose(pose[:, :3, 3], t_test[:, :3, 3], atol=1e-8)
+    raw = layer.pose(test, project=False)[:, :3, :3]
+    assert torch.allclose(raw, t_test[:, :3, :3] @ C, atol=1e-8)
+    assert bool((torch.det(raw) < 0).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_low_precision_projection_is_a_proper_rotation(dtype: torch.dtype) -> None:
+    f = _reflection_features(20, 3)
+    t = features_to_pose(f.to(dtype))
+    assert t.dtype == dtype
+    r = t[:, :3, :3].to(F64)
+    ref = _special_procrustes_reference(f[:, 3:].reshape(20, 3, 3))
+    tol = 1e-5 if dtype == torch.float32 else 5e-3
+    assert torch.allclose(r, ref, atol=tol)
+    assert bool((torch.det(r) > 0.99).all())
+
+
+def test_batch_shapes_through_pose_and_so3() -> None:
+    f = _reflection_features(10, 4).reshape(2, 5, 12)
+    t = features_to_pose(f)
+    assert t.shape == (2, 5, 4, 4)
+    assert torch.allclose(t, features_to_pose(f.reshape(10, 12)).reshape(2, 5, 4, 4), atol=0)
+    assert torch.equal(pose_to_features(t), torch.cat([f[..., :3], t[..., :3, :3].flatten(-2)], -1))
+    assert torch.equal(pose_to_features(t[..., :3, :]), pose_to_features(t))  # (..., 3, 4)
+    w = torch.randn(2, 5, 3, generator=gen(5), dtype=F64)
+    k = so3.skew(w)
+    assert k.shape == (2, 5, 3, 3)
+    v = torch.randn(2, 5, 3, generator=gen(6), dtype=F64)
+    assert torch.allclose((k @ v[..., None])[..., 0], torch.linalg.cross(w, v), atol=1e-15)
+    assert torch.allclose(so3.vee(k), w, atol=0)
+    r1, r2 = so3.exp(w), so3.exp(v)
+    ang = so3.angle_between(r1, r2)
+    assert ang.shape == (2, 5)
+    ref = torch.arccos(
+        ((torch.diagonal(r1 @ r2.mT, dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    )
+    assert torch.allclose(ang, ref, atol=1e-7)
+    # a single vector (..., 3) with no batch dims
+    assert so3.exp(w[0, 0]).shape == (3, 3) and so3.skew(w[0, 0]).shape == (3, 3)
+    assert torch.allclose(so3.exp(w[0, 0]), r1[0, 0], atol=0)
+
+
+def test_low_precision_project_keeps_the_dtype() -> None:
+    m = _reflection_features(4, 7)[:, 3:].reshape(4, 3, 3)
+    for dtype in (torch.float16, torch.bfloat16):
+        out = so3.project(m.to(dtype))
+        assert out.dtype == dtype
+        assert bool((torch.det(out.double()) > 0.95).all())
+
+
+def test_bad_input_names_the_argument() -> None:
+    good = torch.eye(3, dtype=F64)
+    bad_m, bad_w = torch.zeros(3, 4), torch.zeros(2, 4)
+    cases = [
+        (lambda: so3.project(bad_m), "m"),
+        (lambda: so3.log(bad_m), "r"),
+        (lambda: so3.vee(bad_m), "m"),
+        (lambda: so3.angle_between(bad_m, good), "r1"),
+        (lambda: so3.angle_between(good, bad_m), "r2"),
+        (lambda: so3.exp(bad_w), "w"),
+        (lambda: so3.skew(bad_w), "w"),
+        (lambda: so3.exp(torch.tensor(1.0)), "w"),
+    ]
+    for call, name in cases:
+        with pytest.raises(ValueError, match=rf"^{name}: expected shape \(\.\.\., 3"):
+            call()
+    with pytest.raises(TypeError, match=r"^m: expected a torch\.Tensor, got list$"):
+        so3.project([[1.0, 0.0, 0.0]] * 3)  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match=r"^w: expected a torch\.Tensor, got tuple$"):
+        so3.exp((0.0, 0.0, 0.0))  # type: ignore[arg-type]
+    with pytest.raises(
+        ValueError, match=r"^features: expected shape \(\.\.\., 12\), got \(2, 11\)$"
+    ):
+        features_to_pose(torch.zeros(2, 11))
+    with pytest.raises(ValueError, match=r"^features:"):
+        features_to_pose(torch.zeros(2, 12, dtype=torch.long))
+    with pytest.raises(
+        ValueError, match=r"^pose: expected shape \(\.\.\., 4, 4\), got \(2, 4, 3\)$"
+    ):
+        pose_to_features(torch.zeros(2, 4, 3))
+    with pytest.raises(ValueError, match=r"^pose: expected shape"):
+        pose_to_features(torch.zeros(4))
+    with pytest.raises(ValueError, match=r"^pose:"):
+        pose_to_features(torch.zeros(2, 4, 4, dtype=torch.long))
