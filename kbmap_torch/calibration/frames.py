@@ -1,4 +1,6 @@
-r"""Structured re-calibration of KB-Maps: tool offsets and base (camera) transforms.
+r"""Frames: tool / base algebra on KB-Maps, rigid registration and hand-eye ``A X = Y B``.
+
+Part 1, control-net algebra (KB-Maps, no refit):
 
 A KB-Map is linear in its control net: ``f(θ) = w(θ)ᵀ G`` with feature weights that sum to one
 (partition of unity, for every basis). For a 12-output full-pose model (``[p, R.flatten()]``,
@@ -15,22 +17,49 @@ A KB-Map is linear in its control net: ``f(θ) = w(θ)ᵀ G`` with feature weigh
 
 All of this is control-net algebra done in float64: exact for the model (no refit), and exact
 for the robot whenever the model is.
+
+Part 2, frames from measurements (plain tensors, float64, CPU):
+
+- :func:`register_points`: ``x_j ≈ R y_j + p`` (Kabsch / Umeyama without scale, weighted):
+  ``H = Σ w_j (y_j - ȳ)(x_j - x̄)ᵀ = U Σ Vᵀ``, ``R = V diag(1, 1, det(V Uᵀ)) Uᵀ``. O(m).
+- :func:`hand_eye`: the two unknown frames of ``B_j = Y A_j X`` (``A_j`` the nominal end pose in
+  the robot's base frame, ``B_j`` the measured pose of a frame on the end link in the
+  measurement frame: ``Y`` measurement <- base, ``X`` end <- tool). Closed form: relative
+  motions ``B_j B_k⁻¹ = Y (A_j A_k⁻¹) Y⁻¹`` rotate about ``R_Y``-rotated axes, so
+  ``log(R_Bj R_Bkᵀ) = R_Y log(R_Aj R_Akᵀ)``: ``R_Y`` is a Kabsch fit of those rotation vectors
+  (pairs ``k = j + 1`` and ``j`` vs the sample farthest in rotation); then
+  ``R_X = proj Σ_j R_Ajᵀ R_Yᵀ R_Bj`` and the translations are one linear least-squares
+  solve, ``R_Y R_Aj p_X + p_Y = p_Bj - R_Y p_Aj``. Exact for noise-free poses with two
+  non-parallel relative rotation axes; O(m).
+- :func:`check_poses`: ``(m, 4, 4)`` measurements are rigid (row named otherwise).
 """
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
-from ._batch import as_float_tensor, check_finite, flatten
-from .pose import POSE_FEATURES
+from .. import so3
+from .._batch import as_float_tensor, check_finite, flatten
+from ..pose import POSE_FEATURES
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .layer import KBMapLayer
+    from ..layer import KBMapLayer
 
-__all__ = ["fit_base_transform", "fit_tool_offset", "with_base_transform", "with_tool_offset"]
+__all__ = [
+    "check_poses",
+    "fit_base_transform",
+    "fit_tool_offset",
+    "hand_eye",
+    "invert_rigid",
+    "make_rigid",
+    "register_points",
+    "with_base_transform",
+    "with_tool_offset",
+]
 
 F64 = torch.float64
 _OUTPUTS = ("pose", "position")
@@ -39,7 +68,7 @@ _RIGID_TOL = 1e-5
 
 
 def _check_layer(model: Any, allowed: tuple[int, ...], what: str) -> None:
-    from .layer import KBMapLayer
+    from ..layer import KBMapLayer
 
     if not isinstance(model, KBMapLayer):
         raise TypeError(f"{what}: expected a KBMapLayer, got {type(model).__name__}")
@@ -53,7 +82,7 @@ def _check_layer(model: Any, allowed: tuple[int, ...], what: str) -> None:
 
 def _new_like(model: KBMapLayer, net: Tensor) -> KBMapLayer:
     """A layer with ``model``'s layout and dtype/device whose control net is ``net (N, out)``."""
-    from .layer import KBMapLayer
+    from ..layer import KBMapLayer
 
     cfg = model.get_config()
     cfg["out_features"] = int(net.shape[1])
@@ -260,3 +289,154 @@ def with_base_transform(model: KBMapLayer, transform: Tensor) -> KBMapLayer:
         return _new_like(model, new_p)
     new_r = r_b @ g[:, 3:].reshape(-1, 3, 3)
     return _new_like(model, _join_pose_net(new_p, new_r))
+
+
+# --------------------------------------------------------------------------- frames from data
+# Rotation blocks of measured poses may carry float32 / PnP round-off: accept |RᵀR - I| up to
+# this, then project onto SO(3).
+_POSE_TOL = 1e-3
+
+
+def make_rigid(r: Tensor, p: Tensor) -> Tensor:
+    """``R (..., 3, 3)``, ``p (..., 3)`` -> ``[[R, p], [0, 1]] (..., 4, 4)``."""
+    out = torch.zeros(*r.shape[:-2], 4, 4, dtype=r.dtype, device=r.device)
+    out[..., :3, :3] = r
+    out[..., :3, 3] = p
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def invert_rigid(t: Tensor) -> Tensor:
+    """Inverse of rigid transforms ``t (..., 4, 4)``: ``[[Rᵀ, -Rᵀ p], [0, 1]]``."""
+    r = t[..., :3, :3].mT
+    return make_rigid(r, -(r @ t[..., :3, 3:4])[..., 0])
+
+
+def check_poses(poses: Any, name: str = "measured", tol: float = _POSE_TOL) -> Tensor:
+    """Validate measured poses ``(m, 4, 4)``; return them in float64 with projected rotations.
+
+    Raises:
+        ValueError: wrong shape, a non-finite entry, a last row other than ``[0, 0, 0, 1]``, or a
+            rotation block that is not a rotation (``|RᵀR - I| > tol`` or ``det R < 0``); the
+            message names the first bad row.
+    """
+    t = as_float_tensor(poses, name).detach().to(F64).cpu()
+    if t.dim() != 3 or tuple(t.shape[1:]) != (4, 4):
+        raise ValueError(f"{name}: expected poses of shape (m, 4, 4), got {tuple(t.shape)}")
+    bad = (~torch.isfinite(t)).flatten(1).any(1)
+    if bool(bad.any()):
+        raise ValueError(f"{name}: row {int(bad.nonzero()[0, 0])} has NaN or inf entries")
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64)
+    dev = (t[:, 3] - bottom).abs().amax(1)
+    if bool((dev > tol).any()):
+        j = int((dev > tol).nonzero()[0, 0])
+        raise ValueError(
+            f"{name}: row {j} is not a rigid transform (last row {t[j, 3].tolist()}, "
+            "expected [0, 0, 0, 1])"
+        )
+    r = t[:, :3, :3]
+    ortho = (r.mT @ r - torch.eye(3, dtype=F64)).abs().flatten(1).amax(1)
+    det = torch.linalg.det(r)
+    bad = (ortho > tol) | (det <= 0)
+    if bool(bad.any()):
+        j = int(bad.nonzero()[0, 0])
+        raise ValueError(
+            f"{name}: row {j} is not a rigid transform: its rotation block has "
+            f"|RᵀR - I| = {float(ortho[j]):.3g}, det = {float(det[j]):.6g} (tolerance {tol:g})"
+        )
+    return make_rigid(so3.project(r), t[:, :3, 3])
+
+
+def register_points(source: Tensor, target: Tensor, weights: Tensor | None = None) -> Tensor:
+    r"""The rigid ``T (4, 4)`` with ``target_j ≈ R source_j + p`` (weighted Kabsch, float64).
+
+    Args:
+        source, target: ``(m, 3)`` corresponding points (``m ≥ 3``, not collinear).
+        weights: ``(m,)`` non-negative weights (default all ones).
+
+    Raises:
+        ValueError: shapes differ, fewer than 3 points or (nearly) collinear points.
+    """
+    y = as_float_tensor(source, "source").detach().to(F64).cpu()
+    x = as_float_tensor(target, "target").detach().to(F64).cpu()
+    if y.dim() != 2 or y.shape[1] != 3 or x.shape != y.shape:
+        raise ValueError(
+            f"register_points: expected source and target of shape (m, 3), got "
+            f"{tuple(y.shape)} and {tuple(x.shape)}"
+        )
+    if y.shape[0] < 3:
+        raise ValueError(f"register_points: need at least 3 points, got {y.shape[0]}")
+    w = torch.ones(y.shape[0], dtype=F64) if weights is None else weights.to(F64).cpu()
+    w = w / w.sum()
+    y_c, x_c = (w[:, None] * y).sum(0), (w[:, None] * x).sum(0)
+    h = ((y - y_c) * w[:, None]).T @ (x - x_c)
+    u, s, vh = torch.linalg.svd(h)
+    if float(s[1]) <= 1e-12 * max(float(s[0]), 1e-300):
+        raise ValueError(
+            "register_points: the points are (nearly) collinear or identical; the rotation is "
+            "not determined"
+        )
+    v = vh.T
+    fix = torch.ones(3, dtype=F64)
+    fix[2] = torch.sign(torch.linalg.det(v @ u.T))
+    r = v @ torch.diag(fix) @ u.T
+    return make_rigid(r, x_c - r @ y_c)
+
+
+def hand_eye(a: Tensor, b: Tensor, weights: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    r"""Closed-form ``Y, X (4, 4)`` with ``b_j ≈ Y a_j X`` (the ``A X = Y B`` problem).
+
+    ``a (m, 4, 4)``: poses of the end link in the robot's base frame (nominal kinematics);
+    ``b (m, 4, 4)``: measured poses of a frame rigidly attached to the end link, in the
+    measurement frame. Returns ``Y`` (measurement <- base) and ``X`` (end link <- measured
+    frame). Exact for noise-free data whose relative rotations have two non-parallel axes; with
+    noise a good start for a least-squares refinement (see the module docstring).
+
+    Raises:
+        ValueError: shapes, fewer than 3 poses, or relative rotations about one axis only
+            (``Y``'s rotation is then not determined).
+    """
+    a64 = check_poses(a, "a")
+    b64 = check_poses(b, "b")
+    if a64.shape != b64.shape:
+        raise ValueError(f"hand_eye: a {tuple(a64.shape)} and b {tuple(b64.shape)} differ")
+    m = a64.shape[0]
+    if m < 3:
+        raise ValueError(f"hand_eye: need at least 3 poses, got {m}")
+    w = torch.ones(m, dtype=F64) if weights is None else weights.to(F64).cpu()
+    ra, rb = a64[:, :3, :3], b64[:, :3, :3]
+    # Pairs: consecutive samples, and every sample against the one farthest (in rotation) from
+    # sample 0, so that a slowly varying sequence still has large relative rotations.
+    far = int(so3.angle_between(ra, ra[:1].expand_as(ra)).argmax())
+    j = torch.cat([torch.arange(m - 1), torch.arange(m)])
+    k = torch.cat([torch.arange(1, m), torch.full((m,), far)])
+    keep = j != k
+    j, k = j[keep], k[keep]
+    va = so3.log(ra[j] @ ra[k].mT)
+    vb = so3.log(rb[j] @ rb[k].mT)
+    ang = va.norm(dim=1)
+    # Rotation vectors are ill-conditioned near π (axis sign) and meaningless near 0.
+    ok = (ang > 1e-6) & (ang < math.pi - 0.2)
+    if int(ok.sum()) < 2:
+        raise ValueError("hand_eye: the poses do not rotate enough relative to each other")
+    pw = (w[j] * w[k])[ok]
+    h = (va[ok] * pw[:, None]).T @ vb[ok]
+    u, s, vh = torch.linalg.svd(h)
+    if float(s[1]) <= 1e-9 * max(float(s[0]), 1e-300):
+        raise ValueError(
+            "hand_eye: all relative rotations are about one axis; the measurement frame's "
+            "rotation is not determined (move more joints)"
+        )
+    v = vh.T
+    fix = torch.ones(3, dtype=F64)
+    fix[2] = torch.sign(torch.linalg.det(v @ u.T))
+    r_y = v @ torch.diag(fix) @ u.T
+    r_x = so3.project((w[:, None, None] * (ra.mT @ r_y.T @ rb)).sum(0))
+    # R_Y R_Aj p_X + p_Y = p_Bj - R_Y p_Aj
+    lhs = torch.cat([r_y @ ra, torch.eye(3, dtype=F64).expand(m, 3, 3)], dim=2)  # (m, 3, 6)
+    rhs = b64[:, :3, 3] - a64[:, :3, 3] @ r_y.T
+    sw = w.sqrt()[:, None]
+    sol = torch.linalg.lstsq(
+        (lhs * sw[:, :, None]).reshape(-1, 6), (rhs * sw).reshape(-1, 1)
+    ).solution[:, 0]
+    return make_rigid(r_y, sol[3:]), make_rigid(r_x, sol[:3])

@@ -1,0 +1,58 @@
+r"""Calibrate a real robot from its measurements (points, marker sets or poses; unknown frames).
+
+One idea per module, lowest first:
+
+* :mod:`~kbmap_torch.calibration.frames`: tool / base algebra on KB-Maps (exact control-net
+  algebra), rigid registration of point sets, hand-eye ``A X = Y B`` in closed form;
+* :mod:`~kbmap_torch.calibration.compliance`: the gravity-lever joint compliance;
+* :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
+  prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
+* :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
+  validation data or by cross-validation) and its :class:`Calibration` result.
+"""
+
+from __future__ import annotations
+
+from .compliance import CompliantModel as CompliantModel
+from .compliance import GravityLever as GravityLever
+from .frames import check_poses as check_poses
+from .frames import fit_base_transform as fit_base_transform
+from .frames import fit_tool_offset as fit_tool_offset
+from .frames import hand_eye as hand_eye
+from .frames import invert_rigid as invert_rigid
+from .frames import make_rigid as make_rigid
+from .frames import register_points as register_points
+from .frames import with_base_transform as with_base_transform
+from .frames import with_tool_offset as with_tool_offset
+from .geometric import ChainFit as ChainFit
+from .geometric import chain_model as chain_model
+from .geometric import chain_predict as chain_predict
+from .geometric import fit_chain as fit_chain
+from .pipeline import CANDIDATES as CANDIDATES
+from .pipeline import Calibration as Calibration
+from .pipeline import CalibrationCandidate as CalibrationCandidate
+from .pipeline import calibrate as calibrate
+from .pipeline import measurement_errors as measurement_errors
+
+__all__ = [
+    "CANDIDATES",
+    "Calibration",
+    "CalibrationCandidate",
+    "ChainFit",
+    "CompliantModel",
+    "GravityLever",
+    "calibrate",
+    "chain_model",
+    "chain_predict",
+    "check_poses",
+    "fit_base_transform",
+    "fit_chain",
+    "fit_tool_offset",
+    "hand_eye",
+    "invert_rigid",
+    "make_rigid",
+    "measurement_errors",
+    "register_points",
+    "with_base_transform",
+    "with_tool_offset",
+]
