@@ -165,26 +165,184 @@ class _Problem:
         tool = self.tool0 @ _twist(t) if self.form == "pose" else self.tool0 + t.reshape(-1, 3)
         return origins, sc, tw, comp, base, tool
 
-    def predict(self, x: Tensor) -> Tensor:
+    def structure(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor, Tensor]:
+        """``x`` -> base rows ``(3, 4)``, cores ``[(n_k, 4, 4)]``, right ``(4, q)``, ``c (d,)``."""
         origins, sc, _, comp, base, tool = self.unpack(x)
-        th = self.th
-        if comp is not None:
-            assert self.tau is not None
-            phis = _features(self.g, th + self.tau * comp)
+        cores = self.g.cores(origins, sc if self.pri else None)
+        if self.form == "points":
+            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
+            right = self.g.end @ hom
         else:
-            assert self.phis0 is not None
-            phis = self.phis0
-        return _chain(self.g, origins, sc if self.pri else None, base, tool, self.form, phis)
+            right = self.g.end @ tool
+        c = comp if comp is not None else torch.zeros(self.g.n_joints, dtype=F64)
+        return base[:3], cores, right, c
+
+    def predict(self, x: Tensor) -> Tensor:
+        base, cores, right, c = self.structure(x)
+        th = self.th if self.tau is None else self.th + self.tau * c
+        w = right.expand(th.shape[0], *right.shape)
+        for k, phi in reversed(list(enumerate(_features(self.g, th)))):
+            w = torch.einsum("bj,jac->bac", phi, cores[k]) @ w
+        out = base @ w
+        return out.transpose(1, 2) if self.form == "points" else out
+
+    def _target_blocks(self) -> tuple[Tensor, Tensor]:
+        """Targets as ``(m, 3, q)`` blocks and the column weights ``(q,)``."""
+        if self.form == "points":
+            y = self.y.transpose(1, 2)
+            colw = torch.ones(y.shape[2], dtype=F64)
+        else:
+            y = self.y[:, :3, :]
+            colw = torch.tensor([self.rot_w] * 3 + [1.0], dtype=F64)
+        return y, colw
+
+    def _setup_fast(self) -> None:
+        """Constants of the analytic Jacobian: joint cores with identity origins, their
+        derivative in the prismatic scale, padded to 3 features."""
+        g = self.g
+        d = g.n_joints
+        eye = torch.eye(4, dtype=F64).expand(d, 4, 4)
+        jc = g.cores(eye.clone(), None)
+        self.jc = torch.zeros(d, 3, 4, 4, dtype=F64)
+        self.djc = torch.zeros(d, 3, 4, 4, dtype=F64)  # ∂jc / ∂s (prismatic joints)
+        for k in range(d):
+            self.jc[k, : jc[k].shape[0]] = jc[k]
+            if g.joint_types[k] == "prismatic":
+                self.djc[k, 0] = jc[k][0] - torch.eye(4, dtype=F64)
+                self.djc[k, 1] = jc[k][1]
+        self.pri_index = {k: j for j, k in enumerate(self.pri)}
+        self._dexp = torch.func.vmap(torch.func.jacfwd(so3.exp))
+
+    def _phis(self, th: Tensor, derivative: bool) -> Tensor:
+        """Padded features ``(m, d, 3)`` (or their θ-derivatives)."""
+        rows = _feature_derivatives(self.g, th) if derivative else _features(self.g, th)
+        out = torch.zeros(th.shape[0], self.g.n_joints, 3, dtype=F64)
+        for k, r in enumerate(rows):
+            out[:, k, : r.shape[1]] = r
+        return out
+
+    def residual_and_jacobian(
+        self, x: Tensor, jacobian: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        """Residual ``(R,)`` and its analytic Jacobian ``(R, P)`` (prefix / suffix products).
+
+        ``M = Y · Π_k (O_k Δ_k J_k(θ'_k)) · right``: the derivative in a parameter of joint
+        ``k`` is ``prefix_{k-1} · ∂(O_k Δ_k J_k) · suffix_{k+1}``, each parameter touching
+        one factor, so the whole Jacobian costs O(m · d · 7) small products
+        (:meth:`residual_jacobian_reference` is the autograd reference).
+        """
+        if not hasattr(self, "jc"):
+            self._setup_fast()
+        g = self.g
+        d = g.n_joints
+        o = self.offs
+        m = self.th.shape[0]
+        _, sc, tw, comp, base, tool = self.unpack(x)
+        rot = so3.exp(tw[:, :3])
+        delta = make_rigid(rot, tw[:, 3:])
+        od = g.origins @ delta  # (d, 4, 4)
+        jc = self.jc.clone()
+        for k, j in self.pri_index.items():
+            if self.sizes[1]:
+                jc[k] = self.jc[k] + sc[j] * self.djc[k]
+        th = self.th if comp is None else self.th + self.tau * comp  # type: ignore[operator]
+        phis = self._phis(th, False)
+        jth = torch.einsum("mkj,kjab->mkab", phis, jc)  # J_k(θ'_k)
+        cs = od[None] @ jth  # (m, d, 4, 4)
+        if self.form == "points":
+            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
+            right = g.end @ hom
+        else:
+            right = g.end @ tool
+        q = right.shape[1]
+        suffix: list[Tensor] = [right.expand(m, 4, q)] * (d + 1)
+        for k in range(d - 1, -1, -1):
+            suffix[k] = cs[:, k] @ suffix[k + 1]
+        out = base[:3] @ suffix[0]  # (m, 3, q)
+        y, colw = self._target_blocks()
+        scale = self.sw[:, None, None] * colw
+        body = ((out - y) * scale).reshape(-1)
+        r = torch.cat([body, self.sqrt_lam * x[: self.n_pen]])
+        if not jacobian:
+            return r, None
+        jac = torch.zeros(m, 3, q, self.n, dtype=F64)
+        dphis = self._phis(th, True) if comp is not None else None
+        prefix = base[:3].expand(m, 3, 4)
+        dexp = self._dexp(tw[:, :3])  # (d, 3, 3, 3): ∂exp(ω)/∂ω_i
+        for k in range(d):
+            pre_o = prefix @ g.origins[k]  # (m, 3, 4)
+            post = jth[:, k] @ suffix[k + 1]  # (m, 4, q)
+            if self.sizes[0]:
+                dd = torch.zeros(4, 4, 6, dtype=F64)
+                dd[:3, :3, :3] = dexp[k]
+                dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
+                if self.twists == "offsets":
+                    cols = [o[0] + k]
+                    dd = (dd @ self.unit[k])[:, :, None]
+                else:
+                    cols = list(range(o[0] + 6 * k, o[0] + 6 * k + 6))
+                t1 = torch.einsum("mab,bci->maci", pre_o, dd)
+                jac[..., cols] += torch.einsum("maci,mcq->maqi", t1, post)
+            pre_od = prefix @ od[k]
+            if self.sizes[1] and k in self.pri_index:
+                dj = torch.einsum("mj,jab->mab", phis[:, k], self.djc[k])
+                jac[..., o[1] + self.pri_index[k]] += pre_od @ dj @ suffix[k + 1]
+            if dphis is not None:
+                dj = torch.einsum("mj,jab->mab", dphis[:, k], jc[k])
+                assert self.tau is not None
+                jac[..., o[2] + k] += (pre_od @ dj @ suffix[k + 1]) * self.tau[:, k, None, None]
+            prefix = prefix @ cs[:, k]
+        if self.sizes[3]:
+            b = x[o[3] : o[4]]
+            db = torch.zeros(3, 4, 6, dtype=F64)
+            db[:, :3, :3] = torch.einsum("abi,bc->aci", self._dexp(b[None, :3])[0], self.base0[:3, :3])
+            db[0, 3, 3] = db[1, 3, 4] = db[2, 3, 5] = 1.0
+            jac[..., o[3] : o[4]] = torch.einsum("abi,mbq->maqi", db, suffix[0])
+        if self.form == "pose":
+            t = x[o[4] : o[5]]
+            dd = torch.zeros(4, 4, 6, dtype=F64)
+            dd[:3, :3, :3] = self._dexp(t[None, :3])[0]
+            dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
+            dright = torch.einsum("ab,bc,cqi->aqi", g.end, self.tool0, dd)
+            jac[..., o[4] : o[5]] = torch.einsum("mab,bqi->maqi", prefix, dright)
+        else:
+            pe = prefix @ g.end[:, :3]  # (m, 3, 3): ∂ point / ∂ p
+            for i in range(q):
+                jac[:, :, i, o[4] + 3 * i : o[4] + 3 * i + 3] = pe
+        jb = (jac * scale[..., None]).reshape(-1, self.n)
+        pen = torch.zeros(self.n_pen, self.n, dtype=F64)
+        pen[:, : self.n_pen] = self.sqrt_lam * torch.eye(self.n_pen, dtype=F64)
+        return r, torch.cat([jb, pen], dim=0)
+
+    def residual_jacobian_reference(self, x: Tensor) -> Tensor:
+        """The Jacobian by forward-mode autograd through :meth:`predict` (slow reference)."""
+
+        def res(z: Tensor) -> Tensor:
+            y, colw = self._target_blocks()
+            out = self.predict(z)
+            out = out.transpose(1, 2) if self.form == "points" else out
+            body = ((out - y) * (self.sw[:, None, None] * colw)).reshape(-1)
+            return torch.cat([body, self.sqrt_lam * z[: self.n_pen]])
+
+        return torch.func.jacfwd(res)(x)
 
     def residual(self, x: Tensor) -> Tensor:
-        pred = self.predict(x)
-        if self.form == "points":
-            e = (pred - self.y) * self.sw[:, None, None]
-            body = e.reshape(-1)
+        return self.residual_and_jacobian(x, jacobian=False)[0]
+
+
+def _feature_derivatives(g: ChainGeometry, th: Tensor) -> list[Tensor]:
+    """``∂φ_k / ∂θ_k`` rows: ``[0, -sin, cos]`` or ``[0, 1 / half]`` per joint."""
+    out: list[Tensor] = []
+    j = 0
+    zero = torch.zeros_like(th[:, 0])
+    for k, kind in enumerate(g.joint_types):
+        if kind == "prismatic":
+            lo, hi = g.prismatic_limits[j]
+            j += 1
+            out.append(torch.stack([zero, torch.full_like(zero, 2.0 / (hi - lo))], 1))
         else:
-            e = (pred - self.y[:, :3, :]) * self.sw[:, None, None]
-            body = torch.cat([e[:, :, 3].reshape(-1), self.rot_w * e[:, :, :3].reshape(-1)])
-        return torch.cat([body, self.sqrt_lam * x[: self.n_pen]])
+            out.append(torch.stack([zero, -th[:, k].sin(), th[:, k].cos()], 1))
+    return out
 
 
 def _chain(
@@ -211,20 +369,21 @@ def _chain(
 
 
 def _levenberg_marquardt(
-    fun: Callable[[Tensor], Tensor],
+    fun: Callable[[Tensor, bool], tuple[Tensor, Tensor | None]],
     x0: Tensor,
     *,
     iterations: int,
     tol: float = 1e-12,
 ) -> tuple[Tensor, float]:
-    """Minimise ``||fun(x)||²`` (Nielsen's damping); forward-mode autograd Jacobian."""
+    """Minimise ``||r(x)||²`` (Nielsen's damping); ``fun(x, jacobian) -> (r, J or None)``."""
     x = x0.clone()
-    r = fun(x)
+    r, _ = fun(x, False)
     cost = float(r @ r)
     mu, nu = None, 2.0
-    jac_fn = torch.func.jacfwd(fun)
+    small = False
     for _ in range(iterations):
-        jac = jac_fn(x)
+        _, jac = fun(x, True)
+        assert jac is not None
         jtj = jac.T @ jac
         g = jac.T @ r
         diag = jtj.diagonal().clamp_min(1e-12)
@@ -234,7 +393,7 @@ def _levenberg_marquardt(
         for _ in range(20):
             step = torch.linalg.solve(jtj + mu * torch.diag(diag), -g)
             x_new = x + step
-            r_new = fun(x_new)
+            r_new, _ = fun(x_new, False)
             c_new = float(r_new @ r_new)
             pred = float(-(step @ g) - 0.5 * step @ (jtj @ step))
             if math.isfinite(c_new) and c_new < cost:
@@ -311,7 +470,7 @@ def fit_chain(
     start = torch.zeros(prob.n, dtype=F64) if x0 is None else x0.to(F64).clone()
     if start.shape != (prob.n,):
         raise ValueError(f"x0: expected shape ({prob.n},), got {tuple(start.shape)}")
-    x, cost = _levenberg_marquardt(prob.residual, start, iterations=iterations)
+    x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
     with torch.no_grad():
         origins, sc, tw, comp, base, tool = prob.unpack(x)
     return ChainFit(
