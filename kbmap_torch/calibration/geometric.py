@@ -265,7 +265,7 @@ class _Problem:
         r = torch.cat([body, self.sqrt_lam * x[: self.n_pen]])
         if not jacobian:
             return r, None
-        jac = torch.zeros(m, 3, q, self.n, dtype=F64)
+        jac = torch.zeros(m, self.n, 3, q, dtype=F64)  # parameter-major: contiguous blocks
         dphis = self._phis(th, True) if comp is not None else None
         prefix = base[:3].expand(m, 3, 4)
         dexp = self._dexp(tw[:, :3])  # (d, 3, 3, 3): ∂exp(ω)/∂ω_i
@@ -277,39 +277,41 @@ class _Problem:
                 dd[:3, :3, :3] = dexp[k]
                 dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
                 if self.twists == "offsets":
-                    cols = [o[0] + k]
+                    cols = slice(o[0] + k, o[0] + k + 1)
                     dd = (dd @ self.unit[k])[:, :, None]
                 else:
-                    cols = list(range(o[0] + 6 * k, o[0] + 6 * k + 6))
-                t1 = torch.einsum("mab,bci->maci", pre_o, dd)
-                jac[..., cols] += torch.einsum("maci,mcq->maqi", t1, post)
+                    cols = slice(o[0] + 6 * k, o[0] + 6 * k + 6)
+                t1 = torch.einsum("mab,bci->miac", pre_o, dd)
+                jac[:, cols] += t1 @ post[:, None]
             pre_od = prefix @ od[k]
             if self.sizes[1] and k in self.pri_index:
                 dj = torch.einsum("mj,jab->mab", phis[:, k], self.djc[k])
-                jac[..., o[1] + self.pri_index[k]] += pre_od @ dj @ suffix[k + 1]
+                jac[:, o[1] + self.pri_index[k]] += pre_od @ dj @ suffix[k + 1]
             if dphis is not None:
                 dj = torch.einsum("mj,jab->mab", dphis[:, k], jc[k])
                 assert self.tau is not None
-                jac[..., o[2] + k] += (pre_od @ dj @ suffix[k + 1]) * self.tau[:, k, None, None]
+                jac[:, o[2] + k] += (pre_od @ dj @ suffix[k + 1]) * self.tau[:, k, None, None]
             prefix = prefix @ cs[:, k]
         if self.sizes[3]:
             b = x[o[3] : o[4]]
             db = torch.zeros(3, 4, 6, dtype=F64)
-            db[:, :3, :3] = torch.einsum("abi,bc->aci", self._dexp(b[None, :3])[0], self.base0[:3, :3])
+            db[:, :3, :3] = torch.einsum(
+                "abi,bc->aci", self._dexp(b[None, :3])[0], self.base0[:3, :3]
+            )
             db[0, 3, 3] = db[1, 3, 4] = db[2, 3, 5] = 1.0
-            jac[..., o[3] : o[4]] = torch.einsum("abi,mbq->maqi", db, suffix[0])
+            jac[:, o[3] : o[4]] = torch.einsum("abi,mbq->miaq", db, suffix[0])
         if self.form == "pose":
             t = x[o[4] : o[5]]
             dd = torch.zeros(4, 4, 6, dtype=F64)
             dd[:3, :3, :3] = self._dexp(t[None, :3])[0]
             dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
             dright = torch.einsum("ab,bc,cqi->aqi", g.end, self.tool0, dd)
-            jac[..., o[4] : o[5]] = torch.einsum("mab,bqi->maqi", prefix, dright)
+            jac[:, o[4] : o[5]] = torch.einsum("mab,bqi->miaq", prefix, dright)
         else:
             pe = prefix @ g.end[:, :3]  # (m, 3, 3): ∂ point / ∂ p
             for i in range(q):
-                jac[:, :, i, o[4] + 3 * i : o[4] + 3 * i + 3] = pe
-        jb = (jac * scale[..., None]).reshape(-1, self.n)
+                jac[:, o[4] + 3 * i : o[4] + 3 * i + 3, :, i] = pe.transpose(1, 2)
+        jb = (jac * scale[:, None]).permute(0, 2, 3, 1).reshape(-1, self.n)
         pen = torch.zeros(self.n_pen, self.n, dtype=F64)
         pen[:, : self.n_pen] = self.sqrt_lam * torch.eye(self.n_pen, dtype=F64)
         return r, torch.cat([jb, pen], dim=0)

@@ -87,8 +87,8 @@ CANDIDATES = (
     "TT residual",
 )
 #: λ grids (per-sample mean squared error in m² + λ · ||penalised||²).
-GEOMETRIC_RIDGES = tuple(10.0 ** (k / 2.0) for k in range(-6, -15, -2))  # 1e-3 .. 1e-7
-TT_RIDGES = tuple(10.0 ** (k / 2.0) for k in range(0, -9, -2))  # 1 .. 1e-4
+GEOMETRIC_RIDGES = tuple(10.0**-k for k in range(2, 8))  # 1e-2 .. 1e-7, large to small
+TT_RIDGES = tuple(10.0**-k for k in range(0, 6))  # 1 .. 1e-5
 TT_SELECT_ROWS = 400
 TT_FINAL_ROWS = 1200
 _OUTLIER_FACTOR = 6.0
@@ -111,6 +111,9 @@ class CalibrationCandidate:
         seconds: wall-clock time of this candidate's fits.
         hyper: chosen hyper-parameters (e.g. ``{"ridge": 1e-5}``).
         note: why it was skipped, or empty.
+        errors_mm: per-sample held-out position errors (mm; RMS over the points), in
+            validation-row order, or for cross-validation in training-row order (rejected
+            rows left out).
     """
 
     name: str
@@ -122,6 +125,7 @@ class CalibrationCandidate:
     seconds: float
     hyper: dict[str, Any] = field(default_factory=dict)
     note: str = ""
+    errors_mm: tuple[float, ...] = ()
 
     @property
     def skipped(self) -> bool:
@@ -138,6 +142,7 @@ class CalibrationCandidate:
             "seconds": self.seconds,
             "hyper": dict(self.hyper),
             "note": self.note,
+            "errors_mm": list(self.errors_mm),
         }
 
 
@@ -265,7 +270,9 @@ class Calibration:
         if not isinstance(st, dict) or st.get("format") != _FORMAT:
             raise ValueError(f"{path}: not a kbmap_torch calibration file (format {_FORMAT})")
         cands = [
-            CalibrationCandidate(**{**c, "hyper": dict(c.get("hyper", {}))})
+            CalibrationCandidate(
+                **{**c, "hyper": dict(c.get("hyper", {})), "errors_mm": tuple(c["errors_mm"])}
+            )
             for c in st["candidates"]
         ]
         return cls(
@@ -298,7 +305,9 @@ class Calibration:
             if c.skipped:
                 lines.append(f"{mark} {c.name:24s} {c.n_parameters:6d}  skipped: {c.note}")
                 continue
-            hyp = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in c.hyper.items())
+            hyp = ", ".join(
+                f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in c.hyper.items()
+            )
             row = f"{mark} {c.name:24s} {c.n_parameters:6d} {c.position_rmse_mm:8.3f} {c.position_max_mm:8.3f}"
             row += f" {c.rotation_mean_deg:8.4f}" if pose else ""
             row += f" {c.score:7.3f} {c.seconds:7.2f}  {hyp}"
@@ -310,7 +319,11 @@ class Calibration:
         lines = [
             f"Calibration: {self.n_samples} samples of {what}, {self.n_joints} joints; "
             f"chosen: {self.method!r} (lowest {self.selected_on} score"
-            + (f"; score = sqrt(rmse² + (ℓ·rot)²), ℓ = {self.rot_length:.3f} m" if self.form == "pose" else "")
+            + (
+                f"; score = sqrt(rmse² + (ℓ·rot)²), ℓ = {self.rot_length:.3f} m"
+                if self.form == "pose"
+                else ""
+            )
             + ")",
             self.table(),
         ]
@@ -339,7 +352,10 @@ def _model_state(model: nn.Module) -> dict[str, Any]:
         raise TypeError(f"cannot save a {type(tt).__name__} model")
     cfg = tt.get_config()
     out: dict[str, Any] = {
-        "config": {**cfg, "prismatic_limits": [list(map(float, p)) for p in cfg["prismatic_limits"]]},
+        "config": {
+            **cfg,
+            "prismatic_limits": [list(map(float, p)) for p in cfg["prismatic_limits"]],
+        },
         "state": {k: v.detach().cpu() for k, v in tt.state_dict().items()},
         "dtype": str(tt.dtype).replace("torch.", ""),
         "compliance": None,
@@ -402,9 +418,7 @@ def _check_rows(t: Tensor, name: str) -> None:
     if bool(bad.any()):
         rows = bad.nonzero()[:, 0].tolist()
         more = f" (and {len(rows) - 5} more)" if len(rows) > 5 else ""
-        raise ValueError(
-            f"{name}: row(s) {rows[:5]}{more} contain NaN or inf; drop or repair them"
-        )
+        raise ValueError(f"{name}: row(s) {rows[:5]}{more} contain NaN or inf; drop or repair them")
 
 
 def _prepare(
@@ -420,9 +434,7 @@ def _prepare(
     if form is not None and f != form:
         raise ValueError(f"{label} measured: form {f!r} differs from the training data's {form!r}")
     if y.shape[0] != th.shape[0]:
-        raise ValueError(
-            f"{label}: theta has {th.shape[0]} rows but measured has {y.shape[0]}"
-        )
+        raise ValueError(f"{label}: theta has {th.shape[0]} rows but measured has {y.shape[0]}")
     _check_rows(th, f"{label} theta")
     _check_rows(y, f"{label} measured")
     if f == "pose":
@@ -525,7 +537,9 @@ def _nominal_a(geometry: ChainGeometry, th: Tensor) -> Tensor:
         "pose",
         _features(geometry, th),
     )
-    return torch.cat([blk, torch.tensor([[[0.0, 0, 0, 1]]], dtype=F64).expand(th.shape[0], 1, 4)], 1)
+    return torch.cat(
+        [blk, torch.tensor([[[0.0, 0, 0, 1]]], dtype=F64).expand(th.shape[0], 1, 4)], 1
+    )
 
 
 def _start_frames(
@@ -541,9 +555,7 @@ def _start_frames(
                 yb, x = eye, eye
             if tool_guess is not None:
                 x = tool_guess
-                yb = register_points(
-                    (a @ x)[:, :3, 3], y[:, :3, 3]
-                ) if a.shape[0] >= 3 else yb
+                yb = register_points((a @ x)[:, :3, 3], y[:, :3, 3]) if a.shape[0] >= 3 else yb
             return yb, x
         if tool_guess is not None:
             return eye, tool_guess
@@ -679,6 +691,22 @@ def _model_predict(model: nn.Module, th: Tensor, setup: _Setup, n: int) -> Tenso
     return features_to_pose(out, project=False)
 
 
+def _candidate(
+    name: str, n_par: int, sc: tuple[Any, ...], seconds: float, hyper: dict[str, Any]
+) -> CalibrationCandidate:
+    return CalibrationCandidate(
+        name=name,
+        n_parameters=n_par,
+        position_rmse_mm=sc[0],
+        position_max_mm=sc[1],
+        rotation_mean_deg=sc[2],
+        score=sc[3],
+        seconds=seconds,
+        hyper=hyper,
+        errors_mm=sc[4],
+    )
+
+
 def _subsample(idx: Tensor, cap: int, gen: torch.Generator) -> Tensor:
     if idx.numel() <= cap:
         return idx
@@ -769,7 +797,9 @@ def calibrate(
         tg = as_float_tensor(tool, "tool").detach().to(F64).cpu()
         want = {"point": (3,), "points": (n_pts, 3), "pose": (4, 4)}[form_user]
         if tuple(tg.shape) != want:
-            raise ValueError(f"tool: expected shape {want} for {form_user} data, got {tuple(tg.shape)}")
+            raise ValueError(
+                f"tool: expected shape {want} for {form_user} data, got {tuple(tg.shape)}"
+            )
         if not bool(torch.isfinite(tg).all()):
             raise ValueError("tool: contains NaN or inf")
         tool_guess = check_poses(tg[None], "tool")[0] if form == "pose" else tg.reshape(-1, 3)
@@ -812,7 +842,9 @@ def calibrate(
     if screen(reg):
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
-    if m_all >= 8 and screen(setup.geom(th[keep], y[keep], "full", GEOMETRIC_RIDGES[1], False, None)):
+    if m_all >= 8 and screen(
+        setup.geom(th[keep], y[keep], "full", GEOMETRIC_RIDGES[1], False, None)
+    ):
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
     setup.lever = GravityLever(
@@ -831,8 +863,8 @@ def calibrate(
         k = min(folds, m)
         perm = torch.randperm(m, generator=gen)
         splits = []
-        for f in range(k):
-            held = perm[f::k].sort().values
+        for fold in range(k):
+            held = perm[fold::k].sort().values
             mask = torch.ones(m, dtype=torch.bool)
             mask[held] = False
             splits.append((mask.nonzero()[:, 0], held))
@@ -857,24 +889,25 @@ def calibrate(
     ) + (0 if val is not None else 1)
     bar = _Progress(progress, n_fits)
 
-    def score_of(pe: Tensor, rot: Tensor | None) -> tuple[float, float, float, float]:
-        rmse = float(pe.mean().sqrt())
-        mx = float(pe.max().sqrt())
-        if rot is None:
-            return rmse * 1e3, mx * 1e3, math.nan, rmse * 1e3
-        s = math.sqrt(rmse**2 + rot_length**2 * float(rot.pow(2).mean()))
-        return rmse * 1e3, mx * 1e3, float(torch.rad2deg(rot).mean()), s * 1e3
-
-    def evaluate(preds: list[Tensor]) -> tuple[float, float, float, float]:
-        """Pooled held-out errors over the splits (validation: one 'split')."""
+    def evaluate(preds: list[Tensor]) -> tuple[float, float, float, float, tuple[float, ...]]:
+        """Pooled held-out errors over the splits (validation: one 'split'):
+        rmse mm, max mm, rotation mean deg, score mm, per-sample errors mm."""
         if val is not None:
             pe, rot = _errors_raw(preds[0], val[1], form)
         else:
-            parts = [_errors_raw(p, y_t[s[1]], form) for p, s in zip(preds, splits, strict=True)]
-            pe = torch.cat([q[0] for q in parts])
-            rots = [q[1] for q in parts]
-            rot = None if rots[0] is None else torch.cat([r for r in rots if r is not None])
-        return score_of(pe, rot)
+            pe = torch.zeros(m, dtype=F64)
+            rot = torch.zeros(m, dtype=F64) if form == "pose" else None
+            for p, s in zip(preds, splits, strict=True):
+                q = _errors_raw(p, y_t[s[1]], form)
+                pe[s[1]] = q[0]
+                if rot is not None and q[1] is not None:
+                    rot[s[1]] = q[1]
+        rmse = float(pe.mean().sqrt())
+        per = tuple((pe.sqrt() * 1e3).tolist())
+        if rot is None:
+            return rmse * 1e3, max(per), math.nan, rmse * 1e3, per
+        sc = math.sqrt(rmse**2 + rot_length**2 * float(rot.pow(2).mean()))
+        return rmse * 1e3, max(per), float(torch.rad2deg(rot).mean()), sc * 1e3, per
 
     def held_theta(s: tuple[Tensor, Tensor | None]) -> Tensor:
         return val[0] if val is not None else th_t[s[1]]
@@ -902,10 +935,12 @@ def calibrate(
             continue
         need = n_params[name] if twists != "full" else n_frames
         if min_fit_rows * per_row < need:
-            skip(name, n_params[name], f"{min_fit_rows} rows x {per_row} values < {need} parameters")
+            skip(
+                name, n_params[name], f"{min_fit_rows} rows x {per_row} values < {need} parameters"
+            )
             continue
         t0 = time.perf_counter()
-        best: tuple[float, tuple[float, float, float, float], float, list[ChainFit]] | None = None
+        best: tuple[float, Any, float, list[ChainFit]] | None = None
         per_split_x: list[Tensor | None] = [None] * len(splits)
         for lam in ridges:  # large to small, warm-started
             fits: list[ChainFit] = []
@@ -925,9 +960,7 @@ def calibrate(
         fold_models[name] = [chain_model(geometry, f) for f in fits]
         hyper = {"ridge": lam} if len(ridges) > 1 else {}
         choices[name] = {"twists": twists, "compliance": comp, "ridge": lam}
-        results[name] = CalibrationCandidate(
-            name, n_params[name], *sc, time.perf_counter() - t0, hyper
-        )
+        results[name] = _candidate(name, n_params[name], sc, time.perf_counter() - t0, hyper)
 
     # ---- tensor-train families
     tt_base: dict[str, str] = {}
@@ -955,7 +988,7 @@ def calibrate(
             skip(name, n_par, f"{min_fit_rows} rows x {per_row} values")
             continue
         t0 = time.perf_counter()
-        best_t: tuple[float, tuple[float, float, float, float], float] | None = None
+        best_t: tuple[float, Any, float] | None = None
         starts: list[nn.Module | None] = [None] * len(splits)
         for lam in TT_RIDGES:  # large to small, warm-started
             preds = []
@@ -975,8 +1008,8 @@ def calibrate(
         assert best_t is not None
         _, sc, lam = best_t
         choices[name] = {"prior": base_name, "ridge": lam}
-        results[name] = CalibrationCandidate(
-            name, n_par, *sc, time.perf_counter() - t0, {"ridge": lam, "prior": base_name}
+        results[name] = _candidate(
+            name, n_par, sc, time.perf_counter() - t0, {"ridge": lam, "prior": base_name}
         )
         if val is None:
             fold_models.pop(name, None)
@@ -996,22 +1029,30 @@ def calibrate(
     # ---- final models
     models: dict[str, nn.Module] = {}
     if val is not None:
-        models = {n: fold_models[n][0] for n in results if n in fold_models and not results[n].skipped}
+        models = {
+            n: fold_models[n][0] for n in results if n in fold_models and not results[n].skipped
+        }
         final = models[chosen.name]
     else:
         ch = choices[chosen.name]
         if chosen.name in geo_specs:
-            fin = setup.geom(th_t, y_t, ch["twists"], ch["ridge"], ch["compliance"], fold_fits[chosen.name][0].x)
+            fin = setup.geom(
+                th_t, y_t, ch["twists"], ch["ridge"], ch["compliance"], fold_fits[chosen.name][0].x
+            )
             final = chain_model(geometry, fin)
         else:
             bn = ch["prior"]
             if bn in geo_specs and bn in choices:
                 cb = choices[bn]
-                fin = setup.geom(th_t, y_t, cb["twists"], cb["ridge"], cb["compliance"], fold_fits[bn][0].x)
+                fin = setup.geom(
+                    th_t, y_t, cb["twists"], cb["ridge"], cb["compliance"], fold_fits[bn][0].x
+                )
             else:
                 fin = setup.geom(th_t, y_t, "none", 0.0, False, None)
             rows = _subsample(torch.arange(m), TT_FINAL_ROWS, torch.Generator().manual_seed(seed))
-            final = _fit_tt(chain_model(geometry, fin), th_t[rows], y_t[rows], setup, ch["ridge"], None, 200)
+            final = _fit_tt(
+                chain_model(geometry, fin), th_t[rows], y_t[rows], setup, ch["ridge"], None, 200
+            )
         bar.step("final fit")
         models = {chosen.name: final}
     bar.close()
@@ -1051,5 +1092,3 @@ def calibrate(
     )
     cal.models = {n: (final if n == chosen.name else to_out(mm)) for n, mm in models.items()}
     return cal
-
-
