@@ -253,3 +253,328 @@ def test_base_transform_errors(pose_model) -> None:
         with_base_transform(pose_model, reflect)
     with pytest.raises(ValueError, match=r"theta: expected shape \(\.\.\., 4\)"):
         fit_base_transform(pose_model, torch.zeros(5, 3, dtype=F64), torch.zeros(5, 3, dtype=F64))
+
+
+# =============================================================================== calibrate()
+# Ground truth: a perturbed copy of a shipped URDF chain (joint-origin twists incl. joint
+# offsets), evaluated by an independent product of 4x4 matrices (pytorch-kinematics' FK of the
+# nominal chain is checked against the same product), a random measurement frame and tool.
+from kbmap_torch import DampedLeastSquaresIK, so3  # noqa: E402
+from kbmap_torch.calibration import (  # noqa: E402
+    CANDIDATES,
+    Calibration,
+    GravityLever,
+    calibrate,
+    check_poses,
+    hand_eye,
+    make_rigid,
+)
+from kbmap_torch.calibration.geometric import _Problem  # noqa: E402
+from kbmap_torch.robots import load  # noqa: E402
+from kbmap_torch.tensor_train import chain_geometry  # noqa: E402
+
+GEO3 = ("registration", "geometric")
+
+
+def random_rigid(g: torch.Generator, scale: float = 0.5) -> torch.Tensor:
+    w = torch.randn(3, generator=g, dtype=F64)
+    return make_rigid(so3.exp(w), scale * torch.randn(3, generator=g, dtype=F64))
+
+
+class Truth:
+    """A perturbed UR5 seen from a random frame: ``Y · Π O_k Δ_k Rot(a_k, θ_k) · T_end · X``."""
+
+    def __init__(self, seed: int = 0, twist: float = 2e-3) -> None:
+        self.robot = load("ur5")
+        g = gen(seed)
+        self.geom = chain_geometry(self.robot)
+        d = self.geom.n_joints
+        tw = twist * torch.randn(d, 6, generator=g, dtype=F64)
+        tw[:, :3] += 5e-3 * self.geom.axes * torch.randn(d, 1, generator=g, dtype=F64)  # offsets
+        self.origins = self.geom.origins @ make_rigid(so3.exp(tw[:, :3]), tw[:, 3:])
+        self.y = random_rigid(g, 1.0)
+        self.x = random_rigid(g, 0.1)
+        self.points = 0.1 * torch.randn(3, 3, generator=g, dtype=F64)
+        self.gen = g
+
+    def fk(self, theta: torch.Tensor, origins: torch.Tensor | None = None) -> torch.Tensor:
+        o = self.origins if origins is None else origins
+        t = torch.eye(4, dtype=F64).expand(theta.shape[0], 4, 4)
+        for k in range(self.geom.n_joints):
+            a = self.geom.axes[k]
+            rot = so3.exp(a * theta[:, k : k + 1])
+            t = t @ o[k] @ make_rigid(rot, torch.zeros(theta.shape[0], 3, dtype=F64))
+        return t @ self.geom.end
+
+    def theta(self, n: int) -> torch.Tensor:
+        lo, hi = self.robot.limits
+        return lo + (hi - lo) * torch.rand(n, lo.numel(), generator=self.gen, dtype=F64)
+
+    def measure(self, theta: torch.Tensor, form: str, noise: float) -> torch.Tensor:
+        t = self.y @ self.fk(theta)
+        if form == "pose":
+            out = t @ self.x
+            out[:, :3, 3] += noise * torch.randn(theta.shape[0], 3, generator=self.gen, dtype=F64)
+            rot = so3.exp(noise * torch.randn(theta.shape[0], 3, generator=self.gen, dtype=F64))
+            out[:, :3, :3] = out[:, :3, :3] @ rot
+            return out
+        pts = self.points[:1] if form == "point" else self.points
+        out = torch.einsum("mij,nj->mni", t[:, :3, :3], pts) + t[:, None, :3, 3]
+        out = out + noise * torch.randn(out.shape, generator=self.gen, dtype=F64)
+        return out[:, 0] if form == "point" else out
+
+
+def test_nominal_product_matches_pytorch_kinematics() -> None:
+    tr = Truth()
+    th = tr.theta(20)
+    assert (tr.fk(th, tr.geom.origins) - tr.robot.fk(th)).abs().max() < 1e-12
+
+
+def test_hand_eye_is_exact_from_noise_free_poses() -> None:
+    tr = Truth(1)
+    th = tr.theta(12)
+    a = tr.fk(th)
+    b = tr.y @ a @ tr.x
+    y, x = hand_eye(a, b)
+    assert (y - tr.y).abs().max() < 1e-10 and (x - tr.x).abs().max() < 1e-10
+
+
+def test_hand_eye_errors() -> None:
+    tr = Truth(1)
+    a = tr.fk(tr.theta(5))
+    with pytest.raises(ValueError, match="at least 3"):
+        hand_eye(a[:2], a[:2])
+    # all rotations about one axis: the frame's rotation is not determined
+    th = torch.zeros(6, 6, dtype=F64)
+    th[:, 0] = torch.linspace(0.1, 1.0, 6, dtype=F64)
+    a1 = tr.fk(th, tr.geom.origins)
+    with pytest.raises(ValueError, match="one axis"):
+        hand_eye(a1, a1)
+
+
+@pytest.mark.parametrize("form", ["point", "points", "pose"])
+def test_calibrate_recovers_held_out_measurements_to_the_noise_level(form: str) -> None:
+    tr = Truth(2)
+    noise = 2e-4
+    th, th_v, th_t = tr.theta(50), tr.theta(25), tr.theta(100)
+    cal = calibrate(
+        tr.robot,
+        th,
+        tr.measure(th, form, noise),
+        validation=(th_v, tr.measure(th_v, form, noise)),
+        methods=GEO3,
+    )
+    assert cal.method == "geometric" and cal.form == form and not cal.rejected
+    truth = tr.measure(th_t, form, 0.0)
+    pred = cal.predict(th_t)
+    assert pred.shape == truth.shape
+    if form == "pose":
+        pos = (pred[:, :3, 3] - truth[:, :3, 3]).norm(dim=-1)
+        rot = so3.angle_between(pred[:, :3, :3], truth[:, :3, :3])
+        assert float(rot.pow(2).mean().sqrt()) < noise
+    else:
+        pos = (pred - truth).norm(dim=-1)
+    # recovered to well below the noise of one measurement (sqrt(3) noise per point)
+    assert float(pos.pow(2).mean().sqrt()) < noise, form
+    reg = next(c for c in cal.candidates if c.name == "registration")
+    geo = next(c for c in cal.candidates if c.name == "geometric")
+    assert geo.position_rmse_mm < 0.2 * reg.position_rmse_mm
+    # the estimated frame is the true one (the chain's redundancy with the first joint twist
+    # leaves it determined only to the size of the perturbation)
+    assert (cal.base_transform[:3, 3] - tr.y[:3, 3]).norm() < 0.02
+    ev = cal.errors(th_t, tr.measure(th_t, form, noise))
+    assert ev["n"] == 100 and ev["position_rmse_mm"] < 2.0 * math.sqrt(3) * noise * 1e3
+
+
+def test_an_injected_outlier_is_named_and_harmless() -> None:
+    tr = Truth(3)
+    th, th_v = tr.theta(50), tr.theta(30)
+    y, y_v = tr.measure(th, "points", 1e-4), tr.measure(th_v, "points", 1e-4)
+    bad = y.clone()
+    bad[17] = bad[17, [1, 0, 2]]  # two markers swapped
+    kw = {"validation": (th_v, y_v), "methods": ("registration", "joint offsets")}
+    cal = calibrate(tr.robot, th, bad, **kw)
+    clean = calibrate(tr.robot, torch.cat([th[:17], th[18:]]), torch.cat([y[:17], y[18:]]), **kw)
+    assert cal.rejected == (17,) and "17" in str(cal)
+    t = tr.theta(50)
+    assert (cal.predict(t) - clean.predict(t)).abs().max() < 1e-9
+
+
+def test_same_seed_same_result_and_cross_validation() -> None:
+    tr = Truth(4)
+    th = tr.theta(40)
+    y = tr.measure(th, "point", 1e-4)
+    kw: dict = {"methods": ("registration", "joint offsets"), "folds": 4}
+    a, b = calibrate(tr.robot, th, y, seed=3, **kw), calibrate(tr.robot, th, y, seed=3, **kw)
+    c = calibrate(tr.robot, th, y, seed=4, **kw)
+    assert a.selected_on == "4-fold CV" and a.method == "joint offsets"
+    assert [x.position_rmse_mm for x in a.candidates] == [x.position_rmse_mm for x in b.candidates]
+    assert torch.equal(a.predict(th), b.predict(th))
+    assert [x.errors_mm for x in a.candidates] != [x.errors_mm for x in c.candidates]
+    assert len(a.candidates[0].errors_mm) == 40
+
+
+def test_save_load_round_trip_with_compliance(tmp_path) -> None:
+    tr = Truth(5)
+    th, th_v = tr.theta(40), tr.theta(20)
+    cal = calibrate(
+        tr.robot,
+        th,
+        tr.measure(th, "pose", 1e-4),
+        validation=(th_v, tr.measure(th_v, "pose", 1e-4)),
+        methods=("geometric + compliance",),
+    )
+    path = tmp_path / "cal.pt"
+    cal.save(path)
+    back = Calibration.load(path)
+    t = tr.theta(10)
+    assert torch.equal(back.predict(t), cal.predict(t))
+    assert str(back) == str(cal) and back.method == "geometric + compliance"
+    assert torch.equal(back.base_transform, cal.base_transform)
+    raw = torch.load(path, weights_only=True)  # plain data only
+    assert raw["format"].startswith("kbmap_torch.calibration")
+    (tmp_path / "junk.pt").write_bytes(b"not a file")
+    with pytest.raises(ValueError, match="calibration file"):
+        Calibration.load(tmp_path / "junk.pt")
+
+
+def test_ik_on_the_calibrated_model_reaches_targets_in_the_measurement_frame() -> None:
+    tr = Truth(6)
+    th, th_v = tr.theta(50), tr.theta(20)
+    cal = calibrate(
+        tr.robot,
+        th,
+        tr.measure(th, "point", 0.0),
+        validation=(th_v, tr.measure(th_v, "point", 0.0)),
+        methods=("joint offsets", "geometric"),
+    )
+    goal = tr.theta(8)
+    targets = tr.measure(goal, "point", 0.0)  # camera-frame targets
+    ik = DampedLeastSquaresIK(cal.model, joint_limits=tr.robot.limits, pos_tol=1e-5)
+    res = ik.solve(targets)
+    assert bool(res.converged.all())
+    # the real (perturbed) robot at the solution reaches the target in the camera frame
+    reached = tr.measure(res.q, "point", 0.0)
+    assert float((reached - targets).norm(dim=-1).max()) < 1e-4
+
+
+def test_compliant_model_jacobian_and_lever() -> None:
+    tr = Truth(7)
+    th = tr.theta(6)
+    lever = GravityLever(tr.geom, torch.tensor([0.0, 0.0, 0.1], dtype=F64))
+    tau = lever(th)
+    # joint 1 of a UR5 is vertical: no gravity lever about it
+    assert float(tau[:, 0].abs().max()) < 1e-12 and float(tau[:, 1].abs().max()) > 1e-3
+    from kbmap_torch.calibration import CompliantModel
+    from kbmap_torch.tensor_train import TensorTrainKBMap
+
+    tt = TensorTrainKBMap.from_robot(tr.robot, "pose", dtype=F64)
+    model = CompliantModel(tt, lever, torch.full((6,), 0.05, dtype=F64))
+    f, jac = model.forward_and_jacobian(th)
+    ref = torch.func.vmap(torch.func.jacfwd(lambda t: model.model(model.corrected(t[None]))[0]))(th)
+    assert (jac - ref).abs().max() < 1e-10 and (f - model(th)).abs().max() == 0
+
+
+def test_analytic_jacobian_matches_autograd_reference() -> None:
+    g = gen(8)
+    for name in ("ur5", "stanford"):  # stanford: a prismatic joint (scale parameter)
+        robot = load(name)
+        geom = chain_geometry(robot)
+        lo, hi = robot.limits
+        th = lo + (hi - lo) * torch.rand(15, lo.numel(), generator=g, dtype=F64)
+        lever = GravityLever(geom, torch.tensor([0.01, 0.02, 0.1], dtype=F64))
+        for form in ("pose", "points"):
+            if form == "pose":
+                y = torch.stack([random_rigid(g) for _ in range(15)])
+                tool0 = random_rigid(g, 0.1)
+            else:
+                y = torch.randn(15, 2, 3, generator=g, dtype=F64)
+                tool0 = torch.randn(2, 3, generator=g, dtype=F64)
+            for twists in ("none", "offsets", "full"):
+                prob = _Problem(
+                    geom,
+                    th,
+                    y,
+                    form,
+                    base0=random_rigid(g),
+                    tool0=tool0,
+                    fit_base=True,
+                    twists=twists,
+                    lever=lever if twists == "full" else None,
+                    ridge=1e-3,
+                    weights=None,
+                    rot_length=0.6,
+                )
+                x = 1e-2 * torch.randn(prob.n, generator=g, dtype=F64)
+                _, jac = prob.residual_and_jacobian(x)
+                assert jac is not None
+                assert (jac - prob.residual_jacobian_reference(x)).abs().max() < 1e-12
+
+
+def test_calibrate_bad_input_is_a_clear_error() -> None:
+    tr = Truth(9)
+    th = tr.theta(20)
+    y = tr.measure(th, "pose", 0.0)
+    quick = {"methods": ("registration",), "folds": 2}
+    with pytest.raises(ValueError, match=r"row\(s\) \[4\]"):
+        yy = tr.measure(th, "point", 0.0)
+        yy[4, 1] = float("nan")
+        calibrate(tr.robot, th, yy, **quick)
+    with pytest.raises(ValueError, match="row 3 is not a rigid transform"):
+        yb = y.clone()
+        yb[3, :3, :3] *= 1.1
+        calibrate(tr.robot, th, yb, **quick)
+    with pytest.raises(ValueError, match="expected .* got shape"):
+        calibrate(tr.robot, th, torch.zeros(20, 2), **quick)
+    with pytest.raises(ValueError, match="theta has 19 rows"):
+        calibrate(tr.robot, th[:19], y, **quick)
+    with pytest.raises(ValueError, match="6 joints"):
+        calibrate(tr.robot, th[:, :5], y, **quick)
+    with pytest.raises(ValueError, match="frame"):
+        calibrate(tr.robot, th, y, frame="camera")
+    with pytest.raises(ValueError, match="methods"):
+        calibrate(tr.robot, th, y, methods=("magic",))
+    with pytest.raises(ValueError, match="folds"):
+        calibrate(tr.robot, th, y, folds=1)
+    with pytest.raises(ValueError, match="tool"):
+        calibrate(tr.robot, th, y, tool=torch.zeros(3), **quick)
+    with pytest.raises(ValueError, match="form"):
+        calibrate(tr.robot, th, y, validation=(th, tr.measure(th, "point", 0.0)), **quick)
+    with pytest.raises(ValueError, match="at least 3"):
+        calibrate(tr.robot, th[:2], y[:2], **quick)
+    with pytest.raises(ValueError, match="not a rigid"):
+        check_poses(torch.zeros(2, 4, 4))
+
+
+def test_too_few_samples_skip_candidates_with_a_note() -> None:
+    tr = Truth(10)
+    th = tr.theta(4)
+    y = tr.measure(th, "point", 0.0)
+    cal = calibrate(
+        tr.robot, th, y, validation=(th, y), methods=("registration", "joint offsets", "geometric")
+    )
+    notes = {c.name: c.note for c in cal.candidates}
+    assert notes["registration"] == "" and "parameters" in notes["joint offsets"]
+    assert "skipped" in str(cal)
+    with pytest.raises(ValueError, match="no candidate"):
+        calibrate(tr.robot, th[:3], y[:3], validation=(th, y), methods=("joint offsets",))
+
+
+def test_known_frame_and_tool_guess_and_progress(capsys: pytest.CaptureFixture[str]) -> None:
+    tr = Truth(11)
+    th = tr.theta(30)
+    t = tr.fk(th, tr.geom.origins) @ tr.x  # the nominal robot, measured in the base frame
+    cal = calibrate(
+        tr.robot,
+        th,
+        t,
+        frame="base",
+        tool=tr.x,
+        methods=("joint offsets",),
+        folds=3,
+        progress=True,
+    )
+    assert torch.equal(cal.base_transform, torch.eye(4, dtype=F64))
+    assert (cal.predict(th) - t).abs().max() < 1e-8
+    assert "calibrate" in capsys.readouterr().err
+    assert set(CANDIDATES) >= {c.name for c in cal.candidates}
