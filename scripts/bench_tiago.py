@@ -19,10 +19,7 @@ import torch
 
 from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
 
-QUICK_RIDGES = (0.03, 0.1, 0.3)
-QUICK_DENSE_RIDGES = (1e-4, 1e-2)
-QUICK_GEOMETRIC_RIDGES = (1e-3, 1e-2)
-QUICK_RESIDUAL_RIDGES = (0.3,)
+QUICK_METHODS = ("registration", "joint offsets")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,21 +28,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick",
         action="store_true",
-        help="small hyper-parameter grids and BL targets only (seconds; for tests)",
+        help=f"only the candidates {QUICK_METHODS} (seconds; for tests)",
+    )
+    parser.add_argument(
+        "--measure", choices=("bl", "points"), default="points", help="measurement form"
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # small dense problems: threads only add synchronisation cost
     if args.quick:
-        result = run_tiago_protocol(
-            ridges=QUICK_RIDGES,
-            targets=("bl",),
-            dense_ridges=QUICK_DENSE_RIDGES,
-            geometric_ridges=QUICK_GEOMETRIC_RIDGES,
-            residual_ridges=QUICK_RESIDUAL_RIDGES,
-        )
-        result.notes.append("--quick: small grids, BL targets only")
+        result = run_tiago_protocol(methods=QUICK_METHODS)
+        result.notes.append(f"--quick: only {QUICK_METHODS}")
     else:
-        result = run_tiago_protocol()
+        result = run_tiago_protocol(measure=args.measure)
     print(format_tiago_table(result))
     print(f"time: {result.time_s:.1f} s")
     if args.json:

@@ -41,3 +41,14 @@ def test_bench_exactness_quick(capsys: pytest.CaptureFixture[str]) -> None:
     }
     for r in rows:  # the claim the README makes: exact over the whole joint range
         assert r["max_pos_m"] < 1e-8, r
+
+
+def test_bench_calibration_quick(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    res = load_script("bench_calibration").main(["--quick", "--json", str(tmp_path / "c.json")])
+    out = capsys.readouterr().out
+    assert "Franka FR3" in out and "registration" in out
+    names = [c["name"] for c in res["franka"]["candidates"]]
+    assert names == ["registration", "joint offsets"]
+    reg, off = res["franka"]["candidates"]
+    assert off["position_rmse_mm"] < reg["position_rmse_mm"]
+    assert (tmp_path / "c.json").exists()

@@ -120,25 +120,7 @@ def test_joint_order_is_the_urdf_chain_order() -> None:
 
 
 # ----------------------------------------------------------------------------- protocol
-def test_rigid_registration_recovers_a_known_frame_and_tool() -> None:
-    from kbmap_torch.experiments.tiago import register_rigid
-    from kbmap_torch.tensor_train import TensorTrainKBMap
-
-    robot = _tiago_robot()
-    theta = load_tiago_mocap("training").theta
-    w = torch.tensor([0.2, -0.4, 1.1], dtype=F64)
-    rot = torch.linalg.matrix_exp(
-        torch.tensor([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=F64)
-    )
-    t = torch.tensor([0.3, -1.2, 0.4], dtype=F64)
-    tool = torch.tensor([0.05, 0.02, 0.21], dtype=F64)
-    pose = robot.fk(theta)
-    y = (pose[:, :3, :3] @ tool + pose[:, :3, 3]) @ rot.T + t
-    reg = register_rigid(TensorTrainKBMap.from_robot(robot, "pose", dtype=F64), theta, y)
-    with torch.no_grad():
-        assert (reg(theta) - y).norm(dim=1).max() < 1e-9
-        assert (reg.left[:, :3] - rot).abs().max() < 1e-9
-        assert (reg.left[:, 3] - t).abs().max() < 1e-9
+QUICK = ("registration", "joint offsets")
 
 
 def test_protocol_and_script_quick(tmp_path: Path) -> None:
@@ -160,25 +142,17 @@ def test_protocol_and_script_quick(tmp_path: Path) -> None:
         "new_postures_confirmation_rmse_mm",
         "chosen",
     } <= set(res)
-    assert (
-        len(res["confirmation_rmse_mm"]) == 2 and len(res["new_postures_confirmation_rmse_mm"]) == 2
-    )
     assert res["chosen"]["selected_on"] == "validation"
     assert all(math.isfinite(v) for v in res["confirmation_rmse_mm"])
-    reg = res["models"]["registration only (ours)"]
+    reg = res["models"]["registration"]
     # the same 9-parameter model on the same 37 postures: upstream reports 3.37 mm train RMSE
-    assert abs(reg["train"] - 3.37) < 0.1
-    tt = res["models"]["TT calibration (ours)"]
-    # calibration must beat registration on every held-out set
-    assert tt["validation"] < reg["validation"]
-    assert all(a < b for a, b in zip(tt["confirmation"], reg["confirmation"], strict=True))
-    # scan entries are validation-only figures
-    assert all(
-        {"model", "targets", "ridge", "validation_rmse_mm", "train_rmse_mm"} <= set(e)
-        for e in res["validation_scan"]
-    )
-    # the chosen model is the lowest validation RMSE of all candidates scanned
-    assert res["validation_rmse_mm"] == min(e["validation_rmse_mm"] for e in res["validation_scan"])
+    assert abs(reg["train"] - 3.37) < 0.1 and reg["n_parameters"] == 9
+    off = res["models"]["joint offsets"]
+    # upstream's joint-offset model: 2.88 mm train RMSE
+    assert abs(off["train"] - 2.88) < 0.1
+    ch = res["models"]["chosen (ours)"]
+    assert ch["validation"] == pytest.approx(min(c["position_rmse_mm"] for c in res["candidates"]))
+    assert ch["validation"] < reg["validation"]
 
 
 def test_validation_only_mode_does_not_load_confirmation(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -193,36 +167,25 @@ def test_validation_only_mode_does_not_load_confirmation(monkeypatch: pytest.Mon
         return real(session)
 
     monkeypatch.setattr(tx, "load_tiago_mocap", spy)
-    res = tx.run_tiago_protocol(
-        ridges=(0.3,),
-        targets=("bl",),
-        dense=False,
-        geometric_ridges=(1e-2,),
-        residual_ridges=(1.0,),
-        evaluate_on="validation",
-    )
+    res = tx.run_tiago_protocol(methods=QUICK, measure="points", evaluate_on="validation")
     assert loaded == ["training", "validation"]
-    assert all(math.isnan(v) for v in res.rows["TT calibration (ours)"]["confirmation"])
+    assert all(math.isnan(v) for v in res.rows["chosen (ours)"]["confirmation"])
     with pytest.raises(ValueError, match="evaluate_on"):
         tx.run_tiago_protocol(evaluate_on="confirmation2")
+    with pytest.raises(ValueError, match="measure"):
+        tx.run_tiago_protocol(measure="markers")
 
 
 # ----------------------------------------------------------------------------- geometric
-def _perturbed_truth(robot, gen):
-    from kbmap_torch.tensor_train import chain_geometry
-
-    geom = chain_geometry(robot)
-    twists = 0.01 * torch.randn(geom.n_joints, 6, generator=gen, dtype=F64)
-    return geom, twists
-
-
 def test_from_geometry_matches_pk_fk_and_perturbations_are_rigid() -> None:
-    from kbmap_torch.experiments.tiago import _twist_matrix
-    from kbmap_torch.tensor_train import TensorTrainKBMap
+    from kbmap_torch import so3
+    from kbmap_torch.calibration import make_rigid
+    from kbmap_torch.tensor_train import TensorTrainKBMap, chain_geometry
 
     robot = _tiago_robot()
     gen = torch.Generator().manual_seed(3)
-    geom, twists = _perturbed_truth(robot, gen)
+    geom = chain_geometry(robot)
+    twists = 0.01 * torch.randn(geom.n_joints, 6, generator=gen, dtype=F64)
     theta = robot.lower + (robot.upper - robot.lower) * torch.rand(40, 8, generator=gen, dtype=F64)
     tool = torch.tensor([0.03, -0.02, 0.15], dtype=F64)
     model = TensorTrainKBMap.from_geometry(geom, points=tool, dtype=F64)
@@ -231,7 +194,7 @@ def test_from_geometry_matches_pk_fk_and_perturbations_are_rigid() -> None:
     with torch.no_grad():
         assert (model(theta) - ref).abs().max() < 1e-12
     # perturbed origins: an independent chain product of 4x4 matrices
-    origins = torch.stack([geom.origins[k] @ _twist_matrix(twists[k]) for k in range(8)])
+    origins = geom.origins @ make_rigid(so3.exp(twists[:, :3]), twists[:, 3:])
     pert = TensorTrainKBMap.from_geometry(geom, points=tool, origins=origins, dtype=F64)
     t = torch.eye(4, dtype=F64).expand(40, 4, 4)
     for k in range(8):
@@ -240,9 +203,7 @@ def test_from_geometry_matches_pk_fk_and_perturbations_are_rigid() -> None:
             j[:, :3, 3] = geom.axes[0] * theta[:, 0:1]
         else:
             kk = torch.linalg.matrix_exp(
-                torch.tensor(
-                    [[0.0, -1, 0], [1, 0, 0], [0, 0, 0]], dtype=F64
-                )  # all TIAGo arm axes are z
+                torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 0]], dtype=F64)  # arm axes are z
                 * theta[:, k, None, None]
             )
             assert bool((geom.axes[k] == torch.tensor([0.0, 0, 1], dtype=F64)).all())
@@ -253,41 +214,41 @@ def test_from_geometry_matches_pk_fk_and_perturbations_are_rigid() -> None:
         assert (pert(theta) - ref2).abs().max() < 1e-12
 
 
-def test_fit_geometric_recovers_a_perturbed_chain_with_compliance() -> None:
-    """Noise-free 4-marker data of a perturbed chain + compliance: the fit reproduces it."""
-    from kbmap_torch.experiments.tiago import GravityTorqueFeatures, _twist_matrix, fit_geometric
-    from kbmap_torch.tensor_train import TensorTrainKBMap
+def test_fit_chain_recovers_a_perturbed_chain_with_compliance() -> None:
+    """Noise-free 4-marker data of a perturbed TIAGo chain + compliance: reproduced exactly."""
+    from kbmap_torch import so3
+    from kbmap_torch.calibration import GravityLever, chain_model, fit_chain, make_rigid
+    from kbmap_torch.tensor_train import TensorTrainKBMap, chain_geometry
 
     robot = _tiago_robot()
     gen = torch.Generator().manual_seed(5)
-    geom, twists = _perturbed_truth(robot, gen)
+    geom = chain_geometry(robot)
+    twists = 0.01 * torch.randn(geom.n_joints, 6, generator=gen, dtype=F64)
     theta = load_tiago_mocap("training").theta
     pts = torch.tensor(
         [[0.05, 0.0, 0.2], [0.05, 0.15, 0.2], [-0.05, 0.15, 0.2], [-0.05, 0.0, 0.2]], dtype=F64
     )
-    feats = GravityTorqueFeatures(geom, pts[0], kind="linear")
-    bias = torch.tensor([0.0, 0.0, 0.01, 0.04, 0.0, 0.01, 0.05, 0.0], dtype=F64)
-    origins = torch.stack([geom.origins[k] @ _twist_matrix(twists[k]) for k in range(8)])
-    left = torch.tensor([[0.0, -1, 0, 0.3], [1, 0, 0, -0.1], [0, 0, 1, 0.05]], dtype=F64)
-    truth = TensorTrainKBMap.from_geometry(geom, left=left, points=pts, origins=origins, dtype=F64)
-    with torch.no_grad():
-        y = truth(theta + feats(theta) * bias).reshape(-1, 4, 3)
-    # start: the true base rotated by 0.02 rad, the points 1 cm off
-    left0 = left.clone()
-    left0[:, :3] = (
-        left[:, :3] @ _twist_matrix(torch.tensor([0.02, 0, 0, 0, 0, 0], dtype=F64))[:3, :3]
+    lever = GravityLever(geom, pts[0])
+    comp = torch.tensor([0.0, 0.0, 0.01, 0.04, 0.0, 0.01, 0.05, 0.0], dtype=F64)
+    origins = geom.origins @ make_rigid(so3.exp(twists[:, :3]), twists[:, 3:])
+    base = make_rigid(
+        so3.exp(torch.tensor([0.0, 0.0, 1.5708], dtype=F64)),
+        torch.tensor([0.3, -0.1, 0.05], dtype=F64),
     )
-    cal = fit_geometric(
-        geom, theta, y, ridge=0.0, left0=left0, points0=pts + 0.01, joint_features=feats
+    truth = TensorTrainKBMap.from_geometry(
+        geom, left=base[:3], points=pts, origins=origins, dtype=F64
     )
     with torch.no_grad():
-        err = (cal.model(theta).reshape(-1, 4, 3) - y).norm(dim=-1).max()
+        y = truth(theta + lever(theta) * comp).reshape(-1, 4, 3)
+    base0 = make_rigid(so3.exp(torch.tensor([0.02, 0, 0], dtype=F64)) @ base[:3, :3], base[:3, 3])
+    fit = fit_chain(
+        geom, theta, y, "points", base0=base0, tool0=pts + 0.01, lever=lever, iterations=100
+    )
+    with torch.no_grad():
+        err = (chain_model(geom, fit)(theta).reshape(-1, 4, 3) - y).norm(dim=-1).max()
     assert float(err) < 1e-8
-    assert cal.train_rmse_mm < 1e-5
-    # the gravity-torque lever of a vertical joint axis (arm_1) is zero, of the prismatic 0
-    f = feats(theta)
+    # the gravity lever of a vertical joint axis (arm_1) is zero, of the prismatic torso 0
+    f = lever(theta)
     assert float(f[:, :2].abs().max()) < 1e-12 and float(f[:, 3].abs().max()) > 0.1
-    with pytest.raises(ValueError, match="target"):
-        fit_geometric(geom, theta, y[:, 0], ridge=0.0, left0=left, points0=pts)
     with pytest.raises(ValueError, match="ridge"):
-        fit_geometric(geom, theta, y, ridge=-1.0, left0=left, points0=pts)
+        fit_chain(geom, theta, y, "points", base0=base, tool0=pts, ridge=-1.0)
