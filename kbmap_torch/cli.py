@@ -6,6 +6,8 @@ Subcommands (``kbmap <command> --help`` for the options of each)::
     kbmap fit  --robot panda --pose -o m.pt      learn a model from samples (or --data FILE)
     kbmap eval --model m.pt                      interpolation / extrapolation errors (mm)
     kbmap ik   --model m.pt --target X Y Z ...   solve IK on the learned model
+    kbmap calibrate --robot panda --data F --measure pose -o cal.pt
+                                                 calibrate a real robot from measurements
     kbmap demo [--out DIR] [--quick]             the README's end-to-end demonstration
 
 Also ``python -m kbmap_torch.cli``. Bad input (a missing or malformed URDF, an unknown link, a
@@ -315,6 +317,83 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``kbmap calibrate``: fit and choose a calibrated model from measurements in a file."""
+    from .calibration import calibrate, plot_calibration_errors, read_measurements
+
+    robot, source = load_robot(args.urdf, args.robot, args.end_link, args.root_link)
+    kw = {
+        "n_joints": robot.n_joints,
+        "joint_names": robot.joint_names,
+        "joint_columns": args.joint_columns,
+        "columns": args.columns,
+    }
+    theta, measured, cols = read_measurements(args.data, args.measure, **kw)
+    validation = None
+    if args.validation is not None:
+        vt, vm, _ = read_measurements(args.validation, args.measure, **kw)
+        validation = (vt, vm)
+    _say(
+        args,
+        f"robot: {robot.name} ({robot.joint_codes}); {theta.shape[0]} samples from {args.data}",
+    )
+    cal = calibrate(
+        robot,
+        theta,
+        measured,
+        validation=validation,
+        frame=args.frame,
+        folds=args.folds,
+        seed=args.seed,
+        methods="auto" if args.methods is None else [m.strip() for m in args.methods.split(",")],
+        progress=not args.no_progress,
+    )
+    cal.metadata.update({"robot_source": source, **cols})
+    cal.save(args.output)
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "method": cal.method,
+                    "candidates": [c.to_dict() for c in cal.candidates],
+                    "rejected": list(cal.rejected),
+                },
+                indent=2,
+            )
+        )
+    else:
+        print(cal)
+    _say(args, f"wrote {args.output}")
+    if args.plot:
+        plot_calibration_errors(cal, args.plot)
+        _say(args, f"wrote {args.plot}")
+    return 0
+
+
+def _eval_calibration(args: argparse.Namespace) -> int:
+    from .calibration import Calibration, evaluate_file
+
+    if args.data is None:
+        raise ValueError("a calibration file is evaluated on measurements: give --data FILE")
+    cal = Calibration.load(args.model)
+    res = evaluate_file(cal, args.data, joint_columns=args.joint_columns, columns=args.columns)
+    keys = ("n", "position_rmse_mm", "position_max_mm", "rotation_mean_deg", "rotation_max_deg")
+    out = {k: res[k] for k in keys}
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _say(args, f"calibration: {args.model} ({cal.method}, {cal.form})")
+        rot = (
+            ""
+            if cal.form != "pose"
+            else f", rotation mean {out['rotation_mean_deg']:.4f} deg (max {out['rotation_max_deg']:.4f})"
+        )
+        print(
+            f"{args.data}: {out['n']} samples, position RMSE {out['position_rmse_mm']:.3f} mm (max {out['position_max_mm']:.3f}){rot}"
+        )
+    return 0
+
+
 def _load(args: argparse.Namespace) -> ModelFile:
     from .io import load_model_file
 
@@ -325,6 +404,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     """``kbmap eval``: interpolation/extrapolation errors against a robot, or errors on data."""
     import torch
 
+    from .calibration import is_calibration_file
+
+    if is_calibration_file(args.model):
+        return _eval_calibration(args)
     mf = _load(args)
     model = mf.model
     _say(args, f"model: {args.model} ({model.joint_codes}, {mf.outputs})")
@@ -664,6 +747,50 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.set_defaults(func=cmd_fit)
 
+    # ---- calibrate
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate a real robot from measurements (points, marker sets or poses)",
+        formatter_class=_Formatter,
+        description=_wrap(
+            "Fit the candidates of kbmap_torch.calibration.calibrate (registration only, joint "
+            "offsets, full geometric, geometric + gravity compliance, tensor-train models) to "
+            "measurements in an unknown frame (camera, tracker, mocap), choose on --validation "
+            "or by k-fold cross-validation, print the candidates table and write the result.",
+            "Measurement columns (--columns): point: x,y,z (default x,y,z or x1,y1,z1); points: "
+            "x1,y1,z1,x2,... (default: every x<i>,y<i>,z<i> group); pose: the 12 columns "
+            "x,y,z,R00..R22 (default) or a prefix P of P_00..P_23 (rows 0-2 of the 4x4 pose).",
+        ),
+    )
+    _add_robot_args(p, " (required)")
+    p.add_argument("--data", required=True, metavar="FILE", help="training measurements (CSV/NPZ)")
+    p.add_argument("--validation", metavar="FILE", help="measurements to choose on (default: CV)")
+    p.add_argument(
+        "--measure", required=True, choices=("point", "points", "pose"), help="what was measured"
+    )
+    p.add_argument("--columns", metavar="A,B,...", help="measurement columns (see above)")
+    p.add_argument(
+        "--joint-columns",
+        metavar="A,B,...",
+        help="joint columns in chain order (default: the robot's joint names, else q1..qd, ...)",
+    )
+    p.add_argument(
+        "--frame",
+        choices=("unknown", "base"),
+        default="unknown",
+        help="measurement frame: estimated, or the robot's base frame",
+    )
+    p.add_argument("--folds", type=_positive_int, default=5, metavar="K", help="CV folds")
+    p.add_argument(
+        "--methods",
+        metavar="A,B,...",
+        help="candidates to fit, comma separated (default: all; names as in the table)",
+    )
+    p.add_argument("-o", "--output", required=True, metavar="cal.pt", help="calibration file")
+    p.add_argument("--plot", metavar="PNG", help="figure of per-sample errors before/after")
+    common(p)
+    p.set_defaults(func=cmd_calibrate)
+
     # ---- eval
     p = sub.add_parser(
         "eval",
@@ -676,10 +803,15 @@ def build_parser() -> argparse.ArgumentParser:
             "a data file. The robot defaults to the one named in the model file."
         ),
     )
-    p.add_argument("--model", required=True, metavar="model.pt", help="model file")
+    p.add_argument("--model", required=True, metavar="model.pt", help="model or calibration file")
     _add_robot_args(p)
     p.add_argument("--data", metavar="FILE", help="evaluate on a CSV or NPZ data file instead")
     _add_data_column_args(p)
+    p.add_argument(
+        "--columns",
+        metavar="A,B,...",
+        help="measurement columns of --data for a calibration file (default: its training columns)",
+    )
     p.add_argument(
         "--samples", type=_positive_int, default=1000, metavar="N", help="samples per region"
     )

@@ -578,3 +578,44 @@ def test_known_frame_and_tool_guess_and_progress(capsys: pytest.CaptureFixture[s
     assert (cal.predict(th) - t).abs().max() < 1e-8
     assert "calibrate" in capsys.readouterr().err
     assert set(CANDIDATES) >= {c.name for c in cal.candidates}
+
+
+# =============================================================================== CLI
+def test_cli_calibrate_and_eval_on_the_shipped_csvs(tmp_path, capsys) -> None:
+    from pathlib import Path
+
+    from kbmap_torch.calibration import read_measurements
+    from kbmap_torch.cli import main
+
+    data = Path(__file__).resolve().parents[1] / "kbmap_torch" / "datasets"
+    fr3 = str(data / "franka_fr3" / "calib_data.csv")
+    out = tmp_path / "cal.pt"
+    quick = ["--methods", "registration,joint offsets", "--folds", "2", "--no-progress"]
+    argv = ["calibrate", "--robot", "panda", "--data", fr3, "--measure", "pose"]
+    assert main(argv + ["--columns", "cam_T", "-o", str(out)] + quick) == 0
+    text = capsys.readouterr().out
+    assert "registration" in text and "* joint offsets" in text
+    cal = Calibration.load(out)
+    assert cal.metadata["columns"][:3] == ["cam_T_03", "cam_T_13", "cam_T_23"]
+    assert main(["eval", "--model", str(out), "--data", fr3, "--json"]) == 0
+    res = __import__("json").loads(capsys.readouterr().out)
+    th, meas, _ = read_measurements(fr3, "pose", n_joints=7, columns="cam_T")
+    assert res["n"] == 114 and res["position_rmse_mm"] == pytest.approx(
+        cal.errors(th, meas)["position_rmse_mm"]
+    )
+    # bad input: one line, exit status 1
+    assert main(argv + ["-o", str(out)] + quick) == 1
+    assert "R00" in capsys.readouterr().err
+    # TIAGo mocap files: 4-marker body, choose on the validation session
+    try:
+        from kbmap_torch.experiments.tiago import END_LINK, ROOT_LINK, find_tiago_urdf
+
+        urdf = str(find_tiago_urdf())
+    except FileNotFoundError:
+        return
+    ti = data / "tiago_mocap"
+    argv = ["calibrate", "--urdf", urdf, "--end-link", END_LINK, "--root-link", ROOT_LINK]
+    argv += ["--data", str(ti / "qualisys_2021-11-30_static_postures.csv")]
+    argv += ["--validation", str(ti / "qualisys_2021-11-26_static_postures.csv")]
+    assert main(argv + ["--measure", "points", "-o", str(out)] + quick) == 0
+    assert "4 points" in capsys.readouterr().out

@@ -8,13 +8,18 @@ One idea per module, lowest first:
 * :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
   prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
-  validation data or by cross-validation) and its :class:`Calibration` result.
+  validation data or by cross-validation) and its :class:`Calibration` result;
+* :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI).
 """
 
 from __future__ import annotations
 
 from .compliance import CompliantModel as CompliantModel
 from .compliance import GravityLever as GravityLever
+from .data import evaluate_file as evaluate_file
+from .data import is_calibration_file as is_calibration_file
+from .data import plot_calibration_errors as plot_calibration_errors
+from .data import read_measurements as read_measurements
 from .frames import check_poses as check_poses
 from .frames import fit_base_transform as fit_base_transform
 from .frames import fit_tool_offset as fit_tool_offset
@@ -45,6 +50,10 @@ __all__ = [
     "chain_model",
     "chain_predict",
     "check_poses",
+    "evaluate_file",
+    "is_calibration_file",
+    "plot_calibration_errors",
+    "read_measurements",
     "fit_base_transform",
     "fit_chain",
     "fit_tool_offset",

@@ -191,6 +191,7 @@ class Calibration:
         rot_length: float = 0.0,
         notes: Sequence[str] = (),
         n_samples: int = 0,
+        metadata: dict[str, Any] | None = None,
     ) -> None:
         self.model = model
         self.method = method
@@ -206,6 +207,8 @@ class Calibration:
         self.rot_length = float(rot_length)
         self.notes = tuple(notes)
         self.n_samples = int(n_samples)
+        #: Plain data the caller attaches (the CLI: robot source, data columns); saved.
+        self.metadata: dict[str, Any] = dict(metadata or {})
         #: Every fitted candidate's model (with a validation set; with cross-validation
         #: only the chosen one is refitted on all rows). Not saved.
         self.models: dict[str, nn.Module] = {}
@@ -247,6 +250,7 @@ class Calibration:
             "rot_length": self.rot_length,
             "notes": list(self.notes),
             "n_samples": self.n_samples,
+            "metadata": dict(self.metadata),
             "model": _model_state(self.model),
         }
 
@@ -290,6 +294,7 @@ class Calibration:
             rot_length=st["rot_length"],
             notes=st["notes"],
             n_samples=st["n_samples"],
+            metadata=st.get("metadata", {}),
         )
 
     # ------------------------------------------------------------------ report
