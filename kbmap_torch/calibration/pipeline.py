@@ -90,10 +90,12 @@ CANDIDATES = (
 GEOMETRIC_RIDGES = tuple(10.0**-k for k in range(2, 8))  # 1e-2 .. 1e-7, large to small
 TT_RIDGES = tuple(10.0**-k for k in range(0, 6))  # 1 .. 1e-5
 TT_SELECT_ROWS = 400
+TT_SELECT_ITERATIONS = 40
 TT_FINAL_ROWS = 1200
 _OUTLIER_FACTOR = 6.0
 _OUTLIER_FLOOR_M = 1e-3
 _FORMAT = "kbmap_torch.calibration/1"
+_this = sys.modules[__name__]  # grids read at call time (benchmarks may widen them)
 
 
 # ============================================================================== results
@@ -932,8 +934,8 @@ def calibrate(
     geo_specs = {
         "registration": ("none", False, (0.0,)),
         "joint offsets": ("offsets", False, (0.0,)),
-        "geometric": ("full", False, GEOMETRIC_RIDGES),
-        "geometric + compliance": ("full", True, GEOMETRIC_RIDGES),
+        "geometric": ("full", False, _this.GEOMETRIC_RIDGES),
+        "geometric + compliance": ("full", True, _this.GEOMETRIC_RIDGES),
     }
     for name, (twists, comp, ridges) in geo_specs.items():
         if name not in plan:
@@ -995,12 +997,18 @@ def calibrate(
         t0 = time.perf_counter()
         best_t: tuple[float, Any, float] | None = None
         starts: list[nn.Module | None] = [None] * len(splits)
-        for lam in TT_RIDGES:  # large to small, warm-started
+        for lam in _this.TT_RIDGES:  # large to small, warm-started
             preds = []
             for i, s in enumerate(splits):
                 rows = _subsample(s[0], TT_SELECT_ROWS, torch.Generator().manual_seed(seed + i))
                 mdl = _fit_tt(
-                    fold_models[base_name][i], th_t[rows], y_t[rows], setup, lam, starts[i], 40
+                    fold_models[base_name][i],
+                    th_t[rows],
+                    y_t[rows],
+                    setup,
+                    lam,
+                    starts[i],
+                    TT_SELECT_ITERATIONS,
                 )
                 starts[i] = mdl
                 preds.append(_model_predict(mdl, held_theta(s), setup, n_pts))
@@ -1064,15 +1072,13 @@ def calibrate(
 
     # frames of the chosen model (its own for geometric ones, its prior's for TT ones)
     frame_src = chosen.name if chosen.name in geo_specs else choices[chosen.name]["prior"]
-    if frame_src in geo_specs and frame_src in fold_fits and val is not None:
-        ff = fold_fits[frame_src][0]
-        base_t, tool_t = ff.base, ff.tool
-    elif val is None and chosen.name in geo_specs:
-        base_t, tool_t = fin.base, fin.tool
-    elif val is None:
-        base_t, tool_t = fin.base, fin.tool
+    if val is None:
+        src_fit = fin  # the final refit (of the chosen model or of its prior)
+    elif frame_src in fold_fits:
+        src_fit = fold_fits[frame_src][0]
     else:
-        base_t, tool_t = reg.base, reg.tool
+        src_fit = reg
+    base_t, tool_t = src_fit.base, src_fit.tool
     if form_user == "point":
         tool_t = tool_t[0]
 
