@@ -30,7 +30,8 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
    - ``TT residual``: the same on top of the better geometric model (its cores as the prior,
      its compliance in front), λ chosen.
 
-   Every λ is chosen inside, from a fixed grid, on the data given: the ``validation`` set if
+   Every λ is chosen inside, from a fixed half-decade grid walked from large to small
+   (warm-started; stopped after ``RIDGE_PATIENCE`` values without improvement), on the data given: the ``validation`` set if
    there is one, else k-fold cross-validation of the training rows (folds from ``seed``; the
    λ of each candidate is the one with the lowest CV error, and that CV error is reported).
 4. **Choice**: the candidate with the lowest score: the position RMSE (mm, over all points)
@@ -87,13 +88,16 @@ CANDIDATES = (
     "TT residual",
 )
 #: λ grids (per-sample mean squared error in m² + λ · ||penalised||²).
-GEOMETRIC_RIDGES = tuple(10.0**-k for k in range(2, 8))  # 1e-2 .. 1e-7, large to small
-TT_RIDGES = tuple(10.0**-k for k in range(0, 6))  # 1 .. 1e-5
+GEOMETRIC_RIDGES = tuple(10.0 ** (-k / 2) for k in range(4, 15))  # 1e-2 .. 1e-7, half decades
+TT_RIDGES = tuple(10.0 ** (-k / 2) for k in range(0, 11))  # 1 .. 1e-5
+#: The λ path (large to small, warm-started) stops after this many values without improvement.
+RIDGE_PATIENCE = 3
 TT_SELECT_ROWS = 400
 TT_SELECT_ITERATIONS = 40
 TT_FINAL_ROWS = 1200
 _OUTLIER_FACTOR = 6.0
 _OUTLIER_FLOOR_M = 1e-3
+_SCREEN_RIDGE = 1e-4  # the geometric model of the second outlier screen
 _FORMAT = "kbmap_torch.calibration/1"
 _this = sys.modules[__name__]  # grids read at call time (benchmarks may widen them)
 
@@ -850,7 +854,7 @@ def calibrate(
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
     if m_all >= 8 and screen(
-        setup.geom(th[keep], y[keep], "full", GEOMETRIC_RIDGES[1], False, None)
+        setup.geom(th[keep], y[keep], "full", _SCREEN_RIDGE, False, None)
     ):
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
@@ -948,6 +952,7 @@ def calibrate(
             continue
         t0 = time.perf_counter()
         best: tuple[float, Any, float, list[ChainFit]] | None = None
+        worse = 0
         per_split_x: list[Tensor | None] = [None] * len(splits)
         for lam in ridges:  # large to small, warm-started
             fits: list[ChainFit] = []
@@ -960,7 +965,11 @@ def calibrate(
                 bar.step(f"{name} λ={lam:.0e}")
             sc = evaluate(preds)
             if best is None or sc[3] < best[0]:
-                best = (sc[3], sc, lam, fits)
+                best, worse = (sc[3], sc, lam, fits), 0
+            else:
+                worse += 1
+                if worse >= RIDGE_PATIENCE:
+                    break
         assert best is not None
         _, sc, lam, fits = best
         fold_fits[name] = fits
@@ -996,6 +1005,7 @@ def calibrate(
             continue
         t0 = time.perf_counter()
         best_t: tuple[float, Any, float] | None = None
+        worse = 0
         starts: list[nn.Module | None] = [None] * len(splits)
         for lam in _this.TT_RIDGES:  # large to small, warm-started
             preds = []
@@ -1015,9 +1025,13 @@ def calibrate(
                 bar.step(f"{name} λ={lam:.0e}")
             sc = evaluate(preds)
             if best_t is None or sc[3] < best_t[0]:
-                best_t = (sc[3], sc, lam)
+                best_t, worse = (sc[3], sc, lam), 0
                 if val is not None:
                     fold_models[name] = [starts[0]]  # type: ignore[list-item]
+            else:
+                worse += 1
+                if worse >= RIDGE_PATIENCE:
+                    break
         assert best_t is not None
         _, sc, lam = best_t
         choices[name] = {"prior": base_name, "ridge": lam}
