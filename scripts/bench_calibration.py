@@ -41,6 +41,42 @@ def franka(methods: Any) -> tuple[Calibration, float]:
     return cal, time.perf_counter() - t0
 
 
+def speed(m: int = 3000) -> dict[str, Any]:
+    """One ``calibrate`` call on ``m`` synthetic poses of a perturbed UR5 (5-fold CV)."""
+    from kbmap_torch import so3
+    from kbmap_torch.calibration import make_rigid
+    from kbmap_torch.tensor_train import chain_geometry
+
+    g = torch.Generator().manual_seed(0)
+    robot = load("ur5")
+    geom = chain_geometry(robot)
+    tw = 2e-3 * torch.randn(geom.n_joints, 6, generator=g, dtype=torch.float64)
+    origins = geom.origins @ make_rigid(so3.exp(tw[:, :3]), tw[:, 3:])
+    lo, hi = robot.limits
+    th = lo + (hi - lo) * torch.rand(m, 6, generator=g, dtype=torch.float64)
+    t = torch.eye(4, dtype=torch.float64).expand(m, 4, 4)
+    zero = torch.zeros(m, 3, dtype=torch.float64)
+    for k in range(6):
+        t = t @ origins[k] @ make_rigid(so3.exp(geom.axes[k] * th[:, k : k + 1]), zero)
+    y_frame = make_rigid(
+        so3.exp(torch.tensor([0.3, -1.0, 0.5], dtype=torch.float64)),
+        torch.tensor([1.0, 0.2, -0.3], dtype=torch.float64),
+    )
+    tool = make_rigid(
+        so3.exp(torch.tensor([0.0, 1.5, 0.0], dtype=torch.float64)),
+        torch.tensor([0.05, 0.0, 0.1], dtype=torch.float64),
+    )
+    meas = y_frame @ t @ geom.end @ tool
+    meas[:, :3, 3] += 2e-4 * torch.randn(m, 3, generator=g, dtype=torch.float64)
+    t0, c0 = time.perf_counter(), time.process_time()
+    cal = calibrate(robot, th, meas)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"\n=== speed: calibrate() on {m} synthetic UR5 poses (0.2 mm noise), 5-fold CV")
+    print(cal)
+    print(f"wall {wall:.1f} s, process CPU {cpu:.1f} s (target: <= 60 s on 2 cores)")
+    return {"m": m, "wall_s": wall, "cpu_s": cpu, "chosen": cal.method}
+
+
 def tiago(methods: Any) -> dict[str, Any] | None:
     from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
 
@@ -105,6 +141,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "confirmation_mean_mm": mean,
             "runs": {m: r.to_json() for m, r in ti["runs"].items()},
         }
+    if not args.quick:
+        out["speed"] = speed()
     if args.plot:
         plot(cal_f, ti, args.plot)
         print(f"wrote {args.plot}")
