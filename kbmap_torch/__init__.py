@@ -15,6 +15,8 @@ from __future__ import annotations
 from . import robots as robots
 from . import sampling as sampling
 from ._batch import KBMapDtypeError as KBMapDtypeError
+from .calibration import Calibration as Calibration
+from .calibration import calibrate as calibrate
 from .calibration import fit_base_transform as fit_base_transform
 from .calibration import fit_tool_offset as fit_tool_offset
 from .calibration import with_base_transform as with_base_transform
@@ -60,6 +62,7 @@ from .tensor_train import TTFitReport as TTFitReport
 __version__ = "0.1.0"
 
 __all__ = [
+    "Calibration",
     "ChainModel",
     "DampedLeastSquaresIK",
     "DataTable",
@@ -79,6 +82,7 @@ __all__ = [
     "UnderdeterminedFitWarning",
     "__version__",
     "check_model_for_robot",
+    "calibrate",
     "differentiable_ik",
     "error_stats",
     "evaluate_on_data",
