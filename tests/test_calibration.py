@@ -402,7 +402,7 @@ def test_an_injected_outlier_is_named_and_harmless() -> None:
 
 def test_same_seed_same_result_and_cross_validation() -> None:
     tr = Truth(4)
-    th = tr.theta(40)
+    th = tr.theta(24)
     y = tr.measure(th, "point", 1e-4)
     kw: dict = {"methods": ("registration", "joint offsets"), "folds": 4}
     a, b = calibrate(tr.robot, th, y, seed=3, **kw), calibrate(tr.robot, th, y, seed=3, **kw)
@@ -411,7 +411,7 @@ def test_same_seed_same_result_and_cross_validation() -> None:
     assert [x.position_rmse_mm for x in a.candidates] == [x.position_rmse_mm for x in b.candidates]
     assert torch.equal(a.predict(th), b.predict(th))
     assert [x.errors_mm for x in a.candidates] != [x.errors_mm for x in c.candidates]
-    assert len(a.candidates[0].errors_mm) == 40
+    assert len(a.candidates[0].errors_mm) == 24
 
 
 def test_save_load_round_trip_with_compliance(tmp_path) -> None:

@@ -43,8 +43,10 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
 
 Cost: geometric fits are O(m · P · d) per Levenberg-Marquardt iteration (``P ≤ 8 d + 12``);
 a tensor-train fit is O(m · out · P_TT²) per iteration (``P_TT ≈ 48 d``), so TT fits use at
-most ``TT_SELECT_ROWS`` rows while choosing and ``TT_FINAL_ROWS`` for the final model (a
-seeded subsample; at 10+ residuals per parameter more rows change little but cost linearly).
+most ``TT_SELECT_ROWS`` rows while choosing and ``TT_FINAL_ROWS`` for the final model, and
+cross-validated geometric fits at most ``GEOMETRIC_SELECT_ROWS`` (seeded subsamples; at 10+
+residuals per parameter more rows change little but cost linearly; the chosen geometric
+model is refitted on all rows).
 """
 
 from __future__ import annotations
@@ -92,7 +94,8 @@ GEOMETRIC_RIDGES = tuple(10.0 ** (-k / 2) for k in range(4, 15))  # 1e-2 .. 1e-7
 TT_RIDGES = tuple(10.0 ** (-k / 2) for k in range(0, 11))  # 1 .. 1e-5
 #: The λ path (large to small, warm-started) stops after this many values without improvement.
 RIDGE_PATIENCE = 3
-TT_SELECT_ROWS = 400
+GEOMETRIC_SELECT_ROWS = 1000
+TT_SELECT_ROWS = 300
 TT_SELECT_ITERATIONS = 40
 TT_FINAL_ROWS = 1200
 _OUTLIER_FACTOR = 6.0
@@ -853,9 +856,7 @@ def calibrate(
     if screen(reg):
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
-    if m_all >= 8 and screen(
-        setup.geom(th[keep], y[keep], "full", _SCREEN_RIDGE, False, None)
-    ):
+    if m_all >= 8 and screen(setup.geom(th[keep], y[keep], "full", _SCREEN_RIDGE, False, None)):
         reg = setup.geom(th[keep], y[keep], "none", 0.0, False, None)
         setup.base0, setup.tool0 = reg.base, reg.tool
     setup.lever = GravityLever(
@@ -958,7 +959,11 @@ def calibrate(
             fits: list[ChainFit] = []
             preds: list[Tensor] = []
             for i, s in enumerate(splits):
-                f = setup.geom(th_t[s[0]], y_t[s[0]], twists, lam, comp, per_split_x[i])
+                rows = s[0]
+                if val is None:
+                    gi = torch.Generator().manual_seed(seed + i)
+                    rows = _subsample(s[0], GEOMETRIC_SELECT_ROWS, gi)
+                f = setup.geom(th_t[rows], y_t[rows], twists, lam, comp, per_split_x[i])
                 per_split_x[i] = f.x
                 fits.append(f)
                 preds.append(chain_predict(geometry, f, held_theta(s)))
@@ -1044,6 +1049,11 @@ def calibrate(
         notes.append(
             f"TT candidates were chosen on fits to at most {TT_SELECT_ROWS} rows per split "
             f"(final fit: at most {TT_FINAL_ROWS})"
+        )
+    if val is None and any(int(s[0].numel()) > GEOMETRIC_SELECT_ROWS for s in splits):
+        notes.append(
+            f"geometric candidates were cross-validated on fits to at most "
+            f"{GEOMETRIC_SELECT_ROWS} rows per split (final fit: all rows)"
         )
 
     fitted = [c for c in results.values() if not c.skipped and math.isfinite(c.score)]
