@@ -15,6 +15,7 @@ from __future__ import annotations
 from . import robots as robots
 from . import sampling as sampling
 from ._batch import KBMapDtypeError as KBMapDtypeError
+from ._version import __version__ as __version__
 from .calibration import Calibration as Calibration
 from .calibration import calibrate as calibrate
 from .calibration import fit_base_transform as fit_base_transform
@@ -58,8 +59,6 @@ from .robots import Robot as Robot
 from .robots import load_urdf as load_urdf
 from .tensor_train import TensorTrainKBMap as TensorTrainKBMap
 from .tensor_train import TTFitReport as TTFitReport
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Calibration",
