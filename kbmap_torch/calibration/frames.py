@@ -247,17 +247,14 @@ def fit_base_transform(model: KBMapLayer, theta: Tensor, positions: Tensor) -> T
         y = model.forward(th.to(model.dtype)).to(F64)[:, :3]
     y_c, x_c = y.mean(0), x.mean(0)
     h = (y - y_c).T @ (x - x_c)
-    u, s, vh = torch.linalg.svd(h)
+    s = torch.linalg.svdvals(h)
     # Two non-zero singular values are enough (the third axis follows from det = +1).
     if float(s[1]) <= 1e-10 * max(float(s[0]), 1e-300):
         raise ValueError(
             "fit_base_transform: the predicted points are (nearly) collinear or identical; "
             "the rotation is not determined (use at least 3 non-collinear configurations)"
         )
-    v = vh.T
-    dfix = torch.ones(3, dtype=F64, device=h.device)
-    dfix[2] = torch.sign(torch.linalg.det(v @ u.T))
-    r = v @ torch.diag(dfix) @ u.T
+    r = so3.project(h.T)  # Kabsch: V diag(1, 1, det(V Uᵀ)) Uᵀ, the nearest rotation to Hᵀ
     out = torch.eye(4, dtype=F64, device=h.device)
     out[:3, :3] = r
     out[:3, 3] = x_c - r @ y_c
@@ -370,16 +367,13 @@ def register_points(source: Tensor, target: Tensor, weights: Tensor | None = Non
     w = w / w.sum()
     y_c, x_c = (w[:, None] * y).sum(0), (w[:, None] * x).sum(0)
     h = ((y - y_c) * w[:, None]).T @ (x - x_c)
-    u, s, vh = torch.linalg.svd(h)
+    s = torch.linalg.svdvals(h)
     if float(s[1]) <= 1e-12 * max(float(s[0]), 1e-300):
         raise ValueError(
             "register_points: the points are (nearly) collinear or identical; the rotation is "
             "not determined"
         )
-    v = vh.T
-    fix = torch.ones(3, dtype=F64)
-    fix[2] = torch.sign(torch.linalg.det(v @ u.T))
-    r = v @ torch.diag(fix) @ u.T
+    r = so3.project(h.T)
     return make_rigid(r, x_c - r @ y_c)
 
 
@@ -421,16 +415,13 @@ def hand_eye(a: Tensor, b: Tensor, weights: Tensor | None = None) -> tuple[Tenso
         raise ValueError("hand_eye: the poses do not rotate enough relative to each other")
     pw = (w[j] * w[k])[ok]
     h = (va[ok] * pw[:, None]).T @ vb[ok]
-    u, s, vh = torch.linalg.svd(h)
+    s = torch.linalg.svdvals(h)
     if float(s[1]) <= 1e-9 * max(float(s[0]), 1e-300):
         raise ValueError(
             "hand_eye: all relative rotations are about one axis; the measurement frame's "
             "rotation is not determined (move more joints)"
         )
-    v = vh.T
-    fix = torch.ones(3, dtype=F64)
-    fix[2] = torch.sign(torch.linalg.det(v @ u.T))
-    r_y = v @ torch.diag(fix) @ u.T
+    r_y = so3.project(h.T)
     r_x = so3.project((w[:, None, None] * (ra.mT @ r_y.T @ rb)).sum(0))
     # R_Y R_Aj p_X + p_Y = p_Bj - R_Y p_Aj
     lhs = torch.cat([r_y @ ra, torch.eye(3, dtype=F64).expand(m, 3, 3)], dim=2)  # (m, 3, 6)
