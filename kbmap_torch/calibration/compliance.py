@@ -153,8 +153,9 @@ class CompliantModel(nn.Module):
 
     def corrected(self, theta: Tensor) -> Tensor:
         """``theta (m, d) -> (m, d)``: ``θ + c ⊙ τ(θ)`` (in ``theta``'s dtype)."""
-        th64 = theta.to(F64).cpu()
-        out = th64 + self.lever(th64) * self.compliance
+        c = self.compliance
+        th64 = theta.to(dtype=c.dtype, device=c.device)
+        out = th64 + self.lever(th64) * c
         return out.to(dtype=theta.dtype, device=theta.device)
 
     def forward(self, theta: Tensor) -> Tensor:
@@ -167,15 +168,16 @@ class CompliantModel(nn.Module):
         """``theta (B, d) -> (f (B, out), J (B, out, d))`` by the chain rule."""
         lead = theta.shape[:-1]
         th = theta.reshape(-1, theta.shape[-1])
-        th64 = th.detach().to(F64).cpu()
+        c = self.compliance
+        th64 = th.detach().to(dtype=c.dtype, device=c.device)
         d = th64.shape[1]
 
         def one(t: Tensor) -> Tensor:
             return self.lever(t[None])[0]
 
         dtau = torch.func.vmap(torch.func.jacfwd(one))(th64)  # (B, d, d)
-        dcorr = torch.eye(d, dtype=F64) + self.compliance[:, None] * dtau
-        corr = (th64 + self.lever(th64) * self.compliance).to(dtype=th.dtype, device=th.device)
+        dcorr = torch.eye(d, dtype=c.dtype, device=c.device) + c[:, None] * dtau
+        corr = (th64 + self.lever(th64) * c).to(dtype=th.dtype, device=th.device)
         fj = getattr(self.model, "forward_and_jacobian", None)
         if fj is not None:
             f, jf = fj(corr)
