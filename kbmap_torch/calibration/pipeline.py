@@ -41,7 +41,8 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
    same ``ℓ`` weighs rotations in every fit. With cross-validation the chosen candidate is
    refitted on all training rows.
 
-Cost: geometric fits are O(m · P · d) per Levenberg-Marquardt iteration (``P ≤ 8 d + 12``);
+Cost (one thread: small dense problems gain nothing from more, and one thread makes a seed's
+result bit-for-bit reproducible): geometric fits are O(m · P · d) per Levenberg-Marquardt iteration (``P ≤ 8 d + 12``);
 a tensor-train fit is O(m · out · P_TT²) per iteration (``P_TT ≈ 48 d``), so TT fits use at
 most ``TT_SELECT_ROWS`` rows while choosing and ``TT_FINAL_ROWS`` for the final model, and
 cross-validated geometric fits at most ``GEOMETRIC_SELECT_ROWS`` (seeded subsamples; at 10+
@@ -767,6 +768,30 @@ def calibrate(
         ValueError: wrong shapes, NaN / inf rows, non-rigid poses (the row is named), unknown
             options, or too few samples for every candidate.
     """
+    # Small dense problems: threads only add synchronisation cost, and one thread makes the
+    # reductions (hence the result for a seed) bit-for-bit reproducible.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _calibrate(
+            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress
+        )
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _calibrate(
+    robot: Any,
+    theta: Any,
+    measured: Any,
+    validation: tuple[Any, Any] | None,
+    frame: str,
+    tool: Any,
+    methods: str | Sequence[str],
+    folds: int,
+    seed: int,
+    progress: bool,
+) -> Calibration:
     t_start = time.perf_counter()
     # ---- options
     if frame not in ("unknown", "base"):
