@@ -406,8 +406,12 @@ def test_same_seed_same_result_and_cross_validation() -> None:
     a, b = calibrate(tr.robot, th, y, seed=3, **kw), calibrate(tr.robot, th, y, seed=3, **kw)
     c = calibrate(tr.robot, th, y, seed=4, **kw)
     assert a.selected_on == "4-fold CV" and a.method == "joint offsets"
-    assert [x.position_rmse_mm for x in a.candidates] == [x.position_rmse_mm for x in b.candidates]
-    assert torch.equal(a.predict(th), b.predict(th))
+    # the same up to round-off (CPU reductions may depend on memory alignment)
+    assert [x.position_rmse_mm for x in a.candidates] == pytest.approx(
+        [x.position_rmse_mm for x in b.candidates], rel=1e-9
+    )
+    assert torch.allclose(a.predict(th), b.predict(th), rtol=0, atol=1e-12)
+    assert a.method == b.method and a.rejected == b.rejected
     assert [x.errors_mm for x in a.candidates] != [x.errors_mm for x in c.candidates]
     assert len(a.candidates[0].errors_mm) == 24
 
