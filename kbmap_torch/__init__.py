@@ -16,6 +16,8 @@ from . import robots as robots
 from . import sampling as sampling
 from ._batch import KBMapDtypeError as KBMapDtypeError
 from ._version import __version__ as __version__
+from .calibration import Calibration as Calibration
+from .calibration import calibrate as calibrate
 from .calibration import fit_base_transform as fit_base_transform
 from .calibration import fit_tool_offset as fit_tool_offset
 from .calibration import with_base_transform as with_base_transform
@@ -59,6 +61,7 @@ from .tensor_train import TensorTrainKBMap as TensorTrainKBMap
 from .tensor_train import TTFitReport as TTFitReport
 
 __all__ = [
+    "Calibration",
     "ChainModel",
     "DampedLeastSquaresIK",
     "DataTable",
@@ -78,6 +81,7 @@ __all__ = [
     "UnderdeterminedFitWarning",
     "__version__",
     "check_model_for_robot",
+    "calibrate",
     "differentiable_ik",
     "error_stats",
     "evaluate_on_data",

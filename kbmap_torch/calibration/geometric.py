@@ -1,0 +1,541 @@
+r"""Geometric calibration: a small twist on every joint origin, frames, prismatic scale, compliance.
+
+The nominal chain (:class:`~kbmap_torch.tensor_train.ChainGeometry`) is
+``T(θ) = O_1 J_1(θ_1) ⋯ O_d J_d(θ_d) T_end``. The calibrated chain, seen in the measurement
+frame, is
+
+    M(θ) = [Y]_{3×4} · O_1 Δ_1 J_1(θ'_1) ⋯ O_d Δ_d J_d(θ'_d) · T_end · X,     Δ_k = [[exp ω_k, v_k], [0, 1]]
+
+with ``Y`` the base transform (measurement <- robot base; identity for ``frame="base"``),
+``X`` the tool: ``[p_1 … p_n; 1 … 1]`` (``(4, n)``, the measured points in the end frame) or a
+rigid ``(4, 4)`` (a measured pose), ``θ' = θ + c ⊙ τ(θ)`` the compliance deflection
+(:mod:`~kbmap_torch.calibration.compliance`) and prismatic joints moving by ``(1 + s_k) u``.
+Parameter sets (``twists``):
+
+* ``"none"``: registration only (``Y``, ``X``);
+* ``"offsets"``: ``Δ_k`` a rotation about joint ``k``'s own axis (a translation along it for a
+  prismatic joint): the joint offsets, one number per joint;
+* ``"full"``: all six twist components per joint (joint offsets included) and the prismatic
+  scales ``s``.
+
+Fit (:func:`fit_chain`): ``min Σ_j w_j e_j / Σ_j w_j + λ (||ξ||² + ||s||² + ||c||²)`` with the
+per-sample squared error ``e_j`` = mean over the points of ``||Δp||²``, or for poses
+``||Δp||² + (ℓ² / 2) ||ΔR||²_F`` (``||ΔR||_F ≈ √2 · angle``: a rotation error ``φ`` counts like a
+position error ``ℓ φ``, ``ℓ`` the arm's reach, see :mod:`~kbmap_torch.calibration.pipeline`).
+The frames are not penalised. Levenberg-Marquardt with the forward-mode autograd Jacobian
+(``≤ 6 d + d + d_p + 12`` parameters): per iteration one batched chain evaluation per
+parameter, O(m · P · d) work, and a ``P × P`` solve. Everything in float64 on the CPU.
+
+The result converts exactly to a :class:`~kbmap_torch.TensorTrainKBMap` (:func:`chain_model`):
+the cores of a rigid chain, so the model extrapolates like one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .. import so3
+from ..tensor_train import ChainGeometry, TensorTrainKBMap
+from .compliance import CompliantModel, GravityLever, _features
+from .frames import make_rigid
+
+__all__ = ["ChainFit", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
+
+F64 = torch.float64
+TWISTS = ("none", "offsets", "full")
+
+
+def _twist(xi: Tensor) -> Tensor:
+    """``(6,) [ω, v] -> (4, 4) [[exp ω, v], [0, 1]]``."""
+    return make_rigid(so3.exp(xi[:3]), xi[3:])
+
+
+@dataclass(frozen=True)
+class ChainFit:
+    """One fitted geometric model (float64, CPU).
+
+    Attributes:
+        form: ``"points"`` (tool ``(n, 3)``) or ``"pose"`` (tool ``(4, 4)``).
+        twists: ``"none"``, ``"offsets"`` or ``"full"``.
+        origins: ``(d, 4, 4)`` calibrated joint origins ``O_k Δ_k``.
+        joint_twists: ``(d, 6)`` ``[ω, v]`` per joint.
+        prismatic_scale: ``(d_p,)`` (zeros unless ``twists="full"``).
+        compliance: ``(d,)`` ``c`` or ``None``; lever: the :class:`GravityLever` used.
+        base: ``(4, 4)`` ``Y``; tool: ``(n, 3)`` points or ``(4, 4)`` ``X``.
+        ridge: λ; n_parameters: free numbers; objective: the final objective.
+        x: the solver's parameter vector (a warm start for the next λ).
+    """
+
+    form: str
+    twists: str
+    origins: Tensor
+    joint_twists: Tensor
+    prismatic_scale: Tensor
+    compliance: Tensor | None
+    lever: GravityLever | None
+    base: Tensor
+    tool: Tensor
+    ridge: float
+    n_parameters: int
+    objective: float
+    x: Tensor
+
+
+class _Problem:
+    """Residual of :func:`fit_chain` as a function of the parameter vector."""
+
+    def __init__(
+        self,
+        geometry: ChainGeometry,
+        theta: Tensor,
+        target: Tensor,
+        form: str,
+        *,
+        base0: Tensor,
+        tool0: Tensor,
+        fit_base: bool,
+        twists: str,
+        lever: GravityLever | None,
+        ridge: float,
+        weights: Tensor | None,
+        rot_length: float,
+    ) -> None:
+        self.g = geometry
+        self.th = theta
+        self.y = target
+        self.form = form
+        self.base0 = base0
+        self.tool0 = tool0
+        self.twists = twists
+        d = geometry.n_joints
+        self.pri = [k for k, t in enumerate(geometry.joint_types) if t == "prismatic"]
+        n_tw = {"none": 0, "offsets": d, "full": 6 * d}[twists]
+        n_s = len(self.pri) if twists == "full" else 0
+        n_c = d if lever is not None else 0
+        n_b = 6 if fit_base else 0
+        n_t = 6 if form == "pose" else 3 * tool0.shape[0]
+        self.sizes = [n_tw, n_s, n_c, n_b, n_t]
+        self.offs = [0]
+        for z in self.sizes:
+            self.offs.append(self.offs[-1] + z)
+        self.n_pen = self.offs[3]
+        self.tau = None if lever is None else lever(theta)
+        m = theta.shape[0]
+        w = torch.ones(m, dtype=F64) if weights is None else weights.to(F64)
+        n_rows = target.shape[1] if form == "points" else 1
+        self.sw = (w / w.sum() / n_rows).sqrt()
+        self.sqrt_lam = math.sqrt(ridge)
+        self.rot_w = rot_length / math.sqrt(2.0)
+        # Offsets: the twist of joint k is δ_k times this unit twist (rotation about / move
+        # along the joint's own axis).
+        unit = torch.zeros(d, 6, dtype=F64)
+        for k, kind in enumerate(geometry.joint_types):
+            col = slice(3, 6) if kind == "prismatic" else slice(0, 3)
+            unit[k, col] = geometry.axes[k].to(F64)
+        self.unit = unit
+        self.phis0 = None if lever is not None else _features(geometry, theta)
+
+    @property
+    def n(self) -> int:
+        return self.offs[-1]
+
+    def unpack(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor, Tensor]:
+        o = self.offs
+        d = self.g.n_joints
+        if self.twists == "full":
+            tw = x[o[0] : o[1]].reshape(d, 6)
+        elif self.twists == "offsets":
+            tw = x[o[0] : o[1]][:, None] * self.unit
+        else:
+            tw = torch.zeros(d, 6, dtype=F64)
+        origins = torch.stack([self.g.origins[k] @ _twist(tw[k]) for k in range(d)])
+        sc = x[o[1] : o[2]] if self.sizes[1] else torch.zeros(len(self.pri), dtype=F64)
+        comp = x[o[2] : o[3]] if self.sizes[2] else None
+        if self.sizes[3]:
+            b = x[o[3] : o[4]]
+            base = make_rigid(so3.exp(b[:3]) @ self.base0[:3, :3], self.base0[:3, 3] + b[3:])
+        else:
+            base = self.base0
+        t = x[o[4] : o[5]]
+        tool = self.tool0 @ _twist(t) if self.form == "pose" else self.tool0 + t.reshape(-1, 3)
+        return origins, sc, tw, comp, base, tool
+
+    def structure(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor, Tensor]:
+        """``x`` -> base rows ``(3, 4)``, cores ``[(n_k, 4, 4)]``, right ``(4, q)``, ``c (d,)``."""
+        origins, sc, _, comp, base, tool = self.unpack(x)
+        cores = self.g.cores(origins, sc if self.pri else None)
+        if self.form == "points":
+            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
+            right = self.g.end @ hom
+        else:
+            right = self.g.end @ tool
+        c = comp if comp is not None else torch.zeros(self.g.n_joints, dtype=F64)
+        return base[:3], cores, right, c
+
+    def predict(self, x: Tensor) -> Tensor:
+        base, cores, right, c = self.structure(x)
+        th = self.th if self.tau is None else self.th + self.tau * c
+        w = right.expand(th.shape[0], *right.shape)
+        for k, phi in reversed(list(enumerate(_features(self.g, th)))):
+            w = torch.einsum("bj,jac->bac", phi, cores[k]) @ w
+        out = base @ w
+        return out.transpose(1, 2) if self.form == "points" else out
+
+    def _target_blocks(self) -> tuple[Tensor, Tensor]:
+        """Targets as ``(m, 3, q)`` blocks and the column weights ``(q,)``."""
+        if self.form == "points":
+            y = self.y.transpose(1, 2)
+            colw = torch.ones(y.shape[2], dtype=F64)
+        else:
+            y = self.y[:, :3, :]
+            colw = torch.tensor([self.rot_w] * 3 + [1.0], dtype=F64)
+        return y, colw
+
+    def _setup_fast(self) -> None:
+        """Constants of the analytic Jacobian: joint cores with identity origins, their
+        derivative in the prismatic scale, padded to 3 features."""
+        g = self.g
+        d = g.n_joints
+        eye = torch.eye(4, dtype=F64).expand(d, 4, 4)
+        jc = g.cores(eye.clone(), None)
+        self.jc = torch.zeros(d, 3, 4, 4, dtype=F64)
+        self.djc = torch.zeros(d, 3, 4, 4, dtype=F64)  # ∂jc / ∂s (prismatic joints)
+        for k in range(d):
+            self.jc[k, : jc[k].shape[0]] = jc[k]
+            if g.joint_types[k] == "prismatic":
+                self.djc[k, 0] = jc[k][0] - torch.eye(4, dtype=F64)
+                self.djc[k, 1] = jc[k][1]
+        self.pri_index = {k: j for j, k in enumerate(self.pri)}
+        self._dexp = torch.func.vmap(torch.func.jacfwd(so3.exp))
+
+    def _phis(self, th: Tensor, derivative: bool) -> Tensor:
+        """Padded features ``(m, d, 3)`` (or their θ-derivatives)."""
+        rows = _feature_derivatives(self.g, th) if derivative else _features(self.g, th)
+        out = torch.zeros(th.shape[0], self.g.n_joints, 3, dtype=F64)
+        for k, r in enumerate(rows):
+            out[:, k, : r.shape[1]] = r
+        return out
+
+    def residual_and_jacobian(
+        self, x: Tensor, jacobian: bool = True
+    ) -> tuple[Tensor, Tensor | None]:
+        """Residual ``(R,)`` and its analytic Jacobian ``(R, P)`` (prefix / suffix products).
+
+        ``M = Y · Π_k (O_k Δ_k J_k(θ'_k)) · right``: the derivative in a parameter of joint
+        ``k`` is ``prefix_{k-1} · ∂(O_k Δ_k J_k) · suffix_{k+1}``, each parameter touching
+        one factor, so the whole Jacobian costs O(m · d · 7) small products
+        (:meth:`residual_jacobian_reference` is the autograd reference).
+        """
+        if not hasattr(self, "jc"):
+            self._setup_fast()
+        g = self.g
+        d = g.n_joints
+        o = self.offs
+        m = self.th.shape[0]
+        _, sc, tw, comp, base, tool = self.unpack(x)
+        rot = so3.exp(tw[:, :3])
+        delta = make_rigid(rot, tw[:, 3:])
+        od = g.origins @ delta  # (d, 4, 4)
+        jc = self.jc.clone()
+        for k, j in self.pri_index.items():
+            if self.sizes[1]:
+                jc[k] = self.jc[k] + sc[j] * self.djc[k]
+        th = self.th if comp is None else self.th + self.tau * comp  # type: ignore[operator]
+        phis = self._phis(th, False)
+        jth = torch.einsum("mkj,kjab->mkab", phis, jc)  # J_k(θ'_k)
+        cs = od[None] @ jth  # (m, d, 4, 4)
+        if self.form == "points":
+            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
+            right = g.end @ hom
+        else:
+            right = g.end @ tool
+        q = right.shape[1]
+        suffix: list[Tensor] = [right.expand(m, 4, q)] * (d + 1)
+        for k in range(d - 1, -1, -1):
+            suffix[k] = cs[:, k] @ suffix[k + 1]
+        out = base[:3] @ suffix[0]  # (m, 3, q)
+        y, colw = self._target_blocks()
+        scale = self.sw[:, None, None] * colw
+        body = ((out - y) * scale).reshape(-1)
+        r = torch.cat([body, self.sqrt_lam * x[: self.n_pen]])
+        if not jacobian:
+            return r, None
+        jac = torch.zeros(m, self.n, 3, q, dtype=F64)  # parameter-major: contiguous blocks
+        dphis = self._phis(th, True) if comp is not None else None
+        prefix = base[:3].expand(m, 3, 4)
+        dexp = self._dexp(tw[:, :3])  # (d, 3, 3, 3): ∂exp(ω)/∂ω_i
+        for k in range(d):
+            pre_o = prefix @ g.origins[k]  # (m, 3, 4)
+            post = jth[:, k] @ suffix[k + 1]  # (m, 4, q)
+            if self.sizes[0]:
+                dd = torch.zeros(4, 4, 6, dtype=F64)
+                dd[:3, :3, :3] = dexp[k]
+                dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
+                if self.twists == "offsets":
+                    cols = slice(o[0] + k, o[0] + k + 1)
+                    dd = (dd @ self.unit[k])[:, :, None]
+                else:
+                    cols = slice(o[0] + 6 * k, o[0] + 6 * k + 6)
+                t1 = torch.einsum("mab,bci->miac", pre_o, dd)
+                jac[:, cols] += t1 @ post[:, None]
+            pre_od = prefix @ od[k]
+            if self.sizes[1] and k in self.pri_index:
+                dj = torch.einsum("mj,jab->mab", phis[:, k], self.djc[k])
+                jac[:, o[1] + self.pri_index[k]] += pre_od @ dj @ suffix[k + 1]
+            if dphis is not None:
+                dj = torch.einsum("mj,jab->mab", dphis[:, k], jc[k])
+                assert self.tau is not None
+                jac[:, o[2] + k] += (pre_od @ dj @ suffix[k + 1]) * self.tau[:, k, None, None]
+            prefix = prefix @ cs[:, k]
+        if self.sizes[3]:
+            b = x[o[3] : o[4]]
+            db = torch.zeros(3, 4, 6, dtype=F64)
+            db[:, :3, :3] = torch.einsum(
+                "abi,bc->aci", self._dexp(b[None, :3])[0], self.base0[:3, :3]
+            )
+            db[0, 3, 3] = db[1, 3, 4] = db[2, 3, 5] = 1.0
+            jac[:, o[3] : o[4]] = torch.einsum("abi,mbq->miaq", db, suffix[0])
+        if self.form == "pose":
+            t = x[o[4] : o[5]]
+            dd = torch.zeros(4, 4, 6, dtype=F64)
+            dd[:3, :3, :3] = self._dexp(t[None, :3])[0]
+            dd[0, 3, 3] = dd[1, 3, 4] = dd[2, 3, 5] = 1.0
+            dright = torch.einsum("ab,bc,cqi->aqi", g.end, self.tool0, dd)
+            jac[:, o[4] : o[5]] = torch.einsum("mab,bqi->miaq", prefix, dright)
+        else:
+            pe = prefix @ g.end[:, :3]  # (m, 3, 3): ∂ point / ∂ p
+            for i in range(q):
+                jac[:, o[4] + 3 * i : o[4] + 3 * i + 3, :, i] = pe.transpose(1, 2)
+        jb = (jac * scale[:, None]).permute(0, 2, 3, 1).reshape(-1, self.n)
+        pen = torch.zeros(self.n_pen, self.n, dtype=F64)
+        pen[:, : self.n_pen] = self.sqrt_lam * torch.eye(self.n_pen, dtype=F64)
+        return r, torch.cat([jb, pen], dim=0)
+
+    def residual_jacobian_reference(self, x: Tensor) -> Tensor:
+        """The Jacobian by forward-mode autograd through :meth:`predict` (slow reference)."""
+
+        def res(z: Tensor) -> Tensor:
+            y, colw = self._target_blocks()
+            out = self.predict(z)
+            out = out.transpose(1, 2) if self.form == "points" else out
+            body = ((out - y) * (self.sw[:, None, None] * colw)).reshape(-1)
+            return torch.cat([body, self.sqrt_lam * z[: self.n_pen]])
+
+        return torch.func.jacfwd(res)(x)
+
+    def residual(self, x: Tensor) -> Tensor:
+        return self.residual_and_jacobian(x, jacobian=False)[0]
+
+
+def _feature_derivatives(g: ChainGeometry, th: Tensor) -> list[Tensor]:
+    """``∂φ_k / ∂θ_k`` rows: ``[0, -sin, cos]`` or ``[0, 1 / half]`` per joint."""
+    out: list[Tensor] = []
+    j = 0
+    zero = torch.zeros_like(th[:, 0])
+    for k, kind in enumerate(g.joint_types):
+        if kind == "prismatic":
+            lo, hi = g.prismatic_limits[j]
+            j += 1
+            out.append(torch.stack([zero, torch.full_like(zero, 2.0 / (hi - lo))], 1))
+        else:
+            out.append(torch.stack([zero, -th[:, k].sin(), th[:, k].cos()], 1))
+    return out
+
+
+def _chain(
+    g: ChainGeometry,
+    origins: Tensor,
+    scale: Tensor | None,
+    base: Tensor,
+    tool: Tensor,
+    form: str,
+    phis: list[Tensor],
+) -> Tensor:
+    """``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of the chain (differentiable)."""
+    cores = g.cores(origins, scale)
+    if form == "points":
+        right = g.end @ torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=tool.dtype)], 0)
+    else:
+        right = g.end @ tool
+    m = phis[0].shape[0]
+    w = right.expand(m, *right.shape)
+    for k in range(g.n_joints - 1, -1, -1):
+        w = torch.einsum("bj,jac->bac", phis[k], cores[k]) @ w
+    out = base[:3] @ w  # (m, 3, q)
+    return out.transpose(1, 2) if form == "points" else out
+
+
+def _levenberg_marquardt(
+    fun: Callable[[Tensor, bool], tuple[Tensor, Tensor | None]],
+    x0: Tensor,
+    *,
+    iterations: int,
+    tol: float = 1e-12,
+) -> tuple[Tensor, float]:
+    """Minimise ``||r(x)||²`` (Nielsen's damping); ``fun(x, jacobian) -> (r, J or None)``."""
+    x = x0.clone()
+    r, _ = fun(x, False)
+    cost = float(r @ r)
+    mu, nu = None, 2.0
+    small = False
+    for _ in range(iterations):
+        _, jac = fun(x, True)
+        assert jac is not None
+        jtj = jac.T @ jac
+        g = jac.T @ r
+        diag = jtj.diagonal().clamp_min(1e-12)
+        if mu is None:
+            mu = 1e-3 * float(diag.max())
+        improved = False
+        for _ in range(20):
+            step = torch.linalg.solve(jtj + mu * torch.diag(diag), -g)
+            x_new = x + step
+            r_new, _ = fun(x_new, False)
+            c_new = float(r_new @ r_new)
+            pred = float(-(step @ g) - 0.5 * step @ (jtj @ step))
+            if math.isfinite(c_new) and c_new < cost:
+                rho = (cost - c_new) / max(pred, 1e-300)
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                small = cost - c_new <= tol * max(cost, 1e-300)
+                x, r, cost = x_new, r_new, c_new
+                improved = True
+                break
+            mu *= nu
+            nu *= 2.0
+        if not improved or small or float(step.norm()) <= tol * (1.0 + float(x.norm())):
+            break
+    return x, cost
+
+
+def fit_chain(
+    geometry: ChainGeometry,
+    theta: Tensor,
+    target: Tensor,
+    form: str,
+    *,
+    base0: Tensor,
+    tool0: Tensor,
+    fit_base: bool = True,
+    twists: str = "full",
+    lever: GravityLever | None = None,
+    ridge: float = 0.0,
+    weights: Tensor | None = None,
+    rot_length: float = 0.5,
+    x0: Tensor | None = None,
+    iterations: int = 50,
+) -> ChainFit:
+    """Fit a geometric model of the chain to measurements (see the module docstring).
+
+    Args:
+        geometry: the nominal chain.
+        theta: ``(m, d)`` joint values.
+        target: ``(m, n, 3)`` points (``form="points"``) or ``(m, 4, 4)`` poses (``"pose"``),
+            in the measurement frame.
+        form: ``"points"`` or ``"pose"``.
+        base0: ``(4, 4)`` start (or fixed value, ``fit_base=False``) of ``Y``.
+        tool0: ``(n, 3)`` start points or ``(4, 4)`` start tool transform.
+        fit_base: estimate ``Y`` (``False``: the measurements are in the base frame).
+        twists: ``"none"``, ``"offsets"`` or ``"full"``.
+        lever: a :class:`GravityLever` to fit one compliance per joint with, or ``None``.
+        ridge: λ ≥ 0 on the twists, scales and compliances.
+        weights: ``(m,)`` non-negative sample weights.
+        rot_length: ``ℓ`` (m) weighting rotation errors of poses.
+        x0: warm-start parameter vector (from a :class:`ChainFit` with the same set-up).
+        iterations: Levenberg-Marquardt iterations.
+    """
+    if twists not in TWISTS:
+        raise ValueError(f"twists must be one of {TWISTS}, got {twists!r}")
+    if form not in ("points", "pose"):
+        raise ValueError(f"form must be 'points' or 'pose', got {form!r}")
+    if not (math.isfinite(ridge) and ridge >= 0):
+        raise ValueError(f"ridge must be a finite float >= 0, got {ridge!r}")
+    prob = _Problem(
+        geometry,
+        theta.to(F64),
+        target.to(F64),
+        form,
+        base0=base0.to(F64),
+        tool0=tool0.to(F64),
+        fit_base=fit_base,
+        twists=twists,
+        lever=lever,
+        ridge=float(ridge),
+        weights=weights,
+        rot_length=rot_length,
+    )
+    start = torch.zeros(prob.n, dtype=F64) if x0 is None else x0.to(F64).clone()
+    if start.shape != (prob.n,):
+        raise ValueError(f"x0: expected shape ({prob.n},), got {tuple(start.shape)}")
+    x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
+    with torch.no_grad():
+        origins, sc, tw, comp, base, tool = prob.unpack(x)
+    return ChainFit(
+        form=form,
+        twists=twists,
+        origins=origins.detach(),
+        joint_twists=tw.detach().clone(),
+        prismatic_scale=sc.detach().clone(),
+        compliance=None if comp is None else comp.detach().clone(),
+        lever=lever,
+        base=base.detach(),
+        tool=tool.detach(),
+        ridge=float(ridge),
+        n_parameters=prob.n,
+        objective=cost,
+        x=x.detach(),
+    )
+
+
+def chain_predict(geometry: ChainGeometry, fit: ChainFit, theta: Tensor) -> Tensor:
+    """``theta (m, d)`` -> ``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of a fit."""
+    th = theta.to(F64)
+    if fit.compliance is not None:
+        assert fit.lever is not None
+        th = th + fit.lever(th) * fit.compliance
+    scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
+    with torch.no_grad():
+        return _chain(
+            geometry, fit.origins, scale, fit.base, fit.tool, fit.form, _features(geometry, th)
+        )
+
+
+def chain_model(geometry: ChainGeometry, fit: ChainFit) -> TensorTrainKBMap | CompliantModel:
+    """The fit as an exact :class:`~kbmap_torch.TensorTrainKBMap` in the measurement frame.
+
+    ``layout="vector"`` (3 outputs) for one point, ``"points"`` (``3 n``) for several,
+    ``"pose"`` (12) for a pose; wrapped in a :class:`CompliantModel` when the fit has
+    compliances. Float64 on the CPU.
+    """
+    scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
+    tt: TensorTrainKBMap
+    if fit.form == "points":
+        pts = fit.tool[0] if fit.tool.shape[0] == 1 else fit.tool
+        tt = TensorTrainKBMap.from_geometry(
+            geometry,
+            left=fit.base[:3],
+            points=pts,
+            origins=fit.origins,
+            prismatic_scale=scale,
+            dtype=F64,
+        )
+    else:
+        tt = TensorTrainKBMap(
+            geometry.joint_types,
+            12,
+            rank=4,
+            prismatic_limits=list(geometry.prismatic_limits) or None,
+            layout="pose",
+            dtype=F64,
+        )
+        cores = geometry.cores(fit.origins, scale)
+        tt._set_params(fit.base[:3], cores, geometry.end @ fit.tool)
+    if fit.compliance is None:
+        return tt
+    assert fit.lever is not None
+    return CompliantModel(tt, fit.lever, fit.compliance)
