@@ -371,7 +371,8 @@ def _model_state(model: nn.Module) -> dict[str, Any]:
             **cfg,
             "prismatic_limits": [list(map(float, p)) for p in cfg["prismatic_limits"]],
         },
-        "state": {k: v.detach().cpu() for k, v in tt.state_dict().items()},
+        # tensors only: the layout (``_extra_state``) is stored under "config" and checked on load
+        "state": {k: v.detach().cpu() for k, v in tt.state_dict().items() if isinstance(v, Tensor)},
         "dtype": str(tt.dtype).replace("torch.", ""),
         "compliance": None,
     }
@@ -400,7 +401,7 @@ def _model_from_state(st: dict[str, Any]) -> nn.Module:
         layout=cfg.pop("layout"),
         dtype=dtype,
     )
-    tt.load_state_dict(st["state"])
+    tt.load_state_dict({**st["state"], "_extra_state": tt.get_extra_state()})
     c = st["compliance"]
     if c is None:
         return tt
