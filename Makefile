@@ -1,6 +1,7 @@
 # Two commands do everything on a fresh machine:
 #   make test   -- create .venv if needed, install the package with its test extras, lint, type-check, test
 #   make demo   -- the same set-up, then learn a shipped arm, report errors, solve IK, write a figure
+#   make docs   -- build the documentation site into site/ (strict: any warning fails)
 # Override the torch requirement with e.g. `make test TORCH='torch==2.14.1'`.
 PYTHON ?= python3
 VENV   ?= .venv
@@ -8,16 +9,16 @@ TORCH  ?= torch==2.13.0
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-$(shell echo '$(TORCH)' | tr -c 'A-Za-z0-9._-' '_')
 DEMO_OUT ?= demo_out
-LINT_PATHS := $(wildcard kbmap_torch tests scripts examples)
+LINT_PATHS := $(wildcard kbmap_torch tests scripts examples docs/_hooks)
 
-.PHONY: test demo lint typecheck pytest install clean
+.PHONY: test demo docs lint typecheck pytest install clean
 
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): pyproject.toml | $(VENV)/bin/python
 	$(PY) -m pip install --quiet --disable-pip-version-check "$(TORCH)"
-	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,plot,progress,robots]"
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,plot,progress,robots,docs,wheel]"
 	@rm -f $(VENV)/.installed-*
 	@touch $@
 
@@ -30,13 +31,18 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(PY) -m mypy
 
+# The suite includes the docs build (tests/test_docs.py) and the wheel smoke test
+# (tests/test_wheel.py), which installs $(TORCH) into a fresh venv outside the checkout.
 pytest: $(STAMP)
-	$(PY) -m pytest -q
+	KBMAP_WHEEL_TORCH='$(TORCH)' $(PY) -m pytest -q
 
 test: lint typecheck pytest
 
 demo: $(STAMP)
 	$(PY) -m kbmap_torch.cli demo --out $(DEMO_OUT)
 
+docs: $(STAMP)
+	$(PY) -m mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(DEMO_OUT) site build dist .pytest_cache .mypy_cache .ruff_cache

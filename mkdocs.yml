@@ -29,6 +29,8 @@ plugins:
         python:
           paths: ["."]
           options:
+            extensions:
+              - docs/_hooks/griffe_docstrings.py:DocstringCleanup
             docstring_style: google
             docstring_section_style: list
             show_source: false

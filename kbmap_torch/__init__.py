@@ -47,6 +47,7 @@ from .tensor_train import TensorTrainKBMap as TensorTrainKBMap
 from .tensor_train import TTFitReport as TTFitReport
 
 __version__ = "0.1.0"
+"""The package version (the one place it is written; setuptools reads it for the metadata)."""
 
 __all__ = [
     "ChainModel",

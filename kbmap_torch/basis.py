@@ -59,7 +59,9 @@ __all__ = [
 ]
 
 REVOLUTE_BASES = ("spline", "bezier")
+"""Names of the revolute bases: the spline (Appendix III) and the rational Bézier form (eq. 2-4)."""
 PRISMATIC_FORMS = ("affine", "quadratic")
+"""Names of the prismatic forms: affine (2 control points) or quadratic (3; Section II-E)."""
 SPLINE_CENTRES = (-2.0 * math.pi / 3.0, 0.0, 2.0 * math.pi / 3.0)
 
 

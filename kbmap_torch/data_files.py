@@ -53,9 +53,11 @@ __all__ = [
 ]
 
 POSITION_COLUMNS: tuple[str, ...] = ("x", "y", "z")
+"""Default target columns of a position data file."""
 POSE_COLUMNS: tuple[str, ...] = ("x", "y", "z") + tuple(
     f"R{i}{j}" for i in range(3) for j in range(3)
 )
+"""Default target columns of a pose data file: ``x, y, z, R00, R01, ..., R22`` (12 features)."""
 _SUFFIXES = (".csv", ".npz")
 _NUMBERED = re.compile(r"^(q|theta)_?(\d+)$", re.IGNORECASE)
 _JOINTISH = re.compile(r"joint(_?\d+)?$", re.IGNORECASE)

@@ -54,7 +54,9 @@ __all__ = [
 ]
 
 FORMAT = "kbmap_torch.model"
+"""The ``format`` field of every model file."""
 FORMAT_VERSION = 1
+"""The model-file format version this library writes (and the newest it reads)."""
 _REQUIRED = ("format", "format_version", "kind", "config", "dtype", "parameters")
 _DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}
 _DTYPES["float64"] = torch.float64

@@ -16,6 +16,7 @@ from ._batch import as_float_tensor
 __all__ = ["POSE_FEATURES", "pose_to_features", "features_to_pose", "project_to_so3"]
 
 POSE_FEATURES = 12
+"""Number of pose features: ``[x, y, z, R00, R01, ..., R22]`` (position, then the rotation row by row)."""
 
 
 def pose_to_features(pose: Tensor) -> Tensor:

@@ -135,7 +135,9 @@ def test_quick_replacement_is_applied() -> None:
 
 
 def _hook() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("api_reference", DOCS / "_hooks" / "api_reference.py")
+    spec = importlib.util.spec_from_file_location(
+        "api_reference", DOCS / "_hooks" / "api_reference.py"
+    )
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -215,7 +217,9 @@ def test_citation_and_changelog_name_this_version() -> None:
         "Dillmann",
     ]
     changelog = (ROOT / "CHANGELOG.md").read_text()
-    assert re.search(rf"^## {re.escape(kbmap_torch.__version__)} - \d{{4}}-\d\d-\d\d$", changelog, re.M)
+    assert re.search(
+        rf"^## {re.escape(kbmap_torch.__version__)} - \d{{4}}-\d\d-\d\d$", changelog, re.M
+    )
 
 
 def test_every_third_party_licence_is_listed() -> None:

@@ -85,8 +85,6 @@ DEFAULT_TARGETS = ("bl", "points")
 DEFAULT_GEOMETRIC_RIDGES = (1e-4, 1e-3, 1e-2, 3e-2, 1e-1)
 DEFAULT_RESIDUAL_RIDGES = (0.03, 0.1, 0.3, 1.0, 3.0)
 
-#: Upstream's published norm RMSE of BL (mm), fitted on training only (SOURCE.md; upstream
-#: protocol doc section 4, macOS figures). Quoted, not computed here.
 UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
     "registration only (9)": {
         "train": 3.37,
@@ -107,6 +105,8 @@ UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
         "new": (2.84, 2.75, 2.64),
     },
 }
+"""Upstream's published norm RMSE of BL (mm), fitted on training only (SOURCE.md; upstream
+protocol doc section 4, macOS figures). Quoted, not computed here."""
 
 
 # ------------------------------------------------------------------------------ robot

@@ -42,6 +42,7 @@ from ..online import RecursiveLeastSquares, minibatch_nlms, nlms_update
 __all__ = ["METHODS", "exact_model_on_grid", "format_table", "tool_adaptation", "update_timings"]
 
 METHODS = ("nlms", "minibatch", "rls", "tool_offset")
+"""The adaptation methods :func:`tool_adaptation` compares."""
 F64 = torch.float64
 # Grid nodes per revolute joint: the spline's segment centres, where the 3x3 basis matrix is
 # the well-conditioned circulant [2/3, 1/6, 1/6] (condition number 2).

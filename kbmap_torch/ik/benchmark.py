@@ -282,4 +282,5 @@ def format_rows(rows: Sequence[BenchRow]) -> str:
 
 
 def rows_as_dicts(rows: Sequence[BenchRow]) -> list[dict[str, Any]]:
+    """The rows as plain dicts (for JSON)."""
     return [asdict(r) for r in rows]

@@ -42,8 +42,9 @@ __all__ = [
 #: The 8 joints in the URDF chain order ``base_footprint -> arm_7_link`` (torso prismatic, m;
 #: arm revolute, rad): the column order of :attr:`TiagoMocapSession.theta`.
 JOINT_NAMES = ("torso_lift_joint",) + tuple(f"arm_{i}_joint" for i in range(1, 8))
-#: sha256 of ``protocol.yaml`` (SOURCE.md; upstream commit c41415e).
+"""The 8 joints of the data, in chain order: the prismatic torso lift, then arm joints 1-7."""
 PROTOCOL_SHA256 = "727afce20bfaf57627f333def8f5646c7015756dd9eb0480d8064254022d1dec"
+"""sha256 of ``protocol.yaml`` (SOURCE.md; upstream commit c41415e)."""
 _POINTS = ("BL", "BR", "TR", "TL")
 _REPEATED_TOL = 0.01  # rad (m): "every joint within 0.01 of a training posture" (protocol §3)
 _RANGE_MARGIN = 0.05  # rad (m): "inside the training joint ranges (± 0.05)" (protocol §3)
