@@ -74,6 +74,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Architecture: ARCHITECTURE.md
   - How-to guides:
       - Learn a URDF arm: howto/learn-urdf-arm.md
       - Re-learn after a tool change: howto/tool-change.md
