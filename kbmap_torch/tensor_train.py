@@ -72,6 +72,7 @@ __all__ = [
 ]
 
 LAYOUTS = ("vector", "pose", "points")
+"""Output layouts of a :class:`TensorTrainKBMap` (module docstring, "Output layouts")."""
 _INITS = ("auto", "rigid", "random", "prior", "current")
 F64 = torch.float64
 # M (3, 4) flattened row-major -> pose features [x, y, z, R00, R01, R02, R10, ..., R22].

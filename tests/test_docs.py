@@ -1,8 +1,8 @@
 """The documentation: every how-to page runs, the API reference is complete, the site builds.
 
-* Each page under ``docs/howto/`` (and the quickstart of ``docs/getting-started.md``) is run
-  as a user would: its ```` ```python ```` blocks in order as one script, then its
-  ```` ```bash ```` blocks, in a fresh directory, with this interpreter's ``bin/`` first on
+* Each page under ``docs/howto/`` (and the python of ``docs/getting-started.md`` and
+  ``docs/concepts.md``) is run as a user would: its ```` ```python ```` blocks in order as one
+  script, then (how-to pages) its ```` ```bash ```` blocks, in a fresh directory, with this interpreter's ``bin/`` first on
   ``PATH`` (so ``kbmap`` is the installed command). The pages assert what they claim.
   ``<!-- quick: OLD => NEW -->`` lines in a page replace a size by a smaller one for the test;
   each ``OLD`` must occur in the page's code, so a stale replacement fails instead of rotting.
@@ -28,7 +28,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 HOWTO_PAGES = sorted((DOCS / "howto").glob("*.md"))
-RUN_PAGES = [DOCS / "getting-started.md", *HOWTO_PAGES]
+RUN_PAGES = [DOCS / "getting-started.md", DOCS / "concepts.md", *HOWTO_PAGES]
 
 _FENCE = re.compile(r"^```(python|bash)[^\n]*\n(.*?)^```\s*$", re.MULTILINE | re.DOTALL)
 _QUICK = re.compile(r"<!--\s*quick:\s*(.*?)\s*=>\s*(.*?)\s*-->")
@@ -60,7 +60,9 @@ def run_page(page: Path, workdir: Path) -> subprocess.CompletedProcess[str]:
     """Run a page's python blocks (one script), then its bash blocks, in ``workdir``."""
     workdir.mkdir(parents=True, exist_ok=True)
     py = quick_version(page, "\n\n".join(code_blocks(page, "python")))
-    sh = quick_version(page, "\n\n".join(code_blocks(page, "bash")))
+    # shell blocks run on the how-to pages only (getting-started's are `make test` itself)
+    shell = code_blocks(page, "bash") if page.parent.name == "howto" else []
+    sh = quick_version(page, "\n\n".join(shell))
     script = workdir / "page.py"
     script.write_text(py)
     r = subprocess.run(
@@ -84,10 +86,6 @@ def run_page(page: Path, workdir: Path) -> subprocess.CompletedProcess[str]:
     return subprocess.CompletedProcess(
         s.args, s.returncode, r.stdout + "\n$ (bash)\n" + s.stdout, r.stderr + s.stderr
     )
-
-
-def _shell_commands(page: Path) -> list[str]:
-    return [ln for b in code_blocks(page, "bash") for ln in b.splitlines() if ln.strip()]
 
 
 @pytest.fixture(scope="module")
@@ -140,6 +138,7 @@ def _hook() -> ModuleType:
     )
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 

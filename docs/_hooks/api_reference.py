@@ -127,7 +127,9 @@ def page_markdown(modname: str) -> str:
         lines += ["## Re-exported here", "", "| name | documented in |", "|---|---|"]
         for e in links:
             if e.kind == "module":
-                lines.append(f"| `{e.name}` | [`{e.target}`]({e.target}.md) |")
+                lines.append(
+                    f"| [`{e.name}`]({e.target}.md) | the module [`{e.target}`]({e.target}.md) |"
+                )
             else:
                 home = e.target.rsplit(".", 1)[0]
                 lines.append(f"| [`{e.name}`][{e.target}] | [`{home}`]({home}.md) |")
