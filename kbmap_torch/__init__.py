@@ -58,7 +58,6 @@ from .robots import load_urdf as load_urdf
 from .tensor_train import TensorTrainKBMap as TensorTrainKBMap
 from .tensor_train import TTFitReport as TTFitReport
 
-
 __all__ = [
     "ChainModel",
     "DampedLeastSquaresIK",
