@@ -43,7 +43,7 @@ demo: $(STAMP)
 	$(PY) -m kbmap_torch.cli demo --out $(DEMO_OUT)
 
 docs: $(STAMP)
-	$(PY) -m mkdocs build --strict
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) site build dist .pytest_cache .mypy_cache .ruff_cache

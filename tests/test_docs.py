@@ -52,6 +52,7 @@ def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PATH"] = str(Path(sys.executable).parent) + os.pathsep + env.get("PATH", "")
     env["MPLBACKEND"] = "Agg"
+    env["NO_MKDOCS_2_WARNING"] = "1"  # mkdocs' banner about its next major version
     env.pop("PYTHONPATH", None)
     return env
 
