@@ -45,5 +45,14 @@ demo: $(STAMP)
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict
 
+# Mutation testing of the core modules (long: docs/benchmarks/mutation.txt has the measured
+# times; not part of `make test`).
+# `make mutation GROUPS=fit` runs one group (scripts/mutation.py --list names them); the
+# summary goes to mutants/summary.txt (docs/benchmarks/mutation.txt is a judged copy).
+.PHONY: mutation
+mutation: $(STAMP)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[mutation]"
+	nice -n 10 $(PY) scripts/mutation.py $(GROUPS) --out mutants/summary.txt
+
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) site build dist .pytest_cache .mypy_cache .ruff_cache

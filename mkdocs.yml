@@ -77,6 +77,7 @@ nav:
   - Architecture: ARCHITECTURE.md
   - How-to guides:
       - Learn a URDF arm: howto/learn-urdf-arm.md
+      - Calibrate a real robot: howto/calibrate.md
       - Re-learn after a tool change: howto/tool-change.md
       - IK on a learned model: howto/ik.md
       - A KB-Map inside an nn.Module: howto/nn-module.md

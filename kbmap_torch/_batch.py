@@ -7,19 +7,30 @@ restores the batch shape with :func:`unflatten`.
 
 from __future__ import annotations
 
+import math
+import os
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
+MEMORY_LIMIT_ENV = "KBMAP_MAX_DENSE_BYTES"
+"""Environment variable: the largest single dense allocation (bytes) the library makes
+without refusing (default 2**30, 1 GiB); see :func:`check_memory`."""
+_DEFAULT_LIMIT = 1 << 30
+
 __all__ = [
     "KBMapDtypeError",
+    "MEMORY_LIMIT_ENV",
     "as_float_tensor",
+    "check_memory",
+    "memory_limit",
     "check_finite",
     "check_last_dim",
     "flatten",
     "is_traced",
     "unflatten",
+    "validate_finite",
 ]
 
 
@@ -70,6 +81,41 @@ def as_float_tensor(
     return t
 
 
+def _format_bytes(n: float) -> str:
+    for unit, size in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} bytes"
+
+
+def memory_limit() -> int:
+    """The allocation limit in bytes: ``$KBMAP_MAX_DENSE_BYTES`` or 2**30 (1 GiB)."""
+    raw = os.environ.get(MEMORY_LIMIT_ENV)
+    if raw is None or not raw.strip():
+        return _DEFAULT_LIMIT
+    try:
+        value = int(float(raw))
+    except ValueError:
+        raise ValueError(f"{MEMORY_LIMIT_ENV}={raw!r}: expected a number of bytes") from None
+    if value <= 0:
+        raise ValueError(f"{MEMORY_LIMIT_ENV}={raw!r}: expected a positive number of bytes")
+    return value
+
+
+def check_memory(n_elements: int, element_size: int, what: str, hint: str = "") -> None:
+    """``ValueError`` before allocating ``n_elements`` of ``element_size`` bytes for ``what``
+    if that exceeds :func:`memory_limit` (a dense KB-Map grows as ``3^d``: a 20-joint control
+    net is 42 GB; a failed or swapping allocation is no answer)."""
+    nbytes = int(n_elements) * int(element_size)
+    limit = memory_limit()
+    if nbytes > limit:
+        raise ValueError(
+            f"{what} needs {_format_bytes(nbytes)}, more than the allocation limit of "
+            f"{_format_bytes(limit)} (set {MEMORY_LIMIT_ENV} to raise it)"
+            + (f"; {hint}" if hint else "")
+        )
+
+
 def check_last_dim(x: Tensor, size: int, name: str, what: str = "joints") -> None:
     """Raise ``ValueError`` unless ``x`` has at least one dim and ``x.shape[-1] == size``."""
     if x.dim() == 0 or x.shape[-1] != size:
@@ -79,12 +125,71 @@ def check_last_dim(x: Tensor, size: int, name: str, what: str = "joints") -> Non
 
 
 def check_finite(x: Tensor, name: str) -> None:
-    """Raise ``ValueError`` if ``x`` holds NaN or inf (skipped under compile/vmap tracing)."""
-    if is_traced(x):
+    """Raise ``ValueError`` if ``x`` holds NaN or inf (skipped under compile/vmap tracing and
+    on the ``meta`` device, which has no values)."""
+    if x.device.type == "meta" or is_traced(x):
         return
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name}: contains {bad} NaN/inf value(s)")
+
+
+def validate_finite(
+    x: Tensor,
+    name: str,
+    *,
+    columns: Sequence[int] | None = None,
+    low: Tensor | None = None,
+    high: Tensor | None = None,
+    what: str = "out of range",
+) -> None:
+    """A module's input check: NaN/inf anywhere in ``x (..., k)``, and (if ``columns`` is given)
+    ``x[..., columns]`` outside ``[low, high]`` (``(len(columns),)`` tensors), as one fused
+    reduction with one host read-back.
+
+    Unlike :func:`check_finite` it also runs under ``torch.compile`` (outside the graph, via
+    ``torch.compiler.disable``), so eager and compiled code refuse the same inputs; it is
+    skipped under ``torch.func`` transforms (``vmap``/``jacrev``: no data-dependent control
+    flow there), under ``torch.export`` and on the ``meta`` device.
+    """
+    if x.device.type == "meta" or torch.compiler.is_exporting():
+        return
+    _validate_eager(x, name, columns, low, high, what)
+
+
+@torch.compiler.disable  # type: ignore[misc]
+def _validate_eager(
+    x: Tensor,
+    name: str,
+    columns: Sequence[int] | None,
+    low: Tensor | None,
+    high: Tensor | None,
+    what: str,
+) -> None:
+    try:
+        if torch._C._functorch.is_functorch_wrapped_tensor(x):
+            return
+    except AttributeError:  # pragma: no cover - very old torch
+        pass
+    if columns is None or low is None or high is None:
+        # One reduction: the sum is finite iff every entry is (or the sum overflowed, which
+        # the detailed check below then clears).
+        with torch.no_grad():
+            total = float(x.sum())
+        if not math.isfinite(total):
+            check_finite(x, name)  # the detailed message
+        return
+    finite = torch.isfinite(x).all()
+    sub = x[..., list(columns)]
+    lo, hi = low.to(sub), high.to(sub)
+    inside = ((sub >= lo) & (sub <= hi)).all()
+    if bool(finite & inside):  # the one host read-back
+        return
+    check_finite(x, name)
+    out = (sub < lo) | (sub > hi)
+    j = int(torch.nonzero(out.reshape(-1, len(columns)).any(0))[0])
+    v = float(sub.reshape(-1, len(columns))[:, j][out.reshape(-1, len(columns))[:, j]][0])
+    raise ValueError(f"{name}[..., {columns[j]}] = {v:.6g} is {what}")
 
 
 def flatten(x: Tensor, event_dims: int = 1) -> tuple[Tensor, torch.Size]:

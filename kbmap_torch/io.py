@@ -70,7 +70,9 @@ def save_model(
     (``model.get_config()``), the output layout (``"position"``/``"pose"``/``"custom"``), the
     library version and ``metadata``; see the module docstring. The file is written to a
     temporary name in the same directory and renamed, so an interrupted save never leaves a
-    truncated model behind.
+    truncated model behind; an existing file keeps its permission bits (a new one gets
+    ``0666 & ~umask``, i.e. 0644 usually) and a symbolic link is written through (its target
+    is replaced, the link stays).
 
     Args:
         model: the module to save (moved to the CPU in the file; the module is not changed).
