@@ -36,6 +36,7 @@ __all__ = [
 ]
 
 MEASURES = ("point", "points", "pose")
+"""The measurement forms of a data file: one point, a rigid marker set, or a pose."""
 F64 = torch.float64
 
 

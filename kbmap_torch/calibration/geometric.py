@@ -48,6 +48,7 @@ __all__ = ["ChainFit", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
 
 F64 = torch.float64
 TWISTS = ("none", "offsets", "full")
+"""Joint-origin error models: none, joint offsets only, or a full 6-parameter twist per joint."""
 
 
 def _twist(xi: Tensor) -> Tensor:

@@ -81,7 +81,6 @@ __all__ = [
 ]
 
 F64 = torch.float64
-#: Candidate names, in fitting order (``methods=`` takes a subset).
 CANDIDATES = (
     "registration",
     "joint offsets",
@@ -90,6 +89,7 @@ CANDIDATES = (
     "TT, nominal prior",
     "TT residual",
 )
+"""Candidate names, in fitting order (``methods=`` takes a subset)."""
 #: λ grids (per-sample mean squared error in m² + λ · ||penalised||²).
 GEOMETRIC_RIDGES = tuple(10.0 ** (-k / 2) for k in range(4, 15))  # 1e-2 .. 1e-7, half decades
 TT_RIDGES = tuple(10.0 ** (-k / 2) for k in range(0, 11))  # 1 .. 1e-5

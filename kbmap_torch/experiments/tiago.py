@@ -56,8 +56,6 @@ F64 = torch.float64
 URDF_RELPATH = "example-robot-data/robots/tiago_description/robots/tiago_no_hand.urdf"
 ROOT_LINK, END_LINK = "base_footprint", "arm_7_link"
 
-#: Upstream's published norm RMSE of BL (mm), fitted on training only (SOURCE.md; upstream
-#: protocol doc section 4, macOS figures). Quoted, not computed here.
 UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
     "registration only (9)": {
         "train": 3.37,
@@ -78,6 +76,8 @@ UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
         "new": (2.84, 2.75, 2.64),
     },
 }
+"""Upstream's published norm RMSE of BL (mm), fitted on training only (SOURCE.md; upstream
+protocol doc section 4, macOS figures). Quoted, not computed here."""
 
 
 # ------------------------------------------------------------------------------ robot

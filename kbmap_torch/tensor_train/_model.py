@@ -44,6 +44,7 @@ from ._kernels import _evaluate_fast
 __all__ = ["LAYOUTS", "TensorTrainKBMap"]
 
 LAYOUTS = ("vector", "pose", "points")
+"""Output layouts of a :class:`TensorTrainKBMap` (package docstring, "Output layouts")."""
 _INITS = ("auto", "rigid", "random", "prior", "current")
 F64 = torch.float64
 # M (3, 4) flattened row-major -> pose features [x, y, z, R00, R01, R02, R10, ..., R22].

@@ -31,8 +31,8 @@ from torch import Tensor
 
 __all__ = ["CSV_SHA256", "FrankaFR3Data", "load_franka_fr3"]
 
-#: sha256 of the shipped ``calib_data.csv``.
 CSV_SHA256 = "0c67be2195c3b87c1bccc7919691e4393e9abc0c583f47d8df50a6c813059047"
+"""sha256 of the shipped ``calib_data.csv``."""
 JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
 CSV_NAME = "calib_data.csv"
 
