@@ -135,7 +135,7 @@ CATALOG: dict[str, DHSpec] = {
             [(_R, 0.1, 0.0, _H, 0.0), (_R, 0.05, 0.0, 0.0, 0.0)],
             [-_PI] * 2,
             [_PI] * 2,
-            """Source: Ulbrich, Ruiz de Angulo, Asfour, Torras, Dillmann, "Kinematic Bezier Maps",
+            """Source: Ulbrich, Ruiz de Angulo, Torras, Asfour, Dillmann, "Kinematic Bezier Maps",
 IEEE Trans. SMC-B 42(4), 2012, Sec. IV-A: a1 = 100 mm, d1 = 0, alpha1 = 90 deg,
 a2 = 50 mm, d2 = 0, alpha2 = 0 (the workspace is a torus). Standard DH.
 Limits: not given in the paper; [-180, 180] deg (the whole torus).""",

@@ -1,7 +1,8 @@
 """URDF reading, clean-up and validation; :func:`load_urdf` builds a :class:`Robot`.
 
-pytorch-kinematics' URDF parser chokes on several things that kinematics never needs (see
-``/work/shared/notes/PYTORCH_KINEMATICS.md``); this module removes them first, checks the
+pytorch-kinematics' URDF parser chokes on several things that kinematics never needs (XML
+declarations it refuses, ``xacro:`` / ``gazebo:`` namespaces, ``<transmission>`` blocks: see
+:func:`clean_urdf`); this module removes them first, checks the
 chain itself so that bad input gets a ``ValueError`` naming the problem (instead of a deep
 ``KeyError``/``UnboundLocalError``), prunes the tree to the ``root -> end`` path and hands the
 result to :func:`pytorch_kinematics.build_serial_chain_from_urdf` as bytes.

@@ -41,7 +41,7 @@ Levenberg-Marquardt on all parameters with the analytic parameter Jacobian, from
 (random rigid chains turned into cores, or the prior's cores), optionally after alternating-
 least-squares (ALS) sweeps; the starts race (short budget each, the best continues) and the
 one with the lowest objective is kept. A ridge toward a prior's cores, with the boundaries
-free, turns the fit into a calibration method (:mod:`kbmap_torch.experiments.tiago`).
+free, turns the fit into a calibration method (:func:`kbmap_torch.calibration.calibrate`).
 Everything runs in float64.
 
 Modules: :mod:`._model` (the module, conversions), :mod:`._geometry` (rigid chains as cores),
