@@ -58,9 +58,22 @@ def parse_joint_types(joint_types: str | Sequence[str]) -> tuple[str, ...]:
 
 
 class JointLayoutMixin:
-    """``joint_codes`` and ``n_joints`` from a ``joint_types`` tuple (shared by the model classes)."""
+    """``joint_codes`` and ``n_joints`` from a ``joint_types`` tuple, and the layout carried in
+    the state dict as ``_extra_state`` (shared by the model classes, which define ``get_config``).
+    """
 
     joint_types: tuple[str, ...]
+
+    def get_config(self) -> dict[str, Any]:  # pragma: no cover - defined by the model classes
+        raise NotImplementedError
+
+    def get_extra_state(self) -> dict[str, Any]:
+        """The layout (:meth:`get_config`), stored in the state dict as ``_extra_state``."""
+        return self.get_config()
+
+    def set_extra_state(self, state: Any) -> None:
+        """Refuse (``ValueError``) a state dict written by a module of another layout."""
+        check_layout_state(self.get_config(), state, type(self).__name__)
 
     @property
     def joint_codes(self) -> str:

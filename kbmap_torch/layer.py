@@ -50,7 +50,7 @@ from ._batch import (
     unflatten,
     validate_finite,
 )
-from ._joints import HALF_DTYPES, check_layout_state, check_module_dtype
+from ._joints import HALF_DTYPES, check_module_dtype
 from ._joints import JointLayoutMixin as JointLayoutMixin
 from ._joints import parse_joint_types as parse_joint_types
 from ._model_file import read_model_file, write_model_file
@@ -423,14 +423,6 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             "prismatic_limits": [list(p) for p in self.prismatic_limits],
             "prismatic": self.prismatic,
         }
-
-    def get_extra_state(self) -> dict[str, Any]:
-        """The layout (:meth:`get_config`), stored in the state dict as ``_extra_state``."""
-        return self.get_config()
-
-    def set_extra_state(self, state: Any) -> None:
-        """Refuse (``ValueError``) a state dict written by a layer of another layout."""
-        check_layout_state(self.get_config(), state, type(self).__name__)
 
     @property
     def num_control_points(self) -> int:

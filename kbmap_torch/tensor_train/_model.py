@@ -31,7 +31,6 @@ from .._batch import (
 from .._joints import (
     HALF_DTYPES,
     JointLayoutMixin,
-    check_layout_state,
     check_module_dtype,
     parse_joint_types,
 )
@@ -214,14 +213,6 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             "prismatic_limits": [list(p) for p in self.prismatic_limits],
             "layout": self.layout,
         }
-
-    def get_extra_state(self) -> dict[str, Any]:
-        """The layout (:meth:`get_config`), stored in the state dict as ``_extra_state``."""
-        return self.get_config()
-
-    def set_extra_state(self, state: Any) -> None:
-        """Refuse (``ValueError``) a state dict written by a module of another layout."""
-        check_layout_state(self.get_config(), state, type(self).__name__)
 
     @property
     def num_parameters(self) -> int:
