@@ -398,6 +398,26 @@ def test_an_injected_outlier_is_named_and_harmless() -> None:
     assert (cal.predict(t) - clean.predict(t)).abs().max() < 1e-9
 
 
+def test_a_validation_outlier_is_named_and_does_not_steer_the_choice(tmp_path) -> None:
+    tr = Truth(3)
+    th, th_v = tr.theta(50), tr.theta(30)
+    y, y_v = tr.measure(th, "points", 1e-4), tr.measure(th_v, "points", 1e-4)
+    bad_v = y_v.clone()
+    bad_v[4] = bad_v[4, [1, 0, 2]]  # two markers swapped in a validation row
+    kw = {"methods": ("registration", "joint offsets")}
+    cal = calibrate(tr.robot, th, y, validation=(th_v, bad_v), **kw)
+    keep = [i for i in range(30) if i != 4]
+    clean = calibrate(tr.robot, th, y, validation=(th_v[keep], y_v[keep]), **kw)
+    assert cal.validation_rejected == (4,) and cal.rejected == ()
+    assert "rejected validation rows" in str(cal) and "4 (" in str(cal)
+    assert [c.position_rmse_mm for c in cal.candidates] == pytest.approx(
+        [c.position_rmse_mm for c in clean.candidates], rel=1e-12
+    )
+    assert cal.method == clean.method
+    cal.save(tmp_path / "c.pt")
+    assert Calibration.load(tmp_path / "c.pt").validation_rejected == (4,)
+
+
 def test_same_seed_same_result_and_cross_validation() -> None:
     tr = Truth(4)
     th = tr.theta(24)
@@ -621,3 +641,21 @@ def test_cli_calibrate_and_eval_on_the_shipped_csvs(tmp_path, capsys) -> None:
     argv += ["--validation", str(ti / "qualisys_2021-11-26_static_postures.csv")]
     assert main(argv + ["--measure", "points", "-o", str(out)] + quick) == 0
     assert "4 points" in capsys.readouterr().out
+
+
+def test_progress_reaches_its_total_when_a_ridge_sweep_stops_early(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import re
+    import sys
+
+    monkeypatch.setitem(sys.modules, "tqdm.auto", None)  # the plain-lines fallback
+    tr = Truth(5)
+    th = tr.theta(60)
+    y = tr.measure(th, "point", 2e-3)  # noisy: the geometric ridge sweep stops early
+    calibrate(tr.robot, th, y, methods=("registration", "geometric"), folds=2, progress=True)
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("calibrate:")]
+    counts = [tuple(map(int, re.match(r"calibrate: (\d+)/(\d+)", ln).groups())) for ln in lines]
+    assert any("stopped" in ln for ln in lines)  # the early stop happened and was counted
+    assert counts[-1][0] == counts[-1][1]  # the last line is the total
+    assert all(a <= b for (a, _), (b, _) in zip(counts, counts[1:], strict=False))

@@ -18,6 +18,8 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
    are rejected, then once more with the full geometric model's errors (threshold ``6 ×``
    its median, at least 1 mm): a swapped marker or a mis-detected target is one such row.
    Rejected rows are reported by index (:attr:`Calibration.rejected`) and not used anywhere.
+   Validation rows get the first rule against the final registration
+   (:attr:`Calibration.validation_rejected`): candidates are scored on the others.
 3. **Candidates**, each fitted and scored (:attr:`Calibration.candidates`):
 
    - ``registration``: nominal kinematics + frames (``6 + 3 n`` or 12 parameters);
@@ -123,7 +125,7 @@ class CalibrationCandidate:
         note: why it was skipped, or empty.
         errors_mm: per-sample held-out position errors (mm; RMS over the points), in
             validation-row order, or for cross-validation in training-row order (rejected
-            rows left out).
+            training and validation rows left out).
     """
 
     name: str
@@ -179,6 +181,9 @@ class Calibration:
         form: ``"point"``, ``"points"`` or ``"pose"``; n_points: ``n`` (1 for a point, 0 pose).
         rejected: training row indices rejected as outliers; rejected_errors_mm: their
             registration errors.
+        validation_rejected: validation row indices rejected by the same rule (their error
+            under the registration fitted on the kept training rows); validation_rejected_errors_mm:
+            those errors. Candidates are scored on the other validation rows.
         selected_on: ``"validation"`` or ``"k-fold CV"``.
         rot_length: ``ℓ`` (m) of the pose score.
         notes: remarks (skipped candidates, caps).
@@ -197,6 +202,8 @@ class Calibration:
         n_joints: int,
         rejected: Sequence[int] = (),
         rejected_errors_mm: Sequence[float] = (),
+        validation_rejected: Sequence[int] = (),
+        validation_rejected_errors_mm: Sequence[float] = (),
         selected_on: str = "validation",
         rot_length: float = 0.0,
         notes: Sequence[str] = (),
@@ -213,6 +220,8 @@ class Calibration:
         self.n_joints = int(n_joints)
         self.rejected = tuple(int(i) for i in rejected)
         self.rejected_errors_mm = tuple(float(e) for e in rejected_errors_mm)
+        self.validation_rejected = tuple(int(i) for i in validation_rejected)
+        self.validation_rejected_errors_mm = tuple(float(e) for e in validation_rejected_errors_mm)
         self.selected_on = selected_on
         self.rot_length = float(rot_length)
         self.notes = tuple(notes)
@@ -256,6 +265,8 @@ class Calibration:
             "n_joints": self.n_joints,
             "rejected": list(self.rejected),
             "rejected_errors_mm": list(self.rejected_errors_mm),
+            "validation_rejected": list(self.validation_rejected),
+            "validation_rejected_errors_mm": list(self.validation_rejected_errors_mm),
             "selected_on": self.selected_on,
             "rot_length": self.rot_length,
             "notes": list(self.notes),
@@ -300,6 +311,8 @@ class Calibration:
             n_joints=st["n_joints"],
             rejected=st["rejected"],
             rejected_errors_mm=st["rejected_errors_mm"],
+            validation_rejected=st.get("validation_rejected", ()),
+            validation_rejected_errors_mm=st.get("validation_rejected_errors_mm", ()),
             selected_on=st["selected_on"],
             rot_length=st["rot_length"],
             notes=st["notes"],
@@ -348,6 +361,16 @@ class Calibration:
                 + ", ".join(
                     f"{i} ({e:.1f} mm)"
                     for i, e in zip(self.rejected, self.rejected_errors_mm, strict=True)
+                )
+            )
+        if self.validation_rejected:
+            lines.append(
+                "rejected validation rows (outliers): "
+                + ", ".join(
+                    f"{i} ({e:.1f} mm)"
+                    for i, e in zip(
+                        self.validation_rejected, self.validation_rejected_errors_mm, strict=True
+                    )
                 )
             )
         lines.extend(self.notes)
@@ -694,6 +717,18 @@ class _Progress:
         elif self.enabled:
             print(f"calibrate: {self.n}/{self.total} {what}", file=sys.stderr, flush=True)
 
+    def skip(self, k: int, what: str) -> None:
+        """Counts ``k`` planned fits that will not run (a ridge sweep stopped early, a
+        candidate skipped), so the bar still ends at its total."""
+        if k <= 0:
+            return
+        self.n += k
+        if self.bar is not None:
+            self.bar.set_postfix_str(what, refresh=False)
+            self.bar.update(k)
+        elif self.enabled:
+            print(f"calibrate: {self.n}/{self.total} {what}", file=sys.stderr, flush=True)
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
@@ -888,6 +923,17 @@ def _calibrate(
     setup.lever = GravityLever(
         geometry, setup.tool0[:3, 3] if form == "pose" else setup.tool0.mean(0)
     )
+    # The validation rows get the first screen's rule against the final registration (fitted
+    # on the kept training rows): a gross outlier there would distort every choice made on it.
+    val_rejected: dict[int, float] = {}
+    if val is not None:
+        verr = per_sample_err(chain_predict(geometry, reg, val[0]), val[1])
+        vthr = max(_OUTLIER_FACTOR * float(verr.median()), _OUTLIER_FLOOR_M)
+        vbad = verr > vthr
+        if bool(vbad.any()) and int((~vbad).sum()) >= 1:
+            for i in vbad.nonzero()[:, 0].tolist():
+                val_rejected[int(i)] = float(verr[i]) * 1000.0
+            val = (val[0][~vbad], val[1][~vbad])
     tr_idx = keep.nonzero()[:, 0]
     th_t, y_t = th[tr_idx], y[tr_idx]
     m = th_t.shape[0]
@@ -976,6 +1022,7 @@ def _calibrate(
             skip(
                 name, n_params[name], f"{min_fit_rows} rows x {per_row} values < {need} parameters"
             )
+            bar.skip(len(ridges) * len(splits), f"{name}: skipped")
             continue
         t0 = time.perf_counter()
         best: tuple[float, Any, float, list[ChainFit]] | None = None
@@ -1000,6 +1047,8 @@ def _calibrate(
             else:
                 worse += 1
                 if worse >= RIDGE_PATIENCE:
+                    left = len(ridges) - 1 - ridges.index(lam)
+                    bar.skip(left * len(splits), f"{name}: ridge sweep stopped")
                     break
         assert best is not None
         _, sc, lam, fits = best
@@ -1026,6 +1075,7 @@ def _calibrate(
             tt_base["TT residual"] = min(geo, key=lambda n: results[n].score)
         else:
             skip("TT residual", 0, "needs a fitted geometric candidate")
+            bar.skip(len(_this.TT_RIDGES) * len(splits), "TT residual: skipped")
     for name, base_name in tt_base.items():
         probe = fold_models[base_name][0]
         tt0 = probe.model if isinstance(probe, CompliantModel) else probe
@@ -1033,6 +1083,7 @@ def _calibrate(
         n_par = tt0.num_parameters + (d if isinstance(probe, CompliantModel) else 0)
         if min_fit_rows * per_row < n_frames + 1:
             skip(name, n_par, f"{min_fit_rows} rows x {per_row} values")
+            bar.skip(len(_this.TT_RIDGES) * len(splits), f"{name}: skipped")
             continue
         t0 = time.perf_counter()
         best_t: tuple[float, Any, float] | None = None
@@ -1062,6 +1113,8 @@ def _calibrate(
             else:
                 worse += 1
                 if worse >= RIDGE_PATIENCE:
+                    left = len(_this.TT_RIDGES) - 1 - _this.TT_RIDGES.index(lam)
+                    bar.skip(left * len(splits), f"{name}: ridge sweep stopped")
                     break
         assert best_t is not None
         _, sc, lam = best_t
@@ -1146,6 +1199,8 @@ def _calibrate(
         n_joints=d,
         rejected=sorted(rejected),
         rejected_errors_mm=[rejected[i] for i in sorted(rejected)],
+        validation_rejected=sorted(val_rejected),
+        validation_rejected_errors_mm=[val_rejected[i] for i in sorted(val_rejected)],
         selected_on=selected_on,
         rot_length=rot_length,
         notes=notes + [f"time: {time.perf_counter() - t_start:.1f} s"],
