@@ -37,7 +37,7 @@ from .._joints import (
 from ..layer import KBMapLayer
 from ..pose import POSE_FEATURES, features_to_pose
 from ._fit import TTFitReport, _fit_starts, _Problem, _single_thread
-from ._geometry import ChainGeometry, _chain_and_types, _joint_cores
+from ._geometry import ChainGeometry, chain_geometry
 from ._kernels import _evaluate_fast
 
 __all__ = ["LAYOUTS", "TensorTrainKBMap"]
@@ -489,18 +489,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             raise ValueError(f"outputs must be 'position', 'pose' or 'points', got {outputs!r}")
         if rank < 4:
             raise ValueError(f"from_robot needs rank >= 4 (a rigid transform is 4x4), got {rank}")
-        chain, types, lower, upper = _chain_and_types(robot)
-        frames = chain._serial_frames
-        statics = chain._static_offsets.to(F64)
-        codes = tuple("prismatic" if t == "prismatic" else "revolute" for t in types)
-        # A prismatic joint's feature s maps its range to [-1, 1]; without finite limits (pk
-        # reports (0, 0) or ±inf) fall back to (0, 1) m, as KBMapLayer does.
-        plims = []
-        for k, t in enumerate(codes):
-            if t == "prismatic":
-                lo, hi = float(lower[k]), float(upper[k])
-                ok = math.isfinite(lo) and math.isfinite(hi) and hi > lo
-                plims.append((lo, hi) if ok else (0.0, 1.0))
+        geom = chain_geometry(robot)  # the chain walk (fixed transforms folded into origins)
         if tool is None:
             tools = torch.zeros(1, 3, dtype=F64)
         else:
@@ -528,36 +517,14 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         else:
             out, layout = 3 * tools.shape[0], "points"
         model = cls(
-            codes, out, rank=rank, prismatic_limits=plims or None, layout=layout, dtype=dtype
+            geom.joint_types,
+            out,
+            rank=rank,
+            prismatic_limits=list(geom.prismatic_limits) or None,
+            layout=layout,
+            dtype=dtype,
         )
-        acc = torch.eye(4, dtype=F64)
-        cores: list[Tensor] = []
-        j_pri = 0
-        for f in frames:
-            acc = acc @ statics[chain.frame_to_idx[f.name]]
-            jt = f.joint.joint_type
-            if jt == "fixed":
-                continue
-            if len(cores) >= len(codes):
-                raise ValueError("from_robot: the chain has more movable joints than joint_types")
-            kind = codes[len(cores)]
-            if (jt == "prismatic") != (kind == "prismatic"):
-                raise ValueError(
-                    f"from_robot: joint {f.joint.name!r} is {jt} but joint_types says {kind}"
-                )
-            if kind == "prismatic":
-                lo, hi = model.prismatic_limits[j_pri]
-                j_pri += 1
-                jc = _joint_cores(f.joint.axis, kind, (lo + hi) / 2, (hi - lo) / 2)
-            else:
-                jc = _joint_cores(f.joint.axis, kind, 0.0, 1.0)
-            cores.append(torch.einsum("ab,jbc->jac", acc, jc))
-            acc = torch.eye(4, dtype=F64)
-        if len(cores) != len(codes):
-            raise ValueError(
-                f"from_robot: found {len(cores)} movable joints, joint_types has {len(codes)}"
-            )
-        t_end = acc
+        t_end = geom.end
         left = torch.zeros(3, rank, dtype=F64)
         left[:, :3] = torch.eye(3, dtype=F64)
         if layout == "pose":
@@ -567,12 +534,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             right4 = t_end @ pts
         right = torch.zeros(rank, right4.shape[1], dtype=F64)
         right[:4] = right4
-        big = []
-        for g in cores:
-            gg = torch.zeros(g.shape[0], rank, rank, dtype=F64)
-            gg[:, :4, :4] = g
-            big.append(gg)
-        model._set_params(left, big, right)
+        model._set_params(left, geom.cores(rank=rank), right)
         return model.to(device) if device is not None else model
 
     @classmethod
