@@ -172,8 +172,9 @@ class ChainGeometry:
 def chain_geometry(robot: Any) -> ChainGeometry:
     """The :class:`ChainGeometry` of a :class:`kbmap_torch.robots.Robot` or pk ``SerialChain``.
 
-    The one chain walk (:meth:`TensorTrainKBMap.from_robot` builds on it): fixed transforms accumulate into the next
-    joint's origin, the transform after the last joint is :attr:`ChainGeometry.end`.
+    The one chain walk (:meth:`TensorTrainKBMap.from_robot` builds on it): fixed transforms
+    accumulate into the next joint's origin, the transform after the last joint is
+    :attr:`ChainGeometry.end`.
     """
     chain, types, lower, upper = _chain_and_types(robot)
     statics = chain._static_offsets.to(F64)
