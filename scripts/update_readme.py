@@ -1,0 +1,325 @@
+#!/usr/bin/env python
+"""Regenerate the README's measured tables from the benchmarks' own outputs.
+
+Every table in the README's "Measured" section sits between two markers::
+
+    <!-- generated: NAME (scripts/update_readme.py; do not edit) -->
+    ...
+    <!-- end generated: NAME -->
+
+and is rebuilt here from the JSON a benchmark wrote into ``docs/benchmarks/`` (``--json``), with
+the benchmark's own formatter where it has one. So the README quotes only what a script
+printed, and ``tests/test_readme.py`` (``--check``) fails when a table and its source disagree.
+
+    python scripts/update_readme.py           # rewrite README.md in place
+    python scripts/update_readme.py --check   # exit 1 (and say which block) if out of date
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from kbmap_torch.benchmarks import format_table
+from kbmap_torch.ik.benchmark import BenchRow, LatencyRow, format_latency_rows, format_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "docs" / "benchmarks"
+_BLOCK = re.compile(
+    r"(<!-- generated: (?P<name>[\w-]+) \(scripts/update_readme.py; do not edit\) -->\n)"
+    r"(?P<body>.*?)"
+    r"(<!-- end generated: (?P=name) -->)",
+    re.DOTALL,
+)
+
+
+def _load(name: str) -> Any:
+    with open(BENCH / name, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def _g(x: float) -> str:
+    """3 significant digits, thousands separators from 10 000 on."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:,.0f}" if abs(x) >= 1e4 else f"{x:.3g}"
+
+
+def _e(x: float | None) -> str:
+    """2 significant digits in exponent form; ``-`` for a missing (None / NaN) figure."""
+    return "-" if x is None or math.isnan(x) else f"{x:.2g}"
+
+
+def _rows_of(cls: type, dicts: list[dict[str, Any]]) -> list[Any]:
+    names = {f.name for f in dataclasses.fields(cls)}
+    return [cls(**{k: v for k, v in d.items() if k in names}) for d in dicts]
+
+
+# ------------------------------------------------------------------------------ the blocks
+def exactness() -> str:
+    rows = _load("bench_exactness.json")
+    return format_table(
+        [
+            "arm",
+            "joints",
+            "model",
+            "parameters",
+            "samples",
+            "fit s",
+            "rank / starts",
+            "max position error (m)",
+            "max rotation-entry error",
+        ],  # fmt: skip
+        [
+            [
+                r["arm"],
+                r["joints"],
+                r["model"],
+                r["params"],
+                r["samples"],
+                r["fit_s"],
+                r["rank"],
+                _e(r["max_pos_m"]),
+                _e(r["max_rot"]),
+            ]  # fmt: skip
+            for r in rows
+        ],
+    )
+
+
+def core_throughput() -> str:
+    rows = _load("bench_core.json")["throughput"]
+    big = max(r["B"] for r in rows)
+    sel = [r for r in rows if r["B"] == big and r["dtype"] == "float32"]
+    return format_table(
+        ["model", "op", "dtype", "B", "ours /s", "pytorch-kinematics /s", "ratio", "pinocchio /s"],
+        [
+            [
+                r["model"],
+                r["op"],
+                r["dtype"],
+                r["B"],
+                _g(r["ours_per_s"]),
+                _g(r["pk_per_s"]),
+                f"{r['ratio']:.2f}",
+                _g(r.get("pin_per_s")),
+            ]  # fmt: skip
+            for r in sel
+        ],
+    )
+
+
+def core_latency() -> str:
+    """µs per call of the pose models (float32) by batch size, the anchors beside them."""
+    rows = [
+        r
+        for r in _load("bench_core.json")["throughput"]
+        if r["dtype"] == "float32" and r["model"].endswith("pose")
+    ]
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    keys = list(dict.fromkeys((r["op"], r["B"]) for r in rows))
+    by = {(r["model"], r["op"], r["B"]): r for r in rows}
+    out = []
+    for op, b in keys:
+        any_row = next(by[(m, op, b)] for m in models if (m, op, b) in by)
+        cells: list[object] = [op, b]
+        cells += [_g(by[(m, op, b)]["us_per_call"]) if (m, op, b) in by else "-" for m in models]
+        cells.append(_g(1e6 * b / any_row["pk_per_s"]))
+        pin = any_row.get("pin_per_s")
+        cells.append("-" if not pin else _g(1e6 * b / pin))
+        out.append(cells)
+    heads = ["op (12 outputs, float32)", "B"] + [f"{m.removesuffix(' pose')} µs" for m in models]
+    heads += ["pytorch-kinematics µs", "pinocchio µs (float64)"]
+    return format_table(heads, out)
+
+
+def core_fit() -> str:
+    rows = _load("bench_core.json")["fit"]
+    return format_table(
+        ["d", "outputs", "samples", "control points", "ridge", "seconds"],
+        [
+            [r["d"], r["outputs"], r["samples"], r["control_points"], r["ridge"], r["seconds"]]
+            for r in rows
+        ],
+    )
+
+
+def ik_batch() -> str:
+    return format_rows(_rows_of(BenchRow, _load("bench_ik.json")["batch"]))
+
+
+def ik_latency() -> str:
+    return format_latency_rows(_rows_of(LatencyRow, _load("bench_ik.json")["latency"]))
+
+
+def online() -> str:
+    d = _load("bench_online.json")
+    a = format_table(
+        [
+            "joints",
+            "control points",
+            "updates",
+            "median ms",
+            "literal Potter ms",
+            "speed-up",
+            "max abs. difference of the nets",
+        ],  # fmt: skip
+        [
+            [
+                r["n_joints"],
+                r["num_control_points"],
+                r["n_updates"],
+                f"{r['median_ms']:.3f}",
+                f"{r['literal_median_ms']:.3f}",
+                f"{r['literal_median_ms'] / r['median_ms']:.2f}",
+                f"{r['max_net_difference']:.1e}",
+            ]  # fmt: skip
+            for r in d["rls_versus_literal"]
+        ],
+    )
+    b = format_table(
+        [
+            "joints",
+            "control points",
+            "method",
+            "threads",
+            "updates",
+            "median ms",
+            "p90 ms",
+            "max ms",
+        ],  # fmt: skip
+        [
+            [
+                r["n_joints"],
+                r["num_control_points"],
+                r["method"],
+                r["threads"],
+                r["n_updates"],
+                f"{r['median_ms']:.3f}",
+                f"{r['p90_ms']:.3f}",
+                f"{r['max_ms']:.3f}",
+            ]  # fmt: skip
+            for r in d["timings"]
+        ],
+    )
+    return a + "\n\n" + b
+
+
+def franka() -> str:
+    f = _load("bench_calibration.json")["franka"]
+    rows = []
+    for c in f["candidates"]:
+        mark = "**" if c["name"] == f["chosen"] else ""
+        if c.get("note") and not math.isfinite(c["score"]):
+            rows.append([c["name"], c["n_parameters"], "skipped", "", "", c["note"]])
+            continue
+        hyp = ", ".join(
+            f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in c["hyper"].items()
+        )
+        rows.append(
+            [
+                f"{mark}{c['name']}{mark}",
+                c["n_parameters"],
+                f"{c['position_rmse_mm']:.3f}",
+                f"{c['position_max_mm']:.3f}",
+                f"{c['rotation_mean_deg']:.4f}",
+                hyp,
+            ]  # fmt: skip
+        )
+    return format_table(
+        [
+            "candidate (chosen in bold)",
+            "parameters",
+            "CV position RMSE mm",
+            "CV max mm",
+            "CV rotation mean deg",
+            "hyper-parameters",
+        ],  # fmt: skip
+        rows,
+    )
+
+
+def tiago() -> str:
+    t = _load("bench_calibration.json").get("tiago")
+    if t is None:
+        return "(TIAGo not run: the `robots` extra was missing when the benchmark ran)"
+    run = t["runs"][t["measure"]]
+    rows = []
+    for name, v in run["upstream_baselines_quoted"].items():
+        rows.append([f"upstream {name} [quoted]", v["train"], v["validation"], *v["confirmation"]])
+    for name, v in run["models"].items():
+        rows.append([name, v["train"], v["validation"], *v["confirmation"]])
+    return format_table(
+        ["model", "train", "validation", "confirmation 1", "confirmation 2"],
+        [[r[0], *(f"{x:.2f}" for x in r[1:])] for r in rows],
+    )
+
+
+BLOCKS: dict[str, Callable[[], str]] = {
+    "exactness": exactness,
+    "core-throughput": core_throughput,
+    "core-latency": core_latency,
+    "core-fit": core_fit,
+    "ik-batch": ik_batch,
+    "ik-latency": ik_latency,
+    "online": online,
+    "franka": franka,
+    "tiago": tiago,
+}
+
+
+def render(text: str) -> tuple[str, list[str]]:
+    """``text`` with every generated block rebuilt; the names of the blocks that changed."""
+    changed: list[str] = []
+    seen: set[str] = set()
+
+    def sub(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in BLOCKS:
+            raise SystemExit(f"README: unknown generated block {name!r} (known: {sorted(BLOCKS)})")
+        seen.add(name)
+        body = BLOCKS[name]().rstrip("\n") + "\n"
+        if body != m.group("body"):
+            changed.append(name)
+        return m.group(1) + body + m.group(4)
+
+    out = _BLOCK.sub(sub, text)
+    missing = sorted(set(BLOCKS) - seen)
+    if missing:
+        raise SystemExit(f"README: no generated block for {missing}")
+    return out, changed
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="only check; exit 1 if out of date")
+    ap.add_argument("--readme", default=str(ROOT / "README.md"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    path = Path(args.readme)
+    text = path.read_text(encoding="utf-8")
+    new, changed = render(text)
+    if args.check:
+        if changed:
+            print(
+                "README.md is out of date with docs/benchmarks/ in: "
+                + ", ".join(changed)
+                + " (run: python scripts/update_readme.py)",
+                file=sys.stderr,
+            )
+            return 1
+        print("README.md tables match docs/benchmarks/")
+        return 0
+    path.write_text(new, encoding="utf-8")
+    print("rebuilt: " + (", ".join(changed) if changed else "nothing (up to date)"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
