@@ -697,7 +697,9 @@ def test_latency_rows_quick(arm6):
 def _both(model, arm, **kw):
     """The same solver twice: the lean small-problem loop and the general loop (reference)."""
     fast = DampedLeastSquaresIK(model, joint_limits=arm, **kw)
-    general = DampedLeastSquaresIK(model, joint_limits=arm, batching=Batching(small_rows=0), **kw)
+    general = DampedLeastSquaresIK(
+        model, joint_limits=arm, batching=Batching(small_rows=0), surrogate="none", **kw
+    )
     return fast, general
 
 

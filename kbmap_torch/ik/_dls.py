@@ -37,6 +37,7 @@ from ._common import (
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._small import run_small
+from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
 
@@ -99,6 +100,13 @@ class DampedLeastSquaresIK(TaskMixin):
         damping: the damping schedule (:class:`~kbmap_torch.ik.Damping`).
         stopping: when a restart gives up (:class:`~kbmap_torch.ik.Stopping`).
         batching: how restarts share the batch (:class:`~kbmap_torch.ik.Batching`).
+        surrogate: ``"auto"`` (default): a problem too large for the small-problem path, on a
+            dense :class:`~kbmap_torch.KBMapLayer` of at least ``3^5`` control points,
+            iterates on the model's tensor-train twin when the twin reproduces the model to
+            within 1 % of the tolerances on probe configurations (exact for a rigid chain's
+            KB-Map; a fit to noisy data keeps the dense model); every restart is then checked
+            on the model itself, so what is reported converged is converged on ``model``. See
+            ``kbmap_torch/ik/_surrogate.py``. ``"none"``: always iterate on ``model``.
     """
 
     def __init__(
@@ -116,8 +124,12 @@ class DampedLeastSquaresIK(TaskMixin):
         damping: Damping | None = None,
         stopping: Stopping | None = None,
         batching: Batching | None = None,
+        surrogate: str = "auto",
     ) -> None:
         self.n_joints, self.out_features = check_model(model)
+        if surrogate not in ("auto", "none"):
+            raise ValueError(f"surrogate must be 'auto' or 'none', got {surrogate!r}")
+        self.surrogate = surrogate
         self.model = model
         self._init_limits(joint_limits, joint_types)
         self.num_restarts = check_positive_int(num_restarts, "num_restarts")
@@ -134,7 +146,8 @@ class DampedLeastSquaresIK(TaskMixin):
         return (
             f"DampedLeastSquaresIK(n_joints={self.n_joints}, out_features={self.out_features}, "
             f"num_restarts={self.num_restarts}, pos_tol={self.pos_tol}, rot_tol={self.rot_tol}, "
-            f"dtype={self.dtype}, {self.damping}, {self.stopping}, {self.batching})"
+            f"dtype={self.dtype}, {self.damping}, {self.stopping}, {self.batching}, "
+            f"surrogate={self.surrogate!r})"
         )
 
     def solve(self, targets: Any, q0: Any = None, *, differentiable: bool = False) -> IKResult:
@@ -175,7 +188,17 @@ class DampedLeastSquaresIK(TaskMixin):
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
         elif n:
-            loops = self._run(task, lim, q_init, q_all, failures)
+            chk = (
+                tt_twin(self.model, lim, self.pos_tol, self.rot_tol, task.pose)
+                if self.surrogate == "auto"
+                else None
+            )
+            if chk is None:
+                loops = self._run(task, lim, q_init, q_all, failures, self.model, 0.0, 0.0)
+            else:
+                assert chk.twin is not None
+                margin = (2.0 * chk.pos_diff, 2.0 * chk.rot_diff)
+                loops = self._run(task, lim, q_init, q_all, failures, chk.twin, *margin)
         return finish(
             self.model,
             task,
@@ -188,15 +211,27 @@ class DampedLeastSquaresIK(TaskMixin):
         )
 
     def _run(
-        self, task: Task, lim: JointLimits, q_init: Tensor, q_all: Tensor, failures: Tensor
+        self,
+        task: Task,
+        lim: JointLimits,
+        q_init: Tensor,
+        q_all: Tensor,
+        failures: Tensor,
+        model: Any,
+        pos_margin: float,
+        rot_margin: float,
     ) -> int:
-        """The iterations; writes every restart's final ``q`` into ``q_all (n, R, d)``."""
+        """The iterations on ``model`` (the solver's model or its TT twin, whose tolerances
+        are reduced by the margins); writes every restart's final ``q`` into ``q_all``."""
         n, big_r, d = q_init.shape
         bt, stop = self.batching, self.stopping
         small = n * big_r <= bt.fill_batch
         c = big_r if small else min(bt.parallel_restarts, big_r)
         check_every = 1 if small else bt.compact_every
         ctx = _Context(self, task, lim, q_init, q_all)
+        ctx.model = model
+        ctx.pos_tol = self.pos_tol - pos_margin
+        ctx.rot_tol = self.rot_tol - rot_margin
         s = ctx.launch(
             torch.arange(n, device=q_init.device).repeat_interleave(c),
             torch.arange(c, device=q_init.device).repeat(n),
@@ -233,7 +268,7 @@ class DampedLeastSquaresIK(TaskMixin):
             dq, ok = _damped_step(s, ctx)
             failures += (~ok & ~s.fresh & s.live).sum()
             q_try = lim.project(s.q + dq)
-        f_try, j_try = evaluate(self.model, q_try)
+        f_try, j_try = evaluate(ctx.model, q_try)
         e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, s.y, s.rot)
         cost_try = (e_try * e_try * ctx.w).sum(-1)
         # a NaN cost compares False: never accepted, so no NaN reaches q
@@ -254,7 +289,7 @@ class DampedLeastSquaresIK(TaskMixin):
         s.stall = torch.where(slow & ~s.fresh, s.stall + 1, 0)
         s.it = s.it + (~s.fresh).long()
         # ---- convergence, giving up, loading the next restart
-        conv = (s.ep <= self.pos_tol) & (s.er <= self.rot_tol) & s.live
+        conv = (s.ep <= ctx.pos_tol) & (s.er <= ctx.rot_tol) & s.live
         ctx.hits.index_add_(0, s.tidx, conv.to(ctx.hits.dtype))
         target_done = ctx.hits[s.tidx] > 0
         failed = ~conv & (
@@ -363,6 +398,8 @@ class _Context:
         self.lam0 = solver.damping.initial
         self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts
         self.reloads = True  # some slot may still load a later restart
+        self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
+        self.pos_tol, self.rot_tol = solver.pos_tol, solver.rot_tol
 
     def launch(self, t: Tensor, r: Tensor, stride: int | Tensor) -> _Slots:
         """Fresh slots for targets ``t`` and restarts ``r`` (``(k,)`` each)."""
