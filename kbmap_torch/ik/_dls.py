@@ -320,6 +320,8 @@ class DampedLeastSquaresIK(TaskMixin):
 
 def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     """``(Δq (m, d), ok (m,))``: the damped step with the active set (zero where not ok)."""
+    if ctx.dual3:
+        return _damped_step_dual3(s, ctx)
     lim = ctx.lim
     jw = s.je * ctx.w[:, None]
     a_mat = s.je.mT @ jw  # (m, d, d) JᵀWJ
@@ -343,6 +345,47 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
         dq = sol_r[:, :, 0] * free
     else:
         ok = info == 0
+    ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
+    return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
+
+
+def _solve_dual3(je: Tensor, dinv: Tensor, winv: Tensor, e: Tensor) -> tuple[Tensor, Tensor]:
+    """``Δq = D⁻¹ Jᵀ S⁻¹ e`` with ``S = W⁻¹ + J D⁻¹ Jᵀ`` (3 x 3, SPD), ``S⁻¹`` in closed form.
+
+    ``je (m, 3, d)``, ``dinv (m, d)``, ``winv (3,)``, ``e (m, 3)``; returns ``(Δq, ok)``.
+    """
+    jd = je * dinv[:, None, :]  # J D⁻¹
+    s_mat = (jd[:, :, None, :] * je[:, None, :, :]).sum(-1) + torch.diag_embed(winv)
+    # adj(S) (symmetric): its rows are the cross products of S's rows (1, 2), (2, 0), (0, 1)
+    adj = torch.linalg.cross(s_mat[:, [1, 2, 0]], s_mat[:, [2, 0, 1]], dim=-1)
+    det = (s_mat[:, 0] * adj[:, 0]).sum(-1)
+    u = (adj * e[:, None, :]).sum(-1) / det[:, None]  # S⁻¹ e
+    return (jd * u[:, :, None]).sum(1), det > 0
+
+
+def _damped_step_dual3(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
+    """:func:`_damped_step` for 3 residual rows (position targets) and ``d > 3`` joints.
+
+    The same step, written in the residual space (push-through identity):
+    ``(JᵀWJ + D)⁻¹ JᵀW e = D⁻¹ Jᵀ (W⁻¹ + J D⁻¹ Jᵀ)⁻¹ e`` with the diagonal
+    ``D = λ diag(JᵀWJ) + μ``: a 3 x 3 system per slot, inverted in closed form (elementwise
+    operators only, no batched LU). Holding a joint on its bound is zeroing its column of
+    ``J``: the same formula then solves the reduced system of the free joints.
+    """
+    lim = ctx.lim
+    w = ctx.w
+    diag = (s.je * s.je * w[:, None]).sum(1)  # diag(JᵀWJ) (m, d)
+    floor = ctx.floor + ctx.rel_floor * diag.amax(dim=-1, keepdim=True)
+    dinv = 1.0 / (s.lam[:, None] * diag + floor)
+    winv = 1.0 / w
+    dq, ok = _solve_dual3(s.je, dinv, winv, s.e)
+    if lim.bounded:
+        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
+            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+        )
+        free = (~held).to(dq.dtype)
+        dq, ok_r = _solve_dual3(s.je * free[:, None, :], dinv, winv, s.e)
+        ok = ok & ok_r
     ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
     return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
 
@@ -398,6 +441,8 @@ class _Context:
         self.lam0 = solver.damping.initial
         self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts
         self.reloads = True  # some slot may still load a later restart
+        # position targets on an arm with more than 3 joints: the step in residual space
+        self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
         self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
         self.pos_tol, self.rot_tol = solver.pos_tol, solver.rot_tol
 
