@@ -70,6 +70,12 @@ def test_twin_is_used_on_an_exact_model_and_reports_only_true_convergence(arm6, 
     f = model(a.q[a.converged]).to(F64)
     ep = torch.linalg.vector_norm(f[:, :3] - target[a.converged, :3, 3].to(F64), dim=-1)
     assert float(ep.max()) <= auto.pos_tol
+    # every restart's reported errors and flags are the dense model's (restarts that never ran
+    # were evaluated on the twin: equal to round-off)
+    fa = model(a.q_all.reshape(-1, 6)).to(F64).reshape(40, 8, 12)
+    ep_all = torch.linalg.vector_norm(fa[..., :3] - target[:, None, :3, 3].to(F64), dim=-1)
+    atol = 1e-9 if dtype == F64 else 1e-5
+    torch.testing.assert_close(a.err_pos_all.to(F64), ep_all, rtol=0, atol=atol)
     # ... and, the model being exact, on the true chain (float32 round-off allowed)
     t = arm6.fk(a.q[a.converged].to(F64))
     slack = 1.0 if dtype == F64 else 1.05

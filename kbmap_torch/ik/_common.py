@@ -461,8 +461,16 @@ def finish(
     linear_solve_failures: int = 0,
     objective: Tensor | None = None,
     prefer_first: bool = False,
+    twin: Any = None,
+    ran: Tensor | None = None,
 ) -> IKResult:
     """Exact errors of every restart ``q_all (N, R, d)``, best restart per target, the result.
+
+    With a ``twin`` (the TT twin the iterations ran on) and ``ran (N R,)`` (the restarts that
+    were started), only the started restarts are evaluated on ``model``; a restart that never
+    ran (its target had converged first) keeps its initial value and its errors come from the
+    twin, unless the twin puts it within twice the tolerances, when ``model`` is asked too. So
+    every convergence flag comes from ``model``.
 
     The best restart is the converged one with the lowest ``objective (N, R)`` if given, else
     the one with the smallest ``max(err_pos / pos_tol, err_rot / rot_tol)``. With
@@ -472,9 +480,16 @@ def finish(
     """
     n, r, d = q_all.shape
     if n * r:
-        f = model.forward(q_all.reshape(-1, d))
+        flat = q_all.reshape(-1, d)
         index = torch.arange(n, device=q_all.device).repeat_interleave(r)
-        ep, er = task.errors(f, index, exact=True)
+        if twin is None or ran is None:
+            ep, er = task.errors(model.forward(flat), index, exact=True)
+        else:
+            ep, er = task.errors(twin.forward(flat), index, exact=True)
+            near = ~ran & (ep <= 2.0 * pos_tol) & (er <= 2.0 * rot_tol)
+            rows = (ran | near).nonzero()[:, 0]
+            ep_x, er_x = task.errors(model.forward(flat[rows]), index[rows], exact=True)
+            ep, er = ep.index_copy(0, rows, ep_x), er.index_copy(0, rows, er_x)
     else:
         ep = er = q_all.new_zeros(0)
     ep, er = ep.reshape(n, r), er.reshape(n, r)

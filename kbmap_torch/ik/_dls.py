@@ -104,8 +104,10 @@ class DampedLeastSquaresIK(TaskMixin):
             dense :class:`~kbmap_torch.KBMapLayer` of at least ``3^5`` control points,
             iterates on the model's tensor-train twin when the twin reproduces the model to
             within 1 % of the tolerances on probe configurations (exact for a rigid chain's
-            KB-Map; a fit to noisy data keeps the dense model); every restart is then checked
-            on the model itself, so what is reported converged is converged on ``model``. See
+            KB-Map; a fit to noisy data keeps the dense model); every restart that ran is then
+            checked on the model itself (one that never ran, because its target had converged,
+            on the twin, or on the model if the twin puts it near convergence), so what is
+            reported converged is converged on ``model``. See
             ``kbmap_torch/ik/_surrogate.py``. ``"none"``: always iterate on ``model``.
     """
 
@@ -184,6 +186,8 @@ class DampedLeastSquaresIK(TaskMixin):
         q_all = q_init.clone()
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
+        twin: Any = None
+        ran: Tensor | None = None
         if n and n * big_r <= self.batching.small_rows:
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
@@ -194,11 +198,11 @@ class DampedLeastSquaresIK(TaskMixin):
                 else None
             )
             if chk is None:
-                loops = self._run(task, lim, q_init, q_all, failures, self.model, 0.0, 0.0)
+                loops, _ = self._run(task, lim, q_init, q_all, failures, self.model, 0.0, 0.0)
             else:
-                assert chk.twin is not None
+                twin = chk.twin
                 margin = (2.0 * chk.pos_diff, 2.0 * chk.rot_diff)
-                loops = self._run(task, lim, q_init, q_all, failures, chk.twin, *margin)
+                loops, ran = self._run(task, lim, q_init, q_all, failures, twin, *margin)
         return finish(
             self.model,
             task,
@@ -208,6 +212,8 @@ class DampedLeastSquaresIK(TaskMixin):
             iterations=loops,
             linear_solve_failures=int(failures),
             prefer_first=q0 is not None,
+            twin=twin,
+            ran=ran,
         )
 
     def _run(
@@ -220,9 +226,10 @@ class DampedLeastSquaresIK(TaskMixin):
         model: Any,
         pos_margin: float,
         rot_margin: float,
-    ) -> int:
+    ) -> tuple[int, Tensor]:
         """The iterations on ``model`` (the solver's model or its TT twin, whose tolerances
-        are reduced by the margins); writes every restart's final ``q`` into ``q_all``."""
+        are reduced by the margins); writes every restart's final ``q`` into ``q_all``.
+        Returns the iterations and which restarts were started ``(n R,)`` bool."""
         n, big_r, d = q_init.shape
         bt, stop = self.batching, self.stopping
         small = n * big_r <= bt.fill_batch
@@ -256,7 +263,7 @@ class DampedLeastSquaresIK(TaskMixin):
                 filled, ctx.reloads = True, False
             elif s.m - m_live >= 32 and 2 * m_live <= s.m:
                 s = ctx.select(s, s.live)
-        return loops
+        return loops, ctx.ran
 
     def _iterate(self, s: _Slots, ctx: _Context, failures: Tensor, first: bool) -> None:
         """One damped Gauss-Newton iteration on every slot (fixed shapes, no host sync)."""
@@ -307,6 +314,7 @@ class DampedLeastSquaresIK(TaskMixin):
         reload = s.live & failed & ~target_done & (nxt < s.fi_end)
         s.live = (s.live & ~target_done & ~failed) | reload
         s.fi = torch.where(reload, nxt, s.fi)
+        ctx.ran[s.fi] = True  # every slot's current restart has been started
         r1 = reload[:, None]
         s.q = torch.where(r1, ctx.q_init_flat[s.fi], s.q)
         s.cost = torch.where(reload, math.inf, s.cost)
@@ -440,6 +448,7 @@ class _Context:
         self.floor = solver.damping.floor
         self.lam0 = solver.damping.initial
         self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts
+        self.ran = torch.zeros(n * big_r, dtype=torch.bool, device=q_init.device)  # started
         self.reloads = True  # some slot may still load a later restart
         # position targets on an arm with more than 3 joints: the step in residual space
         self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
@@ -458,6 +467,7 @@ class _Context:
         s.y = self.task.y[t]
         s.rot = self.task.rot[t] if self.task.rot is not None else None
         s.q = self.q_init_flat[s.fi]
+        self.ran[s.fi] = True
         s.e = torch.zeros(k, self.ke, dtype=dt, device=dev)
         s.je = torch.zeros(k, self.ke, d, dtype=dt, device=dev)
         s.ep = torch.full((k,), math.inf, dtype=dt, device=dev)
