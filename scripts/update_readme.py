@@ -262,7 +262,73 @@ def tiago() -> str:
     )
 
 
+def _first(rows: list[dict[str, Any]], **want: Any) -> dict[str, Any] | None:
+    return next((r for r in rows if all(r.get(k) == v for k, v in want.items())), None)
+
+
+def targets() -> str:
+    """Each issue-12/14 target beside the figure the benchmark printed for it."""
+    out: list[list[object]] = []
+
+    def row(what: str, target: str, value: float | None, fmt: str, ok: bool | None) -> None:
+        shown = "not measured" if value is None else fmt.format(value)
+        out.append([what, target, shown, "-" if ok is None else ("met" if ok else "missed")])
+
+    ik = _load("bench_ik.json")
+    batch, lat = ik.get("batch", []), ik.get("latency", [])
+    for kind in ("pose", "position"):
+        ours = _first(batch, robot="panda", targets=kind, solver="kbmap DLS (learned)",
+                      dtype="float32")  # fmt: skip
+        rtb = _first(batch, robot="panda", targets=kind, solver="rtb ik_LM (true, C++)")
+        if kind == "pose":
+            v = None if ours is None else 100 * ours["success_true"]
+            row("1000 pose targets (panda): success on the true chain", ">= 99.6 %", v,
+                "{:.1f} %", None if v is None else v >= 99.6)  # fmt: skip
+        v = None if ours is None or rtb is None else rtb["time_s"] / ours["time_s"]
+        row(f"1000 {kind} targets (panda): ik_LM time / ours", ">= 1", v, "{:.2f}",
+            None if v is None else v >= 1.0)  # fmt: skip
+    for mode, lim in (("cold", 2.0), ("tracking", 0.3)):
+        r = _first(lat, robot="panda", mode=mode, solver="kbmap DLS (learned)")
+        v = None if r is None else r["median_ms"]
+        row(f"one pose target per call, {mode} (ms, median)", f"<= {lim}", v, "{:.3g}",
+            None if v is None else v <= lim)  # fmt: skip
+    thr = _load("bench_core.json")["throughput"]
+    for op, lim in (("forward", 30.0), ("forward+jacobian", 60.0)):
+        r = _first(thr, model="KB-Map pose", op=op, dtype="float32", B=1)
+        v = None if r is None else r["us_per_call"]
+        row(f"B = 1 {op}, 12 outputs, 7 joints, float32 (µs)", f"<= {lim:.0f}", v, "{:.3g}",
+            None if v is None else v <= lim)  # fmt: skip
+    big = max(r["B"] for r in thr)
+    r = _first(thr, model="KB-Map pose", op="forward+jacobian", dtype="float32", B=big)
+    v = None if r is None else r["ratio"]
+    row(f"dense full-pose Jacobian, B = {big:,}, float32: ours / pytorch-kinematics", ">= 2.5", v,
+        "{:.2f}", None if v is None else v >= 2.5)  # fmt: skip
+    tim = _load("bench_online.json")["timings"]
+    for d, lim in ((6, 0.2), (7, 2.0)):
+        r = _first(tim, n_joints=d, method="rls", threads=1)
+        v = None if r is None else r["median_ms"]
+        row(f"RLS single-sample update, {d} joints, float64, 1 thread (ms)", f"<= {lim}", v,
+            "{:.3g}", None if v is None else v <= lim)  # fmt: skip
+    cal = _load("bench_calibration.json")
+    f = cal["franka"]
+    ch = next(c for c in f["candidates"] if c["name"] == f["chosen"])
+    row("Franka FR3 5-fold CV position RMSE (mm)", "<= 1.3", ch["position_rmse_mm"], "{:.3f}",
+        ch["position_rmse_mm"] <= 1.3)  # fmt: skip
+    row("Franka FR3 5-fold CV rotation mean (deg)", "<= 0.15", ch["rotation_mean_deg"], "{:.4f}",
+        ch["rotation_mean_deg"] <= 0.15)  # fmt: skip
+    t = cal.get("tiago")
+    v = None if t is None else t["confirmation_mean_mm"]
+    row("TIAGo confirmation RMSE, mean of the two sessions (mm)", "<= 2.2", v, "{:.2f}",
+        None if v is None else v <= 2.2)  # fmt: skip
+    sp = cal.get("speed")
+    v = None if sp is None else sp["wall_s"]
+    row("calibrate() on 3000 poses of a 6-DoF arm (wall s)", "<= 60", v, "{:.1f}",
+        None if v is None else v <= 60.0)  # fmt: skip
+    return format_table(["target", "wanted", "measured", ""], out)
+
+
 BLOCKS: dict[str, Callable[[], str]] = {
+    "targets": targets,
     "exactness": exactness,
     "core-throughput": core_throughput,
     "core-latency": core_latency,
