@@ -24,6 +24,7 @@ from kbmap_torch.ik import (
     geodesic_angle,
 )
 from kbmap_torch.ik._common import initial_configs, pose_step_terms
+from kbmap_torch.ik._seeds import seed_first_restart
 from kbmap_torch.robots import dh_urdf, load, load_urdf
 from kbmap_torch.so3 import log_fast
 
@@ -531,6 +532,7 @@ def test_fast_loop_matches_a_plain_reference_per_restart(arm6, pose6, arm4, pos4
     res = solver.solve(targets)
     task = solver.task(targets)
     q_init = initial_configs(solver.limits, task.n, 4, 5, None, task.batch)
+    seed_first_restart(solver, task, solver.limits, q_init, solver.batching.seeds)
     checked = 0
     for t in range(task.n):
         rot = task.rot[t] if task.rot is not None else None

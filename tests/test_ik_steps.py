@@ -32,3 +32,31 @@ def test_dual_step_equals_the_joint_space_step_with_held_joints(d: int) -> None:
     assert bool(ok.all())
     torch.testing.assert_close(dq, ref * free, rtol=1e-9, atol=1e-12)
     assert bool((dq[free == 0] == 0).all())  # held joints do not move
+
+
+def test_first_restart_is_the_nearest_bank_configuration() -> None:
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.ik import Batching, DampedLeastSquaresIK
+    from kbmap_torch.ik._common import initial_configs
+    from kbmap_torch.ik._seeds import seed_first_restart
+    from kbmap_torch.robots import load
+
+    arm = load("paper_2r")
+    model = KBMapLayer.from_robot(arm, "position", dtype=F64)
+    th = arm.lower + (arm.upper - arm.lower) * torch.rand(40, 2, dtype=F64)
+    model.fit_exact(th, arm.position(th))
+    solver = DampedLeastSquaresIK(
+        model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=64)
+    )
+    targets = arm.position(arm.lower + (arm.upper - arm.lower) * torch.rand(5, 2, dtype=F64))
+    task, lim = solver.task(targets), solver.limits
+    uniform = initial_configs(lim, 5, 3, solver.seed, None, task.batch)
+    q = uniform.clone()
+    seed_first_restart(solver, task, lim, q, 64)
+    gen = torch.Generator().manual_seed(solver.seed)
+    bank = lim.sample((64,), gen)  # independently: brute-force nearest in the solver's cost
+    cost = ((model(bank)[None] - targets[:, None]) ** 2 * task.weight).sum(-1)
+    torch.testing.assert_close(q[:, 0], bank[cost.argmin(1)])
+    torch.testing.assert_close(q[:, 1:], uniform[:, :2])  # uniform restarts moved one back
+    with pytest.raises(ValueError, match="Batching.seeds"):
+        Batching(seeds=-1)

@@ -36,6 +36,7 @@ from ._common import (
 )
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
+from ._seeds import seed_first_restart
 from ._small import run_small
 from ._surrogate import tt_twin
 
@@ -90,7 +91,9 @@ class DampedLeastSquaresIK(TaskMixin):
             with ``.lower``/``.upper`` (a Robot). See :class:`~kbmap_torch.ik.JointLimits` for
             continuous joints.
         num_restarts: restarts ``R`` per target, drawn uniformly in the limits from a
-            ``torch.Generator`` seeded with ``seed`` at every :meth:`solve` call.
+            ``torch.Generator`` seeded with ``seed`` at every :meth:`solve` call; without a
+            warm start the first one begins at the nearest configuration of a seed bank
+            (:attr:`Batching.seeds <kbmap_torch.ik.Batching.seeds>`).
         pos_tol: position tolerance (metres, model units).
         rot_tol: rotation tolerance (radians).
         seed: restart seed, an int in ``[0, 2⁶⁴)``.
@@ -183,6 +186,8 @@ class DampedLeastSquaresIK(TaskMixin):
         n, big_r = task.n, self.num_restarts
         lim = self.limits
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
+        if q0 is None:
+            seed_first_restart(self, task, lim, q_init, self.batching.seeds)
         q_all = q_init.clone()
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)

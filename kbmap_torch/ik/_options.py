@@ -104,6 +104,12 @@ class Batching:
     ``fill_batch`` rows is checked every iteration: there a check costs less than the
     iteration it may save)."""
 
+    seeds: int = 4096
+    """The first restart of each target without a warm start begins at the nearest of this many
+    configurations drawn in the limits (nearest in the solver's cost, the model evaluated on
+    them once and cached; ``ik/_seeds.py``); the other restarts are uniform. ``0``: every
+    restart uniform."""
+
     small_rows: int = 16
     """A problem of at most this many rows (targets x restarts) runs the lean small-problem
     loop (``ik/_small.py``: same iteration and answer, the fewest operators per iteration, a
@@ -116,6 +122,8 @@ class Batching:
             or (self.small_rows < 0)
         ):
             raise ValueError(f"Batching.small_rows must be an int >= 0, got {self.small_rows!r}")
+        if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 0:
+            raise ValueError(f"Batching.seeds must be an int >= 0, got {self.seeds!r}")
         _posint("Batching.parallel_restarts", self.parallel_restarts)
         _posint("Batching.fill_batch", self.fill_batch)
         _posint("Batching.compact_every", self.compact_every)
