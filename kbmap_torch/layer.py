@@ -17,14 +17,17 @@ reuses the same GEMM with the derivative rows stacked beside the value row.
 Evaluation paths (all tested against the literal :meth:`KBMapLayer._contract_reference`, the
 dense features and ``torch.func.jacrev`` in float64):
 
-* *few-kernel* (forward at any B, Jacobian at B ≤ 2048): every joint's ``φ`` and ``φ'`` are
-  affine in ``(cos θ, sin θ)`` (prismatic: ``(τ, τ²)``), so one ``addmm`` gives a table of all
-  of them and one gather + product gives every Khatri-Rao row; then two GEMMs and two ``bmm``.
-  About 10 kernels for the value, 14 with the Jacobian, whatever ``d``: small batches are
-  dispatch-bound, so the kernel count is the cost.
-* *block* (Jacobian at B > 2048, d ≥ 6): per block of ≤ 3 joints one GEMM with an inner
-  dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~3x below peak) and the
-  block's derivative rows; see :meth:`KBMapLayer._contract_blocks`.
+* *few-kernel* (forward at B ≤ 2048, Jacobian at B ≤ 512 or d < 6): every joint's ``φ`` and
+  ``φ'`` are affine in ``(cos θ, sin θ)`` (prismatic: ``(τ, τ²)``), so one ``addmm`` gives a
+  table of all of them and one gather + product gives every Khatri-Rao row; then two GEMMs and
+  two ``bmm``. About 10 kernels for the value, 14 with the Jacobian, whatever ``d``: small
+  batches are dispatch-bound, so the kernel count is the cost.
+* *block* (Jacobian at B > 512, d ≥ 6): per block of ≤ 3 joints one GEMM with an inner
+  dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~2x below peak) and the
+  block's derivative rows, in chunks of 1024 samples; see :meth:`KBMapLayer._contract_blocks`.
+  Its floor is the GEMMs: 3 forward GEMMs (d = 7) at ~110 GFLOP/s float32 on one core.
+* *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
+  faster than the few-kernel gather for large value-only batches.
 
 A 2-D input of the module's dtype skips conversion; its finiteness is checked by one reduction.
 """
@@ -83,11 +86,18 @@ def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     return out
 
 
-# Batches up to this size take the few-kernel path (one gather for every Khatri-Rao row); larger
-# ones the block path (large-K GEMMs, progressive Khatri-Rao products), see `KBMapLayer._contract`.
-_SMALL_BATCH = 2048
+# Jacobian batches up to this size take the few-kernel path (one gather for every Khatri-Rao row);
+# larger ones the block path (large-K GEMMs, chunked), see `KBMapLayer._contract`. Measured
+# (iiwa14 pose model, float32, 1 thread): block/few-kernel time 1.2 at B = 256, 0.53 at 1024.
+_SMALL_BATCH = 512
+# Value-only batches above this size take the literal contraction (measured faster there).
+_SMALL_FORWARD = 2048
 # The block path aims at GEMMs with an inner dimension of at least this many control points.
 _BLOCK_MIN_K = 81
+# Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
+_BLOCK_CHUNK = 1024
+# Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
+_FMA_MAX_ND = 9
 _TABLE_COLS = 7  # per joint: φ (3, zero-padded), φ' (3), 1
 _ONE = 6  # flat table position of a constant 1 (joint 0's last column)
 
@@ -665,57 +675,91 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         jac_a = torch.bmm(rows[:, na:off].view(bsz, da, na), h)
         return vb[:, 0], torch.cat([jac_a, vb[:, 1:]], dim=1).transpose(1, 2)
 
-    def _contract_blocks(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+    def _contract_blocks(self, theta: Tensor, chunk: int | None = None) -> tuple[Tensor, Tensor]:
         """Value and Jacobian for large batches, without a small-inner-dimension GEMM.
 
         The joints are cut into blocks ``D`` of at most 3 (``_EvalConstants.blocks``). For each
-        block, the Khatri-Rao features ``F_C (B, N_C)`` of the *other* joints (a prefix product
+        block, the Khatri-Rao features ``F_C (N_C, B)`` of the *other* joints (a prefix product
         times a suffix product) contract ``G`` permuted to ``(N_C, N_D · out)`` in one GEMM with
-        ``K = N_C ≥ 81``; the block's value and derivative rows ``[F_D; F_D'] (B, 1 + |D|, N_D)``
-        then finish value and ``∂f/∂θ_D`` by a small ``bmm``. Cost: one ``B · N · out`` GEMM per
-        block (3 for d = 7) — more flops than :meth:`_contract_small`'s two GEMMs, but one of
-        those has ``K = 27``, which runs ~3x below peak, and its ``(B, N_a, out)`` intermediate
-        and derivative rows are what made the Jacobian slow at large ``B``.
+        ``K = N_C ≥ 81``; the block's value and derivative rows ``[F_D; F_D'] (1 + |D|, N_D)``
+        then finish value and ``∂f/∂θ_D``. Cost: one ``B · N · out`` GEMM per block (3 for
+        d = 7), measured at ~110 GFLOP/s float32 on one core (K = 81 and 243), about half of the
+        whole. The few-kernel path's two GEMMs are fewer flops, but one has ``K = 27`` (d = 7)
+        and runs at about half that rate, and its ``(B, 81, out)`` intermediate needs a
+        ``(4, 81, out)``-per-sample contraction that ``bmm`` runs at ~6 GMAC/s.
+
+        The batch is processed in chunks of ``chunk`` samples (default ``_BLOCK_CHUNK``) so the
+        intermediates (``(243, chunk)`` features, ``(chunk, N_D · out)`` GEMM outputs) stay in
+        cache and their allocations are reused instead of page-faulted in on every call. The
+        finishing contraction is a ``bmm`` for a block of ``N_D > 9`` control points; for the
+        small blocks (``N_D ≤ 9``) ``bmm`` of ``(1 + |D|, N_D) @ (N_D, out)`` matrices is
+        dispatch-bound (measured ~0.4 GMAC/s), so they are finished in the feature-major layout
+        by ``N_D`` fused multiply-adds over the contiguous batch dimension.
         """
         c = self._eval_constants(theta.dtype, theta.device)
         assert c.blocks is not None
         bsz, d, out = theta.shape[0], self.n_joints, self.out_features
-        # Feature-major layout ``(rows, B)``: every Khatri-Rao multiply, gather and product below
-        # runs over a contiguous last dim of length B (a last dim of 3 defeats vectorisation),
-        # and the GEMMs take the transposed operand for free.
-        table_t = torch.addmm(c.bias[:, None], c.weight.T, self._features_x(theta, c).T)
-        phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
-        starts = {lo for lo, _ in c.blocks}
-        ends = {hi for _, hi in c.blocks}
-        prefix: dict[int, Tensor] = {}
-        suffix: dict[int, Tensor] = {}
-        acc: Tensor | None = None
-        for k in range(max(starts)):
-            acc = phis[k] if acc is None else _kr_t(acc, phis[k])
-            if k + 1 in starts:
-                prefix[k + 1] = acc  # F_[0, k] (rows, B)
-        acc = None
-        for k in range(d - 1, min(ends) - 1, -1):
-            acc = phis[k] if acc is None else _kr_t(phis[k], acc)
-            if k in ends:
-                suffix[k] = acc  # F_[k, d)
+        step = _BLOCK_CHUNK if chunk is None else max(1, int(chunk))
         g = self.control_net.view(*self.sizes, out)
-        value: Tensor | None = None
-        jacs = []
-        for (lo, hi), idx in zip(c.blocks, c.block_index, strict=True):
-            pre, suf = prefix.get(lo), suffix.get(hi)
-            fc = pre if suf is None else (suf if pre is None else _kr_t(pre, suf))
-            assert fc is not None
+        nets = []  # per block: G permuted to (N_C, N_D · out), or its transpose (small blocks)
+        for lo, hi in c.blocks:
             n_d = math.prod(self.sizes[lo:hi])
             g_perm = g.permute([*range(lo), *range(hi, d), *range(lo, hi), d])
-            td = (fc.T @ g_perm.reshape(-1, n_d * out)).view(bsz, n_d, out)
-            rows = table_t.index_select(0, idx).view(hi - lo, -1, bsz).prod(0)
-            od = torch.bmm(rows.T.contiguous().view(bsz, 1 + hi - lo, n_d), td)
-            if value is None:
-                value = od[:, 0]
-            jacs.append(od[:, 1:])
-        assert value is not None
-        return value, torch.cat(jacs, dim=1).transpose(1, 2)
+            g_perm = g_perm.reshape(-1, n_d * out)
+            nets.append(g_perm if n_d > _FMA_MAX_ND else g_perm.T.contiguous())
+        starts = {lo for lo, _ in c.blocks}
+        ends = {hi for _, hi in c.blocks}
+        x = self._features_x(theta, c)
+        values: list[Tensor] = []
+        jacs: list[Tensor] = []
+        for s0 in range(0, bsz, step):
+            xc = x[s0 : s0 + step]
+            bc = xc.shape[0]
+            # Feature-major layout ``(rows, chunk)``: every Khatri-Rao multiply, gather and
+            # product below runs over a contiguous last dim (a last dim of 3 defeats
+            # vectorisation), and the GEMMs take the transposed operand for free.
+            table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)
+            phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+            prefix: dict[int, Tensor] = {}
+            suffix: dict[int, Tensor] = {}
+            acc: Tensor | None = None
+            for k in range(max(starts)):
+                acc = phis[k] if acc is None else _kr_t(acc, phis[k])
+                if k + 1 in starts:
+                    prefix[k + 1] = acc  # F_[0, k] (rows, chunk)
+            acc = None
+            for k in range(d - 1, min(ends) - 1, -1):
+                acc = phis[k] if acc is None else _kr_t(phis[k], acc)
+                if k in ends:
+                    suffix[k] = acc  # F_[k, d)
+            value: Tensor | None = None
+            parts = []
+            for (lo, hi), idx, net in zip(c.blocks, c.block_index, nets, strict=True):
+                pre, suf = prefix.get(lo), suffix.get(hi)
+                fc = pre if suf is None else (suf if pre is None else _kr_t(pre, suf))
+                assert fc is not None
+                n_d, n_rows = math.prod(self.sizes[lo:hi]), 1 + hi - lo
+                rows = table_t.index_select(0, idx).view(hi - lo, -1, bc).prod(0)
+                if n_d > _FMA_MAX_ND:
+                    td = (fc.T @ net).view(bc, n_d, out)
+                    od = torch.bmm(rows.T.contiguous().view(bc, n_rows, n_d), td)
+                    od = od.permute(1, 2, 0)  # (1 + |D|, out, chunk)
+                else:
+                    td = (net @ fc).view(n_d, out, bc)
+                    r3 = rows.view(n_rows, n_d, bc)
+                    od = r3[:, 0, None, :] * td[0]
+                    for j in range(1, n_d):
+                        od = od.addcmul_(r3[:, j, None, :], td[j])
+                if value is None:
+                    value = od[0]
+                parts.append(od[1:])
+            assert value is not None
+            values.append(value)
+            jacs.append(torch.cat(parts, dim=0))  # (d, out, chunk)
+        val_t = values[0] if len(values) == 1 else torch.cat(values, dim=1)
+        jac_t = jacs[0] if len(jacs) == 1 else torch.cat(jacs, dim=2)
+        # (B, out) and (B, out, d) views with the layouts of the other paths' results.
+        return val_t.T.contiguous(), jac_t.permute(2, 0, 1).contiguous().transpose(1, 2)
 
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
@@ -724,9 +768,15 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         path (large batches with the Jacobian, ``d >= 6``). Both are tested against
         :meth:`_contract_reference` and ``torch.func.jacrev``.
         """
-        if with_jacobian and theta.shape[0] > _SMALL_BATCH:
+        bsz = theta.shape[0]
+        if with_jacobian and bsz > _SMALL_BATCH:
             if self._eval_constants(theta.dtype, theta.device).blocks is not None:
                 return self._contract_blocks(theta)
+        if not with_jacobian and bsz > _SMALL_FORWARD:
+            # Large value-only batches: the literal contraction (batch-major Khatri-Rao rows,
+            # one GEMM) was measured faster than the few-kernel gather here (iiwa14, B = 4096
+            # and 10 000, float32: 10.0 vs 14.3 ms and 13.3 vs 22.9 ms for the pose model).
+            return self._contract_reference(theta, False)
         return self._contract_small(theta, with_jacobian)
 
     def _contract_reference(
