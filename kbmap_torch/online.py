@@ -24,8 +24,9 @@ Exact online learning (beyond the paper)
 after every sample (``λ`` the forgetting factor, ``δ`` the prior strength, ``G_0`` the model's
 control net when the learner was created). With ``λ = 1`` this is the ridge-regularised batch
 least-squares fit of all data seen (``fit_exact(..., ridge=δ, prior=G_0)``); with ``λ < 1`` old
-samples fade and the model tracks a drifting robot. It is implemented as Potter's square-root
-filter (see the class docstring), so the covariance stays symmetric positive definite.
+samples fade and the model tracks a drifting robot. It keeps the covariance ``P`` with its
+rank-1 downdates pending (one read pass over ``P`` per sample; see the class docstring), stored
+exactly symmetric, with definiteness checked at every step.
 
 Everything runs in float64 internally (the feature matrix of a 6-DoF map sampled locally has a
 condition number of ~1e12, MATH.md §5), whatever the model's dtype; the result is written back
@@ -65,8 +66,10 @@ _ALPHA_MAX = 1e150
 _CHUNK_ENTRIES = 1 << 22
 # Recompute trace(P) = ||S||_F² exactly every this many updates (the O(N) recurrence drifts).
 _TRACE_REFRESH = 4096
-# Potter rank-1 corrections of S kept pending before one GEMM folds them in (see `_step`).
+# Rank-1 downdates of P kept pending before one GEMM folds them in (see `_step`).
 _PENDING = 32
+# The stored covariance is re-symmetrised every this many folds (and whenever it is read).
+_SYMMETRIZE_EVERY = 8
 
 
 # --------------------------------------------------------------------------- input handling
@@ -296,8 +299,19 @@ class _FeatureRow:
         return self._layer._features_exact(theta)
 
 
+def _symmetrize_(p: Tensor, block: int = 256) -> None:
+    """``P <- (P + Pᵀ) / 2`` in place, block by block (no ``N x N`` temporary)."""
+    n = p.shape[0]
+    for i in range(0, n, block):
+        for j in range(i, n, block):
+            a, b = p[i : i + block, j : j + block], p[j : j + block, i : i + block]
+            m = a.add(b.T).mul_(0.5)  # (a + bᵀ)/2: the same rounding for both triangles
+            a.copy_(m)
+            b.copy_(m.T)
+
+
 class RecursiveLeastSquares:
-    r"""Exact online least squares for a KB-Map's control net (Potter square-root RLS).
+    r"""Exact online least squares for a KB-Map's control net (recursive least squares).
 
     After ``n`` samples the control net is the exact minimiser of
 
@@ -310,24 +324,40 @@ class RecursiveLeastSquares:
     below has not acted (with the default cap and ``N (1 - λ) > 1`` that is from the first
     update on; pass ``max_covariance_trace=math.inf`` for the exact weighted batch solution).
 
-    The recursion, with ``P = (Σ λ^{n-j} w_j w_jᵀ + λ^n δ I)^{-1}`` kept as a square root
-    ``P = S Sᵀ`` (``S (N, N)`` float64, ``S_0 = I / √δ``), for a sample ``(w, p)``::
+    The recursion keeps ``P = (Σ λ^{n-j} w_j w_jᵀ + λ^n δ I)^{-1}`` (``(N, N)`` float64,
+    ``P_0 = I / δ``); for a sample ``(w, p)``::
 
-        f = Sᵀ w,   α = λ + fᵀ f,   g = S f (= P w),   e = Gᵀ w - p   (a-priori error)
-        G <- G - g eᵀ / α                                    (gain k = g / α)
-        S <- (S - β g fᵀ) / √λ,   β = 1 / (α + √(λ α))       (Potter 1963)
+        g = P w,   α = λ + wᵀ g,   e = Gᵀ w - p   (a-priori error)
+        G <- G - g eᵀ / α                          (gain k = g / α)
+        P <- (P - g gᵀ / α) / λ
 
-    One sample costs two read passes over ``S`` (the matrix-vector products; ``4 N²`` flops):
-    the rank-1 updates of ``S`` are kept pending, ``S = σ (S_b - Uᵀ V)`` with up to 32 rows
-    in ``U``, ``V`` (``O(N)`` extra work per pending row), and folded into ``S_b`` by one GEMM
-    every 32 samples (amortised ``2 N²`` flops at GEMM speed). Same recursion, re-associated. ``P = S Sᵀ`` is symmetric positive semi-definite by construction,
-    and ``I - β f fᵀ`` has the eigenvalue ``√(λ/α) > 0``, so ``S`` stays non-singular: no
-    round-off loss of symmetry or definiteness over long runs, unlike the covariance form
-    ``P <- (P - k wᵀ P)/λ``. All outputs share one ``S`` (they share the features).
+    One sample costs one read pass over ``P`` (the matrix-vector product, ``2 N²`` flops): the
+    rank-1 downdates are kept pending, ``P = σ (P_b - Uᵀ U)`` with up to 32 rows in ``U``
+    (``u = g / √(α σ)``; ``O(N)`` extra work per pending row), and folded into ``P_b`` by one GEMM
+    every 32 samples (amortised ``2 N²`` flops at GEMM speed). Same recursion, re-associated.
+    The square-root (Potter) form of the same recursion, used before, reads its ``N x N``
+    factor twice per sample (``Sᵀ w``, then ``S (Sᵀ w)``); this form reads ``P`` once.
+
+    Forms: this covariance form is used with ``λ = 1`` or a finite cap, where the condition
+    number of ``P`` stays bounded (``λ = 1``: ``P ≼ I/δ`` and ``P ≽ (n max|w|² + δ)^{-1}``).
+    With ``λ < 1`` and ``max_covariance_trace=math.inf`` the unexcited directions may wind up
+    without bound (``λ^{-n}``, condition numbers past ``1/ε``, where the covariance form loses
+    definiteness), so that case runs the square-root (Potter) form of the same recursion
+    instead, ``P = S Sᵀ`` with ``S`` updated as ``S <- (S - β g fᵀ)/√λ`` (``f = Sᵀ w``,
+    ``β = 1/(α + √(λ α))``): positive semi-definite by construction, two read passes per sample.
+
+    Symmetry and definiteness: the pending part ``Uᵀ U`` is symmetric by construction, and the
+    stored ``P_b`` is rewritten as ``(P_b + P_bᵀ) / 2`` every 8 folds and whenever it is read
+    (:attr:`covariance`), which is therefore exactly symmetric. Definiteness is not structural as in the square-root form, so it
+    is checked: ``α = λ + wᵀ P w`` must exceed ``λ`` up to round-off (``wᵀ P w ≥ 0``), else a
+    ``FloatingPointError`` is raised with the learner unchanged. The tests run 20 000 updates
+    with forgetting and the covariance cap against an independent Potter square-root
+    recursion (equal ``P`` and net, ``P`` symmetric with positive eigenvalues), and the
+    ``λ = 1`` runs against the batch fit.
 
     Forgetting and wind-up: with ``λ < 1``, directions the data never excite have their
     covariance grow as ``λ^{-n}`` (estimator wind-up; a locally sampled 6-DoF map has many such
-    directions). To keep long runs bounded, ``S`` is scaled down whenever ``trace(P)`` would
+    directions). To keep long runs bounded, ``P`` is scaled down whenever ``trace(P)`` would
     exceed ``max_covariance_trace`` (the constant-trace safeguard); ``trace(P)`` is tracked in
     O(N) per update. The default cap is the prior's trace ``N / δ``: forgetting never makes the
     learner more uncertain overall than it started. One update multiplies the trace by about
@@ -338,10 +368,10 @@ class RecursiveLeastSquares:
 
     Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
     validation, computes one feature row from cached float64 constants and reuses its buffers;
-    the two passes over ``S`` dominate (``N = 729``: 4.3 MB, cache resident; ``N = 2187``:
-    38 MB, memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other
-    work, prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads
-    competing with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
+    the pass over ``P`` dominates (``N = 729``: 4.3 MB, cache resident; ``N = 2187``: 38 MB,
+    memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
+    prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads competing
+    with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
 
     The learner owns the model's control net while in use: every :meth:`update` overwrites
     ``model.control_net`` with its own float64 state (cast to the model's dtype). If the net is
@@ -372,8 +402,7 @@ class RecursiveLeastSquares:
         check_memory(
             n * n,
             8,
-            f"RecursiveLeastSquares on {model.n_joints} joints: the ({n}, {n}) float64 "
-            "covariance factor",
+            f"RecursiveLeastSquares on {model.n_joints} joints: the ({n}, {n}) float64 covariance",
             "use nlms_update/minibatch_nlms (memory O(N)) or a TensorTrainKBMap for this many "
             "joints",
         )
@@ -381,16 +410,16 @@ class RecursiveLeastSquares:
         self.forgetting = lam
         self._feat = _FeatureRow(model)
         dev = _CPU  # the state lives on the CPU in float64, whatever the model's device
-        self._f = torch.empty(n, dtype=F64, device=dev)
         self._g = torch.empty(n, dtype=F64, device=dev)
+        self._f = torch.empty(n, dtype=F64, device=dev)
         self._rank = min(_PENDING, n)
         self._u = torch.empty(self._rank, n, dtype=F64, device=dev)
-        self._v = torch.empty(self._rank, n, dtype=F64, device=dev)
+        self._v = torch.empty(0, n, dtype=F64, device=dev)  # square-root form only (reset)
         self._x = torch.empty(self._rank, dtype=F64, device=dev)
         self._e = torch.empty(model.out_features, dtype=F64, device=dev)
-        self._inv_sqrt_lam = 1.0 / math.sqrt(lam)
         self.prior_strength = 1.0
         self.max_covariance_trace = math.inf
+        self._force_sqrt_form = False
         self.reset(prior_strength, max_covariance_trace)
 
     def reset(
@@ -415,9 +444,22 @@ class RecursiveLeastSquares:
         dev = _CPU
         self._net_t = _net_t(self.model)  # (out, N): contiguous rows for mv / addr_
         self._prior = self._net_t.T.clone()
-        self._sqrt_p = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / math.sqrt(delta))
-        self._sigma = 1.0  # S = σ (S_b - Uᵀ V) with r pending rows in U, V (see `_step`)
+        # λ < 1 without a cap lets P wind up without bound (condition numbers past 1/ε, where
+        # the covariance form loses definiteness): that case keeps the square-root form.
+        # (``_force_sqrt_form``: the benchmark and tests run the square-root form on demand.)
+        self._sqrt_form = self._force_sqrt_form or (
+            self.forgetting < 1.0 and not math.isfinite(cap)
+        )
+        if self._sqrt_form:
+            self._m = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / math.sqrt(delta))  # S_b
+            if self._v.shape[0] != self._rank:
+                self._v = torch.empty(self._rank, n, dtype=F64, device=dev)
+        else:
+            self._m = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / delta)  # P_b
+        # P = σ (P_b - Uᵀ U), or S = σ (S_b - Uᵀ V), with r pending rows (see the steps)
+        self._sigma = 1.0
         self._pending = 0
+        self._folds = 0
         self._trace = n / delta
         self.n_updates = 0
         # The trace recurrence is only needed when λ < 1 with a finite cap (with λ = 1 the trace
@@ -436,28 +478,53 @@ class RecursiveLeastSquares:
         return self._prior.clone()
 
     @property
-    def sqrt_covariance(self) -> Tensor:
-        """The square-root factor ``S (N, N)`` with ``P = S Sᵀ`` (a copy)."""
-        self._flush()
-        return self._sqrt_p.clone()
+    def covariance(self) -> Tensor:
+        """``P (N, N)``: the inverse of the (weighted, regularised) information matrix (a copy,
+        exactly symmetric)."""
+        self._flush(symmetrize=True)
+        if self._sqrt_form:
+            return self._m @ self._m.T
+        return self._m.clone()
 
     @property
-    def covariance(self) -> Tensor:
-        """``P = S Sᵀ (N, N)``: the inverse of the (weighted, regularised) information matrix."""
-        self._flush()
-        return self._sqrt_p @ self._sqrt_p.T
+    def sqrt_covariance(self) -> Tensor:
+        """A square-root factor ``S (N, N)`` with ``P = S Sᵀ``: the Potter factor itself in the
+        square-root form (``λ < 1`` without a cap), else the lower Cholesky factor of ``P``.
 
-    def _flush(self) -> None:
-        """Fold the pending corrections into the stored factor: ``S_b <- σ (S_b - Uᵀ V)``, σ = 1."""
+        Raises ``FloatingPointError`` if ``P`` is not numerically positive definite.
+        """
+        if self._sqrt_form:
+            self._flush()
+            return self._m.clone()
+        s, info = torch.linalg.cholesky_ex(self.covariance)
+        if int(info) != 0:
+            raise FloatingPointError(
+                "RecursiveLeastSquares: the covariance is not numerically positive definite"
+            )
+        return s
+
+    def _flush(self, symmetrize: bool = False) -> None:
+        """Fold the pending downdates in: ``P_b <- σ (P_b - Uᵀ U)`` or ``S_b <- σ (S_b - Uᵀ V)``;
+        then ``σ = 1``. ``symmetrize``: also store ``(P_b + P_bᵀ)/2``."""
         r = self._pending
         if r == 0 and self._sigma == 1.0:
+            if symmetrize and not self._sqrt_form:
+                _symmetrize_(self._m)
             return
-        sig = self._sigma
-        if r:
-            self._sqrt_p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
+        sig, p = self._sigma, self._m
+        if r and self._sqrt_form:
+            p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
+        elif r:
+            p.addmm_(self._u[:r].T, self._u[:r], beta=sig, alpha=-sig)
         else:
-            self._sqrt_p.mul_(sig)
+            p.mul_(sig)
         self._sigma, self._pending = 1.0, 0
+        if not self._sqrt_form:
+            self._folds += 1
+            if symmetrize or self._folds % _SYMMETRIZE_EVERY == 0:
+                # A GEMM may round (i, j) and (j, i) differently (blocked kernels); keep the
+                # stored P exactly symmetric (every few folds: the pass costs ~1/4 of a fold).
+                _symmetrize_(p)
 
     # ------------------------------------------------------------------ learning
     def update(self, theta: Tensor, target: Tensor) -> Tensor:
@@ -465,9 +532,10 @@ class RecursiveLeastSquares:
 
         A batch is presented sample by sample in C order (so forgetting weights each sample).
         Writes the new net into ``model.control_net``. If a sample fails part way through a
-        batch (``FloatingPointError``: covariance wind-up), the samples before it stay learned
-        and the model holds exactly the learner's state (the message says how many). Inputs
-        that require grad are refused (``ValueError``): the update is not differentiable.
+        batch (``FloatingPointError``: covariance wind-up or lost definiteness), the samples
+        before it stay learned and the model holds exactly the learner's state (the message
+        says how many). Inputs that require grad are refused (``ValueError``): the update is not
+        differentiable.
 
         Returns:
             The a-priori errors ``f(θ_j; G_{j-1}) - p_j``, shape ``(..., out_features)``
@@ -500,7 +568,7 @@ class RecursiveLeastSquares:
         return unflatten(errors, batch)
 
     def _update_one(self, theta: Tensor, target: Tensor) -> Tensor:
-        """The single-sample hot path: minimal validation, one feature row, one Potter step."""
+        """The single-sample hot path: minimal validation, one feature row, one step."""
         d, o = self.model.n_joints, self.model.out_features
         if theta.shape != (d,) or target.shape != (o,):
             raise ValueError(
@@ -511,24 +579,78 @@ class RecursiveLeastSquares:
             raise KBMapDtypeError(
                 f"theta and target must be floating point, got {theta.dtype}, {target.dtype}"
             )
-        t = theta.to(dtype=F64, device=self._f.device)
-        p = target.to(dtype=F64, device=self._f.device)
+        t = theta.to(dtype=F64, device=_CPU)
+        p = target.to(dtype=F64, device=_CPU)
         if not bool(torch.isfinite(t).all() & torch.isfinite(p).all()):
             raise ValueError("theta/target: contain NaN/inf values")
         self._step(self._feat(t), p)
         _write_back(self.model, self._net_t)
         return self._e.clone()
 
-    def _step(self, w: Tensor, p: Tensor) -> None:
-        """One Potter update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc).
+    def _finish(self, w: Tensor, p: Tensor, g: Tensor, wpw: float) -> tuple[float, float]:
+        """Shared tail of both steps: checks, net update, trace; returns ``(α, scale)``.
 
-        ``S`` is kept as ``σ (S_b - Uᵀ V)`` with up to ``_PENDING`` rank-1 corrections pending
-        (rows of ``U``, ``V``), so one sample reads ``S_b`` twice (``S_bᵀ w``, ``S_b f``) instead
-        of reading it twice and rewriting it; every ``_PENDING`` samples one GEMM folds the
-        corrections in. The arithmetic is the Potter recursion re-associated, not an
-        approximation (tested against the batch fit and the literal step).
+        ``scale`` multiplies ``P - g gᵀ / α`` (``1/λ``, times the cap factor).
         """
-        s, f, g, lam = self._sqrt_p, self._f, self._g, self.forgetting
+        lam = self.forgetting
+        alpha = lam + wpw
+        # α = λ + wᵀPw; past ~1e150 the next products overflow to inf/NaN, and the learner's
+        # predictions mean nothing long before: refuse while the state is finite. wᵀPw < 0
+        # (beyond round-off) means P lost definiteness: refuse too.
+        if not (alpha < _ALPHA_MAX):
+            raise FloatingPointError(
+                "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
+                "set max_covariance_trace or call reset()"
+            )
+        if not wpw >= -1e-12 * (lam + abs(wpw)):
+            raise FloatingPointError(
+                f"RecursiveLeastSquares: the covariance lost definiteness (wᵀPw = {wpw:.3g}); "
+                "call reset()"
+            )
+        torch.mv(self._net_t, w, out=self._e).sub_(p)  # a-priori error e = Gᵀ w - p
+        self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)  # G <- G - g eᵀ / α
+        scale = 1.0 / lam
+        if self._track_trace:
+            # trace(P_new) = (trace(P) - |g|²/α) / λ; scale P down if it would exceed the cap.
+            tr = (self._trace - float(torch.dot(g, g)) / alpha) / lam
+            if tr > self.max_covariance_trace:
+                scale *= self.max_covariance_trace / tr
+                tr = self.max_covariance_trace
+            self._trace = tr
+        return alpha, scale
+
+    def _step(self, w: Tensor, p: Tensor) -> None:
+        """One update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc).
+
+        ``P`` is kept as ``σ (P_b - Uᵀ U)`` with up to ``_PENDING`` rank-1 downdates pending
+        (rows of ``U``), so one sample reads ``P_b`` once (``P_b w``) instead
+        of reading and rewriting it; every ``_PENDING`` samples one GEMM folds the downdates in.
+        The arithmetic is the recursion re-associated, not an approximation (tested against
+        the literal step, an independent square-root recursion and the batch fit).
+        """
+        if self._sqrt_form:
+            self._step_sqrt(w, p)
+            return
+        g, r, sig = self._g, self._pending, self._sigma
+        torch.mv(self._m, w, out=g)
+        if r:
+            u, x = self._u[:r], self._x[:r]
+            g.addmv_(u.T, torch.mv(u, w, out=x), alpha=-1.0)
+        g.mul_(sig)  # g = P w
+        alpha, scale = self._finish(w, p, g, float(torch.dot(w, g)))
+        # P_new = scale (P - g gᵀ/α) = scale σ (P_b - Uᵀ U - u uᵀ), u = g / √(α σ) (α, σ > 0)
+        torch.mul(g, 1.0 / math.sqrt(alpha * sig), out=self._u[r])
+        self._end_step(sig * scale)
+
+    def _step_sqrt(self, w: Tensor, p: Tensor) -> None:
+        """The Potter square-root step (``λ < 1`` without a cap), ``S = σ (S_b - Uᵀ V)``.
+
+        ``f = Sᵀ w``, ``α = λ + fᵀ f``, ``g = S f = P w``, then
+        ``S <- scale^½ (S - β g fᵀ)`` with ``β = 1 / (α + √(λ α))`` (Potter 1963): ``P = S Sᵀ``
+        stays positive semi-definite by construction however large its condition number. Two
+        read passes over ``S_b`` per sample.
+        """
+        s, f, g = self._m, self._f, self._g
         r, sig = self._pending, self._sigma
         u, v, x = self._u[:r], self._v[:r], self._x[:r]
         torch.mv(s.T, w, out=f)
@@ -536,60 +658,47 @@ class RecursiveLeastSquares:
             torch.mv(u, w, out=x)
             f.addmv_(v.T, x, alpha=-1.0)
         f.mul_(sig)  # f = Sᵀ w
-        alpha = lam + float(torch.dot(f, f))
-        # α = λ + wᵀPw; past ~1e150 the next products (g = P w) overflow to inf/NaN, and the
-        # learner's predictions mean nothing long before: refuse while the state is finite.
-        if not alpha < _ALPHA_MAX:
-            raise FloatingPointError(
-                "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
-                "set max_covariance_trace or call reset()"
-            )
+        wpw = float(torch.dot(f, f))
+        if not wpw < _ALPHA_MAX:  # before g = S f can overflow
+            self._finish(w, p, g, wpw)
         torch.mv(s, f, out=g)
         if r:
             torch.mv(v, f, out=x)
             g.addmv_(u.T, x, alpha=-1.0)
         g.mul_(sig)  # g = S f = P w
-        torch.mv(self._net_t, w, out=self._e).sub_(p)  # a-priori error e = Gᵀ w - p
-        self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)  # G <- G - g eᵀ / α
-        beta = 1.0 / (alpha + math.sqrt(lam * alpha))
-        scale = self._inv_sqrt_lam
-        if self._track_trace:
-            # trace(P_new) = (trace(P) - |g|²/α) / λ; scale S down if it would exceed the cap.
-            tr = (self._trace - float(torch.dot(g, g)) / alpha) / lam
-            if tr > self.max_covariance_trace:
-                scale *= math.sqrt(self.max_covariance_trace / tr)
-                tr = self.max_covariance_trace
-            self._trace = tr
-        # S_new = scale (S - β g fᵀ) = scale σ (S_b - Uᵀ V - (β/σ) g fᵀ)
+        alpha, scale = self._finish(w, p, g, wpw)
+        beta = 1.0 / (alpha + math.sqrt(self.forgetting * alpha))
+        # S_new = √scale (S - β g fᵀ) = √scale σ (S_b - Uᵀ V - (β/σ) g fᵀ)
         torch.mul(g, beta / sig, out=self._u[r])
         self._v[r].copy_(f)
-        self._pending = r + 1
-        self._sigma = sig * scale
+        self._end_step(sig * math.sqrt(scale))
+
+    def _end_step(self, sigma: float) -> None:
+        """Count the pending row, fold when full, refresh the tracked trace now and then."""
+        self._pending += 1
+        self._sigma = sigma
         if self._pending == self._rank:
             self._flush()
         self.n_updates += 1
         if self._track_trace and self.n_updates % _TRACE_REFRESH == 0:
             self._flush()
-            self._trace = float(s.pow(2).sum())
+            m = self._m
+            self._trace = float(m.pow(2).sum() if self._sqrt_form else m.diagonal().sum())
 
     def _step_reference(self, w: Tensor, p: Tensor) -> None:
-        """The literal Potter step on a materialised ``S`` (reference for :meth:`_step`)."""
+        """The literal step on the materialised ``P`` (or ``S``): reference for :meth:`_step`."""
         self._flush()
-        s, lam = self._sqrt_p, self.forgetting
-        f = s.T @ w
-        alpha = lam + float(f @ f)
-        g = s @ f
-        self._e.copy_(self._net_t @ w - p)
-        self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)
-        beta = 1.0 / (alpha + math.sqrt(lam * alpha))
-        scale = self._inv_sqrt_lam
-        if self._track_trace:
-            tr = (self._trace - float(g @ g) / alpha) / lam
-            if tr > self.max_covariance_trace:
-                scale *= math.sqrt(self.max_covariance_trace / tr)
-                tr = self.max_covariance_trace
-            self._trace = tr
-        s.addr_(g, f, beta=scale, alpha=-beta * scale)
+        m = self._m
+        if self._sqrt_form:
+            f = m.T @ w
+            g = m @ f
+            alpha, scale = self._finish(w, p, g, float(f @ f))
+            beta = 1.0 / (alpha + math.sqrt(self.forgetting * alpha))
+            m.addr_(g, f, beta=math.sqrt(scale), alpha=-beta * math.sqrt(scale))
+        else:
+            g = m @ w
+            alpha, scale = self._finish(w, p, g, float(w @ g))
+            m.addr_(g, g, beta=scale, alpha=-scale / alpha)
         self.n_updates += 1
 
     def __repr__(self) -> str:

@@ -3,9 +3,10 @@
 
 Usage: python scripts/bench_online.py [--quick] [--threads 1 2] [--json PATH]
 
-Part 0 times the RLS single-sample update against the literal Potter step (the previous
-implementation, kept as ``RecursiveLeastSquares._step_reference``), interleaved sample by sample
-in this process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
+Part 0 times the RLS single-sample update (covariance form, one read pass over P per sample)
+against the square-root (Potter) form of the same recursion, the previous implementation (two
+passes over S; the learner still runs it for λ < 1 without a covariance cap), and its literal
+step, interleaved sample by sample in this process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
 2187), every update timed on its own (median, p90, max over many updates), for each requested
 torch thread count. Part 2 runs the paper's Fig. 14 protocol (tool change a_6 200 -> 400 mm,
 σ = 2° joint noise on the training angles, noise-free test set from Θ_in(δ)); errors in mm.
@@ -27,28 +28,39 @@ from kbmap_torch.online import RecursiveLeastSquares
 
 
 def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
-    """Median ms of ``update(theta (d,), p (3,))``: current step vs the literal Potter step."""
+    """Median ms of ``update(theta (d,), p (3,))``: covariance form vs Potter form vs literal."""
     gen = torch.Generator().manual_seed(n_joints)
     theta = (
         torch.rand(warmup + n_updates, n_joints, generator=gen, dtype=torch.float64) - 0.5
     ) * 1.5
     target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
-    fast = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
-    literal = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
-    literal._step = literal._step_reference  # type: ignore[method-assign]
-    times: dict[str, list[float]] = {"fast": [], "literal": []}
+    learners = {}
+    for name in ("fast", "potter", "literal"):
+        rls = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
+        if name != "fast":
+            rls._force_sqrt_form = True  # the square-root form (the previous implementation)
+            rls.reset()
+        if name == "literal":
+            rls._step = rls._step_reference  # type: ignore[method-assign]
+        learners[name] = rls
+    times: dict[str, list[float]] = {name: [] for name in learners}
     for j in range(warmup + n_updates):
-        for name, rls in (("fast", fast), ("literal", literal)):
+        for name, rls in learners.items():
             t0 = time.perf_counter()
             rls.update(theta[j], target[j])
             if j >= warmup:
                 times[name].append(time.perf_counter() - t0)
-    diff = float((fast.control_net - literal.control_net).abs().max())
+    diff = max(
+        float((learners["fast"].control_net - learners[k].control_net).abs().max())
+        for k in ("potter", "literal")
+    )
     return {
         "n_joints": n_joints,
         "num_control_points": 3**n_joints,
         "n_updates": n_updates,
         "median_ms": statistics.median(times["fast"]) * 1e3,
+        "mean_ms": statistics.fmean(times["fast"]) * 1e3,
+        "potter_median_ms": statistics.median(times["potter"]) * 1e3,
         "literal_median_ms": statistics.median(times["literal"]) * 1e3,
         "max_net_difference": diff,
     }
@@ -75,9 +87,13 @@ def main(argv: list[str] | None = None) -> None:
     print(f"torch {torch.__version__}, default threads {default_threads}")
     if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
         print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
-    print("== RLS single-sample update: current vs literal Potter step (1 thread, interleaved) ==")
     print(
-        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'literal ms':>11} {'speed-up':>8} {'max |ΔG|':>9}"
+        "== RLS single-sample update: covariance form vs Potter (previous) vs literal Potter "
+        "step (1 thread, interleaved) =="
+    )
+    print(
+        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'Potter ms':>10} "
+        f"{'literal ms':>11} {'vs Potter':>9} {'max |ΔG|':>9}"
     )
     torch.set_num_threads(1)
     versus = []
@@ -88,8 +104,8 @@ def main(argv: list[str] | None = None) -> None:
         versus.append(r)
         print(
             f"{d:>2} {r['num_control_points']:>5} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
-            f"{r['literal_median_ms']:>11.3f} {r['literal_median_ms'] / r['median_ms']:>8.2f} "
-            f"{r['max_net_difference']:>9.1e}"
+            f"{r['mean_ms']:>8.3f} {r['potter_median_ms']:>10.3f} {r['literal_median_ms']:>11.3f} "
+            f"{r['potter_median_ms'] / r['median_ms']:>9.2f} {r['max_net_difference']:>9.1e}"
         )
     torch.set_num_threads(default_threads)
     print("== single-sample update time (float64 position model) ==")

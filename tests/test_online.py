@@ -480,3 +480,98 @@ def test_bench_script_quick_runs(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "single-sample update time" in out and "tool_offset" in out
     assert " 6   729    rls       1" in out and " 7  2187   nlms       1" in out
+
+
+# ----------------------------------------------------------------------------- covariance form
+def _potter_reference(
+    w: torch.Tensor, target: torch.Tensor, g0: torch.Tensor, lam: float, delta: float, cap: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """An independent Potter square-root RLS (no pending corrections): final net and P = S Sᵀ."""
+    n = w.shape[1]
+    s = torch.eye(n, dtype=F64) / math.sqrt(delta)
+    g_net = g0.clone()
+    for wj, pj in zip(w, target, strict=True):
+        f = s.T @ wj
+        alpha = lam + float(f @ f)
+        g = s @ f
+        g_net -= torch.outer(g, g_net.T @ wj - pj) / alpha
+        scale = 1.0 / lam
+        tr = (float((s * s).sum()) - float(g @ g) / alpha) / lam
+        if tr > cap:
+            scale *= cap / tr
+        beta = 1.0 / (alpha + math.sqrt(lam * alpha))
+        s = math.sqrt(scale) * (s - beta * torch.outer(g, f))
+    return g_net, s @ s.T
+
+
+@pytest.mark.parametrize(("lam", "cap"), [(0.995, None), (0.99, 40.0)])
+def test_rls_covariance_form_long_run_equals_the_square_root_recursion(
+    lam: float, cap: float | None
+) -> None:
+    # 20 000 single-sample updates with forgetting on locally sampled data (±30°: a badly
+    # conditioned information matrix); with cap=40 the trace cap binds again and again.
+    n_up, delta = 20_000, 1e-3
+    model = KBMapLayer("RRRR", 3, dtype=F64)
+    random_net(model)
+    g0 = model.control_net.detach().clone()
+    theta = box(n_up, 4, math.radians(30), gen(60))
+    target = torch.randn(n_up, 3, generator=gen(61), dtype=F64)
+    rls = RecursiveLeastSquares(
+        model, forgetting=lam, prior_strength=delta, max_covariance_trace=cap
+    )
+    assert not rls._sqrt_form  # a finite cap: the covariance form
+    for j in range(n_up):
+        rls.update(theta[j], target[j])
+    w = model._features_exact(theta)
+    cap_value = 81 / delta if cap is None else cap
+    g_ref, p_ref = _potter_reference(w, target, g0, lam, delta, cap_value)
+    p = rls.covariance
+    torch.testing.assert_close(p, p.T, rtol=0, atol=0)  # exactly symmetric
+    eig = torch.linalg.eigvalsh(p)
+    assert float(eig.min()) > 0.0, float(eig.min())
+    torch.testing.assert_close(p, p_ref, rtol=0, atol=1e-9 * float(p_ref.abs().max()))
+    torch.testing.assert_close(rls.control_net, g_ref, rtol=0, atol=1e-8)
+    torch.testing.assert_close(rls.sqrt_covariance @ rls.sqrt_covariance.T, p, rtol=0, atol=1e-9)
+
+
+def test_rls_square_root_form_runs_where_p_may_wind_up() -> None:
+    # λ < 1 without a cap keeps the Potter form (P may wind up past 1/ε); both forms agree on
+    # a well-conditioned run, and the fast steps equal their literal steps.
+    model = KBMapLayer("RRR", 3, dtype=F64)
+    random_net(model)
+    theta, target = box(200, 3, math.pi, gen(62)), torch.randn(200, 3, generator=gen(63), dtype=F64)
+    learners = {}
+    for name, cap, force in (
+        ("sqrt", math.inf, False),
+        ("cov", 1e12, False),
+        ("lit", math.inf, True),
+    ):
+        m = KBMapLayer("RRR", 3, dtype=F64)
+        m.load_state_dict(model.state_dict())
+        rls = RecursiveLeastSquares(
+            m, forgetting=0.97, prior_strength=1e-2, max_covariance_trace=cap
+        )
+        if force:
+            rls._force_sqrt_form = True
+            rls.reset()
+            rls._step = rls._step_reference  # type: ignore[method-assign]
+        learners[name] = rls
+    assert learners["sqrt"]._sqrt_form and not learners["cov"]._sqrt_form
+    assert learners["lit"]._sqrt_form
+    for j in range(200):
+        errs = [r.update(theta[j], target[j]) for r in learners.values()]
+        for e in errs[1:]:
+            torch.testing.assert_close(e, errs[0], rtol=1e-8, atol=1e-8)
+    for r in learners.values():
+        torch.testing.assert_close(r.control_net, learners["sqrt"].control_net, rtol=0, atol=1e-8)
+        torch.testing.assert_close(r.covariance, learners["sqrt"].covariance, rtol=1e-8, atol=1e-10)
+
+
+def test_rls_refuses_a_covariance_that_lost_definiteness() -> None:
+    model = KBMapLayer("RR", 3, dtype=F64)
+    rls = RecursiveLeastSquares(model, prior_strength=1.0)
+    rls._m.copy_(-torch.eye(9, dtype=F64))  # an indefinite P (as round-off could leave it)
+    before = rls.control_net
+    with pytest.raises(FloatingPointError, match="lost definiteness"):
+        rls.update(torch.zeros(2, dtype=F64), torch.ones(3, dtype=F64))
+    torch.testing.assert_close(rls.control_net, before, rtol=0, atol=0)
