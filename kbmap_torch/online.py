@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -279,20 +280,26 @@ class _FeatureRow:
         # A float64 CPU layer of the same layout carries exactly derived float64 constants.
         self._layer = KBMapLayer(**model.get_config(), dtype=F64)
         self._all_revolute = not self._layer._pri
-        self._m_t = self._layer.basis_matrix.mT.contiguous()  # φ = [1, cos, sin] @ Mᵀ
-        self._ones = torch.ones(model.n_joints, dtype=F64)
+        # φ = [1, cos, sin] @ Mᵀ; numpy copies of the constants: a single row is a few dozen element-wise ops on
+        # vectors of 3 ... N entries, which numpy dispatches ~5x faster than torch (and with no
+        # BLAS call, so no thread pool either).
+        m = self._layer.basis_matrix.numpy()
+        self._m0, self._m1, self._m2 = m[:, 0].copy(), m[:, 1].copy(), m[:, 2].copy()
 
     def __call__(self, theta: Tensor) -> Tensor:
         """``theta (d,)`` float64 -> ``(N,)``."""
         if self._all_revolute:
-            phi = torch.stack([self._ones, torch.cos(theta), torch.sin(theta)], 1) @ self._m_t
-            rows = phi.unbind(0)
-        else:
-            rows = tuple(r[0] for r in self._layer._joint_bases(theta[None], False))
-        out = rows[0]
+            th = theta.numpy()
+            phi = self._m0 + np.cos(th)[:, None] * self._m1 + np.sin(th)[:, None] * self._m2
+            out = phi[0]
+            for r in phi[1:]:
+                out = np.multiply.outer(out, r).reshape(-1)  # joint 1 most significant (C order)
+            return torch.from_numpy(out)
+        rows = tuple(r[0] for r in self._layer._joint_bases(theta[None], False))
+        res = rows[0]
         for r in rows[1:]:
-            out = torch.outer(out, r).view(-1)  # joint 1 most significant (C order)
-        return out
+            res = torch.outer(res, r).view(-1)
+        return res
 
     def batch(self, theta: Tensor) -> Tensor:
         """``theta (B, d)`` float64 -> ``(B, N)`` (the layer's exact features)."""
