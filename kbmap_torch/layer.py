@@ -710,8 +710,9 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         starts = {lo for lo, _ in c.blocks}
         ends = {hi for _, hi in c.blocks}
         x = self._features_x(theta, c)
-        values: list[Tensor] = []
-        jacs: list[Tensor] = []
+        # Results are written chunk by chunk into batch-major outputs (one transposing copy).
+        value_out = theta.new_empty(bsz, out)
+        jac_out = theta.new_empty(bsz, d, out)
         for s0 in range(0, bsz, step):
             xc = x[s0 : s0 + step]
             bc = xc.shape[0]
@@ -732,8 +733,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 acc = phis[k] if acc is None else _kr_t(phis[k], acc)
                 if k in ends:
                     suffix[k] = acc  # F_[k, d)
-            value: Tensor | None = None
-            parts = []
+            first = True
             for (lo, hi), idx, net in zip(c.blocks, c.block_index, nets, strict=True):
                 pre, suf = prefix.get(lo), suffix.get(hi)
                 fc = pre if suf is None else (suf if pre is None else _kr_t(pre, suf))
@@ -750,16 +750,11 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                     od = r3[:, 0, None, :] * td[0]
                     for j in range(1, n_d):
                         od = od.addcmul_(r3[:, j, None, :], td[j])
-                if value is None:
-                    value = od[0]
-                parts.append(od[1:])
-            assert value is not None
-            values.append(value)
-            jacs.append(torch.cat(parts, dim=0))  # (d, out, chunk)
-        val_t = values[0] if len(values) == 1 else torch.cat(values, dim=1)
-        jac_t = jacs[0] if len(jacs) == 1 else torch.cat(jacs, dim=2)
-        # (B, out) and (B, out, d) views with the layouts of the other paths' results.
-        return val_t.T.contiguous(), jac_t.permute(2, 0, 1).contiguous().transpose(1, 2)
+                if first:
+                    value_out[s0 : s0 + bc] = od[0].T
+                    first = False
+                jac_out[s0 : s0 + bc, lo:hi] = od[1:].permute(2, 0, 1)
+        return value_out, jac_out.transpose(1, 2)  # (B, out), (B, out, d)
 
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
