@@ -375,8 +375,8 @@ class RecursiveLeastSquares:
 
     Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
     validation, computes one feature row from cached float64 constants and reuses its buffers;
-    the pass over ``P`` dominates (``N = 729``: 4.3 MB, cache resident; ``N = 2187``: 38 MB,
-    memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
+    the pass over ``P`` dominates (``N = 729``: 4.3 MB, twice the 2 MB L2 of a core;
+    ``N = 2187``: 38 MB, memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
     prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads competing
     with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
 

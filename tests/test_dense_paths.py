@@ -111,7 +111,9 @@ def test_dispatch_uses_each_path_at_its_batch_size(monkeypatch: pytest.MonkeyPat
     small_v, small_j = layer.forward_and_jacobian(theta[:16])
     assert calls == ["_contract_small"]
     for got, want in ((value, ref_v), (forward, ref_v), (jac, ref_j), (jac, jac_rev)):
-        assert torch.allclose(got, want, rtol=0, atol=1e-12 * max(1.0, float(want.detach().abs().max())))
+        assert torch.allclose(
+            got, want, rtol=0, atol=1e-12 * max(1.0, float(want.detach().abs().max()))
+        )
     assert torch.allclose(small_j, ref_j[:16], rtol=0, atol=1e-9)
 
 
