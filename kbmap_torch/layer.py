@@ -742,18 +742,19 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 rows = table_t.index_select(0, idx).view(hi - lo, -1, bc).prod(0)
                 if n_d > _FMA_MAX_ND:
                     td = (fc.T @ net).view(bc, n_d, out)
+                    # (chunk, 1 + |D|, out): batch-major like the outputs
                     od = torch.bmm(rows.T.contiguous().view(bc, n_rows, n_d), td)
-                    od = od.permute(1, 2, 0)  # (1 + |D|, out, chunk)
                 else:
                     td = (net @ fc).view(n_d, out, bc)
                     r3 = rows.view(n_rows, n_d, bc)
-                    od = r3[:, 0, None, :] * td[0]
+                    acc = r3[:, 0, None, :] * td[0]
                     for j in range(1, n_d):
-                        od = od.addcmul_(r3[:, j, None, :], td[j])
+                        acc = acc.addcmul_(r3[:, j, None, :], td[j])
+                    od = acc.permute(2, 0, 1)  # (1 + |D|, out, chunk) -> (chunk, 1 + |D|, out)
                 if first:
-                    value_out[s0 : s0 + bc] = od[0].T
+                    value_out[s0 : s0 + bc] = od[:, 0]
                     first = False
-                jac_out[s0 : s0 + bc, lo:hi] = od[1:].permute(2, 0, 1)
+                jac_out[s0 : s0 + bc, lo:hi] = od[:, 1:]
         return value_out, jac_out.transpose(1, 2)  # (B, out), (B, out, d)
 
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
