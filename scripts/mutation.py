@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -62,7 +63,11 @@ def run_child(group: str, max_children: int, show: list[str]) -> int:
     cfg = dataclasses.replace(
         base,
         only_mutate=list(g["modules"]),
-        pytest_add_cli_args_test_selection=list(g["tests"]) + list(g.get("pytest_args", [])),
+        # a listed test file that does not exist (yet) is skipped, not an error
+        pytest_add_cli_args_test_selection=[
+            t for t in g["tests"] if (ROOT / t.split("::")[0]).exists()
+        ]
+        + list(g.get("pytest_args", [])),
         mutants_dir=mutants_dir,
         resolved_mutated_source_paths=[
             (Path.cwd().resolve() / mutants_dir / p).resolve() for p in base.source_paths
@@ -139,16 +144,25 @@ def main() -> int:
         cmd = [sys.executable, __file__, "--child", chosen[0], "--show", *args.show]
         return subprocess.call(cmd, env=env)
     seconds: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    load: dict[str, tuple[float, float]] = {}
     for name in chosen:
         if args.summary_only:
             continue
         if not args.keep:
             shutil.rmtree(ROOT / "mutants" / name, ignore_errors=True)
         t0 = time.perf_counter()
+        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        load0 = os.getloadavg()[0]
         cmd = [sys.executable, __file__, "--child", name, "--max-children", str(args.max_children)]
         print(f"== {name}: {' '.join(groups[name]['modules'])}", flush=True)
         rc = subprocess.call(cmd, env=env)
         seconds[name] = time.perf_counter() - t0
+        # CPU time of mutmut and every test process it forked (waited for, so counted here):
+        # less dependent on the machine's load than the wall time.
+        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu[name] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+        load[name] = (load0, os.getloadavg()[0])
         if rc != 0:
             print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr)
             return rc
@@ -173,7 +187,16 @@ def main() -> int:
                 details += [f"  no tests: {k}" for k in nt]
                 details += [f"  other:    {k}" for k in r["other"]]  # type: ignore[attr-defined]
     if seconds:
-        lines.append("wall time: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in seconds.items()))
+        lines.append("")
+        lines.append("group         wall min   CPU min   load avg (1 min) at start / end")
+        for k, v in seconds.items():
+            lines.append(
+                f"{k:<12}{v / 60:>9.1f}{cpu[k] / 60:>10.1f}   {load[k][0]:.1f} / {load[k][1]:.1f}"
+            )
+        lines.append(
+            f"{'total':<12}{sum(seconds.values()) / 60:>9.1f}{sum(cpu.values()) / 60:>10.1f}"
+            f"   (--max-children {args.max_children}, {os.cpu_count()} CPUs)"
+        )
     text = "\n".join(lines + details) + "\n"
     print(text)
     if args.out:

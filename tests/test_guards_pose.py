@@ -12,6 +12,8 @@ matrix is the reflection ``R diag(1, 1, -1)``; the nearest *rotation* is ``R`` i
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk, pose12
@@ -162,3 +164,63 @@ def test_bad_input_names_the_argument() -> None:
         pose_to_features(torch.zeros(4))
     with pytest.raises(ValueError, match=r"^pose:"):
         pose_to_features(torch.zeros(2, 4, 4, dtype=torch.long))
+
+
+@pytest.mark.parametrize("shape", [(), (5,), (2, 3)])
+@pytest.mark.parametrize("rows", [3, 4])
+def test_pose_to_features_any_batch_shape_3x4_or_4x4(shape: tuple[int, ...], rows: int) -> None:
+    # An unbatched (4, 4) pose and a one-axis batch (5, 4, 4) are valid inputs too (mutation
+    # scan: `dim() < 3` and `shape[:+2]` survived tests that used two batch axes only).
+    theta = box(max(1, int(torch.tensor(shape).prod())), 2, 1.0, gen(4))
+    full = dh_fk(theta, **PAPER_2R).reshape(shape + (4, 4))
+    feats = pose_to_features(full[..., :rows, :])
+    assert feats.shape == shape + (12,)
+    torch.testing.assert_close(feats, pose12(full), rtol=0, atol=0)
+    torch.testing.assert_close(features_to_pose(feats, project=False), full, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("shape", [(4,), (2, 5, 4), (2, 4, 3), (4, 5)])
+def test_pose_to_features_refuses_a_matrix_that_is_not_3x4_or_4x4(shape: tuple[int, ...]) -> None:
+    with pytest.raises(ValueError, match=r"pose: expected shape \(\.\.\., 4, 4\)"):
+        pose_to_features(torch.zeros(shape, dtype=F64))
+
+
+def _shepperd_reference(m: torch.Tensor) -> torch.Tensor:
+    """Shepperd's symmetric 4 x 4 matrix ``K = 4 q qᵀ`` of a rotation, written out by entries."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    return torch.tensor(
+        [
+            [1 + m00 + m11 + m22, m21 - m12, m02 - m20, m10 - m01],
+            [m21 - m12, 1 + m00 - m11 - m22, m10 + m01, m02 + m20],
+            [m02 - m20, m10 + m01, 1 - m00 + m11 - m22, m12 + m21],
+            [m10 - m01, m02 + m20, m12 + m21, 1 - m00 - m11 + m22],
+        ],
+        dtype=F64,
+    )
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_shepperd_map_built_afresh_is_the_textbook_matrix(dtype: torch.dtype) -> None:
+    # so3 caches the map per (dtype, device): clear the cache so the construction runs here
+    # (mutation scan: with the cache filled by earlier tests, no test ever ran it).
+    so3._SHEPPERD.clear()
+    s = so3._shepperd_map(dtype, torch.device("cpu"))
+    assert s.shape == (10, 16) and s.dtype == dtype
+    m = torch.randn(3, 3, generator=gen(9), dtype=F64)  # any matrix: the map is linear
+    got = (torch.cat([torch.ones(1, dtype=F64), m.reshape(9)]) @ s.double()).reshape(4, 4)
+    torch.testing.assert_close(got, _shepperd_reference(m), rtol=0, atol=1e-6)
+    assert so3._SHEPPERD[(dtype, torch.device("cpu"))] is s
+
+
+def test_log_fast_on_each_of_shepperds_four_branches() -> None:
+    # Rotations whose largest quaternion entry is w (small angle), x, y or z (angle near π
+    # about that axis), checked against the exact w = angle * axis; cache cleared first.
+    so3._SHEPPERD.clear()
+    axes = torch.tensor([[0.6, 0.0, 0.8], [1.0, 0.1, -0.2], [0.1, -1.0, 0.3], [-0.2, 0.3, 1.0]])
+    axes = torch.nn.functional.normalize(axes.double(), dim=-1)
+    angles = torch.tensor([0.4, math.pi - 0.05, math.pi - 0.3, 3.0], dtype=F64)
+    w = axes * angles[:, None]
+    r = so3.exp(w)
+    torch.testing.assert_close(so3.log_fast(r), w, rtol=0, atol=1e-12)
+    so3._SHEPPERD.clear()
+    torch.testing.assert_close(so3.log_fast(r.float()), w.float(), rtol=0, atol=2e-5)

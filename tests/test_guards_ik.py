@@ -1,0 +1,151 @@
+"""Joint limits as the IK solvers use them: the counts, masks and sampling ranges, pinned.
+
+Mutation scan (issue 16): ``JointLimits.violations`` and ``at_bound`` were only ever given
+joints well inside or far outside their limits, so ``<`` vs ``<=``, ``+ tol`` vs ``- tol`` and
+``&`` vs ``|`` all survived. Here joints sit exactly on, just inside and just outside a bound,
+with and without a tolerance, next to continuous joints (never at a bound, never violating).
+The expected values are written out by hand from the documented rules.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from kbmap_torch.ik import JointLimits
+
+F64 = torch.float64
+
+
+def _limits() -> JointLimits:
+    # joint 0: revolute [-1, 2]; 1: continuous (span 2π); 2: prismatic [0, 0.5];
+    # 3: revolute typed continuous although its limits are narrow
+    lo = torch.tensor([-1.0, -math.pi, 0.0, -0.5], dtype=F64)
+    hi = torch.tensor([2.0, math.pi, 0.5, 0.5], dtype=F64)
+    return JointLimits((lo, hi), 4, ["revolute", "revolute", "prismatic", "continuous"])
+
+
+def test_wrap_mask_and_clamp_bounds() -> None:
+    lim = _limits()
+    assert lim.wrap.tolist() == [False, True, False, True]
+    assert lim.clamp_lo.tolist() == [-1.0, -math.inf, 0.0, -math.inf]
+    assert lim.clamp_hi.tolist() == [2.0, math.inf, 0.5, math.inf]
+    # "on a bound" tolerance: 1e3 eps * max(span, 1) (round-off of a clamp, nothing more)
+    eps = torch.finfo(F64).eps
+    torch.testing.assert_close(
+        lim.bound_tol,
+        torch.tensor([3e3 * eps, 2e3 * math.pi * eps, 1e3 * eps, 1e3 * eps], dtype=F64),
+        rtol=1e-12,
+        atol=0,
+    )
+    assert lim.bounded
+
+
+def test_violations_counts_joints_strictly_outside_and_skips_continuous_ones() -> None:
+    lim = _limits()
+    q = torch.tensor(
+        [
+            [-1.0, 0.0, 0.0, 0.0],  # exactly on the lower bounds: no violation
+            [2.0, 0.0, 0.5, 0.0],  # exactly on the upper bounds: no violation
+            [-1.0 - 1e-12, 0.0, 0.25, 0.0],  # just below: one
+            [2.0 + 1e-12, 10.0, 0.6, 3.0],  # above (continuous joints far out do not count)
+            [-3.0, -10.0, -0.1, -3.0],  # two below
+            [0.5, 0.0, 0.25, 0.0],  # inside
+        ],
+        dtype=F64,
+    )
+    assert lim.violations(q).tolist() == [0, 0, 1, 2, 2, 0]
+    # with a tolerance: a joint within tol of its limit is not a violation, beyond it is
+    q_tol = torch.tensor(
+        [
+            [-1.05, 0.0, 0.55, 0.0],  # both within 0.1
+            [-1.15, 0.0, 0.65, 0.0],  # both beyond 0.1
+            [-1.15, 0.0, 0.55, 0.0],  # one beyond
+        ],
+        dtype=F64,
+    )
+    assert lim.violations(q_tol, tol=0.1).tolist() == [0, 2, 1]
+    assert lim.violations(q_tol).tolist() == [2, 2, 2]
+    assert lim.violations(q[0]).shape == ()
+
+
+def test_at_bound_is_on_a_bound_to_round_off_only() -> None:
+    lim = _limits()
+    tol = lim.bound_tol
+    q = torch.stack(
+        [
+            lim.clamp_lo.nan_to_num(neginf=0.0),  # on the lower bounds
+            lim.clamp_hi.nan_to_num(posinf=0.0),  # on the upper bounds
+            torch.tensor([-1.0, 0.0, 0.0, 0.0], dtype=F64) + 0.5 * tol,  # within tol
+            torch.tensor([2.0, 0.0, 0.5, 0.0], dtype=F64) - 0.5 * tol,
+            torch.tensor([-1.0, 0.0, 0.0, 0.0], dtype=F64) + 4 * tol,  # beyond tol
+            torch.tensor([2.0, 0.0, 0.5, 0.0], dtype=F64) - 4 * tol,
+            torch.tensor([0.5, math.pi, 0.25, -math.pi], dtype=F64),  # inside / continuous
+        ]
+    )
+    got = lim.at_bound(q)
+    on = [True, False, True, False]
+    off = [False, False, False, False]
+    assert got.tolist() == [on, on, on, on, off, off, off]
+    assert got.dtype == torch.bool and got.shape == (7, 4)
+
+
+def test_sampling_ranges_for_infinite_and_continuous_limits() -> None:
+    inf = math.inf
+    lo = torch.tensor([-inf, 1.0, -inf, -inf, 0.0], dtype=F64)
+    hi = torch.tensor([2.0, inf, inf, inf, 1.0], dtype=F64)
+    lim = JointLimits((lo, hi), 5, ["prismatic", "prismatic", "prismatic", "revolute", "revolute"])
+    # prismatic: infinite bound -> other bound -/+ 1, both infinite -> [-1, 1]; a revolute with
+    # infinite limits is continuous around 0; a narrow revolute is sampled in its limits
+    assert lim._sample_lo.tolist() == [1.0, 1.0, -1.0, -math.pi, 0.0]
+    assert (lim._sample_lo + lim._sample_span).tolist() == [2.0, 2.0, 1.0, math.pi, 1.0]
+    assert lim.wrap.tolist() == [False, False, False, True, False]
+    q = lim.sample((20000,), torch.Generator().manual_seed(0))
+    assert q.shape == (20000, 5) and q.dtype == F64
+    torch.testing.assert_close(q.min(0).values, lim._sample_lo, rtol=0, atol=1e-3)
+    torch.testing.assert_close(
+        q.max(0).values, lim._sample_lo + lim._sample_span, rtol=0, atol=1e-3
+    )
+    # centres: finite mid-point, one-sided: bound ± π, none: 0
+    assert lim.centre.tolist() == [2.0 - math.pi, 1.0 + math.pi, 0.0, 0.0, 0.5]
+
+
+def test_project_wraps_around_the_centre_and_clamps_the_rest() -> None:
+    lo = torch.tensor([0.0, -1.0], dtype=F64)
+    hi = torch.tensor([2 * math.pi, 1.0], dtype=F64)
+    lim = JointLimits((lo, hi), 2)  # joint 0 spans a full turn: continuous, centre π
+    q = torch.tensor([[-0.5, -3.0], [7.0, 3.0], [math.pi, 0.5]], dtype=F64)
+    want = torch.tensor(
+        [[2 * math.pi - 0.5, -1.0], [7.0 - 2 * math.pi, 1.0], [math.pi, 0.5]], dtype=F64
+    )
+    torch.testing.assert_close(lim.project(q), want, rtol=0, atol=1e-15)
+    # wrapped into [c - π, c + π) = [0, 2π)
+    assert float(lim.project(torch.tensor([2 * math.pi, 0.0], dtype=F64))[0]) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("limits", "match"),
+    [
+        ((torch.zeros(3), torch.ones(2)), r"expected lower and upper of shape \(3,\)"),
+        ((torch.ones(3), torch.zeros(3)), r"need lower < upper, violated for joints \[0, 1, 2\]"),
+        ((torch.tensor([0.0, math.nan, 0.0]), torch.ones(3)), "contains NaN"),
+        (torch.zeros(3, 3), r"expected \(d, 2\), got \(3, 3\)"),
+        (3, "expected a \\(lower, upper\\) pair .* got int"),
+        (None, "joint_limits is required"),
+    ],
+)
+def test_bad_limits_are_named(limits: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        JointLimits(limits, 3)
+
+
+def test_bad_joint_types_are_named() -> None:
+    lim = (torch.zeros(2), torch.ones(2))
+    with pytest.raises(ValueError, match="joint_types: expected 2 entries, got 3"):
+        JointLimits(lim, 2, ["revolute"] * 3)
+    with pytest.raises(ValueError, match=r"joint_types: unknown types \['spherical'\]"):
+        JointLimits(lim, 2, ["revolute", "spherical"])
+    # case-insensitive types
+    assert JointLimits(lim, 2, ["PRISMATIC", "Revolute"]).joint_types == ("prismatic", "revolute")
