@@ -132,3 +132,30 @@ def test_bad_input_names_the_argument() -> None:
     rls = RecursiveLeastSquares(model)
     with pytest.raises(ValueError, match="^theta/target: contain NaN/inf values$"):
         rls.update(bad_t[1], target[1])
+
+
+def test_rls_trace_is_recomputed_exactly_every_4096_updates() -> None:
+    # The O(N) trace recurrence drifts; every _TRACE_REFRESH = 4096 updates trace(P) is
+    # recomputed from S (mutation scan: only the deselected 10^5-update test reached this).
+    # Here the tracked trace is corrupted on purpose after the first update: it must stay
+    # wrong through update 4095 and be exact again at update 4096.
+    from kbmap_torch import online
+
+    assert online._TRACE_REFRESH == 4096
+    model = KBMapLayer("R", 3, dtype=torch.float64)
+    n = 4096
+    theta = box(n, 1, math.pi, torch.Generator().manual_seed(5))
+    target = torch.cat([torch.cos(theta), torch.sin(theta), 0.1 * theta], dim=-1)
+    rls = RecursiveLeastSquares(model, forgetting=0.999, prior_strength=1.0, max_covariance_trace=1e9)
+    rls.update(theta[0], target[0])
+    rls._trace *= 1.5
+
+    def exact() -> float:
+        return float(rls.covariance.trace())
+
+    rls.update(theta[1 : n - 1], target[1 : n - 1])
+    assert rls.n_updates == n - 1
+    assert abs(rls._trace - exact()) > 0.1 * exact()  # still off: no refresh before 4096
+    rls.update(theta[n - 1], target[n - 1])
+    assert rls.n_updates == n
+    assert abs(rls._trace - exact()) <= 1e-12 * exact()  # refreshed
