@@ -114,6 +114,16 @@ def summarise(group: str, modules: list[str]) -> list[dict[str, object]]:
     return rows
 
 
+def _by_function(what: str, names: list[str]) -> list[str]:
+    """``mod.x_f__mutmut_7`` ... -> one line per function: ``what f: 2 7 27`` (show with
+    ``GROUP --show mod.x_f__mutmut_7``)."""
+    nums: dict[str, list[int]] = {}
+    for k in names:
+        func, _, num = k.rpartition("__mutmut_")
+        nums.setdefault(func, []).append(int(num))
+    return [f"  {what} {f} ({len(v)}): {' '.join(map(str, sorted(v)))}" for f, v in nums.items()]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("groups", nargs="*", help="groups to run (default: all)")
@@ -163,6 +173,10 @@ def main() -> int:
         ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu[name] = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
         load[name] = (load0, os.getloadavg()[0])
+        print(
+            f"== {name}: {seconds[name] / 60:.1f} min wall, {cpu[name] / 60:.1f} min CPU",
+            flush=True,
+        )
         if rc != 0:
             print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr)
             return rc
@@ -183,8 +197,8 @@ def main() -> int:
             )
             if surv or nt or r["other"]:
                 details.append(f"\n{r['module']} (group {name}):")
-                details += [f"  survived: {k}" for k in surv]
-                details += [f"  no tests: {k}" for k in nt]
+                details += _by_function("survived", surv)
+                details += _by_function("no tests", nt)
                 details += [f"  other:    {k}" for k in r["other"]]  # type: ignore[attr-defined]
     if seconds:
         lines.append("")

@@ -307,3 +307,11 @@ def test_float32_joint_values_are_fitted_in_float64() -> None:
     a.fit_exact(th32, target)
     b.fit_exact(th32.double(), target)
     assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=1e-12)
+
+
+def test_bad_sample_weight_type_names_the_argument() -> None:
+    # mutation scan: the argument name passed to as_float_tensor was not pinned
+    layer = KBMapLayer("RR", 3, dtype=F64)
+    theta, target, _ = _noisy_problem(m=12)
+    with pytest.raises((TypeError, ValueError), match=r"^sample_weight: "):
+        layer.fit_exact(theta, target, sample_weight="heavy")  # type: ignore[arg-type]
