@@ -5,6 +5,10 @@ joints well inside or far outside their limits, so ``<`` vs ``<=``, ``+ tol`` vs
 ``&`` vs ``|`` all survived. Here joints sit exactly on, just inside and just outside a bound,
 with and without a tolerance, next to continuous joints (never at a bound, never violating).
 The expected values are written out by hand from the documented rules.
+
+Also: the small-problem loop (ik/_small.py) against the general loop with non-default
+position / orientation weights (every other test used 1 and 1, so a cost ``Σ e² / w`` instead
+of ``Σ w e²`` survived), and the weights themselves.
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import math
 import pytest
 import torch
 
-from kbmap_torch.ik import JointLimits
+from kbmap_torch import KBMapLayer
+from kbmap_torch.ik import Batching, DampedLeastSquaresIK, JointLimits, Stopping
+from kbmap_torch.robots import load
 
 F64 = torch.float64
 
@@ -149,3 +155,57 @@ def test_bad_joint_types_are_named() -> None:
         JointLimits(lim, 2, ["revolute", "spherical"])
     # case-insensitive types
     assert JointLimits(lim, 2, ["PRISMATIC", "Revolute"]).joint_types == ("prismatic", "revolute")
+
+
+@pytest.fixture(scope="module")
+def arm6():
+    return load("paper_6r")
+
+
+@pytest.fixture(scope="module")
+def pose6(arm6) -> KBMapLayer:
+    g = torch.Generator().manual_seed(0)
+    theta = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(1100, 6, generator=g, dtype=F64)
+    model = KBMapLayer.from_robot(arm6, "pose", dtype=F64)
+    model.fit_exact(theta, arm6.pose_features(theta))
+    return model
+
+
+def test_task_weights(arm6, pose6) -> None:
+    solver = DampedLeastSquaresIK(
+        pose6, joint_limits=arm6, position_weight=2.5, orientation_weight=0.3
+    )
+    task = solver.task(arm6.fk(torch.zeros(2, 6, dtype=F64)))
+    assert task.weight_geometric.tolist() == [2.5] * 3 + [0.3] * 3
+    assert task.weight.tolist() == [2.5] * 3 + [0.15] * 9
+    pos = solver.task(torch.zeros(2, 3, dtype=F64))
+    assert pos.weight_geometric.tolist() == [2.5] * 3 and pos.weight.tolist() == [2.5] * 3
+
+
+@pytest.mark.parametrize(("n", "warm"), [(1, True), (1, False), (2, True)])
+def test_small_path_matches_the_general_loop_with_unequal_weights(arm6, pose6, n, warm) -> None:
+    kw = {
+        "position_weight": 4.0,
+        "orientation_weight": 0.05,
+        "num_restarts": 4,
+        "seed": 3,
+        "stopping": Stopping(max_iterations=40),
+    }
+    fast = DampedLeastSquaresIK(pose6, joint_limits=arm6, **kw)  # type: ignore[arg-type]
+    general = DampedLeastSquaresIK(
+        pose6,
+        joint_limits=arm6,
+        batching=Batching(small_rows=0),
+        **kw,  # type: ignore[arg-type]
+    )
+    g = torch.Generator().manual_seed(11)
+    q_true = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(n, 6, generator=g, dtype=F64)
+    target = arm6.fk(q_true)
+    q0 = (q_true + 0.3).clamp(arm6.lower, arm6.upper) if warm else None
+    a, b = fast.solve(target, q0), general.solve(target, q0)
+    assert torch.equal(a.converged, b.converged) and bool(a.converged.all())
+    torch.testing.assert_close(a.q, b.q, rtol=0, atol=1e-9)
+    if not warm:  # cold: every restart runs the same iteration (warm: the others are skipped)
+        assert torch.equal(a.converged_all, b.converged_all)
+        assert a.iterations == b.iterations
+        torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-9)
