@@ -110,3 +110,47 @@ def test_fit_base_transform_on_a_float32_model(models) -> None:
         t = fit_base_transform(m, th, xx)
         assert t.dtype == m.dtype and t.shape == (4, 4)
         torch.testing.assert_close(t.double(), base, rtol=0, atol=tol)
+
+
+def test_one_unbatched_sample_is_accepted(models) -> None:
+    # theta (d,) and positions (3,): one sample without a batch axis (mutation scan: a
+    # `dim() == 1` refusal survived)
+    m64, _ = models
+    t_true = torch.tensor([0.15, 0.02, -0.08], dtype=F64)
+    theta = box(1, 4, math.pi, gen(12))[0]
+    tf = fk4(theta)
+    t = fit_tool_offset(m64, theta, tf[:3, 3] + tf[:3, :3] @ t_true)
+    torch.testing.assert_close(t, t_true, rtol=0, atol=1e-6)  # the net is rounded to float32
+
+
+def test_messages_name_the_function_and_the_argument(models) -> None:
+    m64, _ = models
+    theta = box(5, 4, math.pi, gen(13))
+    x = torch.zeros(5, 3, dtype=F64)
+    bad_t = torch.eye(4, dtype=F64)
+    bad_t[0, 0] = 2.0
+    cases = [
+        (lambda: with_tool_offset(_position(m64), torch.zeros(3)), r"^with_tool_offset: needs"),
+        (lambda: fit_tool_offset(_position(m64), theta, x), r"^fit_tool_offset: needs"),
+        (
+            lambda: fit_base_transform(KBMapLayer("RRRR", 5), theta, x),
+            r"^fit_base_transform: needs",
+        ),
+        (lambda: with_base_transform(KBMapLayer("RRRR", 5), bad_t), r"^with_base_transform: needs"),
+        (lambda: with_tool_offset(m64, "t"), r"^t: "),
+        (lambda: with_tool_offset(m64, torch.tensor([0.0, math.nan, 0.0])), r"^t: contains"),
+        (lambda: with_tool_offset(m64, bad_t), r"^t: the rotation block is not a rotation"),
+        (lambda: with_base_transform(m64, "T"), r"^transform: "),
+        (lambda: with_base_transform(m64, bad_t), r"^transform: the rotation block"),
+        (lambda: fit_tool_offset(m64, "q", x), r"^theta: "),
+        (lambda: fit_tool_offset(m64, theta, "x"), r"^positions: "),
+        (lambda: fit_tool_offset(m64, theta[:, :3], x), r"^theta: expected shape \(\.\.\., 4\)"),
+        (lambda: fit_tool_offset(m64, theta * math.nan, x), r"^theta: contains"),
+        (lambda: fit_tool_offset(m64, theta, x * math.nan), r"^positions: contains"),
+        (lambda: fit_base_transform(m64, theta[:2], x[:2]), r"need at least 3 sample\(s\), got 2$"),
+    ]
+    for call, match in cases:
+        with pytest.raises((TypeError, ValueError), match=match):
+            call()
+    with pytest.raises(TypeError, match=r"expected a KBMapLayer, got str"):
+        with_tool_offset("model", torch.zeros(3))  # type: ignore[arg-type]
