@@ -154,3 +154,70 @@ def test_messages_name_the_function_and_the_argument(models) -> None:
             call()
     with pytest.raises(TypeError, match=r"expected a KBMapLayer, got str"):
         with_tool_offset("model", torch.zeros(3))  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- compliance
+@pytest.fixture(scope="module")
+def compliant():
+    from kbmap_torch.calibration import CompliantModel, GravityLever
+    from kbmap_torch.robots import load
+    from kbmap_torch.tensor_train import TensorTrainKBMap, chain_geometry
+
+    robot = load("ur5")
+    lever = GravityLever(chain_geometry(robot), torch.tensor([0.0, 0.0, 0.1], dtype=F64))
+    tt = TensorTrainKBMap.from_robot(robot, "pose", dtype=F64)
+    c = torch.tensor([0.0, 0.05, 0.03, 0.02, 0.01, 0.0], dtype=F64)
+    lo, hi = robot.limits
+    theta = lo + (hi - lo) * torch.rand(5, 6, generator=gen(21), dtype=F64)
+    return CompliantModel(tt, lever, c), theta
+
+
+class _NoFastJacobian(torch.nn.Module):
+    """The same model seen without ``forward_and_jacobian`` (the chain rule's other branch)."""
+
+    def __init__(self, model) -> None:
+        super().__init__()
+        self.inner = model
+        self.n_joints, self.out_features = model.n_joints, model.out_features
+
+    def forward(self, theta: torch.Tensor) -> torch.Tensor:
+        return self.inner(theta)
+
+    def jacobian(self, theta: torch.Tensor) -> torch.Tensor:
+        return self.inner.forward_and_jacobian(theta)[1]
+
+
+def test_compliant_model_batch_shapes_and_jacobian_paths(compliant) -> None:
+    # mutation scan: only (m, d) inputs and a model with forward_and_jacobian were tested
+    model, theta = compliant
+    f, jac = model.forward_and_jacobian(theta)
+    torch.testing.assert_close(model.jacobian(theta), jac, rtol=0, atol=0)
+    f1, j1 = model.forward_and_jacobian(theta[2])  # unbatched (d,)
+    assert f1.shape == (12,) and j1.shape == (12, 6)
+    torch.testing.assert_close(f1, f[2], rtol=0, atol=1e-14)
+    torch.testing.assert_close(j1, jac[2], rtol=0, atol=1e-14)
+    grid = theta[:4].reshape(2, 2, 6)  # two batch axes
+    assert model(grid).shape == (2, 2, 12)
+    torch.testing.assert_close(model(grid).reshape(4, 12), f[:4], rtol=0, atol=1e-14)
+    torch.testing.assert_close(model(theta[1]), f[1], rtol=0, atol=1e-14)
+    other = model.with_model(_NoFastJacobian(model.model))
+    assert other.lever is model.lever and torch.equal(other.compliance, model.compliance)
+    f2, j2 = other.forward_and_jacobian(theta)
+    torch.testing.assert_close(f2, f, rtol=0, atol=1e-14)
+    torch.testing.assert_close(j2, jac, rtol=0, atol=1e-14)
+
+
+def test_compliant_model_float32_joints_are_deflected_in_float64(compliant) -> None:
+    model, theta = compliant
+    th32 = theta.float()
+    c32 = model.corrected(th32)
+    assert c32.dtype == torch.float32
+    # the deflection itself is computed in float64, then rounded once
+    torch.testing.assert_close(c32, model.corrected(th32.double()).float(), rtol=0, atol=0)
+    from kbmap_torch.calibration import CompliantModel
+
+    assert model.compliance.dtype == F64
+    with pytest.raises(ValueError, match=r"^compliance: expected 6 values, got 5"):
+        CompliantModel(model.model, model.lever, torch.zeros(5))
+    half = CompliantModel(model.model, model.lever, model.compliance.float())
+    assert half.compliance.dtype == F64
