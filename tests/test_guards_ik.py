@@ -209,3 +209,40 @@ def test_small_path_matches_the_general_loop_with_unequal_weights(arm6, pose6, n
         assert torch.equal(a.converged_all, b.converged_all)
         assert a.iterations == b.iterations
         torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("case", ["far", "out_of_reach", "on_bounds", "one_joint_far"])
+def test_single_warm_start_matches_the_general_loop_in_hard_cases(arm6, pose6, case) -> None:
+    # The one-row warm-start loop (Python-scalar damping and counters) on starts that need
+    # rejected steps, damping increases, stalls, the bound-holding re-solve and the iteration
+    # limit: the same trajectory, iteration count and failure count as the general loop
+    # (mutation scan: tracking tests converge in a few accepted steps, so a rejected step
+    # that decreased the damping, `break` for `continue`, or `it - 1` survived).
+    kw = {"num_restarts": 1, "seed": 3, "stopping": Stopping(max_iterations=25)}
+    fast = DampedLeastSquaresIK(pose6, joint_limits=arm6, **kw)  # type: ignore[arg-type]
+    general = DampedLeastSquaresIK(
+        pose6,
+        joint_limits=arm6,
+        batching=Batching(small_rows=0),
+        **kw,  # type: ignore[arg-type]
+    )
+    g = torch.Generator().manual_seed(5)
+    q = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(1, 6, generator=g, dtype=F64)
+    target = arm6.fk(q)
+    if case == "far":
+        q0 = (q + 1.5).clamp(arm6.lower, arm6.upper)
+    elif case == "out_of_reach":
+        target = target.clone()
+        target[:, :3, 3] *= 5.0
+        q0 = q
+    elif case == "on_bounds":
+        q0 = arm6.upper[None].clone()
+    else:
+        q0 = q.clone()
+        q0[:, 1] += 2.5
+        q0 = q0.clamp(arm6.lower, arm6.upper)
+    a, b = fast.solve(target, q0), general.solve(target, q0)
+    assert torch.equal(a.converged_all, b.converged_all)
+    assert a.iterations == b.iterations and a.linear_solve_failures == b.linear_solve_failures
+    torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-9)
+    assert a.iterations > 5  # steps were rejected and the damping raised on the way
