@@ -54,6 +54,7 @@ from ._joints import HALF_DTYPES, check_module_dtype
 from ._joints import JointLayoutMixin as JointLayoutMixin
 from ._joints import parse_joint_types as parse_joint_types
 from ._model_file import read_model_file, write_model_file
+from ._small_eval import SmallEvaluator, numpy_eligible
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
@@ -300,6 +301,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         n_p = 2 if prismatic == "affine" else 3
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
         self._eval_cache: dict[tuple[torch.dtype, torch.device], _EvalConstants] = {}
+        self._numpy_cache: dict[torch.dtype, SmallEvaluator] = {}
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
         n_ctrl = math.prod(self.sizes)
         check_memory(
@@ -755,8 +757,43 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         jac_b = torch.bmm(dfb, ta)  # (B, d_b, out)
         return value, torch.cat([jac_a, jac_b], dim=1).transpose(1, 2)
 
+    def _numpy_evaluator(self) -> SmallEvaluator:
+        """The numpy evaluator of the module's dtype (CPU; cached; also used by the IK's
+        small-problem loop, which calls ``evaluate`` on arrays directly)."""
+        dtype = self.control_net.dtype
+        ev = self._numpy_cache.get(dtype)
+        if ev is None:
+            width = self.prismatic_high - self.prismatic_low
+            ev = SmallEvaluator(
+                self._eval_constants(dtype, torch.device("cpu")),
+                self.out_features,
+                self._pri,
+                self.prismatic_low - _MAX_EXTRAPOLATION * width,
+                self.prismatic_high + _MAX_EXTRAPOLATION * width,
+            )
+            self._numpy_cache[dtype] = ev
+        return ev
+
+    def _numpy_contract(
+        self, theta: Tensor, with_jacobian: bool
+    ) -> tuple[Tensor, Tensor | None] | None:
+        """The small-batch inference path (:mod:`kbmap_torch._small_eval`), or ``None`` when
+        ``theta`` is not eligible (autograd, a large batch, ...) or fails the validation (the
+        torch path then raises the error)."""
+        if not numpy_eligible(theta, self.control_net, len(self.joint_types)):
+            return None
+        ev = self._numpy_evaluator()
+        th = theta.detach().numpy()
+        if self.validate and not ev.valid(th):
+            return None
+        value, jac = ev.evaluate(th, self.control_net, with_jacobian)
+        return torch.from_numpy(value), (torch.from_numpy(jac) if jac is not None else None)
+
     def forward(self, theta: Tensor) -> Tensor:
         """``theta (..., n_joints) -> (..., out_features)``: factorised evaluation of eq. (3)."""
+        fast = self._numpy_contract(theta, False)
+        if fast is not None:
+            return fast[0]
         t, batch = self._prepare(theta)
         value, _ = self._contract(t, False)
         return unflatten(value, batch)
@@ -767,6 +804,9 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
 
     def forward_and_jacobian(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """Both at the cost of two GEMMs: ``(..., out_features)`` and ``(..., out_features, n_joints)``."""
+        fast = self._numpy_contract(theta, True)
+        if fast is not None and fast[1] is not None:
+            return fast[0], fast[1]
         t, batch = self._prepare(theta)
         value, jac = self._contract(t, True)
         assert jac is not None

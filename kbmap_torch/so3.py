@@ -15,12 +15,16 @@ rotations in PyTorch:
 (a learned model's rotation block), used in the IK's inner loop where an SVD per iteration
 would dominate the cost; :func:`log_fast` is :func:`log` for a flat batch without validation,
 in fewer (fused) operations, for the same loop (tested against :func:`log`).
+:func:`polar_newton_schulz_np` / :func:`log_fast_np` are their numpy twins (float64 arrays, the
+same formulas and the same constant map) for the IK's small-problem loop, where a numpy call
+costs a fraction of a torch operator's dispatch (tested against the torch versions).
 
 Shapes follow the library's idiom: any leading batch dims ``...``.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import roma
 import torch
 from torch import Tensor
@@ -34,6 +38,8 @@ __all__ = [
     "vee",
     "angle_between",
     "polar_newton_schulz",
+    "polar_newton_schulz_np",
+    "log_fast_np",
 ]
 
 
@@ -173,5 +179,41 @@ def log_fast(m: Tensor) -> Tensor:
     # angle / |v| = 2 atan2(|v|, w) / |v| -> 2 / w as |v| -> 0 (w -> 1)
     scale = torch.where(
         vn > 1e-12, 2.0 * torch.atan2(vn, qw) / vn.clamp(min=1e-30), 2.0 / qw.clamp(min=1e-30)
+    )
+    return qv * scale
+
+
+def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
+    """numpy twin of :func:`polar_newton_schulz`: ``m (..., 3, 3) -> (..., 3, 3)``."""
+    x = m
+    for _ in range(iterations):
+        x = 1.5 * x - 0.5 * (x @ (x.swapaxes(-1, -2) @ x))
+    return x
+
+
+_SHEPPERD_NP: list[np.ndarray] = []
+
+
+def log_fast_np(m: np.ndarray) -> np.ndarray:
+    """numpy twin of :func:`log_fast`: a flat float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``."""
+    if not _SHEPPERD_NP:
+        _SHEPPERD_NP.append(_shepperd_map(torch.float64, torch.device("cpu")).numpy())
+    b = m.shape[0]
+    mv = np.empty((b, 10), dtype=np.float64)
+    mv[:, 0] = 1.0
+    mv[:, 1:] = m.reshape(b, 9)
+    cand = (mv @ _SHEPPERD_NP[0]).reshape(b, 4, 4)  # row i: 4 q_i q
+    diag4 = cand.reshape(b, 16)[:, ::5]  # 4 q_i²
+    best = diag4.argmax(axis=-1)  # the largest |q_i|: best conditioned
+    rows = np.arange(b)
+    quat = cand[rows, best] / np.sqrt(np.maximum(4.0 * diag4[rows, best], 0.01))[:, None]
+    quat = np.where(quat[:, :1] < 0, -quat, quat)  # w >= 0: angle in [0, π]
+    qv, qw = quat[:, 1:], quat[:, :1]
+    vn = np.sqrt((qv * qv).sum(axis=-1, keepdims=True))
+    # both branches are evaluated: the clamps keep them finite (no warning, no errstate cost)
+    scale = np.where(
+        vn > 1e-12,
+        2.0 * np.arctan2(vn, qw) / np.maximum(vn, 1e-30),
+        2.0 / np.maximum(qw, 1e-30),
     )
     return qv * scale

@@ -685,8 +685,9 @@ def test_latency_rows_quick(arm6):
         ("tracking", "kbmap DLS (learned, general loop)"),
     ]
     assert all(r.success_true == 1.0 and r.median_ms > 0 and r.limit_violations == 0 for r in rows)
-    # operators counted, some of them in the model, fewer on the small-problem loop
-    assert all(r.ops_per_call and 0 < r.model_op_share < 1 for r in rows)
+    # operators counted, fewer on the small-problem loop; the model's share may be 0: a CPU
+    # KBMapLayer at small batches evaluates in numpy (kbmap_torch._small_eval), no aten ops
+    assert all(r.ops_per_call and 0 <= r.model_op_share < 1 for r in rows)
     assert rows[0].ops_per_call < rows[2].ops_per_call
     assert rows[1].ops_per_call < rows[3].ops_per_call
     assert "| robot | mode | solver |" in format_latency_rows(rows)

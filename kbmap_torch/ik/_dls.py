@@ -36,7 +36,7 @@ from ._common import (
 )
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
-from ._small import run_small
+from ._small import run_small, solve_small_np
 
 __all__ = ["DampedLeastSquaresIK"]
 
@@ -172,6 +172,9 @@ class DampedLeastSquaresIK(TaskMixin):
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
         if n and n * big_r <= self.batching.small_rows:
+            res = solve_small_np(self, task, lim, q_init, warm=q0 is not None)
+            if res is not None:  # the numpy route (a CPU KBMapLayer), finish included
+                return res
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
         elif n:

@@ -16,6 +16,14 @@ or concatenation in the loop), plus one or two host syncs; a single warm-started
 damping, counters and acceptance test as Python scalars (no masks at all). Operator counts per
 call beside the general loop's: ``scripts/bench_ik.py`` (latency rows).
 
+On a CPU :class:`~kbmap_torch.KBMapLayer` (of at most ``SMALL_NUMPY_BATCH`` rows) the same
+iteration runs in numpy (:func:`_np_lean`): the model through its numpy evaluator
+(:mod:`kbmap_torch._small_eval`, in the model's dtype), the rest in float64 (residual, rotation
+log via :func:`kbmap_torch.so3.log_fast_np`, the damped ``d x d`` solve, projection), ``q``
+rounded to the model's dtype after every step as in the torch loop; a numpy call costs
+~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop and the
+general loop (``tests/test_small_paths.py``); any other model keeps the torch loop.
+
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
 iterations, and the warm start is returned (as by the general loop: a converged restart 0
@@ -27,13 +35,17 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from ._common import JointLimits, Task, pose_step_terms
+from .. import so3
+from .._small_eval import SMALL_NUMPY_BATCH
+from ..layer import KBMapLayer
+from ._common import IKResult, JointLimits, Task, _half_levi_civita, pose_step_terms
 from ._model import evaluate
 
-__all__ = ["run_small"]
+__all__ = ["run_small", "solve_small_np"]
 
 
 def run_small(
@@ -234,3 +246,271 @@ def _lean(
         stall = torch.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
         it += 1
     return q, conv_t, it + 1, int(fails)
+
+
+# ---------------------------------------------------------------------------------------------
+# the numpy route
+def _numpy_route(model: Any, rows: int) -> bool:
+    """A CPU ``KBMapLayer`` whose evaluation is the library's (not a subclass override)."""
+    return (
+        isinstance(model, KBMapLayer)
+        and type(model).forward_and_jacobian is KBMapLayer.forward_and_jacobian
+        and model.control_net.device.type == "cpu"
+        and rows <= SMALL_NUMPY_BATCH
+        and not torch.compiler.is_compiling()
+    )
+
+
+class _NpProblem:
+    """numpy float64 views of the task and the limits, and the model evaluation."""
+
+    def __init__(self, model: KBMapLayer, task: Task, lim: JointLimits) -> None:
+        self.model = model
+        self.ev = model._numpy_evaluator()
+        self.net = model.control_net
+        self.dtype = self.ev.dtype  # the model's: q lives in it, as in the torch loop
+        f64 = np.float64
+        self.y = task.y.detach().cpu().numpy().astype(f64)
+        self.rot = task.rot.detach().cpu().numpy().astype(f64) if task.rot is not None else None
+        self.w = task.weight_geometric.cpu().numpy().astype(f64)
+        self.levi = _half_levi_civita(torch.float64, torch.device("cpu")).numpy()
+        self.clamp_lo = lim.clamp_lo.cpu().numpy().astype(f64)
+        self.clamp_hi = lim.clamp_hi.cpu().numpy().astype(f64)
+        tol = lim.bound_tol.cpu().numpy().astype(f64)
+        self.lo_b, self.hi_b = self.clamp_lo + tol, self.clamp_hi - tol
+        self.bounded = lim.bounded
+        self.any_wrap = lim._any_wrap
+        self.wrap = lim.wrap.cpu().numpy()
+        self.wrap_lo = lim._wrap_lo.cpu().numpy().astype(f64)
+
+    def project(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
+        out = np.clip(q, self.clamp_lo, self.clamp_hi)
+        if self.any_wrap:
+            wrapped = np.remainder(q - self.wrap_lo, 2.0 * math.pi) + self.wrap_lo
+            out = np.where(self.wrap, wrapped, out)
+        return out.astype(self.dtype)
+
+    def terms(
+        self, q: np.ndarray, y: np.ndarray, rot: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(e, J_e, err_pos, err_rot, cost)`` at ``q (m, d)``: :func:`pose_step_terms` in
+        numpy float64 (the model in its own dtype)."""
+        f32, j32 = self.ev.evaluate(q, self.net, True)
+        assert j32 is not None
+        f, jac = f32.astype(np.float64), j32.astype(np.float64)
+        m, d = q.shape
+        e_p = y[:, :3] - f[:, :3]
+        err_pos = np.sqrt((e_p * e_p).sum(axis=-1))
+        if rot is None:
+            e, j_e, err_rot = e_p, jac[:, :3], np.zeros_like(err_pos)
+        else:
+            r_hat = so3.polar_newton_schulz_np(f[:, 3:12].reshape(m, 3, 3), iterations=2)
+            e_r = so3.log_fast_np(rot @ r_hat.swapaxes(-1, -2))
+            m_cb = r_hat[:, None] @ jac[:, 3:12].reshape(m, 3, 3, d)  # Σ_l R̂_bl ∂R_cl/∂q_k
+            omega = self.levi @ m_cb.reshape(m, 9, d)  # (m, 3, d)
+            e = np.concatenate([e_p, e_r], axis=-1)
+            j_e = np.concatenate([jac[:, :3], omega], axis=1)
+            err_rot = np.sqrt((e_r * e_r).sum(axis=-1))
+        return e, j_e, err_pos, err_rot, (e * e * self.w).sum(axis=-1)
+
+
+def _solve_batched(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(solution (m, d), failed (m,))`` of ``h (m, d, d) x = g (m, d)`` (LU); a singular row
+    fails alone (``torch.linalg.solve_ex``'s ``info``)."""
+    try:
+        return np.linalg.solve(h, g[:, :, None])[:, :, 0], np.zeros(h.shape[0], dtype=bool)
+    except np.linalg.LinAlgError:
+        sol = np.zeros_like(g)
+        bad = np.zeros(h.shape[0], dtype=bool)
+        for i in range(h.shape[0]):
+            try:
+                sol[i] = np.linalg.solve(h[i], g[i])
+            except np.linalg.LinAlgError:
+                bad[i] = True
+        return sol, bad
+
+
+def solve_small_np(
+    solver: Any, task: Task, lim: JointLimits, q_init: Tensor, warm: bool
+) -> IKResult | None:
+    """The whole small solve on the numpy route: :func:`run_small`'s structure, then
+    :func:`~kbmap_torch.ik._common.finish`'s choice of the best restart (exact errors in the
+    model's dtype). ``None`` when the route does not apply (the caller takes the torch loop)."""
+    n, big_r, d = q_init.shape
+    if n == 0 or not _numpy_route(solver.model, n * big_r):
+        return None
+    prob = _NpProblem(solver.model, task, lim)
+    qi = q_init.detach().cpu().numpy().astype(prob.dtype)
+    out = np.array(qi)
+    loops = failures = 0
+    todo = None
+    r0 = 0
+    if warm:
+        q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
+        out[:, 0] = q
+        loops, failures, r0 = it, fl, 1
+        if big_r == 1 or bool(conv.all()):
+            return _finish_np(solver, prob, task, out, loops, failures, warm)
+        todo = np.flatnonzero(~conv)
+    per = big_r - r0
+    rows = qi[:, r0:] if todo is None else qi[todo, r0:]
+    y = prob.y if todo is None else prob.y[todo]
+    rot = prob.rot if (prob.rot is None or todo is None) else prob.rot[todo]
+    if per > 1:
+        y = np.repeat(y, per, axis=0)
+        rot = np.repeat(rot, per, axis=0) if rot is not None else None
+    q, _, it, fl = _np_lean(solver, prob, rows.reshape(-1, d), y, rot, per)
+    q = q.reshape(rows.shape[0], per, d)
+    if todo is None:
+        out[:, r0:] = q
+    else:
+        out[todo, r0:] = q
+    return _finish_np(solver, prob, task, out, loops + it, failures + fl, warm)
+
+
+def _finish_np(
+    solver: Any,
+    prob: _NpProblem,
+    task: Task,
+    q_all: np.ndarray,
+    iterations: int,
+    failures: int,
+    prefer_first: bool,
+) -> IKResult:
+    """:func:`~kbmap_torch.ik._common.finish` (no objective) on ``q_all (n, R, d)`` in numpy,
+    in the model's dtype as there: exact errors (three Newton-Schulz steps; SVD where they did
+    not converge), the best restart (a converged warm start wins with ``prefer_first``)."""
+    n, big_r, d = q_all.shape
+    dt = prob.dtype
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    flat = q_all.reshape(-1, d)
+    f, _ = prob.ev.evaluate(flat, prob.net, False)
+    y = np.repeat(task.y.detach().cpu().numpy().astype(dt), big_r, axis=0)
+    e_p = f[:, :3] - y[:, :3]
+    ep = np.sqrt((e_p * e_p).sum(axis=-1))
+    if task.rot is None:
+        er = np.zeros_like(ep)
+    else:
+        m = f[:, 3:12].reshape(-1, 3, 3)
+        r = so3.polar_newton_schulz_np(m, iterations=3)
+        off = np.abs(r.swapaxes(-1, -2) @ r - np.eye(3, dtype=dt)).max(axis=(-2, -1))
+        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(np.linalg.det(r) > 0)
+        if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
+            r = r.copy()
+            r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
+        rot_t = np.repeat(task.rot.detach().cpu().numpy().astype(dt), big_r, axis=0)
+        diff = (r - rot_t).reshape(-1, 9)
+        dist = np.sqrt((diff * diff).sum(axis=-1))
+        er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
+    ep, er = ep.reshape(n, big_r), er.reshape(n, big_r)
+    conv = (ep <= pos_tol) & (er <= rot_tol)
+    with np.errstate(all="ignore"):
+        score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
+    score = np.where(np.isnan(score), math.inf, score)
+    best = score.argmin(axis=1)
+    if prefer_first:
+        best = np.where(conv[:, 0], 0, best)
+    rows = np.arange(n)
+    b = tuple(task.batch)
+
+    def t(a: np.ndarray, shape: tuple[int, ...]) -> Tensor:
+        return torch.from_numpy(np.ascontiguousarray(a).reshape(shape))
+
+    return IKResult(
+        q=t(q_all[rows, best], b + (d,)),
+        converged=t(conv[rows, best], b),
+        err_pos=t(ep[rows, best], b),
+        err_rot=t(er[rows, best], b),
+        iterations=int(iterations),
+        q_all=t(q_all, b + (big_r, d)),
+        err_pos_all=t(ep, b + (big_r,)),
+        err_rot_all=t(er, b + (big_r,)),
+        converged_all=t(conv, b + (big_r,)),
+        linear_solve_failures=int(failures),
+    )
+
+
+def _np_lean(
+    solver: Any,
+    prob: _NpProblem,
+    q: np.ndarray,
+    y: np.ndarray,
+    rot: np.ndarray | None,
+    per: int,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """:func:`_lean` in numpy: rows ``q (t·per, d)`` (the model's dtype), target-major, with
+    their targets' ``y``/``rot``. Returns ``(q, converged per target (t,), iterations,
+    failures)``."""
+    dmp, stop = solver.damping, solver.stopping
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    m, d = q.shape
+    t_n = m // per
+    pose = rot is not None
+    rel_floor = 100.0 * float(np.finfo(prob.dtype).eps)
+    lam_min = max(dmp.minimum, rel_floor)
+    wcol = prob.w[:, None]
+    diag_i = np.arange(d)
+    with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch
+        e, je, ep, er, cost = prob.terms(q, y, rot)
+        live = cost < math.inf  # a non-finite start gives up at once (NaN compares False)
+        lam = np.full(m, dmp.initial)
+        stall = np.zeros(m, dtype=np.int64)
+        fails = 0
+        conv_t = np.zeros(t_n, dtype=bool)
+        it = 0
+        while True:
+            conv = (ep <= pos_tol) & live
+            if pose:
+                conv &= er <= rot_tol
+            if it >= stop.max_iterations:
+                go = np.zeros_like(live)
+            else:
+                go = live & ~conv & (lam <= dmp.maximum) & (stall < stop.stall_patience)
+            if per == 1:
+                conv_t |= conv
+                live = go
+            else:
+                conv_t |= conv.reshape(t_n, per).any(axis=1)
+                live = (go.reshape(t_n, per) & ~conv_t[:, None]).reshape(m)
+            if not live.any():
+                break
+            # ---- the damped step (as _dls._damped_step)
+            jw = je * wcol
+            a_mat = je.swapaxes(-1, -2) @ jw  # JᵀWJ
+            g = (jw.swapaxes(-1, -2) @ e[:, :, None])[:, :, 0]  # JᵀWe
+            diag = a_mat[:, diag_i, diag_i]
+            floor = dmp.floor + rel_floor * diag.max(axis=-1, keepdims=True)
+            h = a_mat
+            h[:, diag_i, diag_i] += lam[:, None] * diag + floor
+            dq, bad = _solve_batched(h, g)
+            if prob.bounded:
+                held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
+                if held.any():
+                    free = (~held).astype(np.float64)
+                    h_r = h * (free[:, :, None] * free[:, None, :])
+                    h_r[:, diag_i, diag_i] += 1.0 - free
+                    sol_r, bad_r = _solve_batched(h_r, g * free)
+                    bad |= bad_r
+                    dq = sol_r * free
+            accept = live
+            ok = ~bad & np.isfinite(dq).all(axis=-1)
+            if not ok.all():  # a failed solve: a rejected step (counted on live rows)
+                fails += int((~ok & live).sum())
+                dq = np.where(ok[:, None], dq, 0.0)
+                accept = accept & ok
+            q_try = prob.project(q + dq)
+            e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
+            accept = accept & (cost_t < cost)
+            rel = (cost - cost_t) / cost
+            a1 = accept[:, None]
+            q = np.where(a1, q_try, q)
+            e = np.where(a1, e_t, e)
+            je = np.where(a1[:, :, None], je_t, je)
+            ep = np.where(accept, ep_t, ep)
+            er = np.where(accept, er_t, er)
+            cost = np.where(accept, cost_t, cost)
+            lam = np.where(accept, np.maximum(lam * dmp.decrease, lam_min), lam * dmp.increase)
+            stall = np.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
+            it += 1
+    return q, conv_t, it + 1, fails

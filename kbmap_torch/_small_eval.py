@@ -1,0 +1,165 @@
+r"""The inference fast path of a dense KB-Map at small batches: the few-kernel contraction in numpy.
+
+At ``B ≲ 32`` a ``KBMapLayer`` evaluation is dispatch-bound: its arithmetic (one
+``(B, 81) @ (81, 324)`` GEMM and a ``(27, 12)`` contraction for 7 joints) takes a few µs, but
+each of the ~25 torch operators of the few-kernel path (``layer.py``) costs 2-5 µs of dispatch
+whatever its size, and autograd bookkeeping comes on top. A numpy operator costs ~0.5-1 µs.
+So when no autograd graph is needed (grad mode off, or neither ``theta`` nor the control net
+requires grad), on the CPU, outside ``torch.compile`` / ``torch.func`` transforms / tensor
+subclasses, :class:`KBMapLayer` runs the *same* contraction here, on numpy views of its
+constants and of the control net, and returns torch tensors (``torch.from_numpy``, no copy):
+
+    x     = (cos θ, sin θ) per revolute joint, (τ, τ²) per prismatic one        (B, 2d)
+    T     = x W + b                   the table [φ (3), φ' (3), 1] of every joint (B, 7d)
+    rows  = Π_f T[:, index[f]]        every Khatri-Rao row (value, derivatives)   (B, L)
+    f     = F_B · (F_A @ G)           (B, out);   ∂f/∂θ_B = F_B' · (F_A @ G)
+    ∂f/∂θ_A = F_A' · (F_B @ Gᵀ)       (B, out, d) with the Jacobian
+
+``W, b, index`` are the layer's ``_EvalConstants`` (one definition for both paths); the
+computation runs in the module's dtype, as the torch path does (float32 stays float32).
+Cost: ~12 numpy calls for the value, ~20 with the Jacobian, whatever ``d``.
+
+Freshness: the control net is read through a numpy view sharing its memory (in-place updates,
+``load_state_dict``, an optimiser step are seen at once); the transposed copy ``Gᵀ`` the
+Jacobian needs is rebuilt whenever the parameter's storage (``data_ptr``), version counter
+(``_version``, bumped by every in-place write) or dtype changes. Tested against the torch path
+(``tests/test_small_paths.py``) in float32 and float64, revolute and prismatic, B = 1 and more.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = ["SMALL_NUMPY_BATCH", "SmallEvaluator", "numpy_eligible"]
+
+# Batches up to this size (and at least one row) take the numpy path: above it the GEMM's
+# arithmetic, not dispatch, dominates and torch's kernels win (measured: scripts/bench_core.py).
+SMALL_NUMPY_BATCH = 32
+
+_is_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
+
+
+def numpy_eligible(theta: Any, net: Tensor, d: int) -> bool:
+    """Whether ``theta`` may take the numpy path of a module with control net ``net``: a plain
+    CPU tensor ``(B, d)`` of the net's dtype, ``1 ≤ B ≤ SMALL_NUMPY_BATCH``, no autograd graph
+    to record, not under ``torch.compile`` or a ``torch.func`` transform."""
+    if type(theta) is not Tensor or theta.dim() != 2:
+        return False
+    b = theta.shape[0]
+    if not (0 < b <= SMALL_NUMPY_BATCH) or theta.shape[1] != d:
+        return False
+    if theta.dtype != net.dtype or theta.device.type != "cpu" or net.device.type != "cpu":
+        return False
+    if torch.is_grad_enabled() and (theta.requires_grad or net.requires_grad):
+        return False
+    if torch.compiler.is_compiling():
+        return False
+    return not (_is_wrapped is not None and _is_wrapped(theta))
+
+
+class SmallEvaluator:
+    """numpy views of one ``_EvalConstants`` (one dtype) and the evaluation on them.
+
+    Args:
+        consts: the layer's ``_EvalConstants`` on the CPU in the module's dtype.
+        out_features: outputs per sample.
+        prismatic_columns: indices of the prismatic joints.
+        valid_low, valid_high: ``(d_p,)`` the range a prismatic input must lie in (the torch
+            path's validation); an input outside it, or a non-finite one, is left to the torch
+            path, which raises the error.
+    """
+
+    def __init__(
+        self,
+        consts: Any,
+        out_features: int,
+        prismatic_columns: list[int],
+        valid_low: Tensor,
+        valid_high: Tensor,
+    ) -> None:
+        def arr(t: Tensor) -> np.ndarray:
+            return t.detach().cpu().numpy().copy()
+
+        self.all_revolute: bool = consts.all_revolute
+        self.weight_t = np.ascontiguousarray(arr(consts.weight).T)  # (7d, 2d)
+        self.bias_col = arr(consts.bias)[:, None]  # (7d, 1)
+        self.low = arr(consts.low)
+        self.scale = arr(consts.scale)
+        self.revolute = arr(consts.revolute)
+        self.na, self.nb, self.da, self.db = consts.na, consts.nb, consts.da, consts.db
+        nf = consts.n_factors
+        self.index_val = arr(consts.index_val).reshape(nf, -1)
+        self.index_jac = arr(consts.index_jac).reshape(nf, -1)
+        self.out = out_features
+        self.pri = list(prismatic_columns)
+        self.valid_low = arr(valid_low)
+        self.valid_high = arr(valid_high)
+        self.dtype = self.weight_t.dtype
+        self._net_key: tuple[int, int] | None = None
+        self._g: np.ndarray | None = None  # (N_a, N_b · out), a view of the parameter
+        self._g_t: np.ndarray | None = None  # (N_b, N_a · out), a copy
+
+    def valid(self, th: np.ndarray) -> bool:
+        """Finite, and the prismatic joints within the validation range (else: torch path)."""
+        if not np.isfinite(th).all():
+            return False
+        if self.pri:
+            u = th[:, self.pri]
+            return bool(((u >= self.valid_low) & (u <= self.valid_high)).all())
+        return True
+
+    def _nets(self, net: Tensor, with_jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        key = (net.data_ptr(), net._version)
+        if self._net_key != key or self._g is None:
+            g = net.detach().numpy()
+            self._g = g.reshape(self.na, self.nb * self.out)
+            self._g_t = None
+            self._net_key = key
+        if with_jacobian and self._g_t is None:
+            g3 = self._g.reshape(self.na, self.nb, self.out)
+            self._g_t = np.ascontiguousarray(g3.transpose(1, 0, 2)).reshape(self.nb, -1)
+        return self._g, self._g_t
+
+    def evaluate(
+        self, th: np.ndarray, net: Tensor, with_jacobian: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``th (B, d)`` (the module's dtype) -> value ``(B, out)``, Jacobian ``(B, out, d)``."""
+        bsz, d = th.shape
+        # Feature-major (rows, B), as the torch path: the gather copies whole rows of length B.
+        th_t = th.T
+        if self.all_revolute:
+            x_t = np.empty((d, 2, bsz), dtype=self.dtype)
+            np.cos(th_t, out=x_t[:, 0])
+            np.sin(th_t, out=x_t[:, 1])
+        else:
+            tau = (th_t - self.low[:, None]) * self.scale[:, None]
+            rev = self.revolute[:, None]
+            x_t = np.stack(
+                [np.where(rev, np.cos(th_t), tau), np.where(rev, np.sin(th_t), tau * tau)], axis=1
+            )
+        table_t = self.weight_t @ x_t.reshape(2 * d, bsz)  # (7d, B)
+        table_t += self.bias_col
+        idx = self.index_jac if with_jacobian else self.index_val
+        factors = np.take(table_t, idx, axis=0)  # (n_factors, L, B)
+        rows_t = factors[0] * factors[1] if len(factors) > 1 else factors[0].copy()
+        for f in factors[2:]:
+            rows_t *= f
+        rows = rows_t.T  # (B, L)
+        g, g_t = self._nets(net, with_jacobian)
+        na, nb, out = self.na, self.nb, self.out
+        ta = (rows[:, :na] @ g).reshape(bsz, nb, out)
+        if not with_jacobian:
+            return (rows[:, None, na : na + nb] @ ta)[:, 0], None
+        assert g_t is not None
+        da, db = self.da, self.db
+        off = (1 + da) * na
+        rows_b = rows[:, off:].reshape(bsz, 1 + db, nb)
+        vb = rows_b @ ta  # (B, 1 + d_b, out)
+        h = (rows_b[:, 0] @ g_t).reshape(bsz, na, out)
+        jac_a = rows[:, na:off].reshape(bsz, da, na) @ h
+        jac = np.concatenate([jac_a, vb[:, 1:]], axis=1).transpose(0, 2, 1)
+        return vb[:, 0], jac
