@@ -33,6 +33,7 @@ wins).
 from __future__ import annotations
 
 import math
+import weakref
 from typing import Any
 
 import numpy as np
@@ -261,6 +262,28 @@ def _numpy_route(model: Any, rows: int) -> bool:
     )
 
 
+class _NpLimits:
+    """float64 numpy copies of a :class:`JointLimits`' projection and bound data."""
+
+    def __init__(self, lim: JointLimits) -> None:
+        f64 = np.float64
+        self.clamp_lo = lim.clamp_lo.cpu().numpy().astype(f64)
+        self.clamp_hi = lim.clamp_hi.cpu().numpy().astype(f64)
+        tol = lim.bound_tol.cpu().numpy().astype(f64)
+        self.lo_b, self.hi_b = self.clamp_lo + tol, self.clamp_hi - tol
+        self.bounded = lim.bounded
+        self.any_wrap = lim._any_wrap
+        self.wrap = lim.wrap.cpu().numpy()
+        self.wrap_lo = lim._wrap_lo.cpu().numpy().astype(f64)
+
+
+# JointLimits are immutable once built (the solver caches one per dtype/device): their numpy
+# copies are cached beside them, dropped with them.
+_NP_LIMITS: weakref.WeakKeyDictionary[JointLimits, _NpLimits] = weakref.WeakKeyDictionary()
+_LEVI_NP: list[np.ndarray] = []
+_EYE3 = np.eye(3)
+
+
 class _NpProblem:
     """numpy float64 views of the task and the limits, and the model evaluation."""
 
@@ -273,15 +296,16 @@ class _NpProblem:
         self.y = task.y.detach().cpu().numpy().astype(f64)
         self.rot = task.rot.detach().cpu().numpy().astype(f64) if task.rot is not None else None
         self.w = task.weight_geometric.cpu().numpy().astype(f64)
-        self.levi = _half_levi_civita(torch.float64, torch.device("cpu")).numpy()
-        self.clamp_lo = lim.clamp_lo.cpu().numpy().astype(f64)
-        self.clamp_hi = lim.clamp_hi.cpu().numpy().astype(f64)
-        tol = lim.bound_tol.cpu().numpy().astype(f64)
-        self.lo_b, self.hi_b = self.clamp_lo + tol, self.clamp_hi - tol
-        self.bounded = lim.bounded
-        self.any_wrap = lim._any_wrap
-        self.wrap = lim.wrap.cpu().numpy()
-        self.wrap_lo = lim._wrap_lo.cpu().numpy().astype(f64)
+        if not _LEVI_NP:
+            _LEVI_NP.append(_half_levi_civita(torch.float64, torch.device("cpu")).numpy())
+        self.levi = _LEVI_NP[0]
+        npl = _NP_LIMITS.get(lim)
+        if npl is None:
+            npl = _NP_LIMITS[lim] = _NpLimits(lim)
+        self.clamp_lo, self.clamp_hi = npl.clamp_lo, npl.clamp_hi
+        self.lo_b, self.hi_b = npl.lo_b, npl.hi_b
+        self.bounded, self.any_wrap = npl.bounded, npl.any_wrap
+        self.wrap, self.wrap_lo = npl.wrap, npl.wrap_lo
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
@@ -347,7 +371,10 @@ def solve_small_np(
     todo = None
     r0 = 0
     if warm:
-        q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
+        if n == 1:
+            q, conv, it, fl = _np_lean_one(solver, prob, qi[:, 0])
+        else:
+            q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
         out[:, 0] = q
         loops, failures, r0 = it, fl, 1
         if big_r == 1 or bool(conv.all()):
@@ -394,7 +421,7 @@ def _finish_np(
     else:
         m = f[:, 3:12].reshape(-1, 3, 3)
         r = so3.polar_newton_schulz_np(m, iterations=3)
-        off = np.abs(r.swapaxes(-1, -2) @ r - np.eye(3, dtype=dt)).max(axis=(-2, -1))
+        off = np.abs(r.swapaxes(-1, -2) @ r - _EYE3).max(axis=(-2, -1))
         bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(np.linalg.det(r) > 0)
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
@@ -429,6 +456,73 @@ def _finish_np(
         converged_all=t(conv, b + (big_r,)),
         linear_solve_failures=int(failures),
     )
+
+
+def _np_lean_one(
+    solver: Any, prob: _NpProblem, q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """:func:`_lean_one` in numpy: one row ``q (1, d)`` of target 0 (a tracking step's warm
+    start); damping, counters and the acceptance test are Python scalars, the state is
+    replaced, not masked."""
+    dmp, stop = solver.damping, solver.stopping
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    d = q.shape[1]
+    y, rot = prob.y, prob.rot
+    rel_floor = 100.0 * float(np.finfo(prob.dtype).eps)
+    lam_min = max(dmp.minimum, rel_floor)
+    wcol = prob.w[:, None]
+    diag_i = np.arange(d)
+    conv = False
+    it = fails = 0
+    with np.errstate(all="ignore"):
+        e, je, ep_a, er_a, cost_a = prob.terms(q, y, rot)
+        ep, er, cost = float(ep_a[0]), float(er_a[0]), float(cost_a[0])
+        if cost < math.inf:  # else: a non-finite start gives up at once (NaN compares False)
+            lam, stall = dmp.initial, 0
+            while True:
+                if ep <= pos_tol and er <= rot_tol:
+                    conv = True
+                    break
+                if it >= stop.max_iterations or lam > dmp.maximum or stall >= stop.stall_patience:
+                    break
+                jw = je[0] * wcol
+                a_mat = je[0].T @ jw  # JᵀWJ (d, d)
+                g = jw.T @ e[0]  # JᵀWe (d,)
+                diag = a_mat.diagonal().copy()
+                a_mat[diag_i, diag_i] += lam * diag + (dmp.floor + rel_floor * diag.max())
+                ok = True
+                try:
+                    dq = np.linalg.solve(a_mat, g)
+                except np.linalg.LinAlgError:
+                    ok, dq = False, g
+                if ok and prob.bounded:
+                    q0 = q[0]
+                    held = ((q0 <= prob.lo_b) & (dq < 0)) | ((q0 >= prob.hi_b) & (dq > 0))
+                    if held.any():
+                        free = (~held).astype(np.float64)
+                        h_r = a_mat * (free[:, None] * free[None, :])
+                        h_r[diag_i, diag_i] += 1.0 - free
+                        try:
+                            dq = np.linalg.solve(h_r, g * free) * free
+                        except np.linalg.LinAlgError:
+                            ok = False
+                it += 1
+                if not (ok and np.isfinite(dq).all()):
+                    fails += 1
+                    lam, stall = lam * dmp.increase, stall + 1  # a rejected step
+                    continue
+                q_try = prob.project(q + dq)
+                e_t, je_t, ep_t, er_t, cost_t_a = prob.terms(q_try, y, rot)
+                cost_t = float(cost_t_a[0])
+                if cost_t < cost:
+                    rel = (cost - cost_t) / cost
+                    q, e, je, cost = q_try, e_t, je_t, cost_t
+                    ep, er = float(ep_t[0]), float(er_t[0])
+                    lam = max(lam * dmp.decrease, lam_min)
+                    stall = stall + 1 if rel < stop.stall_tol else 0
+                else:
+                    lam, stall = lam * dmp.increase, stall + 1
+    return q, np.array([conv]), it + 1, fails
 
 
 def _np_lean(
