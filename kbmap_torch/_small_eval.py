@@ -13,16 +13,18 @@ constants and of the control net, and returns torch tensors (``torch.from_numpy`
     T     = x W + b                   the table [φ (3), φ' (3), 1] of every joint (B, 7d)
     rows  = Π_f T[:, index[f]]        every Khatri-Rao row (value, derivatives)   (B, L)
     f     = F_B · (F_A @ G)           (B, out);   ∂f/∂θ_B = F_B' · (F_A @ G)
-    ∂f/∂θ_A = F_A' · (F_B @ Gᵀ)       (B, out, d) with the Jacobian
+    ∂f/∂θ_A = F_B · (F_A' @ G)        (B, out, d) with the Jacobian
 
 ``W, b, index`` are the layer's ``_EvalConstants`` (one definition for both paths); the
 computation runs in the module's dtype, as the torch path does (float32 stays float32).
 Cost: ~12 numpy calls for the value, ~20 with the Jacobian, whatever ``d``.
 
-Freshness: the control net is read through a numpy view sharing its memory (in-place updates,
-``load_state_dict``, an optimiser step are seen at once); the transposed copy ``Gᵀ`` the
-Jacobian needs is rebuilt whenever the parameter's storage (``data_ptr``), version counter
-(``_version``, bumped by every in-place write) or dtype changes. Tested against the torch path
+Freshness: the control net is read through a numpy view sharing its memory, re-taken when the
+parameter's storage (``data_ptr``) or strides change; nothing derived from its values is
+cached, so every write (in place, ``load_state_dict``, an optimiser step, even through
+``.data``, which bumps no version counter) is seen at once. For the same reason the
+Jacobian's group-A rows use ``F_B · ([F_A'] @ G)`` (one GEMM with the value rows) rather than
+the torch path's ``F_A' · (F_B @ Gᵀ)``, which would need a transposed copy of ``G``. Tested against the torch path
 (``tests/test_small_paths.py``) in float32 and float64, revolute and prismatic, B = 1 and more.
 """
 
@@ -56,7 +58,7 @@ def numpy_eligible(theta: Any, net: Tensor, d: int) -> bool:
         return False
     if torch.is_grad_enabled() and (theta.requires_grad or net.requires_grad):
         return False
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or torch.jit.is_tracing() or theta.is_neg():
         return False
     return not (_is_wrapped is not None and _is_wrapped(theta))
 
@@ -99,9 +101,8 @@ class SmallEvaluator:
         self.valid_low = arr(valid_low)
         self.valid_high = arr(valid_high)
         self.dtype = self.weight_t.dtype
-        self._net_key: tuple[int, int] | None = None
-        self._g: np.ndarray | None = None  # (N_a, N_b · out), a view of the parameter
-        self._g_t: np.ndarray | None = None  # (N_b, N_a · out), a copy
+        self._net_key: tuple[int, tuple[int, ...]] | None = None
+        self._g: Tensor | None = None  # (N_a, N_b · out), a view of the parameter
 
     def valid(self, th: np.ndarray) -> bool:
         """Finite, and the prismatic joints within the validation range (else: torch path)."""
@@ -112,17 +113,21 @@ class SmallEvaluator:
             return bool(((u >= self.valid_low) & (u <= self.valid_high)).all())
         return True
 
-    def _nets(self, net: Tensor, with_jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        key = (net.data_ptr(), net._version)
+    def _net(self, net: Tensor) -> Tensor:
+        """``G`` as a detached ``(N_a, N_b · out)`` view sharing the parameter's memory (so every
+        write is seen, also through ``.data``), re-taken when its storage or strides change."""
+        key = (net.data_ptr(), net.stride())
         if self._net_key != key or self._g is None:
-            g = net.detach().numpy()
-            self._g = g.reshape(self.na, self.nb * self.out)
-            self._g_t = None
+            self._g = net.detach().view(self.na, self.nb * self.out)
             self._net_key = key
-        if with_jacobian and self._g_t is None:
-            g3 = self._g.reshape(self.na, self.nb, self.out)
-            self._g_t = np.ascontiguousarray(g3.transpose(1, 0, 2)).reshape(self.nb, -1)
-        return self._g, self._g_t
+        return self._g
+
+    @staticmethod
+    def _gemm(a: np.ndarray, g: Tensor) -> np.ndarray:
+        """``a (M, N_a) @ G`` by torch: its GEMM follows ``torch.set_num_threads`` (numpy's
+        OpenBLAS would start its own threads above ~2.6e5 multiply-adds, which on a busy
+        machine costs milliseconds)."""
+        return torch.mm(torch.from_numpy(np.ascontiguousarray(a)), g).numpy()
 
     def evaluate(
         self, th: np.ndarray, net: Tensor, with_jacobian: bool
@@ -149,17 +154,19 @@ class SmallEvaluator:
         for f in factors[2:]:
             rows_t *= f
         rows = rows_t.T  # (B, L)
-        g, g_t = self._nets(net, with_jacobian)
+        g = self._net(net)
         na, nb, out = self.na, self.nb, self.out
-        ta = (rows[:, :na] @ g).reshape(bsz, nb, out)
         if not with_jacobian:
+            ta = self._gemm(rows[:, :na], g).reshape(bsz, nb, out)
             return (rows[:, None, na : na + nb] @ ta)[:, 0], None
-        assert g_t is not None
         da, db = self.da, self.db
         off = (1 + da) * na
+        # One GEMM for group A's value and derivative rows: [F_A; F_A'] @ G -> (B, 1 + d_a, N_b, out)
+        # (no transposed copy of G, so nothing to keep in sync with the parameter).
+        t_all = self._gemm(rows[:, :off].reshape(bsz * (1 + da), na), g)
+        t_all = t_all.reshape(bsz, 1 + da, nb, out)
         rows_b = rows[:, off:].reshape(bsz, 1 + db, nb)
-        vb = rows_b @ ta  # (B, 1 + d_b, out)
-        h = (rows_b[:, 0] @ g_t).reshape(bsz, na, out)
-        jac_a = rows[:, na:off].reshape(bsz, da, na) @ h
+        vb = rows_b @ t_all[:, 0]  # (B, 1 + d_b, out): value, then group-B derivatives
+        jac_a = (rows_b[:, None, :1] @ t_all[:, 1:])[:, :, 0]  # F_B · (F_A' @ G): (B, d_a, out)
         jac = np.concatenate([jac_a, vb[:, 1:]], axis=1).transpose(0, 2, 1)
         return vb[:, 0], jac

@@ -137,6 +137,9 @@ def test_numpy_path_follows_in_place_updates_and_dtype_changes():
         v1, j1 = layer.forward_and_jacobian(theta)
         torch.testing.assert_close(v1, 2.0 * v0)
         torch.testing.assert_close(j1, 2.0 * j0)
+        layer.control_net.data.mul_(0.25)  # through .data: no version bump, still seen
+        torch.testing.assert_close(layer.jacobian(theta), 0.5 * j0)
+        layer.control_net.data.mul_(4.0)
         layer.control_net.data = layer.control_net.data * 0.5  # a new storage
         v2, j2 = layer.forward_and_jacobian(theta)
         torch.testing.assert_close(v2, v0)
