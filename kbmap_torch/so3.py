@@ -15,7 +15,7 @@ rotations in PyTorch:
 (a learned model's rotation block), used in the IK's inner loop where an SVD per iteration
 would dominate the cost; :func:`log_fast` is :func:`log` for a flat batch without validation,
 in fewer (fused) operations, for the same loop (tested against :func:`log`).
-:func:`polar_newton_schulz_np` / :func:`log_fast_np` are their numpy twins (float64 arrays, the
+:func:`polar_newton_schulz_np` / :func:`log_fast_np` are their numpy twins (float32/float64 arrays, the
 same formulas and the same constant map) for the IK's small-problem loop, where a numpy call
 costs a fraction of a torch operator's dispatch (tested against the torch versions).
 
@@ -191,18 +191,22 @@ def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
     return x
 
 
-_SHEPPERD_NP: list[np.ndarray] = []
+_SHEPPERD_NP: dict[str, np.ndarray] = {}
 
 
 def log_fast_np(m: np.ndarray) -> np.ndarray:
-    """numpy twin of :func:`log_fast`: a flat float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``."""
-    if not _SHEPPERD_NP:
-        _SHEPPERD_NP.append(_shepperd_map(torch.float64, torch.device("cpu")).numpy())
+    """numpy twin of :func:`log_fast`: a flat float32/float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``
+    (computed in ``m``'s dtype)."""
+    key = m.dtype.name
+    shep = _SHEPPERD_NP.get(key)
+    if shep is None:
+        tdt = torch.float32 if key == "float32" else torch.float64
+        shep = _SHEPPERD_NP[key] = _shepperd_map(tdt, torch.device("cpu")).numpy()
     b = m.shape[0]
-    mv = np.empty((b, 10), dtype=np.float64)
+    mv = np.empty((b, 10), dtype=shep.dtype)
     mv[:, 0] = 1.0
     mv[:, 1:] = m.reshape(b, 9)
-    cand = (mv @ _SHEPPERD_NP[0]).reshape(b, 4, 4)  # row i: 4 q_i q
+    cand = (mv @ shep).reshape(b, 4, 4)  # row i: 4 q_i q
     diag4 = cand.reshape(b, 16)[:, ::5]  # 4 q_i²
     best = diag4.argmax(axis=-1)  # the largest |q_i|: best conditioned
     rows = np.arange(b)

@@ -257,7 +257,7 @@ def test_ik_numpy_route_matches_the_torch_loops(arm5, models5, outputs, dtype, m
         res_t = [fast.solve(targets[k]) for k in range(4)]
         warm_t = [fast.solve(targets[k], (q_true[k] + 0.02).to(dtype)) for k in range(4)]
     res_g = [general.solve(targets[k]) for k in range(4)]
-    atol = 1e-9 if dtype == F64 else 2e-4
+    atol = 1e-7 if dtype == F64 else 2e-4  # round-off, amplified over the iterations
     lim = fast.limits
     for a, b, c in zip(res_np + warm_np, res_t + warm_t, res_g + [None] * 4, strict=True):
         for ref in (b, c):

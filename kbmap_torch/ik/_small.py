@@ -16,13 +16,14 @@ or concatenation in the loop), plus one or two host syncs; a single warm-started
 damping, counters and acceptance test as Python scalars (no masks at all). Operator counts per
 call beside the general loop's: ``scripts/bench_ik.py`` (latency rows).
 
-On a CPU :class:`~kbmap_torch.KBMapLayer` (of at most ``SMALL_NUMPY_BATCH`` rows) the same
-iteration runs in numpy (:func:`_np_lean`): the model through its numpy evaluator
-(:mod:`kbmap_torch._small_eval`, in the model's dtype), the rest in float64 (residual, rotation
-log via :func:`kbmap_torch.so3.log_fast_np`, the damped ``d x d`` solve, projection), ``q``
-rounded to the model's dtype after every step as in the torch loop; a numpy call costs
-~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop and the
-general loop (``tests/test_small_paths.py``); any other model keeps the torch loop.
+On a CPU :class:`~kbmap_torch.KBMapLayer` (of at most ``SMALL_NUMPY_BATCH`` rows) the whole
+solve runs in numpy (:func:`solve_small_np`: :func:`_np_lean_one` / :func:`_np_lean`, then the
+result as ``finish`` builds it): the model through its numpy evaluator
+(:mod:`kbmap_torch._small_eval`), the residual (rotation log by
+:func:`kbmap_torch.so3.log_fast_np`), the damped ``d x d`` solve and the projection in the
+model's dtype, as in the torch loop; a numpy call costs ~0.5-1 µs against a torch operator's
+2-5 µs. Same rules, tested against the torch loop and the general loop
+(``tests/test_small_paths.py``); any other model keeps the torch loop.
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
@@ -280,25 +281,27 @@ class _NpLimits:
 # JointLimits are immutable once built (the solver caches one per dtype/device): their numpy
 # copies are cached beside them, dropped with them.
 _NP_LIMITS: weakref.WeakKeyDictionary[JointLimits, _NpLimits] = weakref.WeakKeyDictionary()
-_LEVI_NP: list[np.ndarray] = []
+_LEVI_NP: dict[str, np.ndarray] = {}
 _EYE3 = np.eye(3)
 
 
 class _NpProblem:
-    """numpy float64 views of the task and the limits, and the model evaluation."""
+    """numpy copies of the task (in the model's dtype) and the limits, and the model."""
 
     def __init__(self, model: KBMapLayer, task: Task, lim: JointLimits) -> None:
         self.model = model
         self.ev = model._numpy_evaluator()
         self.net = model.control_net
         self.dtype = self.ev.dtype  # the model's: q lives in it, as in the torch loop
-        f64 = np.float64
-        self.y = task.y.detach().cpu().numpy().astype(f64)
-        self.rot = task.rot.detach().cpu().numpy().astype(f64) if task.rot is not None else None
-        self.w = task.weight_geometric.cpu().numpy().astype(f64)
-        if not _LEVI_NP:
-            _LEVI_NP.append(_half_levi_civita(torch.float64, torch.device("cpu")).numpy())
-        self.levi = _LEVI_NP[0]
+        wt = self.dtype  # the working dtype too, as the torch loops' (so float32 answers agree)
+        self.y = task.y.detach().cpu().numpy().astype(wt)
+        self.rot = task.rot.detach().cpu().numpy().astype(wt) if task.rot is not None else None
+        self.w = task.weight_geometric.cpu().numpy().astype(wt)
+        levi = _LEVI_NP.get(wt.name)
+        if levi is None:
+            tdt = torch.float32 if wt == np.float32 else torch.float64
+            levi = _LEVI_NP[wt.name] = _half_levi_civita(tdt, torch.device("cpu")).numpy()
+        self.levi = levi
         npl = _NP_LIMITS.get(lim)
         if npl is None:
             npl = _NP_LIMITS[lim] = _NpLimits(lim)
@@ -319,10 +322,9 @@ class _NpProblem:
         self, q: np.ndarray, y: np.ndarray, rot: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """``(e, J_e, err_pos, err_rot, cost)`` at ``q (m, d)``: :func:`pose_step_terms` in
-        numpy float64 (the model in its own dtype)."""
-        f32, j32 = self.ev.evaluate(q, self.net, True)
-        assert j32 is not None
-        f, jac = f32.astype(np.float64), j32.astype(np.float64)
+        numpy, in the model's dtype."""
+        f, jac = self.ev.evaluate(q, self.net, True)
+        assert jac is not None
         m, d = q.shape
         e_p = y[:, :3] - f[:, :3]
         err_pos = np.sqrt((e_p * e_p).sum(axis=-1))
@@ -499,7 +501,7 @@ def _np_lean_one(
                     q0 = q[0]
                     held = ((q0 <= prob.lo_b) & (dq < 0)) | ((q0 >= prob.hi_b) & (dq > 0))
                     if held.any():
-                        free = (~held).astype(np.float64)
+                        free = (~held).astype(q.dtype)
                         h_r = a_mat * (free[:, None] * free[None, :])
                         h_r[diag_i, diag_i] += 1.0 - free
                         try:
@@ -548,7 +550,7 @@ def _np_lean(
     with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch
         e, je, ep, er, cost = prob.terms(q, y, rot)
         live = cost < math.inf  # a non-finite start gives up at once (NaN compares False)
-        lam = np.full(m, dmp.initial)
+        lam = np.full(m, dmp.initial, dtype=q.dtype)
         stall = np.zeros(m, dtype=np.int64)
         fails = 0
         conv_t = np.zeros(t_n, dtype=bool)
@@ -581,7 +583,7 @@ def _np_lean(
             if prob.bounded:
                 held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
                 if held.any():
-                    free = (~held).astype(np.float64)
+                    free = (~held).astype(q.dtype)
                     h_r = h * (free[:, :, None] * free[:, None, :])
                     h_r[:, diag_i, diag_i] += 1.0 - free
                     sol_r, bad_r = _solve_batched(h_r, g * free)
