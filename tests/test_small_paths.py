@@ -188,6 +188,9 @@ def test_so3_numpy_twins_match_the_torch_helpers():
     want = so3.log(r).numpy()
     assert np.abs(got[:20] - want[:20]).max() < 1e-12
     assert np.abs(np.linalg.norm(got, axis=-1) - np.linalg.norm(want, axis=-1)).max() < 1e-9
+    got32 = so3.log_fast_np(r.float().numpy())  # float32 in, float32 out
+    assert got32.dtype == np.float32
+    np.testing.assert_allclose(got32, so3.log_fast(r.float()).numpy(), rtol=0, atol=2e-5)
     m = r + 1e-3 * torch.randn(r.shape, generator=g, dtype=F64)
     for it in (1, 2, 3):
         np.testing.assert_allclose(
