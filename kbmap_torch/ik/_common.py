@@ -461,8 +461,16 @@ def finish(
     linear_solve_failures: int = 0,
     objective: Tensor | None = None,
     prefer_first: bool = False,
+    twin: Any = None,
+    ran: Tensor | None = None,
 ) -> IKResult:
     """Exact errors of every restart ``q_all (N, R, d)``, best restart per target, the result.
+
+    With a ``twin`` (the TT twin the iterations ran on) and ``ran (N R,)`` (the restarts that
+    were started), only the started restarts are evaluated on ``model``; a restart that never
+    ran (its target had converged first) keeps its initial value and its errors come from the
+    twin, unless the twin puts it within twice the tolerances, when ``model`` is asked too. So
+    every convergence flag comes from ``model``.
 
     The best restart is the converged one with the lowest ``objective (N, R)`` if given, else
     the one with the smallest ``max(err_pos / pos_tol, err_rot / rot_tol)``. With
@@ -472,9 +480,16 @@ def finish(
     """
     n, r, d = q_all.shape
     if n * r:
-        f = model.forward(q_all.reshape(-1, d))
+        flat = q_all.reshape(-1, d)
         index = torch.arange(n, device=q_all.device).repeat_interleave(r)
-        ep, er = task.errors(f, index, exact=True)
+        if twin is None or ran is None:
+            ep, er = task.errors(model.forward(flat), index, exact=True)
+        else:
+            ep, er = task.errors(twin.forward(flat), index, exact=True)
+            near = ~ran & (ep <= 2.0 * pos_tol) & (er <= 2.0 * rot_tol)
+            rows = (ran | near).nonzero()[:, 0]
+            ep_x, er_x = task.errors(model.forward(flat[rows]), index[rows], exact=True)
+            ep, er = ep.index_copy(0, rows, ep_x), er.index_copy(0, rows, er_x)
     else:
         ep = er = q_all.new_zeros(0)
     ep, er = ep.reshape(n, r), er.reshape(n, r)
@@ -544,21 +559,6 @@ def initial_configs(
 
 # ---------------------------------------------------------------------------------------------
 # rotation residuals
-_LEVI_CIVITA: dict[tuple[torch.dtype, torch.device], Tensor] = {}
-
-
-def _half_levi_civita(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``(3, 9)``: ``E[a, 3c + b] = ½ ε_abc`` (cached per dtype and device)."""
-    key = (dtype, device)
-    e = _LEVI_CIVITA.get(key)
-    if e is None:
-        e = torch.zeros(3, 3, 3, dtype=dtype)
-        for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-            e[a, c, b], e[a, b, c] = 0.5, -0.5
-        e = _LEVI_CIVITA[key] = e.reshape(3, 9).to(device)
-    return e
-
-
 def pose_step_terms(
     f: Tensor, jac: Tensor, y: Tensor, rot_t: Tensor | None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -576,10 +576,10 @@ def pose_step_terms(
     mrows, d = f.shape[0], jac.shape[-1]
     r_hat = so3.polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=2)
     e_r = so3.log_fast(rot_t @ r_hat.mT)
-    # ω_a = ½ ε_abc (∂R R̂ᵀ)_cb = vee(skew(∂R R̂ᵀ)): one batched product, one constant map
+    # ω_a = ½ ε_abc (∂R R̂ᵀ)_cb = ½ Σ_l (R̂_{:,l} × ∂R_{:,l})_a: the columns' cross products
+    # (one elementwise kernel; the batched 3x3 products it replaces cost 2x more in float32)
     d_rot = jac[:, 3:12].reshape(mrows, 3, 3, d)  # (M, c, l, k) = ∂R_cl/∂q_k
-    m_cb = r_hat[:, None] @ d_rot  # (M, c, b, k) = Σ_l R̂_bl ∂R_cl/∂q_k
-    omega = _half_levi_civita(f.dtype, f.device) @ m_cb.reshape(mrows, 9, d)  # (M, 3, d)
+    omega = 0.5 * torch.linalg.cross(r_hat[..., None].expand_as(d_rot), d_rot, dim=1).sum(2)
     e = torch.cat([e_p, e_r], dim=-1)
     j_e = torch.cat([jac[:, :3], omega], dim=1)
     return e, j_e, err_pos, torch.linalg.vector_norm(e_r, dim=-1)

@@ -44,7 +44,7 @@ from torch import Tensor
 from .. import so3
 from .._small_eval import SMALL_NUMPY_BATCH
 from ..layer import KBMapLayer
-from ._common import IKResult, JointLimits, Task, _half_levi_civita, pose_step_terms
+from ._common import IKResult, JointLimits, Task, pose_step_terms
 from ._model import evaluate
 
 __all__ = ["run_small", "solve_small_np"]
@@ -282,6 +282,17 @@ class _NpLimits:
 # copies are cached beside them, dropped with them.
 _NP_LIMITS: weakref.WeakKeyDictionary[JointLimits, _NpLimits] = weakref.WeakKeyDictionary()
 _LEVI_NP: dict[str, np.ndarray] = {}
+
+
+def _half_levi_civita() -> np.ndarray:
+    """``(3, 9)``: ``E[a, 3c + b] = ½ ε_abc``, so ``ω = E · vec(∂R R̂ᵀ)`` (the angular-velocity
+    Jacobian of :func:`pose_step_terms`, ``ω_a = ½ ε_abc (∂R R̂ᵀ)_cb``) is one product."""
+    e = np.zeros((3, 3, 3))
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        e[a, c, b], e[a, b, c] = 0.5, -0.5
+    return e.reshape(3, 9)
+
+
 _EYE3 = np.eye(3)
 
 
@@ -299,8 +310,7 @@ class _NpProblem:
         self.w = task.weight_geometric.cpu().numpy().astype(wt)
         levi = _LEVI_NP.get(wt.name)
         if levi is None:
-            tdt = torch.float32 if wt == np.float32 else torch.float64
-            levi = _LEVI_NP[wt.name] = _half_levi_civita(tdt, torch.device("cpu")).numpy()
+            levi = _LEVI_NP[wt.name] = _half_levi_civita().astype(wt)
         self.levi = levi
         npl = _NP_LIMITS.get(lim)
         if npl is None:
