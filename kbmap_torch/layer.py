@@ -17,6 +17,10 @@ reuses the same GEMM with the derivative rows stacked beside the value row.
 Evaluation paths (all tested against the literal :meth:`KBMapLayer._contract_reference`, the
 dense features and ``torch.func.jacrev`` in float64):
 
+* *numpy* (B ≤ 32 on the CPU when no autograd graph is needed, outside ``torch.compile`` /
+  ``torch.func``): the few-kernel contraction below on numpy views of the same constants and
+  of the control net (:mod:`kbmap_torch._small_eval`; a numpy call costs a fraction of a torch
+  operator's dispatch), returned as torch tensors.
 * *few-kernel* (forward at any B, Jacobian at B ≤ 2048): every joint's ``φ`` and ``φ'`` are
   affine in ``(cos θ, sin θ)`` (prismatic: ``(τ, τ²)``), so one ``addmm`` gives a table of all
   of them and one gather + product gives every Khatri-Rao row; then two GEMMs and two ``bmm``.

@@ -221,7 +221,9 @@ def test_predict_chunked_matches_one_call() -> None:
     layer = exact_2r()
     q = (2 * torch.rand(CHUNK + 3, 2, generator=torch.Generator().manual_seed(4)) - 1).to(F64)
     with torch.no_grad():
-        torch.testing.assert_close(predict_chunked(layer, q), layer(q), atol=0, rtol=0)
+        # equal to round-off: the 3-row tail chunk takes the numpy small-batch path (its own
+        # summation order), the one call the torch path
+        torch.testing.assert_close(predict_chunked(layer, q), layer(q), atol=1e-15, rtol=1e-14)
 
 
 def test_model_for_another_robot_is_refused() -> None:
