@@ -191,16 +191,16 @@ def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
     return x
 
 
-_SHEPPERD_NP: dict[str, np.ndarray] = {}
+_SHEPPERD_NP: dict[int, np.ndarray] = {}
 
 
 def log_fast_np(m: np.ndarray) -> np.ndarray:
     """numpy twin of :func:`log_fast`: a flat float32/float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``
     (computed in ``m``'s dtype)."""
-    key = m.dtype.name
+    key = m.dtype.itemsize  # (dtype.name is a slow Python property)
     shep = _SHEPPERD_NP.get(key)
     if shep is None:
-        tdt = torch.float32 if key == "float32" else torch.float64
+        tdt = torch.float32 if key == 4 else torch.float64
         shep = _SHEPPERD_NP[key] = _shepperd_map(tdt, torch.device("cpu")).numpy()
     b = m.shape[0]
     mv = np.empty((b, 10), dtype=shep.dtype)

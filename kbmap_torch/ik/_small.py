@@ -281,7 +281,7 @@ class _NpLimits:
 # JointLimits are immutable once built (the solver caches one per dtype/device): their numpy
 # copies are cached beside them, dropped with them.
 _NP_LIMITS: weakref.WeakKeyDictionary[JointLimits, _NpLimits] = weakref.WeakKeyDictionary()
-_LEVI_NP: dict[str, np.ndarray] = {}
+_LEVI_NP: dict[int, np.ndarray] = {}
 
 
 def _half_levi_civita() -> np.ndarray:
@@ -308,9 +308,9 @@ class _NpProblem:
         self.y = task.y.detach().cpu().numpy().astype(wt)
         self.rot = task.rot.detach().cpu().numpy().astype(wt) if task.rot is not None else None
         self.w = task.weight_geometric.cpu().numpy().astype(wt)
-        levi = _LEVI_NP.get(wt.name)
+        levi = _LEVI_NP.get(wt.itemsize)
         if levi is None:
-            levi = _LEVI_NP[wt.name] = _half_levi_civita().astype(wt)
+            levi = _LEVI_NP[wt.itemsize] = _half_levi_civita().astype(wt)
         self.levi = levi
         npl = _NP_LIMITS.get(lim)
         if npl is None:
