@@ -687,8 +687,9 @@ def test_latency_rows_quick(arm6):
         ("tracking", "kbmap DLS (learned, general loop)"),
     ]
     assert all(r.success_true == 1.0 and r.median_ms > 0 and r.limit_violations == 0 for r in rows)
-    # operators counted, some of them in the model, fewer on the small-problem loop
-    assert all(r.ops_per_call and 0 < r.model_op_share < 1 for r in rows)
+    # operators counted, fewer on the small-problem loop; the model's share may be 0: a CPU
+    # KBMapLayer at small batches evaluates in numpy (kbmap_torch._small_eval), no aten ops
+    assert all(r.ops_per_call and 0 <= r.model_op_share < 1 for r in rows)
     assert rows[0].ops_per_call < rows[2].ops_per_call
     assert rows[1].ops_per_call < rows[3].ops_per_call
     assert "| robot | mode | solver |" in format_latency_rows(rows)
@@ -803,7 +804,9 @@ def test_small_path_float32_learned_pose_model(arm6, pose6):
     for t in arm6.fk(_uniform(arm6, 3, 54)).float():
         a, b = fast.solve(t), general.solve(t)
         assert torch.equal(a.converged_all, b.converged_all)
-        torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-4)
+        # float32 round-off of two implementations (the small path runs in numpy, the general
+        # loop in torch), amplified over a restart's iterations
+        torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=3e-4)
         assert a.q.dtype == torch.float32
 
 

@@ -37,7 +37,7 @@ from ._common import (
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._seeds import seed_first_restart
-from ._small import run_small
+from ._small import run_small, solve_small_np
 from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
@@ -194,6 +194,9 @@ class DampedLeastSquaresIK(TaskMixin):
         twin: Any = None
         ran: Tensor | None = None
         if n and n * big_r <= self.batching.small_rows:
+            res = solve_small_np(self, task, lim, q_init, warm=q0 is not None)
+            if res is not None:  # the numpy route (a CPU KBMapLayer), finish included
+                return res
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
         elif n:
