@@ -61,12 +61,18 @@ def _summary(samples: Sequence[float]) -> Timing:
 def compare(
     fns: dict[str, Callable[[], object]], *, repeats: int = 7, min_time: float = 0.05
 ) -> dict[str, Timing]:
-    """Time several callables interleaved (round-robin) so machine noise hits all alike."""
+    """Time several callables interleaved (round-robin) so machine noise hits all alike.
+
+    Each callable first runs for about ``min_time`` untimed (steady state: a fresh process's
+    first few hundred calls of a small op were measured up to 1.5x slower than later ones,
+    which made whatever was timed first look slow)."""
     with torch.no_grad():
         counts = {}
         for name, fn in fns.items():
             fn()
             counts[name] = _calls_for(fn, min_time)
+            for _ in range(counts[name]):
+                fn()
         samples: dict[str, list[float]] = {name: [] for name in fns}
         for _ in range(repeats):
             for name, fn in fns.items():
