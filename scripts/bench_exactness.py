@@ -113,6 +113,37 @@ def tt_row(name: str, n_samples: int, n_test: int) -> dict:
     }
 
 
+def format_rows(rows: list[dict]) -> str:
+    """The table this script prints (and the README quotes, via scripts/update_readme.py)."""
+    return format_table(
+        [
+            "arm",
+            "joints",
+            "model",
+            "parameters",
+            "samples",
+            "fit s",
+            "rank / starts",
+            "max position error (m)",
+            "max rotation-entry error",
+        ],  # fmt: skip
+        [
+            [
+                r["arm"],
+                r["joints"],
+                r["model"],
+                r["params"],
+                r["samples"],
+                r["fit_s"],
+                r["rank"],
+                f"{r['max_pos_m']:.2g}",
+                "-" if r["max_rot"] is None or math.isnan(r["max_rot"]) else f"{r['max_rot']:.2g}",
+            ]  # fmt: skip
+            for r in rows
+        ],
+    )
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -130,35 +161,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print(
         f"Learned from samples in the joint limits, checked on {n_test} samples over the whole joint range (float64):"
     )
-    print(
-        format_table(
-            [
-                "arm",
-                "joints",
-                "model",
-                "parameters",
-                "samples",
-                "fit s",
-                "rank / starts",
-                "max position error (m)",
-                "max rotation-entry error",
-            ],
-            [
-                [
-                    r["arm"],
-                    r["joints"],
-                    r["model"],
-                    r["params"],
-                    r["samples"],
-                    r["fit_s"],
-                    r["rank"],
-                    f"{r['max_pos_m']:.2g}",
-                    "-" if math.isnan(r["max_rot"]) else f"{r['max_rot']:.2g}",
-                ]
-                for r in rows
-            ],
-        )
-    )
+    print(format_rows(rows))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2)

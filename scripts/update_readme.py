@@ -27,6 +27,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import bench_exactness  # this folder: its table, as it prints it
+
 from kbmap_torch.benchmarks import format_table
 from kbmap_torch.ik.benchmark import BenchRow, LatencyRow, format_latency_rows, format_rows
 
@@ -52,11 +54,6 @@ def _g(x: float) -> str:
     return f"{x:,.0f}" if abs(x) >= 1e4 else f"{x:.3g}"
 
 
-def _e(x: float | None) -> str:
-    """2 significant digits in exponent form; ``-`` for a missing (None / NaN) figure."""
-    return "-" if x is None or math.isnan(x) else f"{x:.2g}"
-
-
 def _rows_of(cls: type, dicts: list[dict[str, Any]]) -> list[Any]:
     names = {f.name for f in dataclasses.fields(cls)}
     return [cls(**{k: v for k, v in d.items() if k in names}) for d in dicts]
@@ -64,34 +61,7 @@ def _rows_of(cls: type, dicts: list[dict[str, Any]]) -> list[Any]:
 
 # ------------------------------------------------------------------------------ the blocks
 def exactness() -> str:
-    rows = _load("bench_exactness.json")
-    return format_table(
-        [
-            "arm",
-            "joints",
-            "model",
-            "parameters",
-            "samples",
-            "fit s",
-            "rank / starts",
-            "max position error (m)",
-            "max rotation-entry error",
-        ],  # fmt: skip
-        [
-            [
-                r["arm"],
-                r["joints"],
-                r["model"],
-                r["params"],
-                r["samples"],
-                r["fit_s"],
-                r["rank"],
-                _e(r["max_pos_m"]),
-                _e(r["max_rot"]),
-            ]  # fmt: skip
-            for r in rows
-        ],
-    )
+    return bench_exactness.format_rows(_load("bench_exactness.json"))
 
 
 def core_throughput() -> str:

@@ -451,8 +451,7 @@ class _Context:
         self.w = task.weight_geometric
         self.ke = 6 if task.pose else 3
         dt = q_init.dtype
-        self.rel_floor = 100.0 * torch.finfo(dt).eps  # keeps H definite in float32
-        self.lam_min = max(solver.damping.minimum, self.rel_floor)
+        self.rel_floor, self.lam_min = solver.damping.floors(torch.finfo(dt).eps)
         self.floor = solver.damping.floor
         self.lam0 = solver.damping.initial
         self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts

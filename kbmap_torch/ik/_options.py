@@ -46,6 +46,13 @@ class Damping:
     """The absolute part of ``μ`` (``> 0``, in the units of ``A``): keeps the system definite
     when a joint has no effect on the output."""
 
+    def floors(self, eps: float) -> tuple[float, float]:
+        """``(relative floor, smallest λ)`` in a working precision of machine epsilon ``eps``:
+        ``μ = floor + rel · max diag(A)`` with ``rel = 100 eps``, and ``λ ≥ max(minimum, rel)``
+        (what keeps the damped system definite in float32)."""
+        rel = 100.0 * float(eps)
+        return rel, max(self.minimum, rel)
+
     def __post_init__(self) -> None:
         for name in ("initial", "minimum", "maximum"):
             _nonneg(f"Damping.{name}", getattr(self, name))

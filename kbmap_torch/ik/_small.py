@@ -94,8 +94,7 @@ def _lean_one(
     y, rot = task.y, task.rot
     w = task.weight_geometric
     wcol = w[:, None]
-    rel_floor = 100.0 * torch.finfo(q.dtype).eps
-    lam_min = max(dmp.minimum, rel_floor)
+    rel_floor, lam_min = dmp.floors(torch.finfo(q.dtype).eps)
     bounded = lim.bounded
     if bounded:
         lo_b = lim.clamp_lo + lim.bound_tol
@@ -174,8 +173,7 @@ def _lean(
     w = task.weight_geometric
     wcol = w[:, None]
     pose = task.rot is not None
-    rel_floor = 100.0 * torch.finfo(q.dtype).eps
-    lam_min = max(dmp.minimum, rel_floor)
+    rel_floor, lam_min = dmp.floors(torch.finfo(q.dtype).eps)
     bounded = lim.bounded
     if bounded:
         lo_b = lim.clamp_lo + lim.bound_tol
@@ -480,8 +478,7 @@ def _np_lean_one(
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     d = q.shape[1]
     y, rot = prob.y, prob.rot
-    rel_floor = 100.0 * float(np.finfo(prob.dtype).eps)
-    lam_min = max(dmp.minimum, rel_floor)
+    rel_floor, lam_min = dmp.floors(np.finfo(prob.dtype).eps)
     wcol = prob.w[:, None]
     diag_i = np.arange(d)
     conv = False
@@ -553,8 +550,7 @@ def _np_lean(
     m, d = q.shape
     t_n = m // per
     pose = rot is not None
-    rel_floor = 100.0 * float(np.finfo(prob.dtype).eps)
-    lam_min = max(dmp.minimum, rel_floor)
+    rel_floor, lam_min = dmp.floors(np.finfo(prob.dtype).eps)
     wcol = prob.w[:, None]
     diag_i = np.arange(d)
     with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import warnings
 import weakref
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -43,13 +44,14 @@ PROBES = 256
 _SHARE = 0.01  # the twin's largest probe difference, as a share of each tolerance
 
 
+@dataclass(frozen=True)
 class TwinCheck:
-    """A twin and its measured largest output differences on the probes."""
+    """A twin (``None``: it could not be built) and its measured largest output differences on
+    the probes (position outputs, rotation entries)."""
 
-    def __init__(self, twin: TensorTrainKBMap | None, pos_diff: float, rot_diff: float) -> None:
-        self.twin = twin
-        self.pos_diff = pos_diff
-        self.rot_diff = rot_diff
+    twin: TensorTrainKBMap | None
+    pos_diff: float
+    rot_diff: float
 
 
 _CACHE: weakref.WeakKeyDictionary[KBMapLayer, tuple[tuple[Any, ...], TwinCheck]] = (
