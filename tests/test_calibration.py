@@ -6,6 +6,7 @@ transforms written out directly.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -50,8 +51,16 @@ def rigid(seed: int) -> torch.Tensor:
     return t
 
 
+# Built once per process, not per pytest session: scripts/mutation.py forks each mutant's test
+# run from a process that already ran them. Built by layer / fit code and the test's own DH
+# chain only, which the "calibration" mutation group does not mutate.
 @pytest.fixture(scope="module")
 def pose_model() -> KBMapLayer:
+    return _pose_model()
+
+
+@functools.cache
+def _pose_model() -> KBMapLayer:
     """Exact 12-output model of ARM4 (fitted from whole-range samples)."""
     m = KBMapLayer("RRRR", 12, dtype=F64)
     theta = whole_range(200, 1)

@@ -12,6 +12,7 @@ Ground truth: closed-form DH (tests/reference.py) and the float64 model.
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import pytest
@@ -40,6 +41,14 @@ def fk4(theta: torch.Tensor) -> torch.Tensor:
 
 @pytest.fixture(scope="module")
 def models() -> tuple[KBMapLayer, KBMapLayer]:
+    return _models()
+
+
+# Built once per process (scripts/mutation.py forks each mutant's test run from a process that
+# already ran them) by layer / fit code only, which the "calibration" group does not mutate.
+# Not so `compliant` below: it is a CompliantModel, mutated code.
+@functools.cache
+def _models() -> tuple[KBMapLayer, KBMapLayer]:
     """(float64 model, float32 model with the float64 model's net rounded to float32)."""
     m64 = KBMapLayer("RRRR", 12, dtype=F64)
     theta = box(200, 4, math.pi, gen(1))

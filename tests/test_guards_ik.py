@@ -13,6 +13,7 @@ of ``Σ w e²`` survived), and the weights themselves.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import pytest
@@ -157,18 +158,32 @@ def test_bad_joint_types_are_named() -> None:
     assert JointLimits(lim, 2, ["PRISMATIC", "Revolute"]).joint_types == ("prismatic", "revolute")
 
 
-@pytest.fixture(scope="module")
-def arm6():
+# Built once per process, not per pytest session (as in test_ik.py): scripts/mutation.py forks
+# each mutant's test run from a process that already ran them. Built by robots / layer / fit
+# code only, which the "ik" mutation group does not mutate.
+@functools.cache
+def _arm6():
     return load("paper_6r")
 
 
-@pytest.fixture(scope="module")
-def pose6(arm6) -> KBMapLayer:
+@functools.cache
+def _pose6() -> KBMapLayer:
+    arm6 = _arm6()
     g = torch.Generator().manual_seed(0)
     theta = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(1100, 6, generator=g, dtype=F64)
     model = KBMapLayer.from_robot(arm6, "pose", dtype=F64)
     model.fit_exact(theta, arm6.pose_features(theta))
     return model
+
+
+@pytest.fixture(scope="module")
+def arm6():
+    return _arm6()
+
+
+@pytest.fixture(scope="module")
+def pose6(arm6) -> KBMapLayer:
+    return _pose6()
 
 
 def test_task_weights(arm6, pose6) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import math
 
 import pytest
@@ -51,18 +52,24 @@ def _true_errors(robot, q, target):
     return ep, geodesic_angle(t[:, :3, :3], target[:, :3, :3])
 
 
-@pytest.fixture(scope="module")
-def arm6():
+# The robots and models below are built once per process (functools.cache), not once per pytest
+# session: scripts/mutation.py runs each mutant's tests in a process forked from one that has
+# already run them, so a module fixture would be fitted again for every mutant (~1.2 s for
+# pose6). Sound there because they are built by robots / layer / fit code only, which the
+# "ik" mutation group does not mutate (the "pose" group selects three tests of this file that
+# use none of them); in a normal run nothing changes (the module is imported once).
+@functools.cache
+def _arm6():
     return load("paper_6r")
 
 
-@pytest.fixture(scope="module")
-def pose6(arm6):
-    return _learn(arm6, "pose")
+@functools.cache
+def _pose6():
+    return _learn(_arm6(), "pose")
 
 
-@pytest.fixture(scope="module")
-def arm4():
+@functools.cache
+def _arm4():
     """A 4-DoF spatial arm: revolute joints with tight limits and one continuous joint."""
     urdf = dh_urdf(
         a=[0.3, 0.25, 0.2, 0.1],
@@ -75,9 +82,29 @@ def arm4():
     return load_urdf(urdf, "tool0")
 
 
+@functools.cache
+def _pos4():
+    return _learn(_arm4(), "position")
+
+
+@pytest.fixture(scope="module")
+def arm6():
+    return _arm6()
+
+
+@pytest.fixture(scope="module")
+def pose6(arm6):
+    return _pose6()
+
+
+@pytest.fixture(scope="module")
+def arm4():
+    return _arm4()
+
+
 @pytest.fixture(scope="module")
 def pos4(arm4):
-    return _learn(arm4, "position")
+    return _pos4()
 
 
 # ---------------------------------------------------------------------------------------------
