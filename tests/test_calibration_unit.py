@@ -325,3 +325,105 @@ def test_fit_tt_recovers_a_shifted_base_exactly(form: str, warm: bool) -> None:
                 th
             ),
         )
+
+
+# ----------------------------------------------------------------------------- data.py on a Calibration
+def _calibration(metadata=None, candidates=()):
+    from kbmap_torch.calibration import Calibration
+
+    robot = _chain3()
+    model = TensorTrainKBMap.from_robot(robot, "pose", dtype=F64)
+    return Calibration(
+        model=model,
+        method="tt",
+        candidates=candidates,
+        base_transform=torch.eye(4, dtype=F64),
+        tool=torch.eye(4, dtype=F64),
+        form="pose",
+        n_points=0,
+        n_joints=3,
+        selected_on="validation",
+        metadata=metadata,
+    )
+
+
+def test_evaluate_file_reads_the_columns_of_the_metadata_or_the_arguments(tmp_path) -> None:
+    from kbmap_torch.calibration.data import evaluate_file
+
+    robot = _chain3()
+    th = torch.rand(5, 3, generator=torch.Generator().manual_seed(8), dtype=F64)
+    poses = robot.fk(th).to(F64)
+    poses[:, 0, 3] += 0.002  # 2 mm off along x, rotation exact
+    block = [f"T_{i}{j}" for i in range(3) for j in range(4)]
+    cols = list(measurement_columns(block, "pose", "T"))
+    path = tmp_path / "eval.csv"
+    # decoy joint columns q1..q3 (zeros): the metadata's a, b, c must be the ones read
+    data = torch.cat([th, torch.zeros(5, 3, dtype=F64), poses[:, :3, :].reshape(5, 12)], dim=1)
+    _write_csv(path, ["a", "b", "c", "q1", "q2", "q3", *block], data)
+    cal = _calibration(metadata={"joint_columns": ["a", "b", "c"], "columns": cols})
+    res = evaluate_file(cal, path)
+    assert res["n"] == 5
+    assert res["position_rmse_mm"] == pytest.approx(2.0, abs=1e-3)
+    assert res["rotation_max_deg"] < 1e-4
+    # the arguments override the metadata: q1..q3 = 0 is another configuration
+    other = evaluate_file(_calibration(), path, joint_columns=["q1", "q2", "q3"], columns="T")
+    expect = cal.errors(torch.zeros(5, 3, dtype=F64), poses)["position_rmse_mm"]
+    assert other["position_rmse_mm"] == pytest.approx(expect, rel=1e-9)
+    assert abs(expect - 2.0) > 1.0
+
+
+# with no candidate to draw, matplotlib warns that the legend is empty (the figure still comes)
+@pytest.mark.filterwarnings("ignore:No artists with labels found")
+def test_plot_calibration_errors_draws_registration_and_the_chosen_model(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+
+    from kbmap_torch.calibration import CalibrationCandidate
+    from kbmap_torch.calibration.data import plot_calibration_errors
+
+    def cand(name, errors, rmse, note=""):
+        return CalibrationCandidate(
+            name=name, n_parameters=1, position_rmse_mm=rmse, position_max_mm=max(errors, default=0.0),
+            rotation_mean_deg=0.0, score=rmse, seconds=0.0, note=note, errors_mm=errors,
+        )  # fmt: skip
+
+    cands = [
+        cand("registration", (1.0, 2.0, 3.0), 2.16),
+        cand("geometric", (9.0, 9.0, 9.0), 9.0),
+        cand("tt", (0.5, 0.25, 0.125), 0.33),
+    ]
+    saved = []
+    real = matplotlib.figure.Figure.savefig
+
+    def spy(self, *args, **kwargs):
+        saved.append((self, args, kwargs))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", spy)
+    out = tmp_path / "err.png"
+    plot_calibration_errors(_calibration(candidates=cands), out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    ((fig, args, kwargs),) = saved
+    assert args == (str(out),) and kwargs == {"dpi": 120}
+    (ax,) = fig.axes
+    lines = ax.get_lines()
+    assert [ln.get_label() for ln in lines] == [
+        "registration (RMSE 2.16 mm)",
+        "tt (RMSE 0.33 mm)",
+    ]
+    assert [tuple(ln.get_ydata()) for ln in lines] == [(1.0, 2.0, 3.0), (0.5, 0.25, 0.125)]
+    assert [ln.get_marker() for ln in lines] == ["o", "s"]
+    assert ax.get_title() == "held-out position error per sample (validation)"
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("sample", "mm")
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == [ln.get_label() for ln in lines]
+    # a skipped or error-less chosen candidate is left out
+    saved.clear()
+    cands[2] = cand("tt", (), 0.33)
+    plot_calibration_errors(_calibration(candidates=cands), out)
+    assert [ln.get_label() for ln in saved[0][0].axes[0].get_lines()] == [
+        "registration (RMSE 2.16 mm)"
+    ]
+    saved.clear()
+    cands[0] = cand("registration", (1.0,), 1.0, note="skipped: too few samples")
+    plot_calibration_errors(_calibration(candidates=cands), out)
+    assert saved[0][0].axes[0].get_lines() == []
