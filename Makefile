@@ -45,14 +45,19 @@ demo: $(STAMP)
 docs: $(STAMP)
 	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict
 
-# Mutation testing of the core modules (long: docs/benchmarks/mutation.txt has the measured
-# times; not part of `make test`).
-# `make mutation GROUPS=fit` runs one group (scripts/mutation.py --list names them); the
-# summary goes to mutants/summary.txt (docs/benchmarks/mutation.txt is a judged copy).
+# Mutation testing of the core modules (not part of `make test`). The full scan is ~13 000
+# mutants, hours on this 2-core machine; so by default each module's mutants are generated in
+# full and a fixed-seed random sample of SAMPLE of them per module is run (~30 min, measured in
+# docs/benchmarks/mutation.txt), the score printed as killed / checked with a 95% interval.
+# `make mutation FULL=1` runs every mutant; `make mutation GROUPS=fit` one group
+# (scripts/mutation.py --list names them). The summary goes to mutants/summary.txt
+# (docs/benchmarks/mutation.txt is a judged copy).
+SAMPLE ?= 40
 .PHONY: mutation
 mutation: $(STAMP)
 	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[mutation]"
-	nice -n 10 $(PY) scripts/mutation.py $(GROUPS) --out mutants/summary.txt
+	nice -n 10 $(PY) scripts/mutation.py $(GROUPS) $(if $(FULL),--full,--sample $(SAMPLE)) \
+		--out mutants/summary.txt
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) site build dist .pytest_cache .mypy_cache .ruff_cache

@@ -243,6 +243,7 @@ def main() -> int:
     seconds: dict[str, float] = {}
     cpu: dict[str, float] = {}
     load: dict[str, tuple[float, float]] = {}
+    failed: list[str] = []
     for name in chosen:
         if args.summary_only:
             continue
@@ -265,9 +266,9 @@ def main() -> int:
             f"== {name}: {seconds[name] / 60:.1f} min wall, {cpu[name] / 60:.1f} min CPU",
             flush=True,
         )
-        if rc != 0:
-            print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr)
-            return rc
+        if rc != 0:  # reported, and the other groups still run
+            print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr, flush=True)
+            failed.append(name)
     lines = [
         "module                          killed / checked  score  (95% interval)  of all  survived"
         "  no tests  unchecked"
@@ -301,12 +302,14 @@ def main() -> int:
             f"{'total':<12}{sum(seconds.values()) / 60:>9.1f}{sum(cpu.values()) / 60:>10.1f}"
             f"   (--max-children {args.max_children}, {os.cpu_count()} CPUs)"
         )
+    if failed:
+        lines.append(f"FAILED groups (mutmut exited non-zero; results partial): {failed}")
     text = "\n".join(lines + details) + "\n"
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text, "utf-8")
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -88,15 +88,15 @@ def test_measurement_columns_named_columns_are_kept_in_order() -> None:
             ["x"],
             "posee",
             None,
-            r"measure must be one of \('point', 'points', 'pose'\), got 'posee'",
+            r"^measure must be one of \('point', 'points', 'pose'\), got 'posee'",
         ),
-        (["q1", "x", "y"], "point", None, r"point: no x, y, z or x1, y1, z1 columns"),
-        (["q1", "x2", "y2", "z2"], "points", None, r"points: no x1, y1, z1, x2"),
-        (["q1", "x", "y", "z"], "pose", None, r"pose: the file has no x, y, z, R00..R22 columns"),
-        (["T_00"], "pose", "T", r"pose: no columns T_00..T_23 \(or T00..T23\) in the file"),
-        (["a", "b"], "pose", ["a", "b"], r"pose: expected 12 columns .* got 2"),
-        (["a"] * 6, "point", ["a", "b", "c", "d", "e", "f"], r"point: expected 3 columns, got 6"),
-        (["a"], "points", ["a", "b", "c", "d"], r"points: expected 3 n columns, got 4"),
+        (["q1", "x", "y"], "point", None, r"^point: no x, y, z or x1, y1, z1 columns"),
+        (["q1", "x2", "y2", "z2"], "points", None, r"^points: no x1, y1, z1, x2"),
+        (["q1", "x", "y", "z"], "pose", None, r"^pose: the file has no x, y, z, R00..R22 columns"),
+        (["T_00"], "pose", "T", r"^pose: no columns T_00..T_23 \(or T00..T23\) in the file"),
+        (["a", "b"], "pose", ["a", "b"], r"^pose: expected 12 columns .* got 2"),
+        (["a"] * 6, "point", ["a", "b", "c", "d", "e", "f"], r"^point: expected 3 columns, got 6"),
+        (["a"], "points", ["a", "b", "c", "d"], r"^points: expected 3 n columns, got 4"),
     ],
 )
 def test_measurement_columns_errors_name_the_problem(columns, measure, spec, match) -> None:
@@ -158,7 +158,7 @@ def test_form_of_and_its_error() -> None:
     assert _form_of(torch.zeros(5, 1, 3), "y") == "points"
     for bad in (torch.zeros(5, 4), torch.zeros(5, 0, 3), torch.zeros(5, 3, 4), torch.zeros(3)):
         with pytest.raises(
-            ValueError, match=rf"y: expected .* got shape {re.escape(str(tuple(bad.shape)))}"
+            ValueError, match=rf"^y: expected .* got shape {re.escape(str(tuple(bad.shape)))}"
         ):
             _form_of(bad, "y")
 
