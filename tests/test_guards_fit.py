@@ -315,3 +315,33 @@ def test_bad_sample_weight_type_names_the_argument() -> None:
     theta, target, _ = _noisy_problem(m=12)
     with pytest.raises((TypeError, ValueError), match=r"^sample_weight: "):
         layer.fit_exact(theta, target, sample_weight="heavy")  # type: ignore[arg-type]
+
+
+def test_non_finite_inputs_name_the_matrix_the_count_and_the_first_eight_rows() -> None:
+    # mutation scan: the row cap (8) and both matrices' names were not pinned
+    from kbmap_torch.fit import solve_least_squares
+
+    w = torch.randn(12, 4, generator=gen(3), dtype=torch.float64)
+    p = torch.randn(12, 2, generator=gen(4), dtype=torch.float64)
+    bad = p.clone()
+    bad[[0, 2, 3, 4, 5, 6, 7, 8, 10], 1] = math.nan
+    bad[2, 0] = math.inf
+    with pytest.raises(
+        ValueError,
+        match=r"^target holds 10 NaN/inf value\(s\), in rows \[0, 2, 3, 4, 5, 6, 7, 8\], \.\.\. "
+        r"\(9 rows\): every target must be a finite number$",
+    ):
+        solve_least_squares(w, bad)
+    bad = p.clone()
+    bad[[1, 3], 0] = math.nan
+    with pytest.raises(ValueError, match=r"^target holds 2 NaN/inf value\(s\), in rows \[1, 3\]: "):
+        solve_least_squares(w, bad)
+    ww = w.clone()
+    ww[5, 2] = -math.inf
+    with pytest.raises(
+        ValueError,
+        match=r"^the feature matrix W holds 1 NaN/inf value\(s\), in rows \[5\]: the basis cannot "
+        r"represent these inputs \(joint values far outside a prismatic joint's limits, or an "
+        r"unusable basis parameter\)$",
+    ):
+        solve_least_squares(ww, p)

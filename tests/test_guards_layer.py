@@ -79,3 +79,16 @@ def test_bad_priors_are_named() -> None:
         layer.fit_exact(theta, target, prior="zeros")  # type: ignore[arg-type]
     # a refused prior leaves the layer alone
     assert float(layer.control_net.detach().abs().max()) == 0.0
+
+
+def test_prismatic_limits_keep_float64_values_in_every_spelling() -> None:
+    # mutation scan: a float32 parse of the (m, 2) / flat spellings (0.1 -> 0.10000000149) survived
+    want = ((0.1, 0.3), (-0.7, 1.9))
+    for spelling in (
+        [[0.1, 0.3], [-0.7, 1.9]],
+        [0.1, 0.3, -0.7, 1.9],
+        ((0.1, 0.3), (-0.7, 1.9)),
+        {2: (0.1, 0.3), 3: (-0.7, 1.9)},
+    ):
+        layer = KBMapLayer("RRPP", 3, prismatic_limits=spelling)
+        assert layer.prismatic_limits == want, spelling

@@ -161,3 +161,17 @@ def test_rls_trace_is_recomputed_exactly_every_4096_updates() -> None:
     rls.update(theta[n - 1], target[n - 1])
     assert rls.n_updates == n
     assert abs(rls._trace - exact()) <= 1e-12 * exact()  # refreshed
+
+
+def test_nlms_refuses_an_overflowing_update_and_leaves_the_model_alone() -> None:
+    # mutation scan: nlms_update's write-back without its NaN/inf check survived
+    theta, target = _data(4)
+    model = _model()
+    before = model.control_net.detach().clone()
+    huge = torch.full_like(target, 1e308)
+    huge[1] = -1e308  # the second update overshoots past the float64 range
+    with pytest.raises(
+        ValueError, match=r"^the update overflowed: .*the model was left unchanged$"
+    ):
+        nlms_update(model, theta, huge)
+    assert torch.equal(model.control_net.detach(), before)
