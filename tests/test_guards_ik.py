@@ -261,3 +261,25 @@ def test_single_warm_start_matches_the_general_loop_in_hard_cases(arm6, pose6, c
     assert a.iterations == b.iterations and a.linear_solve_failures == b.linear_solve_failures
     torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-9)
     assert a.iterations > 5  # steps were rejected and the damping raised on the way
+
+
+def test_messages_name_the_argument(arm6, pose6) -> None:
+    # mutation scan: the argument names in these messages ("XXpos_tolXX", "XXq0XX", the pose
+    # model's form of the targets message) were not pinned
+    for kw, msg in (
+        ({"pos_tol": -1.0}, r"^pos_tol must be a positive finite float, got -1\.0$"),
+        ({"rot_tol": math.nan}, r"^rot_tol must be a positive finite float, got nan$"),
+        ({"num_restarts": 0}, r"^num_restarts must be a positive int, got 0$"),
+    ):
+        with pytest.raises(ValueError, match=msg):
+            DampedLeastSquaresIK(pose6, joint_limits=arm6, **kw)
+    solver = DampedLeastSquaresIK(pose6, joint_limits=arm6)
+    with pytest.raises(
+        ValueError,
+        match=r"^targets: expected \(\.\.\., 3\) positions or \(\.\.\., 4, 4\) poses, got shape "
+        r"\(2, 5\)$",
+    ):
+        solver.solve(torch.zeros(2, 5, dtype=F64))
+    target = arm6.fk(torch.zeros(2, 6, dtype=F64))
+    with pytest.raises(TypeError, match=r"^q0: expected a tensor or array of floats, got str$"):
+        solver.solve(target, q0="abc")
