@@ -187,7 +187,7 @@ def test_small_path_matches_the_general_loop_with_unequal_weights(arm6, pose6, n
     kw = {
         "position_weight": 4.0,
         "orientation_weight": 0.05,
-        "num_restarts": 4,
+        "num_restarts": 6,
         "seed": 3,
         "stopping": Stopping(max_iterations=40),
     }

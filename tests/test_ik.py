@@ -24,7 +24,7 @@ from kbmap_torch.ik import (
     geodesic_angle,
 )
 from kbmap_torch.ik._common import initial_configs, pose_step_terms
-from kbmap_torch.ik._seeds import seed_first_restart
+from kbmap_torch.ik._seeds import seed_restarts
 from kbmap_torch.robots import dh_urdf, load, load_urdf
 from kbmap_torch.so3 import log_fast
 
@@ -342,12 +342,24 @@ def _se3_direction(seed: int) -> torch.Tensor:
 
 def test_differentiable_ik_matches_finite_differences_wrt_pose_targets(arm6, pose6):
     solver = DampedLeastSquaresIK(pose6, joint_limits=arm6, pos_tol=1e-11, rot_tol=1e-11)
-    base = arm6.fk(_uniform(arm6, 4, 21))
+    cand = _uniform(arm6, 32, 21)
+    f, jac = pose6.forward_and_jacobian(cand)
+    task = DampedLeastSquaresIK(pose6, joint_limits=arm6).task(arm6.fk(cand))
+    smallest = torch.linalg.svdvals(pose_step_terms(f, jac, task.y, task.rot)[1]).amin(-1)
+    q_true = cand[smallest > 0.05][:4]  # well-conditioned configurations
+    assert q_true.shape[0] == 4
+    base = arm6.fk(q_true)
     x = _se3_direction(22)
     w = torch.randn(4, 6, generator=torch.Generator().manual_seed(23), dtype=F64)
     t = torch.zeros((), dtype=F64, requires_grad=True)
-    res = differentiable_ik(solver, base @ torch.linalg.matrix_exp(t * x))
+    # warm-started at the generating configurations (well conditioned), so no restart may end on
+    # another IK branch near a singularity, where a central difference at h = 1e-5 is no longer
+    # in the linear range
+    res = differentiable_ik(solver, base @ torch.linalg.matrix_exp(t * x), q0=q_true)
     assert bool(res.converged.all())
+    f, jac = pose6.forward_and_jacobian(res.q.detach())
+    task = solver.task(base)
+    assert float(torch.linalg.svdvals(pose_step_terms(f, jac, task.y, task.rot)[1]).min()) > 0.02
     (grad,) = torch.autograd.grad((res.q * w).sum(), t)
     h = 1e-5
     q_p = solver.solve(base @ torch.linalg.matrix_exp(h * x), q0=res.q.detach()).q
@@ -532,7 +544,10 @@ def test_fast_loop_matches_a_plain_reference_per_restart(arm6, pose6, arm4, pos4
     res = solver.solve(targets)
     task = solver.task(targets)
     q_init = initial_configs(solver.limits, task.n, 4, 5, None, task.batch)
-    seed_first_restart(solver, task, solver.limits, q_init, solver.batching.seeds)
+    seed_restarts(
+        solver, task, solver.limits, q_init, solver.batching.seeds,
+        solver.batching.seeded_restarts,
+    )  # fmt: skip
     checked = 0
     for t in range(task.n):
         rot = task.rot[t] if task.rot is not None else None
@@ -805,8 +820,11 @@ def test_small_path_float32_learned_pose_model(arm6, pose6):
         a, b = fast.solve(t), general.solve(t)
         assert torch.equal(a.converged_all, b.converged_all)
         # float32 round-off of two implementations (the small path runs in numpy, the general
-        # loop in torch), amplified over a restart's iterations
-        torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=3e-4)
+        # loop in torch), amplified over a restart's iterations: compared where they converged
+        # (a restart that gives up may wander far on round-off alone)
+        c = a.converged_all
+        assert bool(c.any())
+        torch.testing.assert_close(a.q_all[c], b.q_all[c], rtol=0, atol=3e-4)
         assert a.q.dtype == torch.float32
 
 

@@ -34,11 +34,11 @@ def test_dual_step_equals_the_joint_space_step_with_held_joints(d: int) -> None:
     assert bool((dq[free == 0] == 0).all())  # held joints do not move
 
 
-def test_first_restart_is_the_nearest_bank_configuration() -> None:
+def test_first_restarts_are_the_nearest_bank_configurations() -> None:
     from kbmap_torch import KBMapLayer
     from kbmap_torch.ik import Batching, DampedLeastSquaresIK
     from kbmap_torch.ik._common import initial_configs
-    from kbmap_torch.ik._seeds import seed_first_restart
+    from kbmap_torch.ik._seeds import seed_restarts
     from kbmap_torch.robots import load
 
     arm = load("paper_2r")
@@ -52,11 +52,90 @@ def test_first_restart_is_the_nearest_bank_configuration() -> None:
     task, lim = solver.task(targets), solver.limits
     uniform = initial_configs(lim, 5, 3, solver.seed, None, task.batch)
     q = uniform.clone()
-    seed_first_restart(solver, task, lim, q, 64)
+    seed_restarts(solver, task, lim, q, 64)
     gen = torch.Generator().manual_seed(solver.seed)
     bank = lim.sample((64,), gen)  # independently: brute-force nearest in the solver's cost
     cost = ((model(bank)[None] - targets[:, None]) ** 2 * task.weight).sum(-1)
     torch.testing.assert_close(q[:, 0], bank[cost.argmin(1)])
     torch.testing.assert_close(q[:, 1:], uniform[:, :2])  # uniform restarts moved one back
+    # two seeded restarts: the nearest and the second nearest, then the uniform ones
+    q2 = uniform.clone()
+    seed_restarts(solver, task, lim, q2, 64, count=2)
+    order = cost.argsort(1)
+    torch.testing.assert_close(q2[:, 0], bank[order[:, 0]])
+    torch.testing.assert_close(q2[:, 1], bank[order[:, 1]])
+    torch.testing.assert_close(q2[:, 2:], uniform[:, :1])
+    with pytest.raises(ValueError, match="Batching.seeded_restarts"):
+        Batching(seeded_restarts=-1)
     with pytest.raises(ValueError, match="Batching.seeds"):
         Batching(seeds=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# the batch-last LDLᵀ step of large batches (ik/_ldl.py) against LAPACK and the row-major step
+@pytest.mark.parametrize("d", [1, 2, 6, 7, 9])
+def test_ldl_solve_matches_lapack_and_flags_indefinite_rows(d: int) -> None:
+    from kbmap_torch.ik._ldl import ldl_solve
+
+    g = torch.Generator().manual_seed(d)
+    m = 40
+    a = torch.randn(m, d + 2, d, generator=g, dtype=F64)
+    h = a.mT @ a + 1e-3 * torch.eye(d, dtype=F64)
+    rhs = torch.randn(m, d, generator=g, dtype=F64)
+    h[3] = -h[3]  # negative definite: no positive pivot
+    x, ok = ldl_solve(h.permute(1, 2, 0).contiguous(), rhs.T.contiguous())
+    ref = torch.linalg.solve(h, rhs[:, :, None])[:, :, 0]
+    good = torch.arange(m) != 3
+    assert ok.tolist() == good.tolist()
+    torch.testing.assert_close(x.T[good], ref[good], rtol=1e-9, atol=1e-10)
+
+
+def test_gauss_newton_terms_match_the_batched_products() -> None:
+    from kbmap_torch.ik._ldl import gauss_newton_terms
+
+    g = torch.Generator().manual_seed(5)
+    je = torch.randn(30, 6, 7, generator=g, dtype=F64)
+    e = torch.randn(30, 6, generator=g, dtype=F64)
+    w = torch.tensor([1.0, 1.0, 1.0, 0.2, 0.2, 0.3], dtype=F64)
+    a, gv = gauss_newton_terms(je, w, e)
+    jw = je * w[:, None]
+    torch.testing.assert_close(a.permute(2, 0, 1), je.mT @ jw, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(gv.T, (jw.mT @ e[:, :, None])[:, :, 0], rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch, dtype) -> None:
+    """The whole solve (pose targets, joint limits, restarts) with every step batch-last and
+    with none: the same steps, so the same iterations and answers up to round-off."""
+    import copy
+
+    import kbmap_torch.ik._dls as dls
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.ik import DampedLeastSquaresIK
+    from kbmap_torch.robots import load
+
+    robot = load("paper_6r")
+    gen = torch.Generator().manual_seed(0)
+    lo, hi = robot.lower, robot.upper
+    theta = lo + (hi - lo) * torch.rand(1100, 6, generator=gen, dtype=F64)
+    model = KBMapLayer.from_robot(robot, "pose", dtype=F64)
+    model.fit_exact(theta, robot.pose_features(theta))
+    model = copy.deepcopy(model).to(dtype)
+    q_true = lo + (hi - lo) * torch.rand(60, 6, generator=gen, dtype=F64)
+    target = robot.fk(q_true).to(dtype)
+    tol = {"pos_tol": 1e-4, "rot_tol": 1e-3} if dtype == F64 else {"pos_tol": 1e-3, "rot_tol": 1e-2}
+    out = {}
+    for name, rows in (("row-major", 10**9), ("batch-last", 0)):
+        monkeypatch.setattr(dls, "BATCH_LAST_ROWS", rows)
+        solver = DampedLeastSquaresIK(
+            model, joint_limits=robot, num_restarts=6, surrogate="none", seed=2, **tol
+        )
+        out[name] = solver.solve(target)
+    a, b = out["row-major"], out["batch-last"]
+    assert a.converged.float().mean() > 0.8
+    if dtype == F64:
+        assert a.converged.tolist() == b.converged.tolist()
+        assert a.iterations == b.iterations
+        torch.testing.assert_close(b.q, a.q, rtol=0, atol=1e-8)
+    else:  # round-off may change an acceptance; both answers converged on the same model
+        assert abs(a.converged.float().mean() - b.converged.float().mean()) <= 0.05

@@ -34,9 +34,10 @@ from ._common import (
     initial_configs,
     pose_step_terms,
 )
+from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
-from ._seeds import seed_first_restart
+from ._seeds import seed_restarts
 from ._small import run_small, solve_small_np
 from ._surrogate import tt_twin
 
@@ -187,7 +188,9 @@ class DampedLeastSquaresIK(TaskMixin):
         lim = self.limits
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
         if q0 is None:
-            seed_first_restart(self, task, lim, q_init, self.batching.seeds)
+            seed_restarts(
+                self, task, lim, q_init, self.batching.seeds, self.batching.seeded_restarts
+            )
         q_all = q_init.clone()
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
@@ -338,6 +341,8 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     """``(Δq (m, d), ok (m,))``: the damped step with the active set (zero where not ok)."""
     if ctx.dual3:
         return _damped_step_dual3(s, ctx)
+    if s.q.shape[0] >= BATCH_LAST_ROWS * max(1, s.q.element_size() // 4):
+        return _damped_step_batch_last(s, ctx)
     lim = ctx.lim
     jw = s.je * ctx.w[:, None]
     a_mat = s.je.mT @ jw  # (m, d, d) JᵀWJ
@@ -361,6 +366,31 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
         dq = sol_r[:, :, 0] * free
     else:
         ok = info == 0
+    ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
+    return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
+
+
+def _damped_step_batch_last(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
+    """:func:`_damped_step` for a large batch: the same system and active set, built and
+    solved batch-last (``_ldl.py``: vectorised ``LDLᵀ`` instead of one LU per slot)."""
+    lim = ctx.lim
+    h, g = gauss_newton_terms(s.je, ctx.w, s.e)  # (d, d, m), (d, m)
+    diag = h.diagonal(dim1=0, dim2=1)  # (m, d), a view of h
+    floor = ctx.floor + ctx.rel_floor * diag.amax(dim=-1, keepdim=True)
+    diag.add_(s.lam[:, None] * diag + floor)
+    x, ok = ldl_solve(h, g)
+    dq = x.T
+    if lim.bounded:
+        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
+            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+        )
+        free = (~held).to(dq.dtype)
+        free_t = free.T
+        h_r = h * (free_t[:, None, :] * free_t[None, :, :])
+        h_r.diagonal(dim1=0, dim2=1).add_(1.0 - free)
+        x_r, ok_r = ldl_solve(h_r, g * free_t)
+        ok = ok & ok_r
+        dq = x_r.T * free
     ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
     return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
 

@@ -112,10 +112,14 @@ class Batching:
     iteration it may save)."""
 
     seeds: int = 4096
-    """The first restart of each target without a warm start begins at the nearest of this many
+    """The first restarts of each target without a warm start begin at the nearest of this many
     configurations drawn in the limits (nearest in the solver's cost, the model evaluated on
     them once and cached; ``ik/_seeds.py``); the other restarts are uniform. ``0``: every
     restart uniform."""
+
+    seeded_restarts: int = 2
+    """How many of the first restarts start from bank configurations (the nearest, then the
+    next nearest, ...; measured in ``ik/_seeds.py``). Ignored when ``seeds == 0``."""
 
     small_rows: int = 16
     """A problem of at most this many rows (targets x restarts) runs the lean small-problem
@@ -131,6 +135,14 @@ class Batching:
             raise ValueError(f"Batching.small_rows must be an int >= 0, got {self.small_rows!r}")
         if isinstance(self.seeds, bool) or not isinstance(self.seeds, int) or self.seeds < 0:
             raise ValueError(f"Batching.seeds must be an int >= 0, got {self.seeds!r}")
+        if (
+            isinstance(self.seeded_restarts, bool)
+            or not isinstance(self.seeded_restarts, int)
+            or self.seeded_restarts < 0
+        ):
+            raise ValueError(
+                f"Batching.seeded_restarts must be an int >= 0, got {self.seeded_restarts!r}"
+            )
         _posint("Batching.parallel_restarts", self.parallel_restarts)
         _posint("Batching.fill_batch", self.fill_batch)
         _posint("Batching.compact_every", self.compact_every)
