@@ -117,3 +117,27 @@ def test_small_models_other_models_and_bad_option(arm6):
     assert tt_twin(chain, s.limits, 1e-3, 1e-2, pose=True) is None
     with pytest.raises(ValueError, match="surrogate must be 'auto' or 'none'"):
         DampedLeastSquaresIK(small, joint_limits=arm2, surrogate="tt")
+
+
+def test_twin_polar_steps_follow_the_measured_orthonormality(arm6, pose6):
+    """One Newton-Schulz step on an exact twin's rotation block (orthonormal to round-off on
+    the probes), two when the block is far enough from orthonormal for one step to matter."""
+    from kbmap_torch.ik._surrogate import TwinCheck
+
+    solver = DampedLeastSquaresIK(pose6, joint_limits=arm6)
+    chk = tt_twin(pose6, solver.limits, 1e-3, 1e-2, pose=True)
+    assert chk is not None and chk.orth_dev < 1e-9
+    assert chk.polar_steps(1e-2) == 1
+    # one step leaves ~0.375 dev²: 0.375 * 1e-2² = 3.75e-5 > 1e-3 * 1e-2 -> two steps
+    assert TwinCheck(None, 0.0, 0.0, 1e-2).polar_steps(1e-2) == 2
+    assert TwinCheck(None, 0.0, 0.0, 1e-4).polar_steps(1e-2) == 1
+    # the one-step error on a perturbed rotation is what the rule assumes
+    g = torch.Generator().manual_seed(0)
+    r = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=F64))[0]
+    e = torch.randn(3, 3, generator=g, dtype=F64)
+    x = r @ (torch.eye(3, dtype=F64) + 1e-3 * (e + e.T) / 2)
+    dev = float((x.mT @ x - torch.eye(3, dtype=F64)).abs().max())
+    from kbmap_torch import so3
+
+    err = float((so3.polar_newton_schulz(x, iterations=1) - so3.project(x)).abs().max())
+    assert err <= 0.375 * dev**2 * 3  # within a small factor of the model (norm vs entries)

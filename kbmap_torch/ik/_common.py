@@ -560,21 +560,23 @@ def initial_configs(
 # ---------------------------------------------------------------------------------------------
 # rotation residuals
 def pose_step_terms(
-    f: Tensor, jac: Tensor, y: Tensor, rot_t: Tensor | None
+    f: Tensor, jac: Tensor, y: Tensor, rot_t: Tensor | None, polar_steps: int = 2
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Geometric residual ``e``, its Jacobian, and the errors, from model outputs.
 
     Position: ``e = y - p (M, 3)``, ``J_e = ∂p/∂q``. Pose: ``e = [y_p - p; log(R* R̂ᵀ)] (M, 6)``
     with ``R̂`` the model rotation block projected onto SO(3) and ``J_e = [∂p/∂q; ω]`` where
     ``[ω_k]× = skew((∂R/∂q_k) R̂ᵀ)`` (the model's angular-velocity Jacobian; exact for a rigid
-    chain, where ``∂R/∂q_k = [ω_k]× R``). Returns ``(e, J_e, err_pos, err_rot)``.
+    chain, where ``∂R/∂q_k = [ω_k]× R``). ``polar_steps``: Newton-Schulz steps of the projection
+    (two are exact to round-off for a fitted model's block; one where the block is known to be
+    orthonormal to ~1e-6, see ``TwinCheck.polar_steps``). Returns ``(e, J_e, err_pos, err_rot)``.
     """
     e_p = y[:, :3] - f[:, :3]
     err_pos = torch.linalg.vector_norm(e_p, dim=-1)
     if rot_t is None:
         return e_p, jac[:, :3], err_pos, torch.zeros_like(err_pos)
     mrows, d = f.shape[0], jac.shape[-1]
-    r_hat = so3.polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=2)
+    r_hat = so3.polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=polar_steps)
     e_r = so3.log_fast(rot_t @ r_hat.mT)
     # ω_a = ½ ε_abc (∂R R̂ᵀ)_cb = ½ Σ_l (R̂_{:,l} × ∂R_{:,l})_a: the columns' cross products
     # (one elementwise kernel; the batched 3x3 products it replaces cost 2x more in float32)

@@ -213,7 +213,10 @@ class DampedLeastSquaresIK(TaskMixin):
             else:
                 twin = chk.twin
                 margin = (2.0 * chk.pos_diff, 2.0 * chk.rot_diff)
-                loops, ran = self._run(task, lim, q_init, q_all, failures, twin, *margin)
+                loops, ran = self._run(
+                    task, lim, q_init, q_all, failures, twin, *margin,
+                    polar_steps=chk.polar_steps(self.rot_tol),
+                )  # fmt: skip
         return finish(
             self.model,
             task,
@@ -237,9 +240,11 @@ class DampedLeastSquaresIK(TaskMixin):
         model: Any,
         pos_margin: float,
         rot_margin: float,
+        polar_steps: int = 2,
     ) -> tuple[int, Tensor]:
         """The iterations on ``model`` (the solver's model or its TT twin, whose tolerances
-        are reduced by the margins); writes every restart's final ``q`` into ``q_all``.
+        are reduced by the margins; ``polar_steps``: Newton-Schulz steps of its rotation
+        block); writes every restart's final ``q`` into ``q_all``.
         Returns the iterations and which restarts were started ``(n R,)`` bool."""
         n, big_r, d = q_init.shape
         bt, stop = self.batching, self.stopping
@@ -250,6 +255,7 @@ class DampedLeastSquaresIK(TaskMixin):
         ctx.model = model
         ctx.pos_tol = self.pos_tol - pos_margin
         ctx.rot_tol = self.rot_tol - rot_margin
+        ctx.polar_steps = polar_steps
         s = ctx.launch(
             torch.arange(n, device=q_init.device).repeat_interleave(c),
             torch.arange(c, device=q_init.device).repeat(n),
@@ -287,7 +293,9 @@ class DampedLeastSquaresIK(TaskMixin):
             failures += (~ok & ~s.fresh & s.live).sum()
             q_try = lim.project(s.q + dq)
         f_try, j_try = evaluate(ctx.model, q_try)
-        e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, s.y, s.rot)
+        e_try, je_try, ep_try, er_try = pose_step_terms(
+            f_try, j_try, s.y, s.rot, ctx.polar_steps
+        )
         cost_try = (e_try * e_try * ctx.w).sum(-1)
         # a NaN cost compares False: never accepted, so no NaN reaches q
         accept = ok & (cost_try < s.cost) & s.live
@@ -491,6 +499,7 @@ class _Context:
         self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
         self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
         self.pos_tol, self.rot_tol = solver.pos_tol, solver.rot_tol
+        self.polar_steps = 2  # Newton-Schulz steps of the model's rotation block
 
     def launch(self, t: Tensor, r: Tensor, stride: int | Tensor) -> _Slots:
         """Fresh slots for targets ``t`` and restarts ``r`` (``(k,)`` each)."""

@@ -52,6 +52,14 @@ class TwinCheck:
     twin: TensorTrainKBMap | None
     pos_diff: float
     rot_diff: float
+    orth_dev: float = 0.0
+    """Largest ``|R̂ᵀR̂ - I|`` entry of the twin's rotation block on the probes (0: position)."""
+
+    def polar_steps(self, rot_tol: float) -> int:
+        """Newton-Schulz steps the iterations need on the twin's rotation block: one step leaves
+        an error of ~``0.375 dev²`` (``X = R(I + E)``, ``dev ≈ 2|E|``: ``X₁ = R(I - 1.5 E²)``),
+        so one step when that is at most ``1e-3 · rot_tol``, else two (the general default)."""
+        return 1 if 0.375 * self.orth_dev**2 <= 1e-3 * rot_tol else 2
 
 
 _CACHE: weakref.WeakKeyDictionary[KBMapLayer, tuple[tuple[Any, ...], TwinCheck]] = (
@@ -80,7 +88,13 @@ def _build(model: KBMapLayer, lim: JointLimits) -> TwinCheck:
         return TwinCheck(None, float("inf"), float("inf"))
     pos = float(diff[:, :3].max())
     rot = float(diff[:, 3:].max()) if diff.shape[1] > 3 else 0.0
-    return TwinCheck(twin, pos, rot)
+    orth = 0.0
+    if diff.shape[1] == 12:
+        with torch.no_grad():
+            r = twin(q)[:, 3:12].reshape(-1, 3, 3)
+        eye = torch.eye(3, dtype=r.dtype, device=r.device)
+        orth = float((r.mT @ r - eye).abs().max())
+    return TwinCheck(twin, pos, rot, orth)
 
 
 def tt_twin(
