@@ -280,6 +280,10 @@ class DampedLeastSquaresIK(TaskMixin):
                 filled, ctx.reloads = True, False
             elif s.m - m_live >= 32 and 2 * m_live <= s.m:
                 s = ctx.select(s, s.live)
+            if ctx.model is not self.model and s.m * _control_points(self.model) <= _DENSE_WORK:
+                # Few rows left: the dense model costs less than the twin (whose evaluation has
+                # a fixed cost of ~0.5 ms); the reduced tolerances are kept (conservative).
+                ctx.model = self.model
         return loops, ctx.ran
 
     def _iterate(self, s: _Slots, ctx: _Context, failures: Tensor, first: bool) -> None:
@@ -293,9 +297,7 @@ class DampedLeastSquaresIK(TaskMixin):
             failures += (~ok & ~s.fresh & s.live).sum()
             q_try = lim.project(s.q + dq)
         f_try, j_try = evaluate(ctx.model, q_try)
-        e_try, je_try, ep_try, er_try = pose_step_terms(
-            f_try, j_try, s.y, s.rot, ctx.polar_steps
-        )
+        e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, s.y, s.rot, ctx.polar_steps)
         cost_try = (e_try * e_try * ctx.w).sum(-1)
         # a NaN cost compares False: never accepted, so no NaN reaches q
         accept = ok & (cost_try < s.cost) & s.live
@@ -343,6 +345,16 @@ class DampedLeastSquaresIK(TaskMixin):
         s.it = torch.where(reload, 0, s.it)
         s.stall = torch.where(reload, 0, s.stall)
         s.fresh = reload
+
+
+# rows x control points below which an iteration evaluates the dense model rather than its TT
+# twin (measured, panda pose model, float32, one thread: forward + Jacobian of the twin ~0.5 ms
+# nearly flat up to 150 rows, the dense model's 36 µs at 1 row, 195 µs at 38, 553 µs at 150)
+_DENSE_WORK = 128 * 3**7
+
+
+def _control_points(model: Any) -> int:
+    return int(getattr(model, "num_control_points", 0)) or 1 << 62
 
 
 def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
