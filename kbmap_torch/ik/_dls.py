@@ -93,8 +93,9 @@ class DampedLeastSquaresIK(TaskMixin):
             continuous joints.
         num_restarts: restarts ``R`` per target, drawn uniformly in the limits from a
             ``torch.Generator`` seeded with ``seed`` at every :meth:`solve` call; without a
-            warm start the first one begins at the nearest configuration of a seed bank
-            (:attr:`Batching.seeds <kbmap_torch.ik.Batching.seeds>`).
+            warm start the first ones begin at the nearest configurations of a seed bank
+            (:attr:`Batching.seeds <kbmap_torch.ik.Batching.seeds>`,
+            :attr:`Batching.seeded_restarts <kbmap_torch.ik.Batching.seeded_restarts>`).
         pos_tol: position tolerance (metres, model units).
         rot_tol: rotation tolerance (radians).
         seed: restart seed, an int in ``[0, 2⁶⁴)``.
