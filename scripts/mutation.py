@@ -270,7 +270,7 @@ def main() -> int:
             print(f"mutmut failed for group {name} (exit {rc})", file=sys.stderr, flush=True)
             failed.append(name)
     lines = [
-        "module                          killed / checked  score  (95% interval)  of all  survived"
+        "module                                killed / checked  score  (95% interval)  of all  survived"
         "  no tests  unchecked"
     ]
     details = []
@@ -283,7 +283,7 @@ def main() -> int:
             score = 100.0 * killed / checked if checked else float("nan")  # no tests = not killed
             lo, hi = wilson(killed, checked) if checked else (float("nan"),) * 2
             lines.append(
-                f"{r['module']:<32}{killed:>6} / {checked:<7}{score:>6.1f}%  ({100 * lo:4.0f}-"
+                f"{r['module']:<38}{killed:>6} / {checked:<7}{score:>6.1f}%  ({100 * lo:4.0f}-"
                 f"{100 * hi:3.0f}%){r['population']:>10}{len(surv):>10}{len(nt):>10}{len(un):>11}"
             )
             if surv or nt or r["other"]:

@@ -137,17 +137,24 @@ def test_read_measurements_builds_each_form_from_the_columns(tmp_path) -> None:
     assert meas.shape == (m, 3) and torch.equal(meas, pts[:, :3])
 
 
+class _Pickled:
+    """An arbitrary object: a file holding one needs pickle, which weights_only refuses."""
+
+
 def test_is_calibration_file(tmp_path) -> None:
     good, other, junk, nondict = (tmp_path / n for n in ("a.pt", "b.pt", "c.pt", "d.pt"))
     torch.save({"format": "kbmap_torch.calibration/1", "x": torch.zeros(2)}, good)
     torch.save({"format": "kbmap_torch.model/1"}, other)
     junk.write_bytes(b"not a torch file")
     torch.save([1, 2], nondict)
+    pickled = tmp_path / "e.pt"
+    torch.save({"format": "kbmap_torch.calibration/1", "obj": _Pickled()}, pickled)
     assert is_calibration_file(good)
     assert not is_calibration_file(other)
     assert not is_calibration_file(junk)
     assert not is_calibration_file(nondict)
     assert not is_calibration_file(tmp_path / "missing.pt")
+    assert not is_calibration_file(pickled)  # loaded with weights_only=True: refused
 
 
 # ----------------------------------------------------------------------------- pipeline.py
@@ -366,7 +373,7 @@ def test_evaluate_file_reads_the_columns_of_the_metadata_or_the_arguments(tmp_pa
     assert res["position_rmse_mm"] == pytest.approx(2.0, abs=1e-3)
     assert res["rotation_max_deg"] < 1e-4
     # the arguments override the metadata: q1..q3 = 0 is another configuration
-    other = evaluate_file(_calibration(), path, joint_columns=["q1", "q2", "q3"], columns="T")
+    other = evaluate_file(cal, path, joint_columns=["q1", "q2", "q3"], columns="T")
     expect = cal.errors(torch.zeros(5, 3, dtype=F64), poses)["position_rmse_mm"]
     assert other["position_rmse_mm"] == pytest.approx(expect, rel=1e-9)
     assert abs(expect - 2.0) > 1.0
@@ -427,3 +434,61 @@ def test_plot_calibration_errors_draws_registration_and_the_chosen_model(tmp_pat
     cands[0] = cand("registration", (1.0,), 1.0, note="skipped: too few samples")
     plot_calibration_errors(_calibration(candidates=cands), out)
     assert saved[0][0].axes[0].get_lines() == []
+
+
+# ----------------------------------------------------------------------------- frames.py helpers
+# (found by the sampled mutation scan: calibrate() recovers from a failing start value, so a
+# broken register_points or a dropped pose check did not fail any whole-pipeline test)
+def test_check_poses_rejects_each_kind_of_bad_pose_naming_the_row() -> None:
+    from kbmap_torch.calibration import check_poses
+
+    good = _poses(3, 10)
+    torch.testing.assert_close(check_poses(good, "y"), good, rtol=0, atol=1e-12)
+    t = good.clone()
+    t[2, 1, 1] = math.nan
+    with pytest.raises(ValueError, match=r"^y: row 2 has NaN or inf entries$"):
+        check_poses(t, "y")
+    t = good.clone()
+    t[1, 3, 0] = 0.5
+    with pytest.raises(
+        ValueError,
+        match=r"^y: row 1 is not a rigid transform \(last row \[0\.5, 0\.0, 0\.0, 1\.0\], expected",
+    ):
+        check_poses(t, "y")
+    t = good.clone()
+    t[0, :3, 0] *= -1.0  # a reflection: orthogonal, det = -1
+    with pytest.raises(
+        ValueError, match=r"^y: row 0 is not a rigid transform: its rotation .* det = -1"
+    ):
+        check_poses(t, "y")
+
+
+def test_register_points_is_exact_and_names_bad_shapes() -> None:
+    from kbmap_torch.calibration import register_points
+
+    truth = _poses(1, 11)[0]
+    src = torch.randn(6, 3, generator=torch.Generator().manual_seed(12), dtype=F64)
+    dst = src @ truth[:3, :3].T + truth[:3, 3]
+    torch.testing.assert_close(register_points(src, dst), truth, rtol=0, atol=1e-12)
+    w = torch.tensor([1.0, 2.0, 0.5, 1.0, 3.0, 1.0], dtype=F64)
+    torch.testing.assert_close(register_points(src, dst, w), truth, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"^register_points: expected source and target of shape"):
+        register_points(src[None], dst[None])
+    with pytest.raises(ValueError, match=r"^register_points: need at least 3 points, got 2$"):
+        register_points(src[:2], dst[:2])
+
+
+def test_start_frames_pose_without_a_base_solves_the_tool_exactly() -> None:
+    from kbmap_torch.calibration.pipeline import _start_frames
+
+    a = _poses(8, 13)
+    x = _poses(1, 14)[0]
+    y = a @ x  # the measurement frame is the base: Y = I
+    yb, tool = _start_frames(a, y, "pose", False, None)
+    assert torch.equal(yb, torch.eye(4, dtype=F64))
+    torch.testing.assert_close(tool, x, rtol=0, atol=1e-10)
+    # with a base to fit: the hand-eye solution
+    base = _poses(1, 15)[0]
+    yb, tool = _start_frames(a, base @ a @ x, "pose", True, None)
+    torch.testing.assert_close(yb, base, rtol=0, atol=1e-9)
+    torch.testing.assert_close(tool, x, rtol=0, atol=1e-9)
