@@ -417,12 +417,13 @@ class RecursiveLeastSquares:
         self.forgetting = lam
         self._feat = _FeatureRow(model)
         dev = _CPU  # the state lives on the CPU in float64, whatever the model's device
-        self._g = torch.empty(n, dtype=F64, device=dev)
-        self._f = torch.empty(n, dtype=F64, device=dev)
         self._rank = min(_PENDING, n)
-        self._u = torch.empty(self._rank, n, dtype=F64, device=dev)
+        # [g; x] in one buffer: one mv over [P_b; U] (stored stacked, see reset) gives both
+        self._gx = torch.empty(n + self._rank, dtype=F64, device=dev)
+        self._g, self._x = self._gx[:n], self._gx[n:]
+        self._f = torch.empty(n, dtype=F64, device=dev)
+        self._u = torch.empty(self._rank, n, dtype=F64, device=dev)  # replaced in reset
         self._v = torch.empty(0, n, dtype=F64, device=dev)  # square-root form only (reset)
-        self._x = torch.empty(self._rank, dtype=F64, device=dev)
         self._e = torch.empty(model.out_features, dtype=F64, device=dev)
         self.prior_strength = 1.0
         self.max_covariance_trace = math.inf
@@ -457,12 +458,17 @@ class RecursiveLeastSquares:
         self._sqrt_form = self._force_sqrt_form or (
             self.forgetting < 1.0 and not math.isfinite(cap)
         )
+        # P_b (or S_b) and the pending rows U stored stacked, ``[P_b; U] (N + 32, N)``, so that
+        # ``[P_b; U] w`` (the step's one pass over P_b, plus U w) is a single mv call.
+        buf = torch.zeros(n + self._rank, n, dtype=F64, device=dev)
+        self._m, self._u = buf[:n], buf[n:]
+        self._mu = buf
         if self._sqrt_form:
-            self._m = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / math.sqrt(delta))  # S_b
+            self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
                 self._v = torch.empty(self._rank, n, dtype=F64, device=dev)
         else:
-            self._m = torch.eye(n, dtype=F64, device=dev).mul_(1.0 / delta)  # P_b
+            self._m.diagonal().fill_(1.0 / delta)  # P_b
         # P = σ (P_b - Uᵀ U), or S = σ (S_b - Uᵀ V), with r pending rows (see the steps)
         self._sigma = 1.0
         self._pending = 0
@@ -588,7 +594,8 @@ class RecursiveLeastSquares:
             )
         t = theta.to(dtype=F64, device=_CPU)
         p = target.to(dtype=F64, device=_CPU)
-        if not bool(torch.isfinite(t).all() & torch.isfinite(p).all()):
+        # numpy: ~1 µs per check where two torch reductions and a host read-back cost ~10 µs
+        if not (np.isfinite(t.numpy()).all() and np.isfinite(p.numpy()).all()):
             raise ValueError("theta/target: contain NaN/inf values")
         self._step(self._feat(t), p)
         _write_back(self.model, self._net_t)
@@ -614,12 +621,16 @@ class RecursiveLeastSquares:
                 f"RecursiveLeastSquares: the covariance lost definiteness (wᵀPw = {wpw:.3g}); "
                 "call reset()"
             )
-        torch.mv(self._net_t, w, out=self._e).sub_(p)  # a-priori error e = Gᵀ w - p
-        self._net_t.addr_(self._e, g, alpha=-1.0 / alpha)  # G <- G - g eᵀ / α
+        # The O(out N) work in numpy on views of the same memory (a torch call's dispatch is
+        # several times the arithmetic at this size); sizes stay below OpenBLAS's threading
+        # threshold for position models, and none of it allocates more than an (out, N) temporary.
+        e, net, gn = self._e.numpy(), self._net_t.numpy(), g.numpy()
+        np.subtract(np.dot(net, w.numpy(), out=e), p.numpy(), out=e)  # a-priori e = Gᵀ w - p
+        net -= np.multiply.outer(e * (1.0 / alpha), gn)  # G <- G - g eᵀ / α
         scale = 1.0 / lam
         if self._track_trace:
             # trace(P_new) = (trace(P) - |g|²/α) / λ; scale P down if it would exceed the cap.
-            tr = (self._trace - float(torch.dot(g, g)) / alpha) / lam
+            tr = (self._trace - float(np.dot(gn, gn)) / alpha) / lam
             if tr > self.max_covariance_trace:
                 scale *= self.max_covariance_trace / tr
                 tr = self.max_covariance_trace
@@ -638,15 +649,16 @@ class RecursiveLeastSquares:
         if self._sqrt_form:
             self._step_sqrt(w, p)
             return
-        g, r, sig = self._g, self._pending, self._sigma
-        torch.mv(self._m, w, out=g)
+        g, r, sig, n = self._g, self._pending, self._sigma, self._m.shape[0]
+        # [g; x] = [P_b; U] w: one pass over P_b (the cost floor of the step), U w with it
+        torch.mv(self._mu[: n + r], w, out=self._gx[: n + r])
         if r:
-            u, x = self._u[:r], self._x[:r]
-            g.addmv_(u.T, torch.mv(u, w, out=x), alpha=-1.0)
-        g.mul_(sig)  # g = P w
-        alpha, scale = self._finish(w, p, g, float(torch.dot(w, g)))
+            g.addmv_(self._u[:r].T, self._x[:r], alpha=-1.0)  # torch: honours set_num_threads
+        gn = g.numpy()
+        gn *= sig  # g = P w
+        alpha, scale = self._finish(w, p, g, float(np.dot(w.numpy(), gn)))
         # P_new = scale (P - g gᵀ/α) = scale σ (P_b - Uᵀ U - u uᵀ), u = g / √(α σ) (α, σ > 0)
-        torch.mul(g, 1.0 / math.sqrt(alpha * sig), out=self._u[r])
+        np.multiply(gn, 1.0 / math.sqrt(alpha * sig), out=self._u[r].numpy())
         self._end_step(sig * scale)
 
     def _step_sqrt(self, w: Tensor, p: Tensor) -> None:
