@@ -79,6 +79,16 @@ _MAX_RANGE_OFFSET = 1e6
 _MAX_EXTRAPOLATION = 1e6
 
 
+_is_functorch_wrapped_fn = getattr(
+    getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None
+)
+
+
+def _is_functorch_wrapped(t: Tensor) -> bool:
+    """Whether ``t`` is a ``torch.func`` transform's wrapper (vmap, grad, jacrev, ...)."""
+    return _is_functorch_wrapped_fn is not None and bool(_is_functorch_wrapped_fn(t))
+
+
 def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     """Row-wise Kronecker product: ``[(..., n_1), (..., n_2), ...] -> (..., n_1 · n_2 · ...)``.
 
@@ -101,7 +111,12 @@ _SMALL_FORWARD = 2048
 _BLOCK_MIN_K = 81
 # Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
 _BLOCK_CHUNK = 1024
+# Samples per chunk of the low-rank path (measured at B = 10 000: 2048 best of 1024 ... 10 000).
+_LOWRANK_CHUNK = 2048
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
+# The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
+# share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
+_LOWRANK_MAX_SHARE = 1.0
 _FMA_MAX_ND = 9
 _TABLE_COLS = 7  # per joint: φ (3, zero-padded), φ' (3), 1
 _ONE = 6  # flat table position of a constant 1 (joint 0's last column)
@@ -316,6 +331,8 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
         self._eval_cache: dict[tuple[torch.dtype, torch.device], _EvalConstants] = {}
         self._numpy_cache: dict[torch.dtype, SmallEvaluator] = {}
+        # (key of the control net's version, factors or None): see _lowrank_factors
+        self._lowrank_cache: tuple[tuple[Any, ...], tuple[Tensor, Tensor] | None] | None = None
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
         n_ctrl = math.prod(self.sizes)
         check_memory(
@@ -763,6 +780,138 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 jac_out[s0 : s0 + bc, lo:hi] = od[:, 1:]
         return value_out, jac_out.transpose(1, 2)  # (B, out), (B, out, d)
 
+    def _lowrank_factors(self) -> tuple[Tensor, Tensor] | None:
+        """The rank-revealing split ``G (N_a, N_b · out) = U_r V_r`` if it is exact to the
+        rounding level of the module's dtype and cheap enough; else ``None``. Cached per
+        version of the control net (an in-place update or a new tensor recomputes it).
+
+        ``G`` viewed as ``(N_a, N_b · out)`` (groups A, B of the few-kernel path) has the SVD
+        ``Σ_i s_i u_i v_iᵀ`` (float64). The rank ``r`` is the smallest with
+        ``(Σ_{i>r} s_i²)^½ ≤ ε ||G||_F``, ``ε`` the unit round-off of the module's dtype
+        (float32: 6e-8; float64: 1.1e-16), so the discarded part changes an output by at most
+        ``ε ||w(θ)||₂ ||G||_F`` (Cauchy-Schwarz; the dense evaluation's own rounding is of the
+        order ``ε Σ_i |w_i| |G_i|``). Returns ``(U_r diag(s), V_r permuted to (N_b, r · out))``
+        in the module's dtype, or ``None`` when ``r`` exceeds the rank at which the factored
+        contraction stops being cheaper (``r · ((1 + d_a) N_a + (1 + d_b) N_b · out) ≥
+        N · out``, one forward GEMM: the block path needs three). A rigid chain's full-pose
+        (or position) KB-Map fitted from exact data has rank ≤ 12 at this cut in float32; a
+        net fitted from noisy data is full rank and keeps the dense paths.
+        """
+        net = self.control_net
+        key = (net._version, net.data_ptr(), net.dtype, net.device, tuple(net.shape))
+        if self._lowrank_cache is not None and self._lowrank_cache[0] == key:
+            return self._lowrank_cache[1]
+        d, out = self.n_joints, self.out_features
+        na, nb = math.prod(self.sizes[: self._split]), math.prod(self.sizes[self._split :])
+        da, db = self._split, d - self._split
+        per_rank = (1 + da) * na + (1 + db) * nb * out
+        max_rank = int(_LOWRANK_MAX_SHARE * na * nb * out / per_rank)
+        factors: tuple[Tensor, Tensor] | None = None
+        if 1 <= max_rank < min(na, nb * out):
+            g64 = net.detach().to(device="cpu", dtype=torch.float64).reshape(na, nb * out)
+            u, sv, vh = torch.linalg.svd(g64, full_matrices=False)
+            eps = torch.finfo(net.dtype).eps / 2  # unit round-off
+            # tail[r] = (Σ_{i ≥ r} s_i²)^½ (the Frobenius norm of what rank r discards)
+            tail = sv.pow(2).flip(0).cumsum(0).flip(0).sqrt()
+            tol = eps * float(tail[0]) if tail.numel() else 0.0
+            keep = int((tail > tol).sum())  # tail is non-increasing
+            if 1 <= keep <= max_rank and bool(torch.isfinite(sv).all()):
+                ua = (u[:, :keep] * sv[:keep]).T.contiguous()  # (r, N_a)
+                vb = vh[:keep].reshape(keep, nb, out).permute(0, 2, 1).reshape(keep * out, nb)
+                factors = (
+                    ua.to(dtype=net.dtype, device=net.device),
+                    vb.contiguous().to(dtype=net.dtype, device=net.device),
+                )
+        self._lowrank_cache = (key, factors)
+        return factors
+
+    def _contract_lowrank(
+        self, theta: Tensor, factors: tuple[Tensor, Tensor], chunk: int | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Value ``(B, out)`` and Jacobian ``(B, out, d)`` through ``G = U_r V_r`` (see
+        :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
+
+        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample,
+        ``f = sᵀ M``; ``∂f/∂θ_k = (U_rᵀ F_A'_k)ᵀ M`` for group A and ``sᵀ (V_r F_B'_k)`` for
+        group B. Two GEMMs (``K = N_a`` with ``(1 + d_a)`` rows per sample, ``K = N_b`` with
+        ``(1 + d_b)``), then ``r`` fused multiply-adds over the batch. The Khatri-Rao rows of
+        each group (value and derivative rows) are prefix/suffix products.
+        """
+        c = self._eval_constants(theta.dtype, theta.device)
+        ua, vb = factors
+        r = ua.shape[0]
+        bsz, d, out = theta.shape[0], self.n_joints, self.out_features
+        da, db, na, nb = c.da, c.db, c.na, c.nb
+        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
+        x = self._features_x(theta, c)
+        value_out = theta.new_empty(bsz, out)
+        jac_out = theta.new_empty(bsz, out, d)
+        for s0 in range(0, bsz, step):
+            xc = x[s0 : s0 + step]
+            bc = xc.shape[0]
+            table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
+            phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+            dphis = [
+                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
+                for k in range(d)
+            ]
+            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + d_a, chunk)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + d_b, chunk)
+            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + da, bc)
+            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + db, bc).transpose(1, 2)
+            # acc (1 + d, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
+            acc = theta.new_empty(1 + d, out, bc)
+            acc_a, acc_b = acc[: 1 + da], acc[1 + da :]
+            torch.mul(sa[0][:, None, :], mb[0, 0][None], out=acc_a)
+            torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
+            for i in range(1, r):
+                acc_a.addcmul_(sa[i][:, None, :], mb[i, 0][None])
+                acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
+            value_out[s0 : s0 + bc] = acc[0].T
+            jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
+        return value_out, jac_out
+
+    @staticmethod
+    def _kr_rows_t(
+        phis: Sequence[Tensor], dphis: Sequence[Tensor], lo: int, hi: int, bc: int
+    ) -> Tensor:
+        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``,
+        row 0 the value ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j``
+        (prefix ⊗ ``φ'`` ⊗ suffix products)."""
+        n = hi - lo
+        if n == 0:
+            return phis[0].new_ones(1, 1, bc)
+        prefix: list[Tensor | None] = [None] * (n + 1)  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
+        for j in range(n):
+            p, f = prefix[j], phis[lo + j]
+            prefix[j + 1] = f if p is None else _kr_t(p, f)
+        suffix: list[Tensor | None] = [None] * (n + 1)  # suffix[j] = φ_{lo+j} ⊗ ... ⊗ φ_{hi-1}
+        for j in range(n - 1, 0, -1):
+            s_, f = suffix[j + 1], phis[lo + j]
+            suffix[j] = f if s_ is None else _kr_t(f, s_)
+        value = prefix[n]
+        assert value is not None
+        ng = value.shape[0]
+        rows = value.new_empty(ng, 1 + n, bc)
+        rows[:, 0] = value
+        for j in range(n):
+            p, s_, f = prefix[j], suffix[j + 1], dphis[lo + j]
+            row = f if p is None else _kr_t(p, f)
+            if s_ is None:
+                rows[:, 1 + j] = row
+            else:  # the last product written in place (no temporary)
+                torch.mul(row[:, None, :], s_[None], out=rows[:, 1 + j].view(-1, s_.shape[0], bc))
+        return rows
+
+    def _lowrank_eligible(self, theta: Tensor) -> bool:
+        """The factored path needs no autograd graph (its factors are constants) and runs
+        outside ``torch.compile`` / ``torch.func`` (it caches an SVD)."""
+        if torch.is_grad_enabled() and (theta.requires_grad or self.control_net.requires_grad):
+            return False
+        if torch.compiler.is_compiling() or torch.jit.is_tracing():
+            return False
+        return type(theta) is Tensor and not _is_functorch_wrapped(theta)
+
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
 
@@ -771,7 +920,11 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         :meth:`_contract_reference` and ``torch.func.jacrev``.
         """
         bsz = theta.shape[0]
-        if with_jacobian and bsz > _SMALL_BATCH:
+        if with_jacobian and bsz > _SMALL_BATCH and self.n_joints >= 2:
+            if self._lowrank_eligible(theta):
+                factors = self._lowrank_factors()
+                if factors is not None:
+                    return self._contract_lowrank(theta, factors)
             if self._eval_constants(theta.dtype, theta.device).blocks is not None:
                 return self._contract_blocks(theta)
         if not with_jacobian and bsz > _SMALL_FORWARD:
