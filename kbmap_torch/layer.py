@@ -30,6 +30,16 @@ dense features and ``torch.func.jacrev`` in float64):
   dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~2x below peak) and the
   block's derivative rows, in chunks of 1024 samples; see :meth:`KBMapLayer._contract_blocks`.
   Its floor is the GEMMs: 3 forward GEMMs (d = 7) at ~110 GFLOP/s float32 on one core.
+* *low-rank* (Jacobian at B > 512 when no autograd graph is recorded, outside
+  ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
+  unit round-off of the module's dtype (SVD in float64, cached per version of the net; see
+  :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
+  Jacobian are contracted through the factors: per sample ``s = U_rᵀ [F_A; F_A']`` and
+  ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
+  ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
+  fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
+  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time): 19 ms vs 28 ms for the
+  block path and 49 ms for pytorch-kinematics' Jacobian in the same process (load ~5).
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -852,8 +862,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
             phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
             dphis = [
-                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
-                for k in range(d)
+                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]] for k in range(d)
             ]
             rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + d_a, chunk)
             rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + d_b, chunk)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from reference import box
+from reference import box, dh_fk, pose12
 
 import kbmap_torch.layer as layer_mod
 from kbmap_torch import KBMapLayer
@@ -135,3 +135,139 @@ def test_gradients_flow_through_the_chunked_block_path() -> None:
         assert layer.control_net.grad is not None
         grads.append(layer.control_net.grad.clone())
     assert torch.allclose(grads[0], grads[1], rtol=0, atol=1e-10)
+
+
+# ----------------------------------------------------------------------------- low-rank path
+PANDA_DH = {  # the Franka Panda's modified-DH numbers written as a standard-DH test chain
+    "a": [0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088, 0.0],
+    "d": [0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.107],
+    "alpha": [
+        -torch.pi / 2,
+        torch.pi / 2,
+        torch.pi / 2,
+        -torch.pi / 2,
+        torch.pi / 2,
+        torch.pi / 2,
+        0.0,
+    ],
+}
+
+
+def _chain_pose(q: torch.Tensor) -> torch.Tensor:
+    return pose12(dh_fk(q, PANDA_DH["a"], PANDA_DH["d"], PANDA_DH["alpha"]))
+
+
+def _low_rank_layer(types: str, out: int, rank: int, prismatic: str = "affine") -> KBMapLayer:
+    """A float64 layer whose net is exactly ``U V`` at the A|B cut (rank ``rank``)."""
+    layer = _layer(types, out, prismatic)
+    c = layer._eval_constants(F64, torch.device("cpu"))
+    u = torch.randn(c.na, rank, generator=gen(7), dtype=F64)
+    v = torch.randn(rank, c.nb * out, generator=gen(8), dtype=F64)
+    with torch.no_grad():
+        layer.control_net.copy_((u @ v).reshape(-1, out))
+    return layer
+
+
+def _factors(layer: KBMapLayer) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(U_r diag(s))ᵀ (r, N_a)`` and ``V_r`` as ``(r · out, N_b)``, from a plain SVD."""
+    c = layer._eval_constants(layer.dtype, torch.device("cpu"))
+    out = layer.out_features
+    g = layer.control_net.detach().reshape(c.na, c.nb * out)
+    u, s, vh = torch.linalg.svd(g, full_matrices=False)
+    r = int((s > 1e-9 * s[0]).sum())
+    vb = vh[:r].reshape(r, c.nb, out).permute(0, 2, 1).reshape(r * out, c.nb)
+    return (u[:, :r] * s[:r]).T.contiguous(), vb.contiguous()
+
+
+@pytest.mark.parametrize(
+    ("types", "out", "prismatic"),
+    [
+        ("RRRRRRR", 12, "affine"),
+        ("RRPRRRR", 12, "quadratic"),
+        ("PRRRRP", 3, "affine"),
+        ("RR", 5, "affine"),
+    ],
+)
+def test_low_rank_path_equals_the_literal_contraction(types: str, out: int, prismatic: str) -> None:
+    layer = _low_rank_layer(types, out, rank=3, prismatic=prismatic)
+    theta = _inputs(types, 29, seed=4)
+    with torch.no_grad():
+        v_ref, j_ref = layer._contract_reference(theta, True)
+    factors = _factors(layer)
+    assert factors[0].shape[0] == 3
+    scale = max(1.0, float(j_ref.abs().max()), float(v_ref.abs().max()))
+    for chunk in (None, 1, 6, 29, 64):
+        v, j = layer._contract_lowrank(theta, factors, chunk=chunk)
+        assert v.shape == v_ref.shape and j.shape == j_ref.shape
+        assert torch.allclose(v, v_ref, rtol=0, atol=1e-12 * scale)
+        assert torch.allclose(j, j_ref, rtol=0, atol=1e-12 * scale)
+
+
+def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # An exact full-pose model of a rigid 7R chain has rank <= 12 at the 4|3 cut (the left
+    # factor is the first 3 rows of a product of 4 x 4 link transforms). Fitted in float64 its
+    # tail singular values are ~1e-13 of the norm: low rank at float32's rounding level (the
+    # float32 module takes the factored path) but not at float64's (it keeps the dense path).
+    theta_fit = box(2400, 7, torch.pi, gen(0))
+    model64 = KBMapLayer("R" * 7, 12, dtype=F64)
+    model64.fit_exact(theta_fit, _chain_pose(theta_fit), driver="gelsy")
+    assert model64._lowrank_factors() is None
+    model32 = KBMapLayer("R" * 7, 12, dtype=torch.float32)
+    with torch.no_grad():
+        model32.control_net.copy_(model64.control_net)
+    factors = model32._lowrank_factors()
+    assert factors is not None and factors[0].shape[0] == 12
+    assert model32._lowrank_factors() is factors  # cached while the net is unchanged
+
+    theta = box(600, 7, torch.pi, gen(1))  # B > _SMALL_BATCH
+    calls: list[str] = []
+    orig = layer_mod.KBMapLayer._contract_lowrank
+
+    def spy(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append("lowrank")
+        return orig(self, *args, **kwargs)
+
+    monkeypatch.setattr(layer_mod.KBMapLayer, "_contract_lowrank", spy)
+    with torch.no_grad():
+        v32, j32 = model32.forward_and_jacobian(theta.float())
+        vb32, jb32 = model32._contract_blocks(theta.float())
+    assert calls == ["lowrank"]
+    v_ref, j_ref = model64._contract_reference(theta, True)
+    v_true = _chain_pose(theta)
+    j_true = torch.func.vmap(torch.func.jacrev(_chain_pose))(theta)
+    assert torch.allclose(v_ref, v_true, rtol=0, atol=1e-9)
+    assert torch.allclose(j_ref, j_true, rtol=0, atol=1e-8)
+    # Exactness does not drop: within 2x of the dense float32 path's own rounding error.
+    for got, dense, ref in ((v32, vb32, v_ref), (j32, jb32, j_ref)):
+        err = float((got.double() - ref).abs().max())
+        dense_err = float((dense.double() - ref).abs().max())
+        assert 0 < dense_err < 1e-5
+        assert err <= 2 * dense_err
+    # With an autograd graph to record (the net requires grad), the dense path runs.
+    calls.clear()
+    v_g, _ = model32.forward_and_jacobian(theta.float())
+    assert calls == [] and v_g.requires_grad
+
+
+def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> None:
+    model = _layer("RRRRRRR", 12)  # a random (full-rank) net
+    model32 = model.to(torch.float32)
+    assert model32._lowrank_factors() is None
+    theta = _inputs("RRRRRRR", 530, seed=9).float()
+    low = _low_rank_layer("RRRRRRR", 12, rank=2)
+    with torch.no_grad():
+        model32.control_net.copy_(low.control_net)  # an in-place change: new version
+        factors = model32._lowrank_factors()
+        assert factors is not None and factors[0].shape[0] == 2
+        v, j = model32.forward_and_jacobian(theta)
+        v_ref, j_ref = low._contract_reference(theta.double(), True)
+        scale = float(j_ref.abs().max())
+        assert float((v.double() - v_ref).abs().max()) < 1e-5 * scale
+        assert float((j.double() - j_ref).abs().max()) < 1e-5 * scale
+        model32.control_net.normal_(generator=gen(3))  # full rank again
+        assert model32._lowrank_factors() is None
+        v2, j2 = model32.forward_and_jacobian(theta)
+        v2_ref, j2_ref = model32._contract_blocks(theta)
+        assert torch.equal(v2, v2_ref) and torch.equal(j2, j2_ref)
