@@ -7,7 +7,10 @@ Every candidate is timed interleaved in this process on the same chain (medians 
 repeats); the ratio column is throughput / pytorch-kinematics throughput. Anchors: pytorch-
 kinematics (always) and pinocchio (``pip install pin``, the ``bench`` extra; float64 C++, one
 call per sample in a Python loop, as a user would call it): a missing anchor is skipped with a
-note. "KB-Map pose (literal)" is the literal factorised contraction
+note. "KB-Map (dense block)" is the chunked block path (``KBMapLayer._contract_blocks``) that a
+full-rank net takes for large-batch Jacobians; "KB-Map" is the dispatched call, which takes the
+low-rank path when the net is low rank at the dtype's rounding level (printed first).
+"KB-Map pose (literal)" is the literal factorised contraction
 (``KBMapLayer._contract_reference``, the evaluation before the few-kernel and block paths),
 timed in the same run as the before/after comparison.
 """
@@ -15,6 +18,7 @@ timed in the same run as the before/after comparison.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -26,6 +30,7 @@ import torch
 
 from kbmap_torch import KBMapLayer, UnderdeterminedFitWarning
 from kbmap_torch.benchmarks import compare, format_table
+from kbmap_torch.layer import _SMALL_BATCH as SMALL_BATCH
 from kbmap_torch.robots import Robot, load
 
 
@@ -117,6 +122,12 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
             }
         except ImportError:  # pragma: no cover - the TT module is optional here
             ttm = None
+    for dtype in (torch.float32, torch.float64):
+        for outputs, layer in models.items():
+            with torch.no_grad():
+                factors = copy.deepcopy(layer).to(dtype)._lowrank_factors()
+            rank = "none (dense paths)" if factors is None else f"rank {factors[0].shape[0]}"
+            print(f"{outputs} model, {str(dtype).replace('torch.', '')}: low-rank split: {rank}")
     rows = []
     for dtype in (torch.float32, torch.float64):
         chain = robot.chain.to(dtype=dtype)
@@ -137,6 +148,10 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
                 if outputs == "pose":
                     fns["lit_pose_fk"] = lambda lay=lay, x=theta: lay._contract_reference(x, False)
                     fns["lit_pose_jac"] = lambda lay=lay, x=theta: lay._contract_reference(x, True)
+                    consts = lay._eval_constants(dtype, torch.device("cpu"))
+                    if b > SMALL_BATCH and consts.blocks is not None:
+                        # the dense path a full-rank net takes (this net may go low-rank)
+                        fns["blk_pose_jac"] = lambda lay=lay, x=theta: lay._contract_blocks(x)
                 if ttm is not None:
                     t = ttm[outputs].to(dtype)
                     fns[f"tt_{outputs}_fk"] = lambda t=t, x=theta: t(x)
@@ -148,6 +163,7 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
                     pin = res.get(f"pin_{kind}")
                     for prefix, label in (
                         ("kb", "KB-Map"),
+                        ("blk", "KB-Map (dense block)"),
                         ("lit", "KB-Map (literal)"),
                         ("tt", "TT-KB-Map"),
                     ):
