@@ -341,8 +341,8 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
         self._eval_cache: dict[tuple[torch.dtype, torch.device], _EvalConstants] = {}
         self._numpy_cache: dict[torch.dtype, SmallEvaluator] = {}
-        # (key of the control net's version, factors or None): see _lowrank_factors
-        self._lowrank_cache: tuple[tuple[Any, ...], tuple[Tensor, Tensor] | None] | None = None
+        # (copy of the control net, its factors or None): see _lowrank_factors
+        self._lowrank_cache: tuple[Tensor, tuple[Tensor, Tensor] | None] | None = None
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
         n_ctrl = math.prod(self.sizes)
         check_memory(
@@ -792,8 +792,10 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
 
     def _lowrank_factors(self) -> tuple[Tensor, Tensor] | None:
         """The rank-revealing split ``G (N_a, N_b · out) = U_r V_r`` if it is exact to the
-        rounding level of the module's dtype and cheap enough; else ``None``. Cached per
-        version of the control net (an in-place update or a new tensor recomputes it).
+        rounding level of the module's dtype and cheap enough; else ``None``. Cached with a
+        copy of the net it was computed from: a call compares the net with that copy (one
+        ``torch.equal`` over ``N · out`` entries, ~10 µs) and recomputes on any change, however
+        the net was changed (in place, ``.data`` swapped, ``load_state_dict``, ``.to()``).
 
         ``G`` viewed as ``(N_a, N_b · out)`` (groups A, B of the few-kernel path) has the SVD
         ``Σ_i s_i u_i v_iᵀ`` (float64). The rank ``r`` is the smallest with
@@ -807,18 +809,28 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         (or position) KB-Map fitted from exact data has rank ≤ 12 at this cut in float32; a
         net fitted from noisy data is full rank and keeps the dense paths.
         """
-        net = self.control_net
-        key = (net._version, net.data_ptr(), net.dtype, net.device, tuple(net.shape))
-        if self._lowrank_cache is not None and self._lowrank_cache[0] == key:
-            return self._lowrank_cache[1]
+        net = self.control_net.detach()
+        cached = self._lowrank_cache
+        if (
+            cached is not None
+            and cached[0].dtype == net.dtype
+            and cached[0].device == net.device
+            and cached[0].shape == net.shape
+            and torch.equal(cached[0], net)
+        ):
+            return cached[1]
         d, out = self.n_joints, self.out_features
         na, nb = math.prod(self.sizes[: self._split]), math.prod(self.sizes[self._split :])
         da, db = self._split, d - self._split
         per_rank = (1 + da) * na + (1 + db) * nb * out
         max_rank = int(_LOWRANK_MAX_SHARE * na * nb * out / per_rank)
         factors: tuple[Tensor, Tensor] | None = None
-        if 1 <= max_rank < min(na, nb * out):
-            g64 = net.detach().to(device="cpu", dtype=torch.float64).reshape(na, nb * out)
+        g64 = None
+        if 1 <= max_rank < min(na, nb * out) and net.device.type != "meta":
+            g64 = net.to(device="cpu", dtype=torch.float64).reshape(na, nb * out)
+            if not bool(torch.isfinite(g64).all()):
+                g64 = None  # NaN/inf in the net: the dense paths propagate them
+        if g64 is not None:
             u, sv, vh = torch.linalg.svd(g64, full_matrices=False)
             eps = torch.finfo(net.dtype).eps / 2  # unit round-off
             # tail[r] = (Σ_{i ≥ r} s_i²)^½ (the Frobenius norm of what rank r discards)
@@ -832,7 +844,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                     ua.to(dtype=net.dtype, device=net.device),
                     vb.contiguous().to(dtype=net.dtype, device=net.device),
                 )
-        self._lowrank_cache = (key, factors)
+        self._lowrank_cache = (net.clone(), factors)
         return factors
 
     def _contract_lowrank(

@@ -234,7 +234,8 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
         v32, j32 = model32.forward_and_jacobian(theta.float())
         vb32, jb32 = model32._contract_blocks(theta.float())
     assert calls == ["lowrank"]
-    v_ref, j_ref = model64._contract_reference(theta, True)
+    with torch.no_grad():
+        v_ref, j_ref = model64._contract_reference(theta, True)
     v_true = _chain_pose(theta)
     j_true = torch.func.vmap(torch.func.jacrev(_chain_pose))(theta)
     assert torch.allclose(v_ref, v_true, rtol=0, atol=1e-9)
@@ -271,3 +272,11 @@ def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> N
         v2, j2 = model32.forward_and_jacobian(theta)
         v2_ref, j2_ref = model32._contract_blocks(theta)
         assert torch.equal(v2, v2_ref) and torch.equal(j2, j2_ref)
+        # a swapped-in tensor (not an in-place change) is seen too; a NaN net keeps the dense
+        # path (its NaN propagate) and is never factored
+        model32.control_net.data = low.control_net.detach().float().clone()
+        assert model32._lowrank_factors() is not None
+        model32.control_net.data = torch.full_like(model32.control_net, float("nan"))
+        assert model32._lowrank_factors() is None
+        v3, j3 = model32.forward_and_jacobian(theta)
+        assert bool(v3.isnan().all()) and bool(j3.isnan().all())
