@@ -30,7 +30,7 @@ dense features and ``torch.func.jacrev`` in float64):
   dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~2x below peak) and the
   block's derivative rows, in chunks of 1024 samples; see :meth:`KBMapLayer._contract_blocks`.
   Its floor is the GEMMs: 3 forward GEMMs (d = 7) at ~110 GFLOP/s float32 on one core.
-* *low-rank* (Jacobian at B > 512 when no autograd graph is recorded, outside
+* *low-rank* (Jacobian at B > 512, forward at B > 2048, when no autograd graph is recorded, outside
   ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
   unit round-off of the module's dtype (SVD in float64, cached per version of the net; see
   :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
@@ -38,8 +38,9 @@ dense features and ``torch.func.jacrev`` in float64):
   ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
   ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
   fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
-  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time): 19 ms vs 28 ms for the
-  block path and 49 ms for pytorch-kinematics' Jacobian in the same process (load ~5).
+  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load ~5-7):
+  forward + Jacobian 19-21 ms vs 28-30 ms for the block path and 45-49 ms for
+  pytorch-kinematics' Jacobian; forward 5.5 ms vs 13.1 ms for the literal contraction.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -802,12 +803,15 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         ``(Σ_{i>r} s_i²)^½ ≤ ε ||G||_F``, ``ε`` the unit round-off of the module's dtype
         (float32: 6e-8; float64: 1.1e-16), so the discarded part changes an output by at most
         ``ε ||w(θ)||₂ ||G||_F`` (Cauchy-Schwarz; the dense evaluation's own rounding is of the
-        order ``ε Σ_i |w_i| |G_i|``). Returns ``(U_r diag(s), V_r permuted to (N_b, r · out))``
-        in the module's dtype, or ``None`` when ``r`` exceeds the rank at which the factored
-        contraction stops being cheaper (``r · ((1 + d_a) N_a + (1 + d_b) N_b · out) ≥
-        N · out``, one forward GEMM: the block path needs three). A rigid chain's full-pose
-        (or position) KB-Map fitted from exact data has rank ≤ 12 at this cut in float32; a
-        net fitted from noisy data is full rank and keeps the dense paths.
+        order ``ε Σ_i |w_i| |G_i|``). Returns ``((U_r diag(s))ᵀ (r, N_a), V_r (r · out, N_b))``
+        (``V_r`` rows ordered ``(rank, output)``) in the module's dtype, or ``None`` when ``r``
+        exceeds the rank at which the factored contraction stops being cheaper:
+        ``r · ((1 + d_a) N_a + (1 + d_b) N_b · out) ≤ N · out`` (one forward GEMM's MACs; the
+        block path needs three), i.e. ``r ≤ 15`` for 7 joints and 12 outputs, ``r ≤ 9`` for 3.
+        A rigid 7R chain's full-pose KB-Map fitted from exact data has rank 12 at this cut in
+        float32 (the left factor is the first 3 rows of a product of 4 x 4 link transforms) and
+        qualifies; its position model (also rank 12) does not; a net fitted from noisy data is
+        full rank and keeps the dense paths.
         """
         net = self.control_net.detach()
         cached = self._lowrank_cache
@@ -848,16 +852,21 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         return factors
 
     def _contract_lowrank(
-        self, theta: Tensor, factors: tuple[Tensor, Tensor], chunk: int | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """Value ``(B, out)`` and Jacobian ``(B, out, d)`` through ``G = U_r V_r`` (see
-        :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
+        self,
+        theta: Tensor,
+        factors: tuple[Tensor, Tensor],
+        chunk: int | None = None,
+        with_jacobian: bool = True,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Value ``(B, out)`` and (if asked) Jacobian ``(B, out, d)`` through ``G = U_r V_r``
+        (see :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
 
         With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample,
         ``f = sᵀ M``; ``∂f/∂θ_k = (U_rᵀ F_A'_k)ᵀ M`` for group A and ``sᵀ (V_r F_B'_k)`` for
         group B. Two GEMMs (``K = N_a`` with ``(1 + d_a)`` rows per sample, ``K = N_b`` with
         ``(1 + d_b)``), then ``r`` fused multiply-adds over the batch. The Khatri-Rao rows of
-        each group (value and derivative rows) are prefix/suffix products.
+        each group (value and derivative rows) are prefix/suffix products. Value only:
+        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``.
         """
         c = self._eval_constants(theta.dtype, theta.device)
         ua, vb = factors
@@ -867,41 +876,53 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
         x = self._features_x(theta, c)
         value_out = theta.new_empty(bsz, out)
-        jac_out = theta.new_empty(bsz, out, d)
+        jac_out = theta.new_empty(bsz, out, d) if with_jacobian else None
+        ja, jb = (da, db) if with_jacobian else (0, 0)  # derivative rows per group
         for s0 in range(0, bsz, step):
             xc = x[s0 : s0 + step]
             bc = xc.shape[0]
             table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
             phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
-            dphis = [
-                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]] for k in range(d)
-            ]
-            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + d_a, chunk)
-            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + d_b, chunk)
-            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + da, bc)
-            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + db, bc).transpose(1, 2)
-            # acc (1 + d, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
-            acc = theta.new_empty(1 + d, out, bc)
-            acc_a, acc_b = acc[: 1 + da], acc[1 + da :]
+            dphis = None
+            if with_jacobian:
+                dphis = [
+                    table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
+                    for k in range(d)
+                ]
+            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + j_a, chunk)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + j_b, chunk)
+            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + ja, bc)
+            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + jb, bc).transpose(1, 2)
+            # acc (1 + j_a + j_b, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
+            acc = theta.new_empty(1 + ja + jb, out, bc)
+            acc_a, acc_b = acc[: 1 + ja], acc[1 + ja :]
             torch.mul(sa[0][:, None, :], mb[0, 0][None], out=acc_a)
-            torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
+            if jb:
+                torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
             for i in range(1, r):
                 acc_a.addcmul_(sa[i][:, None, :], mb[i, 0][None])
-                acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
+                if jb:
+                    acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
             value_out[s0 : s0 + bc] = acc[0].T
-            jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
+            if jac_out is not None:
+                jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
         return value_out, jac_out
 
     @staticmethod
     def _kr_rows_t(
-        phis: Sequence[Tensor], dphis: Sequence[Tensor], lo: int, hi: int, bc: int
+        phis: Sequence[Tensor], dphis: Sequence[Tensor] | None, lo: int, hi: int, bc: int
     ) -> Tensor:
         """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``,
         row 0 the value ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j``
-        (prefix ⊗ ``φ'`` ⊗ suffix products)."""
+        (prefix ⊗ ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
         n = hi - lo
         if n == 0:
             return phis[0].new_ones(1, 1, bc)
+        if dphis is None:
+            only = phis[lo]
+            for k in range(lo + 1, hi):
+                only = _kr_t(only, phis[k])
+            return only.view(-1, 1, bc)
         prefix: list[Tensor | None] = [None] * (n + 1)  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
         for j in range(n):
             p, f = prefix[j], phis[lo + j]
@@ -948,6 +969,11 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                     return self._contract_lowrank(theta, factors)
             if self._eval_constants(theta.dtype, theta.device).blocks is not None:
                 return self._contract_blocks(theta)
+        if not with_jacobian and bsz > _SMALL_FORWARD and self.n_joints >= 2:
+            if self._lowrank_eligible(theta):
+                factors = self._lowrank_factors()
+                if factors is not None:
+                    return self._contract_lowrank(theta, factors, with_jacobian=False)
         if not with_jacobian and bsz > _SMALL_FORWARD:
             # Large value-only batches: the literal contraction (batch-major Khatri-Rao rows,
             # one GEMM) was measured faster than the few-kernel gather here (iiwa14, B = 4096

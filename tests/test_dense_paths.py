@@ -198,9 +198,12 @@ def test_low_rank_path_equals_the_literal_contraction(types: str, out: int, pris
     scale = max(1.0, float(j_ref.abs().max()), float(v_ref.abs().max()))
     for chunk in (None, 1, 6, 29, 64):
         v, j = layer._contract_lowrank(theta, factors, chunk=chunk)
+        assert j is not None
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
         assert torch.allclose(v, v_ref, rtol=0, atol=1e-12 * scale)
         assert torch.allclose(j, j_ref, rtol=0, atol=1e-12 * scale)
+        v_only, none = layer._contract_lowrank(theta, factors, chunk=chunk, with_jacobian=False)
+        assert none is None and torch.allclose(v_only, v_ref, rtol=0, atol=1e-12 * scale)
 
 
 def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
@@ -221,6 +224,7 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     assert factors is not None and factors[0].shape[0] == 12
     assert model32._lowrank_factors() is factors  # cached while the net is unchanged
 
+    monkeypatch.setattr(layer_mod, "_SMALL_FORWARD", 300)  # the forward's dispatch too
     theta = box(600, 7, torch.pi, gen(1))  # B > _SMALL_BATCH
     calls: list[str] = []
     orig = layer_mod.KBMapLayer._contract_lowrank
@@ -232,8 +236,9 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     monkeypatch.setattr(layer_mod.KBMapLayer, "_contract_lowrank", spy)
     with torch.no_grad():
         v32, j32 = model32.forward_and_jacobian(theta.float())
+        f32 = model32(theta.float())
         vb32, jb32 = model32._contract_blocks(theta.float())
-    assert calls == ["lowrank"]
+    assert calls == ["lowrank", "lowrank"]
     with torch.no_grad():
         v_ref, j_ref = model64._contract_reference(theta, True)
     v_true = _chain_pose(theta)
@@ -241,7 +246,7 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     assert torch.allclose(v_ref, v_true, rtol=0, atol=1e-9)
     assert torch.allclose(j_ref, j_true, rtol=0, atol=1e-8)
     # Exactness does not drop: within 2x of the dense float32 path's own rounding error.
-    for got, dense, ref in ((v32, vb32, v_ref), (j32, jb32, j_ref)):
+    for got, dense, ref in ((v32, vb32, v_ref), (f32, vb32, v_ref), (j32, jb32, j_ref)):
         err = float((got.double() - ref).abs().max())
         dense_err = float((dense.double() - ref).abs().max())
         assert 0 < dense_err < 1e-5
@@ -249,7 +254,7 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     # With an autograd graph to record (the net requires grad), the dense path runs.
     calls.clear()
     v_g, _ = model32.forward_and_jacobian(theta.float())
-    assert calls == [] and v_g.requires_grad
+    assert calls == [] and v_g.requires_grad and model32(theta.float()).requires_grad
 
 
 def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> None:
