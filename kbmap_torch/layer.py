@@ -32,7 +32,7 @@ dense features and ``torch.func.jacrev`` in float64):
   Its floor is the GEMMs: 3 forward GEMMs (d = 7) at ~110 GFLOP/s float32 on one core.
 * *low-rank* (Jacobian at B > 512, forward at B > 2048, when no autograd graph is recorded, outside
   ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
-  unit round-off of the module's dtype (SVD in float64, cached per version of the net; see
+  unit round-off of the module's dtype (float64 range finder + SVD, cached per net; see
   :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
   Jacobian are contracted through the factors: per sample ``s = U_rᵀ [F_A; F_A']`` and
   ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
@@ -798,9 +798,11 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         ``torch.equal`` over ``N · out`` entries, ~10 µs) and recomputes on any change, however
         the net was changed (in place, ``.data`` swapped, ``load_state_dict``, ``.to()``).
 
-        ``G`` viewed as ``(N_a, N_b · out)`` (groups A, B of the few-kernel path) has the SVD
-        ``Σ_i s_i u_i v_iᵀ`` (float64). The rank ``r`` is the smallest with
-        ``(Σ_{i>r} s_i²)^½ ≤ ε ||G||_F``, ``ε`` the unit round-off of the module's dtype
+        ``G`` viewed as ``(N_a, N_b · out)`` (groups A, B of the few-kernel path), in float64,
+        is projected on an orthonormal ``Q (N_a, r_max + 4)`` spanning ``G Ω`` (refused if
+        the residual ``G - Q Qᵀ G`` exceeds the tolerance below) and ``Qᵀ G`` has the SVD
+        ``Σ_i s_i u_i v_iᵀ``. The rank ``r`` is the smallest with
+        ``(Σ_{i>r} s_i² + ||G - Q Qᵀ G||²_F)^½ ≤ ε ||G||_F``, ``ε`` the unit round-off of the module's dtype
         (float32: 6e-8; float64: 1.1e-16), so the discarded part changes an output by at most
         ``ε ||w(θ)||₂ ||G||_F`` (Cauchy-Schwarz; the dense evaluation's own rounding is of the
         order ``ε Σ_i |w_i| |G_i|``). Returns ``((U_r diag(s))ᵀ (r, N_a), V_r (r · out, N_b))``
@@ -835,12 +837,28 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             if not bool(torch.isfinite(g64).all()):
                 g64 = None  # NaN/inf in the net: the dense paths propagate them
         if g64 is not None:
-            u, sv, vh = torch.linalg.svd(g64, full_matrices=False)
             eps = torch.finfo(net.dtype).eps / 2  # unit round-off
-            # tail[r] = (Σ_{i ≥ r} s_i²)^½ (the Frobenius norm of what rank r discards)
-            tail = sv.pow(2).flip(0).cumsum(0).flip(0).sqrt()
-            tol = eps * float(tail[0]) if tail.numel() else 0.0
-            keep = int((tail > tol).sum())  # tail is non-increasing
+            norm = float(torch.linalg.matrix_norm(g64))
+            tol = eps * norm
+            # Randomised range finder first (Halko et al. 2011): project G on the range of
+            # G Ω (Ω Gaussian, fixed seed, max_rank + 4 columns). A net of higher rank leaves a
+            # residual above tol and is refused at the cost of two thin GEMMs and a QR instead
+            # of an SVD of G (1.7 ms for 7 joints, 100 ms for 10); the SVD then runs on the
+            # small projection. The residual counts as discarded (in the tail below).
+            k = min(max_rank + 4, na)
+            omega = torch.randn(
+                nb * out, k, generator=torch.Generator().manual_seed(0), dtype=g64.dtype
+            )
+            q = torch.linalg.qr(g64 @ omega).Q  # (N_a, k)
+            proj = q.T @ g64  # (k, N_b · out)
+            resid = float(torch.linalg.matrix_norm(g64 - q @ proj))
+            keep = 0
+            if resid <= tol:
+                ub, sv, vh = torch.linalg.svd(proj, full_matrices=False)
+                u = q @ ub
+                # tail[r] = (Σ_{i ≥ r} s_i² + resid²)^½: all that rank r discards (Frobenius)
+                tail = (sv.pow(2).flip(0).cumsum(0).flip(0) + resid**2).sqrt()
+                keep = int((tail > tol).sum())  # tail is non-increasing
             if 1 <= keep <= max_rank and bool(torch.isfinite(sv).all()):
                 ua = (u[:, :keep] * sv[:keep]).T.contiguous()  # (r, N_a)
                 vb = vh[:keep].reshape(keep, nb, out).permute(0, 2, 1).reshape(keep * out, nb)
