@@ -34,9 +34,10 @@ from ._common import (
     initial_configs,
     pose_step_terms,
 )
+from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
-from ._seeds import seed_first_restart
+from ._seeds import seed_restarts
 from ._small import run_small, solve_small_np
 from ._surrogate import tt_twin
 
@@ -187,7 +188,9 @@ class DampedLeastSquaresIK(TaskMixin):
         lim = self.limits
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
         if q0 is None:
-            seed_first_restart(self, task, lim, q_init, self.batching.seeds)
+            seed_restarts(
+                self, task, lim, q_init, self.batching.seeds, self.batching.seeded_restarts
+            )
         q_all = q_init.clone()
         loops = 0
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
@@ -210,7 +213,10 @@ class DampedLeastSquaresIK(TaskMixin):
             else:
                 twin = chk.twin
                 margin = (2.0 * chk.pos_diff, 2.0 * chk.rot_diff)
-                loops, ran = self._run(task, lim, q_init, q_all, failures, twin, *margin)
+                loops, ran = self._run(
+                    task, lim, q_init, q_all, failures, twin, *margin,
+                    polar_steps=chk.polar_steps(self.rot_tol),
+                )  # fmt: skip
         return finish(
             self.model,
             task,
@@ -234,9 +240,11 @@ class DampedLeastSquaresIK(TaskMixin):
         model: Any,
         pos_margin: float,
         rot_margin: float,
+        polar_steps: int = 2,
     ) -> tuple[int, Tensor]:
         """The iterations on ``model`` (the solver's model or its TT twin, whose tolerances
-        are reduced by the margins); writes every restart's final ``q`` into ``q_all``.
+        are reduced by the margins; ``polar_steps``: Newton-Schulz steps of its rotation
+        block); writes every restart's final ``q`` into ``q_all``.
         Returns the iterations and which restarts were started ``(n R,)`` bool."""
         n, big_r, d = q_init.shape
         bt, stop = self.batching, self.stopping
@@ -247,6 +255,7 @@ class DampedLeastSquaresIK(TaskMixin):
         ctx.model = model
         ctx.pos_tol = self.pos_tol - pos_margin
         ctx.rot_tol = self.rot_tol - rot_margin
+        ctx.polar_steps = polar_steps
         s = ctx.launch(
             torch.arange(n, device=q_init.device).repeat_interleave(c),
             torch.arange(c, device=q_init.device).repeat(n),
@@ -284,7 +293,9 @@ class DampedLeastSquaresIK(TaskMixin):
             failures += (~ok & ~s.fresh & s.live).sum()
             q_try = lim.project(s.q + dq)
         f_try, j_try = evaluate(ctx.model, q_try)
-        e_try, je_try, ep_try, er_try = pose_step_terms(f_try, j_try, s.y, s.rot)
+        e_try, je_try, ep_try, er_try = pose_step_terms(
+            f_try, j_try, s.y, s.rot, ctx.polar_steps
+        )
         cost_try = (e_try * e_try * ctx.w).sum(-1)
         # a NaN cost compares False: never accepted, so no NaN reaches q
         accept = ok & (cost_try < s.cost) & s.live
@@ -338,6 +349,8 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     """``(Δq (m, d), ok (m,))``: the damped step with the active set (zero where not ok)."""
     if ctx.dual3:
         return _damped_step_dual3(s, ctx)
+    if s.q.shape[0] >= BATCH_LAST_ROWS * max(1, s.q.element_size() // 4):
+        return _damped_step_batch_last(s, ctx)
     lim = ctx.lim
     jw = s.je * ctx.w[:, None]
     a_mat = s.je.mT @ jw  # (m, d, d) JᵀWJ
@@ -361,6 +374,31 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
         dq = sol_r[:, :, 0] * free
     else:
         ok = info == 0
+    ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
+    return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
+
+
+def _damped_step_batch_last(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
+    """:func:`_damped_step` for a large batch: the same system and active set, built and
+    solved batch-last (``_ldl.py``: vectorised ``LDLᵀ`` instead of one LU per slot)."""
+    lim = ctx.lim
+    h, g = gauss_newton_terms(s.je, ctx.w, s.e)  # (d, d, m), (d, m)
+    diag = h.diagonal(dim1=0, dim2=1)  # (m, d), a view of h
+    floor = ctx.floor + ctx.rel_floor * diag.amax(dim=-1, keepdim=True)
+    diag.add_(s.lam[:, None] * diag + floor)
+    x, ok = ldl_solve(h, g)
+    dq = x.T
+    if lim.bounded:
+        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
+            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
+        )
+        free = (~held).to(dq.dtype)
+        free_t = free.T
+        h_r = h * (free_t[:, None, :] * free_t[None, :, :])
+        h_r.diagonal(dim1=0, dim2=1).add_(1.0 - free)
+        x_r, ok_r = ldl_solve(h_r, g * free_t)
+        ok = ok & ok_r
+        dq = x_r.T * free
     ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
     return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
 
@@ -461,6 +499,7 @@ class _Context:
         self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
         self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
         self.pos_tol, self.rot_tol = solver.pos_tol, solver.rot_tol
+        self.polar_steps = 2  # Newton-Schulz steps of the model's rotation block
 
     def launch(self, t: Tensor, r: Tensor, stride: int | Tensor) -> _Slots:
         """Fresh slots for targets ``t`` and restarts ``r`` (``(k,)`` each)."""
