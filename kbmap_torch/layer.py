@@ -975,8 +975,10 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
 
-        Dispatches to the few-kernel path (small batches, any Jacobian-free call) or the block
-        path (large batches with the Jacobian, ``d >= 6``). Both are tested against
+        Dispatches to the low-rank path (large batches of a net that is low rank at the
+        dtype's rounding level, no autograd graph; :meth:`_lowrank_factors`), else the block
+        path (large batches with the Jacobian, ``d >= 6``), the literal contraction (large
+        value-only batches) or the few-kernel path. All are tested against
         :meth:`_contract_reference` and ``torch.func.jacrev``.
         """
         bsz = theta.shape[0]
