@@ -122,8 +122,10 @@ _SMALL_FORWARD = 2048
 _BLOCK_MIN_K = 81
 # Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
 _BLOCK_CHUNK = 1024
-# Samples per chunk of the low-rank path (measured at B = 10 000: 2048 best of 1024 ... 10 000).
-_LOWRANK_CHUNK = 2048
+# Samples per chunk of the low-rank path. Measured at B = 10 000 (panda pose, float32, 1 thread,
+# shared machine, load 3.5-7): 1024 and 2048 within 10 % of each other (which wins depends on
+# the load), 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
+_LOWRANK_CHUNK = 1024
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
 # The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
 # share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
