@@ -38,9 +38,9 @@ dense features and ``torch.func.jacrev`` in float64):
   ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
   ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
   fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
-  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load ~5-7):
-  forward + Jacobian 19-21 ms vs 28-30 ms for the block path and 45-49 ms for
-  pytorch-kinematics' Jacobian; forward 5.5 ms vs 13.1 ms for the literal contraction.
+  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load 0.9):
+  forward + Jacobian 17.3 ms vs 24.5 ms for the block path and 40.0 ms for
+  pytorch-kinematics' Jacobian; forward 5.3 ms vs 12.6 ms for the literal contraction.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
