@@ -42,6 +42,12 @@ __all__ = ["SMALL_NUMPY_BATCH", "SmallEvaluator", "numpy_eligible"]
 # arithmetic, not dispatch, dominates and torch's kernels win (measured: scripts/bench_core.py).
 SMALL_NUMPY_BATCH = 32
 
+# OpenBLAS (numpy's BLAS) runs a GEMM on one thread below 65536 · 4 multiply-adds
+# (``SMP_THRESHOLD_MIN · GEMM_MULTITHREAD_THRESHOLD`` in its gemm interface); such a product
+# costs ~2 µs in numpy against ~4 µs through torch (``from_numpy`` + ``mm`` + ``numpy``).
+# Larger ones go through torch, whose GEMM follows ``torch.set_num_threads``.
+_NUMPY_GEMM_MACS = 65536 * 4
+
 _is_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
 
 
@@ -49,16 +55,17 @@ def numpy_eligible(theta: Any, net: Tensor, d: int) -> bool:
     """Whether ``theta`` may take the numpy path of a module with control net ``net``: a plain
     CPU tensor ``(B, d)`` of the net's dtype, ``1 ≤ B ≤ SMALL_NUMPY_BATCH``, no autograd graph
     to record, not under ``torch.compile`` or a ``torch.func`` transform."""
+    # (cheapest tests first: this runs on every small call)
     if type(theta) is not Tensor or theta.dim() != 2:
         return False
-    b = theta.shape[0]
-    if not (0 < b <= SMALL_NUMPY_BATCH) or theta.shape[1] != d:
+    b, dd = theta.shape
+    if not (0 < b <= SMALL_NUMPY_BATCH) or dd != d:
         return False
-    if theta.dtype != net.dtype or theta.device.type != "cpu" or net.device.type != "cpu":
+    if theta.dtype != net.dtype or not (theta.is_cpu and net.is_cpu):
         return False
     if torch.is_grad_enabled() and (theta.requires_grad or net.requires_grad):
         return False
-    if torch.compiler.is_compiling() or torch.jit.is_tracing() or theta.is_neg():
+    if theta.is_neg() or torch.compiler.is_compiling() or torch.jit.is_tracing():
         return False
     return not (_is_wrapped is not None and _is_wrapped(theta))
 
@@ -103,6 +110,7 @@ class SmallEvaluator:
         self.dtype = self.weight_t.dtype
         self._net_key: tuple[int, tuple[int, ...]] | None = None
         self._g: Tensor | None = None  # (N_a, N_b · out), a view of the parameter
+        self._g_np: np.ndarray | None = None  # the same memory as a numpy array
 
     def valid(self, th: np.ndarray) -> bool:
         """Finite, and the prismatic joints within the validation range (else: torch path)."""
@@ -119,14 +127,17 @@ class SmallEvaluator:
         key = (net.data_ptr(), net.stride())
         if self._net_key != key or self._g is None:
             self._g = net.detach().view(self.na, self.nb * self.out)
+            self._g_np = self._g.numpy()
             self._net_key = key
         return self._g
 
-    @staticmethod
-    def _gemm(a: np.ndarray, g: Tensor) -> np.ndarray:
-        """``a (M, N_a) @ G`` by torch: its GEMM follows ``torch.set_num_threads`` (numpy's
-        OpenBLAS would start its own threads above ~2.6e5 multiply-adds, which on a busy
-        machine costs milliseconds)."""
+    def _gemm(self, a: np.ndarray, g: Tensor) -> np.ndarray:
+        """``a (M, N_a) @ G``: in numpy below OpenBLAS's threading threshold (one thread, no
+        torch round trip), else by torch, whose GEMM follows ``torch.set_num_threads`` (numpy's
+        OpenBLAS would start its own threads, which on a busy machine costs milliseconds)."""
+        g_np = self._g_np
+        if g_np is not None and a.shape[0] * a.shape[1] * g_np.shape[1] < _NUMPY_GEMM_MACS:
+            return a @ g_np
         return torch.mm(torch.from_numpy(np.ascontiguousarray(a)), g).numpy()
 
     def evaluate(
@@ -157,8 +168,10 @@ class SmallEvaluator:
         g = self._net(net)
         na, nb, out = self.na, self.nb, self.out
         if not with_jacobian:
-            ta = self._gemm(rows[:, :na], g).reshape(bsz, nb, out)
-            return (rows[:, None, na : na + nb] @ ta)[:, 0], None
+            ta = self._gemm(rows[:, :na], g)
+            if bsz == 1:  # plain 2-D products (a batched matmul costs ~1 µs more)
+                return rows[:, na : na + nb] @ ta.reshape(nb, out), None
+            return (rows[:, None, na : na + nb] @ ta.reshape(bsz, nb, out))[:, 0], None
         da, db = self.da, self.db
         off = (1 + da) * na
         # One GEMM for group A's value and derivative rows: [F_A; F_A'] @ G -> (B, 1 + d_a, N_b, out)
@@ -166,6 +179,12 @@ class SmallEvaluator:
         t_all = self._gemm(rows[:, :off].reshape(bsz * (1 + da), na), g)
         t_all = t_all.reshape(bsz, 1 + da, nb, out)
         rows_b = rows[:, off:].reshape(bsz, 1 + db, nb)
+        if bsz == 1:
+            vb1 = rows_b[0] @ t_all[0, 0]  # (1 + d_b, out): value, then group-B derivatives
+            jac1 = np.empty((d, out), dtype=vb1.dtype)
+            jac1[:da] = rows_b[0, 0] @ t_all[0, 1:]  # F_B · (F_A' @ G): (d_a, out)
+            jac1[da:] = vb1[1:]
+            return vb1[None, 0], jac1.T[None]
         vb = rows_b @ t_all[:, 0]  # (B, 1 + d_b, out): value, then group-B derivatives
         jac_a = (rows_b[:, None, :1] @ t_all[:, 1:])[:, :, 0]  # F_B · (F_A' @ G): (B, d_a, out)
         jac = np.concatenate([jac_a, vb[:, 1:]], axis=1).transpose(0, 2, 1)

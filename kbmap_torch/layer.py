@@ -830,13 +830,14 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         """The small-batch inference path (:mod:`kbmap_torch._small_eval`), or ``None`` when
         ``theta`` is not eligible (autograd, a large batch, ...) or fails the validation (the
         torch path then raises the error)."""
-        if not numpy_eligible(theta, self.control_net, len(self.joint_types)):
+        net = self.control_net
+        if not numpy_eligible(theta, net, len(self.joint_types)):
             return None
-        ev = self._numpy_evaluator()
-        th = theta.detach().numpy()
+        ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
+        th = theta.detach().numpy() if theta.requires_grad else theta.numpy()
         if self.validate and not ev.valid(th):
             return None
-        value, jac = ev.evaluate(th, self.control_net, with_jacobian)
+        value, jac = ev.evaluate(th, net, with_jacobian)
         return torch.from_numpy(value), (torch.from_numpy(jac) if jac is not None else None)
 
     def forward(self, theta: Tensor) -> Tensor:
