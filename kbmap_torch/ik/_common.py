@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -273,11 +274,9 @@ class Task:
                 "(..., 3) for position-only IK"
             )
         self.k = self.y.shape[1]
-        w = [position_weight] * 3 + [orientation_weight / 2.0] * (self.k - 3)
-        self.weight = torch.tensor(w, dtype=dtype, device=device)
-        # weights of the geometric residual [Δp; log(R* R̂ᵀ)] used by the DLS step
-        wg = [position_weight] * 3 + ([orientation_weight] * 3 if self.rot is not None else [])
-        self.weight_geometric = torch.tensor(wg, dtype=dtype, device=device)
+        self.weight, self.weight_geometric = _weights(
+            float(position_weight), float(orientation_weight), self.k, dtype, device
+        )
         self.n = self.y.shape[0]
 
     @property
@@ -312,9 +311,28 @@ class Task:
         return err_pos, geodesic_angle(r, rot_t)
 
 
+@functools.lru_cache(maxsize=64)
+def _weights(
+    position_weight: float, orientation_weight: float, k: int, dtype: torch.dtype,
+    device: torch.device,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """``(weight (k,), weight_geometric (3 or 6,))`` of :class:`Task`: built once per
+    weights, residual size, dtype and device (two ``torch.tensor`` calls are a third of a
+    one-target Task's cost); read-only for every user."""
+    w = [position_weight] * 3 + [orientation_weight / 2.0] * (k - 3)
+    # weights of the geometric residual [Δp; log(R* R̂ᵀ)] used by the DLS step
+    wg = [position_weight] * 3 + ([orientation_weight] * 3 if k > 3 else [])
+    return (
+        torch.tensor(w, dtype=dtype, device=device),
+        torch.tensor(wg, dtype=dtype, device=device),
+    )
+
+
 def _check_poses(flat: Tensor) -> None:
     """``ValueError`` unless every ``flat (N, 4, 4)`` is finite, has the bottom row
     ``[0, 0, 0, 1]`` and a proper rotation block (one host sync when all is well)."""
+    if flat.shape[0] == 1 and flat.device.type == "cpu" and _one_pose_fine(flat[0].tolist()):
+        return  # one CPU pose (a latency call): the same test on Python floats
     rot = flat[:, :3, :3]
     eye = torch.eye(3, dtype=flat.dtype, device=flat.device)
     ortho = (rot.mT @ rot - eye).abs().amax(dim=(-2, -1))
@@ -337,6 +355,26 @@ def _check_poses(flat: Tensor) -> None:
             f"(max |RᵀR - I| = {float(ortho.max()):.3g})"
         )
     raise ValueError("targets: a target rotation has det <= 0 (a reflection)")
+
+
+def _one_pose_fine(m: list[list[float]]) -> bool:
+    """:func:`_check_poses`' test for one ``4 x 4`` pose as nested lists (12 µs of torch
+    operators become ~3 µs of float arithmetic): ``max |RᵀR - I|``, ``max |bottom row -
+    [0, 0, 0, 1]|`` within ``_ROTATION_TOL`` and ``det R > 0``; NaN fails every comparison."""
+    (a, b, c, _), (d, e, f, _), (g, h, i, _), row = m
+    tol = _ROTATION_TOL
+    ortho = (
+        abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+        abs(c * c + f * f + i * i - 1.0), abs(a * b + d * e + g * h),
+        abs(a * c + d * f + g * i), abs(b * c + e * f + h * i),
+    )  # fmt: skip
+    if not all(x <= tol for x in ortho):
+        return False
+    if not (abs(row[0]) <= tol and abs(row[1]) <= tol and abs(row[2]) <= tol):
+        return False
+    if not abs(row[3] - 1.0) <= tol:
+        return False
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0
 
 
 def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:

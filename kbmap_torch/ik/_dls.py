@@ -37,7 +37,7 @@ from ._common import (
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._seeds import seed_first_restart
-from ._small import run_small, solve_small_np
+from ._small import run_small, solve_small_lean
 from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
@@ -185,6 +185,11 @@ class DampedLeastSquaresIK(TaskMixin):
     def _solve(self, task: Task, q0: Any) -> IKResult:
         n, big_r = task.n, self.num_restarts
         lim = self.limits
+        small = n > 0 and n * big_r <= self.batching.small_rows
+        if small:  # the numpy route (a CPU KBMapLayer): restarts, seed, loop and finish
+            res = solve_small_lean(self, task, lim, q0)
+            if res is not None:
+                return res
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
         if q0 is None:
             seed_first_restart(self, task, lim, q_init, self.batching.seeds)
@@ -193,10 +198,7 @@ class DampedLeastSquaresIK(TaskMixin):
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
         twin: Any = None
         ran: Tensor | None = None
-        if n and n * big_r <= self.batching.small_rows:
-            res = solve_small_np(self, task, lim, q_init, warm=q0 is not None)
-            if res is not None:  # the numpy route (a CPU KBMapLayer), finish included
-                return res
+        if small:
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
         elif n:

@@ -44,10 +44,11 @@ from torch import Tensor
 from .. import so3
 from .._small_eval import SMALL_NUMPY_BATCH
 from ..layer import KBMapLayer
-from ._common import IKResult, JointLimits, Task, pose_step_terms
+from ._common import IKResult, JointLimits, Task, initial_configs, pose_step_terms
 from ._model import evaluate
+from ._seeds import _bank
 
-__all__ = ["run_small", "solve_small_np"]
+__all__ = ["run_small", "solve_small_lean", "solve_small_np"]
 
 
 def run_small(
@@ -376,6 +377,104 @@ def solve_small_np(
         return None
     prob = _NpProblem(solver.model, task, lim)
     qi = q_init.detach().cpu().numpy().astype(prob.dtype)
+    return _solve_np(solver, prob, task, qi, warm)
+
+
+def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
+    """:func:`solve_small_np` from the warm start ``q0`` (or ``None``) instead of the restart
+    table: the restarts of :func:`~kbmap_torch.ik._common.initial_configs` (the same values:
+    the uniform draw of a fresh generator seeded with the solver's seed is cached per limits,
+    seed and shape; ``q0`` projected into the limits) and, without ``q0``, the seed bank's
+    nearest configuration as the first restart (:func:`~kbmap_torch.ik._seeds.seed_first_restart`
+    on numpy copies of the bank, cached beside it), all in numpy: the one-target call
+    costs no torch operator outside the model's control net view. A ``q0`` that is not a
+    finite CPU tensor of the right shape takes :func:`initial_configs` (its checks raise the
+    errors). ``None`` when the numpy route does not apply."""
+    n, big_r, d = task.n, solver.num_restarts, lim.n_joints
+    if n == 0 or not _numpy_route(solver.model, n * big_r):
+        return None
+    prob = _NpProblem(solver.model, task, lim)
+    qi = _uniform_restarts(lim, n, big_r, solver.seed).astype(prob.dtype)  # a fresh copy
+    if q0 is not None:
+        want = tuple(task.batch) + (d,)
+        q0n = None
+        if (
+            type(q0) is Tensor
+            and q0.is_cpu
+            and tuple(q0.shape) == want
+            and q0.is_floating_point()
+            and not q0.is_neg()
+        ):
+            q0n = q0.detach().numpy().reshape(n, d)
+            if not np.isfinite(q0n).all():
+                q0n = None
+        if q0n is None:  # the general conversion and its errors
+            q_t = initial_configs(lim, n, big_r, solver.seed, q0, task.batch)
+            qi = q_t.numpy().astype(prob.dtype)
+        else:
+            qi[:, 0] = prob.project(q0n.astype(lim_np_dtype(lim)))
+    elif solver.batching.seeds > 0:
+        _seed_np(solver, task, lim, qi)
+    return _solve_np(solver, prob, task, qi, q0 is not None)
+
+
+def lim_np_dtype(lim: JointLimits) -> Any:
+    """The numpy dtype of the limits' (the model's) dtype."""
+    return np.float32 if lim.dtype == torch.float32 else np.float64
+
+
+# The uniform restarts of initial_configs: a function of the limits, the seed and the shape
+# only (a fresh generator per call), so they are drawn once; JointLimits are immutable.
+_UNIFORM: weakref.WeakKeyDictionary[JointLimits, dict[tuple[int, int, int], np.ndarray]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _uniform_restarts(lim: JointLimits, n: int, big_r: int, seed: int) -> np.ndarray:
+    """``(n, R, d)`` read-only: ``lim.sample((n, R), Generator().manual_seed(seed))``."""
+    per = _UNIFORM.setdefault(lim, {})
+    key = (seed, n, big_r)
+    hit = per.get(key)
+    if hit is None:
+        if len(per) >= 16:  # many shapes: keep the cache small
+            per.clear()
+        gen = torch.Generator(device=lim.device)
+        gen.manual_seed(int(seed))
+        hit = per[key] = lim.sample((n, big_r), gen).cpu().numpy()
+        hit.setflags(write=False)
+    return hit
+
+
+def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
+    """:func:`~kbmap_torch.ik._seeds.seed_first_restart` on ``qi (N, R, d)`` in numpy (same
+    bank, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, first minimum)."""
+    q_b, f_b = _bank(solver, lim, solver.batching.seeds)
+    if q_b.shape[0] == 0:
+        return
+    w = task.weight
+    wkey = (task.k, tuple(w.tolist()))
+    # numpy copies of the bank (scaled outputs, their squared norms, configurations), cached on
+    # the solver beside the bank: valid while the bank is the same tensor (a rebuilt bank is a
+    # new one) and the task's weights are the same
+    hit = getattr(solver, "_seed_bank_np", None)
+    if hit is None or hit[0] is not q_b or hit[1] != wkey:
+        sw = w.sqrt()
+        b = f_b[:, : task.k] * sw
+        hit = (q_b, wkey, b.numpy(), (b * b).sum(-1).numpy(), q_b.numpy())
+        solver._seed_bank_np = hit
+    _, _, b_np, bb_np, qb_np = hit
+    a = task.y.numpy() * np.sqrt(w.numpy())  # (N, k)
+    dist = bb_np[None] - 2.0 * (a @ b_np.T).astype(bb_np.dtype)
+    if qi.shape[1] > 1:
+        qi[:, 1:] = qi[:, :-1].copy()
+    qi[:, 0] = qb_np[dist.argmin(axis=-1)]
+
+
+def _solve_np(
+    solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: bool
+) -> IKResult:
+    """:func:`solve_small_np` on the restart table ``qi (n, R, d)`` (the model's dtype)."""
+    n, big_r, d = qi.shape
     out = np.array(qi)
     loops = failures = 0
     todo = None
