@@ -24,6 +24,8 @@ Shapes follow the library's idiom: any leading batch dims ``...``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import roma
 import torch
@@ -197,6 +199,8 @@ _SHEPPERD_NP: dict[int, np.ndarray] = {}
 def log_fast_np(m: np.ndarray) -> np.ndarray:
     """numpy twin of :func:`log_fast`: a flat float32/float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``
     (computed in ``m``'s dtype)."""
+    if m.shape[0] == 1:  # one matrix (the IK's tracking loop): the same formula on floats
+        return np.array([_log_one(m.reshape(9).tolist())], dtype=m.dtype)
     key = m.dtype.itemsize  # (dtype.name is a slow Python property)
     shep = _SHEPPERD_NP.get(key)
     if shep is None:
@@ -221,3 +225,32 @@ def log_fast_np(m: np.ndarray) -> np.ndarray:
         2.0 / np.maximum(qw, 1e-30),
     )
     return qv * scale
+
+
+def _log_one(m: list[float]) -> list[float]:
+    """:func:`log_fast_np` of one row-major ``3 x 3`` matrix on Python floats (~3 µs against
+    ~18 µs of numpy calls): Shepperd's candidate rows of :func:`_shepperd_map` written out, the
+    best-conditioned one (first largest diagonal, as ``argmax``), ``w >= 0``, the same scale."""
+    if not all(map(math.isfinite, m)):  # the batched product spreads NaN to every entry
+        return [math.nan] * 3
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    diag = (
+        1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22,
+        1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22,
+    )  # fmt: skip
+    best = max(range(4), key=diag.__getitem__)
+    a, b, c = m21 - m12, m02 - m20, m10 - m01  # K[0, 1:] (w-x, w-y, w-z)
+    e, f, g = m10 + m01, m02 + m20, m12 + m21  # K[1, 2], K[1, 3], K[2, 3]
+    row = (
+        (diag[0], a, b, c), (a, diag[1], e, f), (b, e, diag[2], g), (c, f, g, diag[3]),
+    )[best]  # fmt: skip
+    s = 1.0 / math.sqrt(max(4.0 * diag[best], 0.01))
+    qw, qx, qy, qz = row[0] * s, row[1] * s, row[2] * s, row[3] * s
+    if qw < 0:  # w >= 0: angle in [0, π]
+        qw, qx, qy, qz = -qw, -qx, -qy, -qz
+    vn = math.sqrt(qx * qx + qy * qy + qz * qz)
+    if vn > 1e-12:
+        scale = 2.0 * math.atan2(vn, qw) / max(vn, 1e-30)
+    else:
+        scale = 2.0 / max(qw, 1e-30)
+    return [qx * scale, qy * scale, qz * scale]

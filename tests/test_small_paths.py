@@ -191,6 +191,17 @@ def test_so3_numpy_twins_match_the_torch_helpers():
     got32 = so3.log_fast_np(r.float().numpy())  # float32 in, float32 out
     assert got32.dtype == np.float32
     np.testing.assert_allclose(got32, so3.log_fast(r.float()).numpy(), rtol=0, atol=2e-5)
+    # one matrix at a time (the Python-float branch) against the batched numpy and torch ones
+    for dt, tol in ((np.float64, 1e-12), (np.float32, 2e-6)):
+        rr = r.numpy().astype(dt)
+        one = np.concatenate([so3.log_fast_np(rr[i : i + 1]) for i in range(rr.shape[0])])
+        assert one.dtype == dt
+        np.testing.assert_allclose(one, so3.log_fast_np(rr), rtol=0, atol=tol)
+        np.testing.assert_allclose(one, so3.log_fast(torch.from_numpy(rr)).numpy(), atol=tol)
+    bad = r[:1].numpy().copy()
+    bad[0, 0, 1] = math.nan
+    assert np.isnan(so3.log_fast_np(bad)).all()
+    assert bool(torch.isnan(so3.log_fast(torch.from_numpy(bad))).all())
     m = r + 1e-3 * torch.randn(r.shape, generator=g, dtype=F64)
     for it in (1, 2, 3):
         np.testing.assert_allclose(

@@ -50,6 +50,16 @@ from ._seeds import _bank
 
 __all__ = ["run_small", "solve_small_lean", "solve_small_np"]
 
+# numpy's LAPACK gufuncs behind np.linalg.solve / det, called directly: ~1 µs against the
+# wrappers' ~5-7 µs of Python checks (a singular system gives NaN instead of an exception).
+try:
+    from numpy.linalg import _umath_linalg
+
+    _SOLVE1: Any = _umath_linalg.solve1
+    _det3: Any = _umath_linalg.det
+except (ImportError, AttributeError):  # pragma: no cover - a numpy without them
+    _SOLVE1, _det3 = None, np.linalg.det
+
 
 def run_small(
     solver: Any, task: Task, lim: JointLimits, q_init: Tensor, q_all: Tensor, warm: bool
@@ -350,20 +360,31 @@ class _NpProblem:
         return e, j_e, err_pos, err_rot, (e * e * self.w).sum(axis=-1)
 
 
+def _solve_nan(h: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``x (..., d)`` with ``h (..., d, d) x = g (..., d)`` (LU); a singular system gives a
+    NaN row (``torch.linalg.solve_ex``'s non-zero ``info``: a failed solve), the others are
+    unaffected. Call under ``np.errstate(invalid="ignore")``."""
+    if _SOLVE1 is not None:
+        return _SOLVE1(h, g)  # type: ignore[no-any-return]
+    if h.ndim == 2:  # pragma: no cover - the fallback
+        try:
+            return np.linalg.solve(h, g)
+        except np.linalg.LinAlgError:
+            return np.full_like(g, math.nan)
+    out = np.full_like(g, math.nan)  # pragma: no cover - the fallback
+    for i in range(h.shape[0]):  # pragma: no cover
+        try:
+            out[i] = np.linalg.solve(h[i], g[i])
+        except np.linalg.LinAlgError:
+            pass
+    return out
+
+
 def _solve_batched(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(solution (m, d), failed (m,))`` of ``h (m, d, d) x = g (m, d)`` (LU); a singular row
     fails alone (``torch.linalg.solve_ex``'s ``info``)."""
-    try:
-        return np.linalg.solve(h, g[:, :, None])[:, :, 0], np.zeros(h.shape[0], dtype=bool)
-    except np.linalg.LinAlgError:
-        sol = np.zeros_like(g)
-        bad = np.zeros(h.shape[0], dtype=bool)
-        for i in range(h.shape[0]):
-            try:
-                sol[i] = np.linalg.solve(h[i], g[i])
-            except np.linalg.LinAlgError:
-                bad[i] = True
-        return sol, bad
+    sol = _solve_nan(h, g)
+    return sol, ~np.isfinite(sol).all(axis=-1)
 
 
 def solve_small_np(
@@ -531,7 +552,7 @@ def _finish_np(
         m = f[:, 3:12].reshape(-1, 3, 3)
         r = so3.polar_newton_schulz_np(m, iterations=3)
         off = np.abs(r.swapaxes(-1, -2) @ r - _EYE3).max(axis=(-2, -1))
-        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(np.linalg.det(r) > 0)
+        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(_det3(r) > 0)
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
             r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
@@ -598,11 +619,8 @@ def _np_lean_one(
                 g = jw.T @ e[0]  # JᵀWe (d,)
                 diag = a_mat.diagonal().copy()
                 a_mat[diag_i, diag_i] += lam * diag + (dmp.floor + rel_floor * diag.max())
-                ok = True
-                try:
-                    dq = np.linalg.solve(a_mat, g)
-                except np.linalg.LinAlgError:
-                    ok, dq = False, g
+                dq = _solve_nan(a_mat, g)  # NaN: a failed solve
+                ok = bool(np.isfinite(dq).all())
                 if ok and prob.bounded:
                     q0 = q[0]
                     held = ((q0 <= prob.lo_b) & (dq < 0)) | ((q0 >= prob.hi_b) & (dq > 0))
@@ -610,12 +628,10 @@ def _np_lean_one(
                         free = (~held).astype(q.dtype)
                         h_r = a_mat * (free[:, None] * free[None, :])
                         h_r[diag_i, diag_i] += 1.0 - free
-                        try:
-                            dq = np.linalg.solve(h_r, g * free) * free
-                        except np.linalg.LinAlgError:
-                            ok = False
+                        dq = _solve_nan(h_r, g * free) * free
+                        ok = bool(np.isfinite(dq).all())
                 it += 1
-                if not (ok and np.isfinite(dq).all()):
+                if not ok:
                     fails += 1
                     lam, stall = lam * dmp.increase, stall + 1  # a rejected step
                     continue
