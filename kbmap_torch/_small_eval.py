@@ -160,7 +160,7 @@ class SmallEvaluator:
         table_t = self.weight_t @ x_t.reshape(2 * d, bsz)  # (7d, B)
         table_t += self.bias_col
         idx = self.index_jac if with_jacobian else self.index_val
-        factors = np.take(table_t, idx, axis=0)  # (n_factors, L, B)
+        factors = table_t.take(idx, axis=0)  # (n_factors, L, B)
         rows_t = factors[0] * factors[1] if len(factors) > 1 else factors[0].copy()
         for f in factors[2:]:
             rows_t *= f

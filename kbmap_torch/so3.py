@@ -187,6 +187,8 @@ def log_fast(m: Tensor) -> Tensor:
 
 def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
     """numpy twin of :func:`polar_newton_schulz`: ``m (..., 3, 3) -> (..., 3, 3)``."""
+    if m.ndim == 3 and m.shape[0] == 1:  # one matrix: 2-D products cost half a batched one
+        return polar_newton_schulz_np(m[0], iterations)[None]
     x = m
     for _ in range(iterations):
         x = 1.5 * x - 0.5 * (x @ (x.swapaxes(-1, -2) @ x))

@@ -331,7 +331,7 @@ class _NpProblem:
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
-        out = np.clip(q, self.clamp_lo, self.clamp_hi)
+        out = np.minimum(np.maximum(q, self.clamp_lo), self.clamp_hi)  # (np.clip: 2 µs more)
         if self.any_wrap:
             wrapped = np.remainder(q - self.wrap_lo, 2.0 * math.pi) + self.wrap_lo
             out = np.where(self.wrap, wrapped, out)
@@ -543,7 +543,7 @@ def _finish_np(
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     flat = q_all.reshape(-1, d)
     f, _ = prob.ev.evaluate(flat, prob.net, False)
-    y = np.repeat(task.y.detach().cpu().numpy().astype(dt), big_r, axis=0)
+    y = np.repeat(prob.y, big_r, axis=0) if big_r > 1 else prob.y
     e_p = f[:, :3] - y[:, :3]
     ep = np.sqrt((e_p * e_p).sum(axis=-1))
     if task.rot is None:
@@ -556,7 +556,8 @@ def _finish_np(
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
             r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
-        rot_t = np.repeat(task.rot.detach().cpu().numpy().astype(dt), big_r, axis=0)
+        assert prob.rot is not None
+        rot_t = np.repeat(prob.rot, big_r, axis=0) if big_r > 1 else prob.rot
         diff = (r - rot_t).reshape(-1, 9)
         dist = np.sqrt((diff * diff).sum(axis=-1))
         er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
