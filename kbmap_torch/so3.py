@@ -209,14 +209,11 @@ def log_fast_np(m: np.ndarray) -> np.ndarray:
         tdt = torch.float32 if key == 4 else torch.float64
         shep = _SHEPPERD_NP[key] = _shepperd_map(tdt, torch.device("cpu")).numpy()
     b = m.shape[0]
-    mv = np.empty((b, 10), dtype=shep.dtype)
-    mv[:, 0] = 1.0
-    mv[:, 1:] = m.reshape(b, 9)
-    cand = (mv @ shep).reshape(b, 4, 4)  # row i: 4 q_i q
+    cand = (m.reshape(b, 9) @ shep[1:] + shep[0]).reshape(b, 4, 4)  # row i: 4 q_i q
     diag4 = cand.reshape(b, 16)[:, ::5]  # 4 q_i²
     best = diag4.argmax(axis=-1)  # the largest |q_i|: best conditioned
-    rows = np.arange(b)
-    quat = cand[rows, best] / np.sqrt(np.maximum(4.0 * diag4[rows, best], 0.01))[:, None]
+    # (the largest diagonal entry is the max: a reduction instead of a second gather)
+    quat = cand[np.arange(b), best] / np.sqrt(np.maximum(4.0 * diag4.max(axis=-1), 0.01))[:, None]
     quat = np.where(quat[:, :1] < 0, -quat, quat)  # w >= 0: angle in [0, π]
     qv, qw = quat[:, 1:], quat[:, :1]
     vn = np.sqrt((qv * qv).sum(axis=-1, keepdims=True))

@@ -721,13 +721,16 @@ def _np_lean(
             e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
             accept = accept & (cost_t < cost)
             rel = (cost - cost_t) / cost
-            a1 = accept[:, None]
-            q = np.where(a1, q_try, q)
-            e = np.where(a1, e_t, e)
-            je = np.where(a1[:, :, None], je_t, je)
-            ep = np.where(accept, ep_t, ep)
-            er = np.where(accept, er_t, er)
-            cost = np.where(accept, cost_t, cost)
+            if accept.all():  # every row stepped (all restarts running): no masks needed
+                q, e, je, ep, er, cost = q_try, e_t, je_t, ep_t, er_t, cost_t
+            else:
+                a1 = accept[:, None]
+                q = np.where(a1, q_try, q)
+                e = np.where(a1, e_t, e)
+                je = np.where(a1[:, :, None], je_t, je)
+                ep = np.where(accept, ep_t, ep)
+                er = np.where(accept, er_t, er)
+                cost = np.where(accept, cost_t, cost)
             lam = np.where(accept, np.maximum(lam * dmp.decrease, lam_min), lam * dmp.increase)
             stall = np.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
             it += 1
