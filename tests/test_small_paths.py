@@ -19,6 +19,8 @@ import torch
 from kbmap_torch import KBMapLayer, so3
 from kbmap_torch._small_eval import SMALL_NUMPY_BATCH
 from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _small
+from kbmap_torch.ik._common import initial_configs
+from kbmap_torch.ik._seeds import seed_first_restart
 from kbmap_torch.robots import dh_urdf, load, load_urdf
 
 F64 = torch.float64
@@ -328,3 +330,72 @@ def test_ik_numpy_route_on_a_shipped_arm_float32():
         t = robot.fk(res.q[None].double())
         ep = torch.linalg.vector_norm(t[0, :3, 3] - robot.fk(q[k : k + 1])[0, :3, 3])
         assert float(ep) < 5e-3  # true chain, learned-model error on top of 1 mm
+
+
+def test_ik_lean_route_restarts_seed_and_q0_checks(arm5, models5, monkeypatch):
+    """The numpy route builds its own restart table (cached uniform draw, the seed bank's
+    nearest configuration, q0 projected): the same table as initial_configs + the torch seed,
+    and the same input errors."""
+    model = models5["pose"]
+    q_true = _uniform(arm5, 3, 63)
+    targets = arm5.fk(q_true)
+    for seeds in (0, 256):
+        kw = dict(num_restarts=6, seed=9, batching=Batching(seeds=seeds),
+                  stopping=Stopping(max_iterations=30))  # fmt: skip
+        fast = DampedLeastSquaresIK(model, joint_limits=arm5, **kw)
+        got = [fast.solve(targets[k]) for k in range(3)]
+        warm = [fast.solve(targets[k], q_true[k] + 0.01) for k in range(3)]
+        with monkeypatch.context() as mp:
+            _torch_route(mp)
+            ref = [fast.solve(targets[k]) for k in range(3)]
+            warm_ref = [fast.solve(targets[k], q_true[k] + 0.01) for k in range(3)]
+        lim = fast.limits
+        for k in range(3):  # the restart tables, against initial_configs (+ the torch seed)
+            task = fast.task(targets[k])
+            for q0 in (None, q_true[k] + 0.01):
+                want = initial_configs(lim, 1, 6, fast.seed, q0, task.batch)
+                if q0 is None:
+                    seed_first_restart(fast, task, lim, want, seeds)
+                prob = _small._NpProblem(model, task, lim)
+                table = _small.restart_table(fast, task, lim, prob.project, q0)
+                assert table.dtype == np.float64
+                np.testing.assert_array_equal(table, want.numpy())
+        for a, b in zip(got + warm, ref + warm_ref, strict=True):
+            torch.testing.assert_close(a.q_all, b.q_all, rtol=0, atol=1e-7)
+            assert torch.equal(a.converged_all, b.converged_all)
+        for w in warm:
+            assert bool(w.converged_all[0]) and torch.equal(w.q, w.q_all[0])
+    # q0 given as a list, in another dtype, or out of the limits: the general conversion
+    q0 = q_true[0] + 0.01
+    base = fast.solve(targets[0], q0)
+    for other in (q0.tolist(), q0.float()):
+        res = fast.solve(targets[0], other)
+        torch.testing.assert_close(res.q, base.q, rtol=0, atol=1e-6)
+    far = q0.clone()
+    far[0] = 10.0  # outside [-2.5, 2.5]: projected onto the bound, as initial_configs does
+    res = fast.solve(targets[0], far)
+    assert int(fast.limits.violations(res.q_all).sum()) == 0
+    # bad q0: the same errors as the general path
+    with pytest.raises(ValueError, match="q0"):
+        fast.solve(targets[0], q0[:3])
+    bad = q0.clone()
+    bad[1] = math.nan
+    with pytest.raises(ValueError, match="q0"):
+        fast.solve(targets[0], bad)
+    with pytest.raises(TypeError, match="q0"):
+        fast.solve(targets[0], torch.zeros(5, dtype=torch.long))
+    # bad targets: the one-pose check on floats defers to the full check for the message
+    t_bad = targets[0].clone()
+    t_bad[3, 3] = 2.0
+    with pytest.raises(ValueError, match="bottom row"):
+        fast.solve(t_bad)
+    t_refl = targets[0].clone()
+    t_refl[:3, 0] *= -1.0
+    with pytest.raises(ValueError, match="det"):
+        fast.solve(t_refl)
+    t_nan = targets[0].clone()
+    t_nan[0, 3] = math.nan
+    with pytest.raises(ValueError, match="targets"):
+        fast.solve(t_nan)
+    with pytest.raises(ValueError, match="targets"):  # a batch: the torch check
+        fast.solve(torch.stack([targets[0], t_nan]))

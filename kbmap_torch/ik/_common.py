@@ -339,6 +339,7 @@ def _check_poses(flat: Tensor) -> None:
     off_row = (flat[:, 3, :] - eye.new_tensor([0.0, 0.0, 0.0, 1.0])).abs().amax(dim=-1)
     det = torch.linalg.det(rot)
     fine = (ortho <= _ROTATION_TOL) & (off_row <= _ROTATION_TOL) & (det > 0)
+    fine &= torch.isfinite(flat[:, :3, 3]).all(dim=-1)  # the translation (no other test sees it)
     if bool(fine.all()):  # NaN fails every comparison: caught here too
         return
     check_finite(flat, "targets")
@@ -359,9 +360,12 @@ def _check_poses(flat: Tensor) -> None:
 
 def _one_pose_fine(m: list[list[float]]) -> bool:
     """:func:`_check_poses`' test for one ``4 x 4`` pose as nested lists (12 µs of torch
-    operators become ~3 µs of float arithmetic): ``max |RᵀR - I|``, ``max |bottom row -
-    [0, 0, 0, 1]|`` within ``_ROTATION_TOL`` and ``det R > 0``; NaN fails every comparison."""
-    (a, b, c, _), (d, e, f, _), (g, h, i, _), row = m
+    operators become ~3 µs of float arithmetic): a finite translation, ``max |RᵀR - I|`` and
+    ``max |bottom row - [0, 0, 0, 1]|`` within ``_ROTATION_TOL``, ``det R > 0``; NaN fails
+    every comparison."""
+    (a, b, c, x), (d, e, f, y), (g, h, i, z), row = m
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return False
     tol = _ROTATION_TOL
     ortho = (
         abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),

@@ -415,7 +415,18 @@ def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKRe
     if n == 0 or not _numpy_route(solver.model, n * big_r):
         return None
     prob = _NpProblem(solver.model, task, lim)
-    qi = _uniform_restarts(lim, n, big_r, solver.seed).astype(prob.dtype)  # a fresh copy
+    qi = restart_table(solver, task, lim, prob.project, q0)
+    return _solve_np(solver, prob, task, qi, q0 is not None)
+
+
+def restart_table(
+    solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any
+) -> np.ndarray:
+    """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
+    ``seed_first_restart``, in numpy (``project``: the limits' projection on arrays)."""
+    n, big_r, d = task.n, solver.num_restarts, lim.n_joints
+    dt = lim_np_dtype(lim)
+    qi = _uniform_restarts(lim, n, big_r, solver.seed).astype(dt)  # a fresh copy
     if q0 is not None:
         want = tuple(task.batch) + (d,)
         q0n = None
@@ -430,13 +441,12 @@ def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKRe
             if not np.isfinite(q0n).all():
                 q0n = None
         if q0n is None:  # the general conversion and its errors
-            q_t = initial_configs(lim, n, big_r, solver.seed, q0, task.batch)
-            qi = q_t.numpy().astype(prob.dtype)
+            qi = initial_configs(lim, n, big_r, solver.seed, q0, task.batch).numpy().astype(dt)
         else:
-            qi[:, 0] = prob.project(q0n.astype(lim_np_dtype(lim)))
+            qi[:, 0] = project(q0n.astype(dt))
     elif solver.batching.seeds > 0:
         _seed_np(solver, task, lim, qi)
-    return _solve_np(solver, prob, task, qi, q0 is not None)
+    return qi
 
 
 def lim_np_dtype(lim: JointLimits) -> Any:
