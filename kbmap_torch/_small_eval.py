@@ -17,7 +17,10 @@ constants and of the control net, and returns torch tensors (``torch.from_numpy`
 
 ``W, b, index`` are the layer's ``_EvalConstants`` (one definition for both paths); the
 computation runs in the module's dtype, as the torch path does (float32 stays float32).
-Cost: ~12 numpy calls for the value, ~20 with the Jacobian, whatever ``d``.
+Cost: ~12 numpy calls for the value, ~20 with the Jacobian, whatever ``d``; the ``@ G``
+product runs in numpy below OpenBLAS's single-thread limit (``2^18`` multiply-adds: the value
+up to ``B = 9`` and the Jacobian at ``B = 1`` for 7 joints), else through torch; at ``B = 1``
+the contractions are plain 2-D products (a stacked matmul of one matrix costs ~1 µs more).
 
 Freshness: the control net is read through a numpy view sharing its memory, re-taken when the
 parameter's storage (``data_ptr``) or strides change; nothing derived from its values is

@@ -17,13 +17,22 @@ damping, counters and acceptance test as Python scalars (no masks at all). Opera
 call beside the general loop's: ``scripts/bench_ik.py`` (latency rows).
 
 On a CPU :class:`~kbmap_torch.KBMapLayer` (of at most ``SMALL_NUMPY_BATCH`` rows) the whole
-solve runs in numpy (:func:`solve_small_np`: :func:`_np_lean_one` / :func:`_np_lean`, then the
-result as ``finish`` builds it): the model through its numpy evaluator
-(:mod:`kbmap_torch._small_eval`), the residual (rotation log by
-:func:`kbmap_torch.so3.log_fast_np`), the damped ``d x d`` solve and the projection in the
-model's dtype, as in the torch loop; a numpy call costs ~0.5-1 µs against a torch operator's
-2-5 µs. Same rules, tested against the torch loop and the general loop
-(``tests/test_small_paths.py``); any other model keeps the torch loop.
+solve runs in numpy (:func:`solve_small_lean`, called by ``solve`` before any restart table
+is built: :func:`restart_table`, then :func:`_np_lean_one` / :func:`_np_lean`, then the
+result as ``finish`` builds it): the restarts (the uniform draw of ``initial_configs`` cached
+per limits, seed and shape, since a fresh generator makes it a constant; ``q0`` projected; the
+seed bank's nearest configuration from numpy copies of the bank), the model through its numpy
+evaluator (:mod:`kbmap_torch._small_eval`), the residual (rotation log by
+:func:`kbmap_torch.so3.log_fast_np`, on Python floats for one row), the damped ``d x d`` solve
+(numpy's LAPACK ``gesv`` gufunc called directly: ~1 µs against the ``np.linalg.solve``
+wrapper's ~7; a singular system gives a NaN row, counted as a failed solve as torch's
+``info``) and the projection in the model's dtype, as in the torch loop; a numpy call costs
+~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop, the
+general loop and ``initial_configs`` + ``seed_first_restart`` (``tests/test_small_paths.py``);
+any other model keeps the torch loop. Measured A/B in one process (panda, float32, 1 thread,
+before/after this route took the restarts and the solves): one cold pose target 0.68x, a
+warm-started tracking step 0.46-0.51x (``/tmp`` scratch runs; the figures of record are the
+benchmarks').
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
@@ -321,6 +330,7 @@ class _NpProblem:
         if levi is None:
             levi = _LEVI_NP[wt.itemsize] = _half_levi_civita().astype(wt)
         self.levi = levi
+        self.eye3 = _EYE3.astype(wt)
         npl = _NP_LIMITS.get(lim)
         if npl is None:
             npl = _NP_LIMITS[lim] = _NpLimits(lim)
@@ -553,28 +563,25 @@ def _finish_np(
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     flat = q_all.reshape(-1, d)
     f, _ = prob.ev.evaluate(flat, prob.net, False)
-    y = np.repeat(prob.y, big_r, axis=0) if big_r > 1 else prob.y
-    e_p = f[:, :3] - y[:, :3]
-    ep = np.sqrt((e_p * e_p).sum(axis=-1))
-    if task.rot is None:
+    f3 = f.reshape(n, big_r, -1)  # rows are target-major: the targets broadcast over restarts
+    e_p = f3[:, :, :3] - prob.y[:, None, :3]
+    ep = np.sqrt((e_p * e_p).sum(axis=-1))  # (n, R)
+    if prob.rot is None:
         er = np.zeros_like(ep)
     else:
         m = f[:, 3:12].reshape(-1, 3, 3)
         r = so3.polar_newton_schulz_np(m, iterations=3)
-        off = np.abs(r.swapaxes(-1, -2) @ r - _EYE3).max(axis=(-2, -1))
+        off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(-1, 9).max(axis=-1)
         bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(_det3(r) > 0)
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
             r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
-        assert prob.rot is not None
-        rot_t = np.repeat(prob.rot, big_r, axis=0) if big_r > 1 else prob.rot
-        diff = (r - rot_t).reshape(-1, 9)
+        diff = r.reshape(n, big_r, 9) - prob.rot.reshape(n, 1, 9)
         dist = np.sqrt((diff * diff).sum(axis=-1))
         er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
-    ep, er = ep.reshape(n, big_r), er.reshape(n, big_r)
     conv = (ep <= pos_tol) & (er <= rot_tol)
-    with np.errstate(all="ignore"):
-        score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
+    # (NaN / tol and the maximum of NaN raise no floating-point warning: no errstate needed)
+    score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
     score = np.where(np.isnan(score), math.inf, score)
     best = score.argmin(axis=1)
     if prefer_first:
