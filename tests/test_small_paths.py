@@ -399,3 +399,19 @@ def test_ik_lean_route_restarts_seed_and_q0_checks(arm5, models5, monkeypatch):
         fast.solve(t_nan)
     with pytest.raises(ValueError, match="targets"):  # a batch: the torch check
         fast.solve(torch.stack([targets[0], t_nan]))
+
+
+@pytest.mark.parametrize("dt", [np.float32, np.float64])
+def test_small_route_solve_flags_a_singular_row_alone(dt):
+    g = np.random.default_rng(0)
+    a = g.standard_normal((4, 7, 7)).astype(dt)
+    h = a @ a.swapaxes(-1, -2) + 7.0 * np.eye(7, dtype=dt)
+    h[2] = 0.0  # singular: LAPACK's info > 0
+    rhs = g.standard_normal((4, 7)).astype(dt)
+    with np.errstate(all="ignore"):
+        sol, bad = _small._solve_batched(h, rhs)
+        one = _small._solve_nan(h[2], rhs[2])
+    assert bad.tolist() == [False, False, True, False] and sol.dtype == dt
+    assert np.isnan(one).all()
+    for i in (0, 1, 3):
+        np.testing.assert_allclose(sol[i], np.linalg.solve(h[i], rhs[i]), rtol=1e-4)

@@ -29,10 +29,7 @@ wrapper's ~7; a singular system gives a NaN row, counted as a failed solve as to
 ``info``) and the projection in the model's dtype, as in the torch loop; a numpy call costs
 ~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop, the
 general loop and ``initial_configs`` + ``seed_first_restart`` (``tests/test_small_paths.py``);
-any other model keeps the torch loop. Measured A/B in one process (panda, float32, 1 thread,
-before/after this route took the restarts and the solves): one cold pose target 0.68x, a
-warm-started tracking step 0.46-0.51x (``/tmp`` scratch runs; the figures of record are the
-benchmarks').
+any other model keeps the torch loop (timings: ``scripts/bench_ik.py``, latency rows).
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
