@@ -217,13 +217,9 @@ def log_fast_np(m: np.ndarray) -> np.ndarray:
     quat = np.where(quat[:, :1] < 0, -quat, quat)  # w >= 0: angle in [0, π]
     qv, qw = quat[:, 1:], quat[:, :1]
     vn = np.sqrt((qv * qv).sum(axis=-1, keepdims=True))
-    # both branches are evaluated: the clamps keep them finite (no warning, no errstate cost)
-    scale = np.where(
-        vn > 1e-12,
-        2.0 * np.arctan2(vn, qw) / np.maximum(vn, 1e-30),
-        2.0 / np.maximum(qw, 1e-30),
-    )
-    return qv * scale
+    # angle / |v| = 2 atan2(|v|, w) / |v|, one branch: below |v| = 1e-12, where log_fast takes
+    # its limit 2 / w, atan2(|v|, w) = |v| / w to round-off, and |v| = 0 gives 0 either way
+    return qv * (2.0 * np.arctan2(vn, qw) / np.maximum(vn, 1e-30))
 
 
 def _log_one(m: list[float]) -> list[float]:

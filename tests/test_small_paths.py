@@ -200,6 +200,10 @@ def test_so3_numpy_twins_match_the_torch_helpers():
         assert one.dtype == dt
         np.testing.assert_allclose(one, so3.log_fast_np(rr), rtol=0, atol=tol)
         np.testing.assert_allclose(one, so3.log_fast(torch.from_numpy(rr)).numpy(), atol=tol)
+    tiny = (axis[:5] * 1e-14).numpy()  # |v| below 1e-12: the one-branch scale, relative accuracy
+    for k in (1, 5):
+        got_t = so3.log_fast_np(so3.exp(torch.from_numpy(tiny[:k])).numpy())
+        np.testing.assert_allclose(got_t, tiny[:k], rtol=1e-6, atol=0)
     bad = r[:1].numpy().copy()
     bad[0, 0, 1] = math.nan
     assert np.isnan(so3.log_fast_np(bad)).all()

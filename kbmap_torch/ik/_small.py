@@ -702,6 +702,11 @@ def _np_lean(
             if per == 1:
                 conv_t |= conv
                 live = go
+            elif t_n == 1:  # one target (a cold call): it is done when any row converged
+                if conv.any():
+                    conv_t[0] = True
+                    break
+                live = go
             else:
                 conv_t |= conv.reshape(t_n, per).any(axis=1)
                 live = (go.reshape(t_n, per) & ~conv_t[:, None]).reshape(m)
