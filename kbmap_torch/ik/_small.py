@@ -54,7 +54,7 @@ from ._common import IKResult, JointLimits, Task, initial_configs, pose_step_ter
 from ._model import evaluate
 from ._seeds import _bank
 
-__all__ = ["run_small", "solve_small_lean", "solve_small_np"]
+__all__ = ["restart_table", "run_small", "solve_small_lean"]
 
 # numpy's LAPACK gufuncs behind np.linalg.solve / det, called directly: ~1 µs against the
 # wrappers' ~5-7 µs of Python checks (a singular system gives NaN instead of an exception).
@@ -394,31 +394,14 @@ def _solve_batched(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return sol, ~np.isfinite(sol).all(axis=-1)
 
 
-def solve_small_np(
-    solver: Any, task: Task, lim: JointLimits, q_init: Tensor, warm: bool
-) -> IKResult | None:
-    """The whole small solve on the numpy route: :func:`run_small`'s structure, then
+def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
+    """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
+    the restart table (:func:`restart_table`: the values of
+    :func:`~kbmap_torch.ik._common.initial_configs` and, without ``q0``,
+    :func:`~kbmap_torch.ik._seeds.seed_first_restart`), :func:`run_small`'s structure, then
     :func:`~kbmap_torch.ik._common.finish`'s choice of the best restart (exact errors in the
     model's dtype). ``None`` when the route does not apply (the caller takes the torch loop)."""
-    n, big_r, d = q_init.shape
-    if n == 0 or not _numpy_route(solver.model, n * big_r):
-        return None
-    prob = _NpProblem(solver.model, task, lim)
-    qi = q_init.detach().cpu().numpy().astype(prob.dtype)
-    return _solve_np(solver, prob, task, qi, warm)
-
-
-def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
-    """:func:`solve_small_np` from the warm start ``q0`` (or ``None``) instead of the restart
-    table: the restarts of :func:`~kbmap_torch.ik._common.initial_configs` (the same values:
-    the uniform draw of a fresh generator seeded with the solver's seed is cached per limits,
-    seed and shape; ``q0`` projected into the limits) and, without ``q0``, the seed bank's
-    nearest configuration as the first restart (:func:`~kbmap_torch.ik._seeds.seed_first_restart`
-    on numpy copies of the bank, cached beside it), all in numpy: the one-target call
-    costs no torch operator outside the model's control net view. A ``q0`` that is not a
-    finite CPU tensor of the right shape takes :func:`initial_configs` (its checks raise the
-    errors). ``None`` when the numpy route does not apply."""
-    n, big_r, d = task.n, solver.num_restarts, lim.n_joints
+    n, big_r = task.n, solver.num_restarts
     if n == 0 or not _numpy_route(solver.model, n * big_r):
         return None
     prob = _NpProblem(solver.model, task, lim)
@@ -426,13 +409,15 @@ def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKRe
     return _solve_np(solver, prob, task, qi, q0 is not None)
 
 
-def restart_table(
-    solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any
-) -> np.ndarray:
+def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any) -> np.ndarray:
     """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
-    ``seed_first_restart``, in numpy (``project``: the limits' projection on arrays)."""
+    ``seed_first_restart``, in numpy (``project``: the limits' projection on arrays). The
+    uniform draw (a fresh generator seeded with the solver's seed: a constant) is cached per
+    limits, seed and shape; the bank's scaled outputs beside the bank. A ``q0`` that is not a
+    finite CPU tensor of the right shape goes through ``initial_configs`` (whose checks raise
+    the errors)."""
     n, big_r, d = task.n, solver.num_restarts, lim.n_joints
-    dt = lim_np_dtype(lim)
+    dt = _lim_np_dtype(lim)
     qi = _uniform_restarts(lim, n, big_r, solver.seed).astype(dt)  # a fresh copy
     if q0 is not None:
         want = tuple(task.batch) + (d,)
@@ -456,7 +441,7 @@ def restart_table(
     return qi
 
 
-def lim_np_dtype(lim: JointLimits) -> Any:
+def _lim_np_dtype(lim: JointLimits) -> Any:
     """The numpy dtype of the limits' (the model's) dtype."""
     return np.float32 if lim.dtype == torch.float32 else np.float64
 
@@ -508,10 +493,8 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
     qi[:, 0] = qb_np[dist.argmin(axis=-1)]
 
 
-def _solve_np(
-    solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: bool
-) -> IKResult:
-    """:func:`solve_small_np` on the restart table ``qi (n, R, d)`` (the model's dtype)."""
+def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: bool) -> IKResult:
+    """:func:`solve_small_lean` on the restart table ``qi (n, R, d)`` (the model's dtype)."""
     n, big_r, d = qi.shape
     out = np.array(qi)
     loops = failures = 0
