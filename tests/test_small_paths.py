@@ -419,3 +419,24 @@ def test_small_route_solve_flags_a_singular_row_alone(dt):
     assert np.isnan(one).all()
     for i in (0, 1, 3):
         np.testing.assert_allclose(sol[i], np.linalg.solve(h[i], rhs[i]), rtol=1e-4)
+
+
+def test_ik_lean_restart_table_for_a_batch_of_targets(arm5, models5, monkeypatch):
+    """Several targets with one restart each (the seed's distance product then goes through
+    torch's GEMM): the same table as initial_configs + seed_first_restart."""
+    model = models5["pose"]
+    solver = DampedLeastSquaresIK(model, joint_limits=arm5, num_restarts=1, seed=4)
+    targets = arm5.fk(_uniform(arm5, 8, 64))
+    task = solver.task(targets)
+    lim = solver.limits
+    want = initial_configs(lim, 8, 1, solver.seed, None, task.batch)
+    seed_first_restart(solver, task, lim, want, solver.batching.seeds)
+    prob = _small._NpProblem(model, task, lim)
+    table = _small.restart_table(solver, task, lim, prob.project, None)
+    np.testing.assert_array_equal(table, want.numpy())
+    res = solver.solve(targets)
+    with monkeypatch.context() as mp:
+        _torch_route(mp)
+        ref = solver.solve(targets)
+    assert res.q.shape == (8, arm5.n_joints) and torch.equal(res.converged, ref.converged)
+    torch.testing.assert_close(res.q, ref.q, rtol=0, atol=1e-7)

@@ -48,7 +48,7 @@ import torch
 from torch import Tensor
 
 from .. import so3
-from .._small_eval import SMALL_NUMPY_BATCH
+from .._small_eval import _NUMPY_GEMM_MACS, SMALL_NUMPY_BATCH
 from ..layer import KBMapLayer
 from ._common import IKResult, JointLimits, Task, initial_configs, pose_step_terms
 from ._model import evaluate
@@ -487,7 +487,11 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
         solver._seed_bank_np = hit
     _, _, b_np, bb_np, qb_np = hit
     a = task.y.numpy() * np.sqrt(w.numpy())  # (N, k)
-    dist = bb_np[None] - 2.0 * (a @ b_np.T).astype(bb_np.dtype)
+    if a.size * b_np.shape[0] < _NUMPY_GEMM_MACS:
+        ab = a @ b_np.T
+    else:  # above OpenBLAS's single-thread limit: torch's GEMM (follows set_num_threads)
+        ab = (torch.from_numpy(a) @ torch.from_numpy(b_np).T).numpy()
+    dist = bb_np[None] - 2.0 * ab.astype(bb_np.dtype)
     if qi.shape[1] > 1:
         qi[:, 1:] = qi[:, :-1].copy()
     qi[:, 0] = qb_np[dist.argmin(axis=-1)]
