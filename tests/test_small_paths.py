@@ -20,7 +20,7 @@ from kbmap_torch import KBMapLayer, so3
 from kbmap_torch._small_eval import SMALL_NUMPY_BATCH
 from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _small
 from kbmap_torch.ik._common import initial_configs
-from kbmap_torch.ik._seeds import seed_first_restart
+from kbmap_torch.ik._seeds import seed_restarts
 from kbmap_torch.robots import dh_urdf, load, load_urdf
 
 F64 = torch.float64
@@ -359,7 +359,7 @@ def test_ik_lean_route_restarts_seed_and_q0_checks(arm5, models5, monkeypatch):
             for q0 in (None, q_true[k] + 0.01):
                 want = initial_configs(lim, 1, 6, fast.seed, q0, task.batch)
                 if q0 is None:
-                    seed_first_restart(fast, task, lim, want, seeds)
+                    seed_restarts(fast, task, lim, want, seeds, fast.batching.seeded_restarts)
                 prob = _small._NpProblem(model, task, lim)
                 table = _small.restart_table(fast, task, lim, prob.project, q0)
                 assert table.dtype == np.float64
@@ -423,14 +423,14 @@ def test_small_route_solve_flags_a_singular_row_alone(dt):
 
 def test_ik_lean_restart_table_for_a_batch_of_targets(arm5, models5, monkeypatch):
     """Several targets with one restart each (the seed's distance product then goes through
-    torch's GEMM): the same table as initial_configs + seed_first_restart."""
+    torch's GEMM): the same table as initial_configs + seed_restarts."""
     model = models5["pose"]
     solver = DampedLeastSquaresIK(model, joint_limits=arm5, num_restarts=1, seed=4)
     targets = arm5.fk(_uniform(arm5, 8, 64))
     task = solver.task(targets)
     lim = solver.limits
     want = initial_configs(lim, 8, 1, solver.seed, None, task.batch)
-    seed_first_restart(solver, task, lim, want, solver.batching.seeds)
+    seed_restarts(solver, task, lim, want, solver.batching.seeds, solver.batching.seeded_restarts)
     prob = _small._NpProblem(model, task, lim)
     table = _small.restart_table(solver, task, lim, prob.project, None)
     np.testing.assert_array_equal(table, want.numpy())

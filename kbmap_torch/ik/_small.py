@@ -28,7 +28,7 @@ evaluator (:mod:`kbmap_torch._small_eval`), the residual (rotation log by
 wrapper's ~7; a singular system gives a NaN row, counted as a failed solve as torch's
 ``info``) and the projection in the model's dtype, as in the torch loop; a numpy call costs
 ~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop, the
-general loop and ``initial_configs`` + ``seed_first_restart`` (``tests/test_small_paths.py``);
+general loop and ``initial_configs`` + ``seed_restarts`` (``tests/test_small_paths.py``);
 any other model keeps the torch loop (timings: ``scripts/bench_ik.py``, latency rows).
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
@@ -398,7 +398,7 @@ def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKRe
     """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
     the restart table (:func:`restart_table`: the values of
     :func:`~kbmap_torch.ik._common.initial_configs` and, without ``q0``,
-    :func:`~kbmap_torch.ik._seeds.seed_first_restart`), :func:`run_small`'s structure, then
+    :func:`~kbmap_torch.ik._seeds.seed_restarts`), :func:`run_small`'s structure, then
     :func:`~kbmap_torch.ik._common.finish`'s choice of the best restart (exact errors in the
     model's dtype). ``None`` when the route does not apply (the caller takes the torch loop)."""
     n, big_r = task.n, solver.num_restarts
@@ -411,7 +411,7 @@ def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKRe
 
 def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any) -> np.ndarray:
     """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
-    ``seed_first_restart``, in numpy (``project``: the limits' projection on arrays). The
+    ``seed_restarts``, in numpy (``project``: the limits' projection on arrays). The
     uniform draw (a fresh generator seeded with the solver's seed: a constant) is cached per
     limits, seed and shape; the bank's scaled outputs beside the bank. A ``q0`` that is not a
     finite CPU tensor of the right shape goes through ``initial_configs`` (whose checks raise
@@ -469,10 +469,11 @@ def _uniform_restarts(lim: JointLimits, n: int, big_r: int, seed: int) -> np.nda
 
 
 def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
-    """:func:`~kbmap_torch.ik._seeds.seed_first_restart` on ``qi (N, R, d)`` in numpy (same
-    bank, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, first minimum)."""
+    """:func:`~kbmap_torch.ik._seeds.seed_restarts` on ``qi (N, R, d)`` in numpy (same bank,
+    same count, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, nearest first)."""
     q_b, f_b = _bank(solver, lim, solver.batching.seeds)
-    if q_b.shape[0] == 0:
+    count = min(solver.batching.seeded_restarts, qi.shape[1], q_b.shape[0])
+    if count <= 0:  # no seeds asked, or the model is not finite anywhere in the bank
         return
     w = task.weight
     wkey = (task.k, tuple(w.tolist()))
@@ -492,9 +493,14 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
     else:  # above OpenBLAS's single-thread limit: torch's GEMM (follows set_num_threads)
         ab = (torch.from_numpy(a) @ torch.from_numpy(b_np).T).numpy()
     dist = bb_np[None] - 2.0 * ab.astype(bb_np.dtype)
-    if qi.shape[1] > 1:
-        qi[:, 1:] = qi[:, :-1].copy()
-    qi[:, 0] = qb_np[dist.argmin(axis=-1)]
+    if qi.shape[1] > count:
+        qi[:, count:] = qi[:, :-count].copy()
+    if count == 1:
+        qi[:, 0] = qb_np[dist.argmin(axis=-1)]
+    else:  # the count nearest, nearest first (topk's order; a stable sort breaks ties by index)
+        near = np.argpartition(dist, count - 1, axis=-1)[:, :count]
+        order = np.take_along_axis(dist, near, axis=-1).argsort(axis=-1, kind="stable")
+        qi[:, :count] = qb_np[np.take_along_axis(near, order, axis=-1)]
 
 
 def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: bool) -> IKResult:
