@@ -24,6 +24,8 @@ Shapes follow the library's idiom: any leading batch dims ``...``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import roma
 import torch
@@ -185,6 +187,8 @@ def log_fast(m: Tensor) -> Tensor:
 
 def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
     """numpy twin of :func:`polar_newton_schulz`: ``m (..., 3, 3) -> (..., 3, 3)``."""
+    if m.ndim == 3 and m.shape[0] == 1:  # one matrix: 2-D products cost half a batched one
+        return polar_newton_schulz_np(m[0], iterations)[None]
     x = m
     for _ in range(iterations):
         x = 1.5 * x - 0.5 * (x @ (x.swapaxes(-1, -2) @ x))
@@ -197,27 +201,51 @@ _SHEPPERD_NP: dict[int, np.ndarray] = {}
 def log_fast_np(m: np.ndarray) -> np.ndarray:
     """numpy twin of :func:`log_fast`: a flat float32/float64 batch ``m (B, 3, 3)`` -> ``(B, 3)``
     (computed in ``m``'s dtype)."""
+    if m.shape[0] == 1:  # one matrix (the IK's tracking loop): the same formula on floats
+        return np.array([_log_one(m.reshape(9).tolist())], dtype=m.dtype)
     key = m.dtype.itemsize  # (dtype.name is a slow Python property)
     shep = _SHEPPERD_NP.get(key)
     if shep is None:
         tdt = torch.float32 if key == 4 else torch.float64
         shep = _SHEPPERD_NP[key] = _shepperd_map(tdt, torch.device("cpu")).numpy()
     b = m.shape[0]
-    mv = np.empty((b, 10), dtype=shep.dtype)
-    mv[:, 0] = 1.0
-    mv[:, 1:] = m.reshape(b, 9)
-    cand = (mv @ shep).reshape(b, 4, 4)  # row i: 4 q_i q
+    cand = (m.reshape(b, 9) @ shep[1:] + shep[0]).reshape(b, 4, 4)  # row i: 4 q_i q
     diag4 = cand.reshape(b, 16)[:, ::5]  # 4 q_i²
     best = diag4.argmax(axis=-1)  # the largest |q_i|: best conditioned
-    rows = np.arange(b)
-    quat = cand[rows, best] / np.sqrt(np.maximum(4.0 * diag4[rows, best], 0.01))[:, None]
+    # (the largest diagonal entry is the max: a reduction instead of a second gather)
+    quat = cand[np.arange(b), best] / np.sqrt(np.maximum(4.0 * diag4.max(axis=-1), 0.01))[:, None]
     quat = np.where(quat[:, :1] < 0, -quat, quat)  # w >= 0: angle in [0, π]
     qv, qw = quat[:, 1:], quat[:, :1]
     vn = np.sqrt((qv * qv).sum(axis=-1, keepdims=True))
-    # both branches are evaluated: the clamps keep them finite (no warning, no errstate cost)
-    scale = np.where(
-        vn > 1e-12,
-        2.0 * np.arctan2(vn, qw) / np.maximum(vn, 1e-30),
-        2.0 / np.maximum(qw, 1e-30),
-    )
-    return qv * scale
+    # angle / |v| = 2 atan2(|v|, w) / |v|, one branch: below |v| = 1e-12, where log_fast takes
+    # its limit 2 / w, atan2(|v|, w) = |v| / w to round-off, and |v| = 0 gives 0 either way
+    return qv * (2.0 * np.arctan2(vn, qw) / np.maximum(vn, 1e-30))
+
+
+def _log_one(m: list[float]) -> list[float]:
+    """:func:`log_fast_np` of one row-major ``3 x 3`` matrix on Python floats (~3 µs against
+    ~18 µs of numpy calls): Shepperd's candidate rows of :func:`_shepperd_map` written out, the
+    best-conditioned one (first largest diagonal, as ``argmax``), ``w >= 0``, the same scale."""
+    if not all(map(math.isfinite, m)):  # the batched product spreads NaN to every entry
+        return [math.nan] * 3
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    diag = (
+        1.0 + m00 + m11 + m22, 1.0 + m00 - m11 - m22,
+        1.0 - m00 + m11 - m22, 1.0 - m00 - m11 + m22,
+    )  # fmt: skip
+    best = max(range(4), key=diag.__getitem__)
+    a, b, c = m21 - m12, m02 - m20, m10 - m01  # K[0, 1:] (w-x, w-y, w-z)
+    e, f, g = m10 + m01, m02 + m20, m12 + m21  # K[1, 2], K[1, 3], K[2, 3]
+    row = (
+        (diag[0], a, b, c), (a, diag[1], e, f), (b, e, diag[2], g), (c, f, g, diag[3]),
+    )[best]  # fmt: skip
+    s = 1.0 / math.sqrt(max(4.0 * diag[best], 0.01))
+    qw, qx, qy, qz = row[0] * s, row[1] * s, row[2] * s, row[3] * s
+    if qw < 0:  # w >= 0: angle in [0, π]
+        qw, qx, qy, qz = -qw, -qx, -qy, -qz
+    vn = math.sqrt(qx * qx + qy * qy + qz * qz)
+    if vn > 1e-12:
+        scale = 2.0 * math.atan2(vn, qw) / max(vn, 1e-30)
+    else:
+        scale = 2.0 / max(qw, 1e-30)
+    return [qx * scale, qy * scale, qz * scale]

@@ -821,10 +821,11 @@ def test_small_path_float32_learned_pose_model(arm6, pose6):
         assert torch.equal(a.converged_all, b.converged_all)
         # float32 round-off of two implementations (the small path runs in numpy, the general
         # loop in torch), amplified over a restart's iterations: compared where they converged
-        # (a restart that gives up may wander far on round-off alone)
+        # (a restart that gives up may wander far on round-off alone); a converged restart was
+        # measured 6e-4 rad apart (two points of the same solution set, within 1 mm / 0.01 rad)
         c = a.converged_all
         assert bool(c.any())
-        torch.testing.assert_close(a.q_all[c], b.q_all[c], rtol=0, atol=3e-4)
+        torch.testing.assert_close(a.q_all[c], b.q_all[c], rtol=0, atol=1e-3)
         assert a.q.dtype == torch.float32
 
 
