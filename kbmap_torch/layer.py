@@ -30,6 +30,17 @@ dense features and ``torch.func.jacrev`` in float64):
   dimension ≥ 81 (the split above has one with K = 27 for d = 7, ~2x below peak) and the
   block's derivative rows, in chunks of 1024 samples; see :meth:`KBMapLayer._contract_blocks`.
   Its floor is the GEMMs: 3 forward GEMMs (d = 7) at ~110 GFLOP/s float32 on one core.
+* *low-rank* (Jacobian at B > 512, forward at B > 2048, when no autograd graph is recorded, outside
+  ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
+  unit round-off of the module's dtype (float64 range finder + SVD, cached per net; see
+  :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
+  Jacobian are contracted through the factors: per sample ``s = U_rᵀ [F_A; F_A']`` and
+  ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
+  ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
+  fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
+  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load 0.9):
+  forward + Jacobian 17.3 ms vs 24.5 ms for the block path and 40.0 ms for
+  pytorch-kinematics' Jacobian; forward 5.3 ms vs 12.6 ms for the literal contraction.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -79,6 +90,16 @@ _MAX_RANGE_OFFSET = 1e6
 _MAX_EXTRAPOLATION = 1e6
 
 
+_is_functorch_wrapped_fn = getattr(
+    getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None
+)
+
+
+def _is_functorch_wrapped(t: Tensor) -> bool:
+    """Whether ``t`` is a ``torch.func`` transform's wrapper (vmap, grad, jacrev, ...)."""
+    return _is_functorch_wrapped_fn is not None and bool(_is_functorch_wrapped_fn(t))
+
+
 def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
     """Row-wise Kronecker product: ``[(..., n_1), (..., n_2), ...] -> (..., n_1 · n_2 · ...)``.
 
@@ -101,7 +122,14 @@ _SMALL_FORWARD = 2048
 _BLOCK_MIN_K = 81
 # Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
 _BLOCK_CHUNK = 1024
+# Samples per chunk of the low-rank path. Measured at B = 10 000 (panda pose, float32, 1 thread,
+# shared machine, load 3.5-7): 1024 and 2048 within 10 % of each other (which wins depends on
+# the load), 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
+_LOWRANK_CHUNK = 1024
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
+# The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
+# share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
+_LOWRANK_MAX_SHARE = 1.0
 _FMA_MAX_ND = 9
 _TABLE_COLS = 7  # per joint: φ (3, zero-padded), φ' (3), 1
 _ONE = 6  # flat table position of a constant 1 (joint 0's last column)
@@ -316,6 +344,8 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         self._exact_cache: dict[tuple[torch.dtype, torch.device], tuple[Tensor, ...]] = {}
         self._eval_cache: dict[tuple[torch.dtype, torch.device], _EvalConstants] = {}
         self._numpy_cache: dict[torch.dtype, SmallEvaluator] = {}
+        # (copy of the control net, its factors or None): see _lowrank_factors
+        self._lowrank_cache: tuple[Tensor, tuple[Tensor, Tensor] | None] | None = None
         self.sizes: tuple[int, ...] = tuple(3 if t == "revolute" else n_p for t in self.joint_types)
         n_ctrl = math.prod(self.sizes)
         check_memory(
@@ -763,17 +793,209 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 jac_out[s0 : s0 + bc, lo:hi] = od[:, 1:]
         return value_out, jac_out.transpose(1, 2)  # (B, out), (B, out, d)
 
+    def _lowrank_factors(self) -> tuple[Tensor, Tensor] | None:
+        """The rank-revealing split ``G (N_a, N_b · out) = U_r V_r`` if it is exact to the
+        rounding level of the module's dtype and cheap enough; else ``None``. Cached with a
+        copy of the net it was computed from: a call compares the net with that copy (one
+        ``torch.equal`` over ``N · out`` entries, ~10 µs) and recomputes on any change, however
+        the net was changed (in place, ``.data`` swapped, ``load_state_dict``, ``.to()``).
+
+        ``G`` viewed as ``(N_a, N_b · out)`` (groups A, B of the few-kernel path), in float64,
+        is projected on an orthonormal ``Q (N_a, r_max + 4)`` spanning ``G Ω`` (refused if
+        the residual ``G - Q Qᵀ G`` exceeds the tolerance below) and ``Qᵀ G`` has the SVD
+        ``Σ_i s_i u_i v_iᵀ``. The rank ``r`` is the smallest with
+        ``(Σ_{i>r} s_i² + ||G - Q Qᵀ G||²_F)^½ ≤ ε ||G||_F``, ``ε`` the unit round-off of the module's dtype
+        (float32: 6e-8; float64: 1.1e-16), so the discarded part changes an output by at most
+        ``ε ||w(θ)||₂ ||G||_F`` (Cauchy-Schwarz; the dense evaluation's own rounding is of the
+        order ``ε Σ_i |w_i| |G_i|``). Returns ``((U_r diag(s))ᵀ (r, N_a), V_r (r · out, N_b))``
+        (``V_r`` rows ordered ``(rank, output)``) in the module's dtype, or ``None`` when ``r``
+        exceeds the rank at which the factored contraction stops being cheaper:
+        ``r · ((1 + d_a) N_a + (1 + d_b) N_b · out) ≤ N · out`` (one forward GEMM's MACs; the
+        block path needs three), i.e. ``r ≤ 15`` for 7 joints and 12 outputs, ``r ≤ 9`` for 3.
+        A rigid 7R chain's full-pose KB-Map fitted from exact data has rank 12 at this cut in
+        float32 (the left factor is the first 3 rows of a product of 4 x 4 link transforms) and
+        qualifies; its position model (also rank 12) does not; a net fitted from noisy data is
+        full rank and keeps the dense paths.
+        """
+        net = self.control_net.detach()
+        cached = self._lowrank_cache
+        if (
+            cached is not None
+            and cached[0].dtype == net.dtype
+            and cached[0].device == net.device
+            and cached[0].shape == net.shape
+            and torch.equal(cached[0], net)
+        ):
+            return cached[1]
+        d, out = self.n_joints, self.out_features
+        na, nb = math.prod(self.sizes[: self._split]), math.prod(self.sizes[self._split :])
+        da, db = self._split, d - self._split
+        per_rank = (1 + da) * na + (1 + db) * nb * out
+        max_rank = int(_LOWRANK_MAX_SHARE * na * nb * out / per_rank)
+        factors: tuple[Tensor, Tensor] | None = None
+        g64 = None
+        if 1 <= max_rank < min(na, nb * out) and net.device.type != "meta":
+            g64 = net.to(device="cpu", dtype=torch.float64).reshape(na, nb * out)
+            if not bool(torch.isfinite(g64).all()):
+                g64 = None  # NaN/inf in the net: the dense paths propagate them
+        if g64 is not None:
+            eps = torch.finfo(net.dtype).eps / 2  # unit round-off
+            norm = float(torch.linalg.matrix_norm(g64))
+            tol = eps * norm
+            # Randomised range finder first (Halko et al. 2011): project G on the range of
+            # G Ω (Ω Gaussian, fixed seed, max_rank + 4 columns). A net of higher rank leaves a
+            # residual above tol and is refused at the cost of two thin GEMMs and a QR instead
+            # of an SVD of G (1.7 ms for 7 joints, 100 ms for 10); the SVD then runs on the
+            # small projection. The residual counts as discarded (in the tail below).
+            k = min(max_rank + 4, na)
+            omega = torch.randn(
+                nb * out, k, generator=torch.Generator().manual_seed(0), dtype=g64.dtype
+            )
+            q = torch.linalg.qr(g64 @ omega).Q  # (N_a, k)
+            proj = q.T @ g64  # (k, N_b · out)
+            resid = float(torch.linalg.matrix_norm(g64 - q @ proj))
+            keep = 0
+            if resid <= tol:
+                ub, sv, vh = torch.linalg.svd(proj, full_matrices=False)
+                u = q @ ub
+                # tail[r] = (Σ_{i ≥ r} s_i² + resid²)^½: all that rank r discards (Frobenius)
+                tail = (sv.pow(2).flip(0).cumsum(0).flip(0) + resid**2).sqrt()
+                keep = int((tail > tol).sum())  # tail is non-increasing
+            if 1 <= keep <= max_rank and bool(torch.isfinite(sv).all()):
+                ua = (u[:, :keep] * sv[:keep]).T.contiguous()  # (r, N_a)
+                vb = vh[:keep].reshape(keep, nb, out).permute(0, 2, 1).reshape(keep * out, nb)
+                factors = (
+                    ua.to(dtype=net.dtype, device=net.device),
+                    vb.contiguous().to(dtype=net.dtype, device=net.device),
+                )
+        self._lowrank_cache = (net.clone(), factors)
+        return factors
+
+    def _contract_lowrank(
+        self,
+        theta: Tensor,
+        factors: tuple[Tensor, Tensor],
+        chunk: int | None = None,
+        with_jacobian: bool = True,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Value ``(B, out)`` and (if asked) Jacobian ``(B, out, d)`` through ``G = U_r V_r``
+        (see :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
+
+        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample,
+        ``f = sᵀ M``; ``∂f/∂θ_k = (U_rᵀ F_A'_k)ᵀ M`` for group A and ``sᵀ (V_r F_B'_k)`` for
+        group B. Two GEMMs (``K = N_a`` with ``(1 + d_a)`` rows per sample, ``K = N_b`` with
+        ``(1 + d_b)``), then ``r`` fused multiply-adds over the batch. The Khatri-Rao rows of
+        each group (value and derivative rows) are prefix/suffix products. Value only:
+        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``.
+        """
+        c = self._eval_constants(theta.dtype, theta.device)
+        ua, vb = factors
+        r = ua.shape[0]
+        bsz, d, out = theta.shape[0], self.n_joints, self.out_features
+        da, db, na, nb = c.da, c.db, c.na, c.nb
+        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
+        x = self._features_x(theta, c)
+        value_out = theta.new_empty(bsz, out)
+        jac_out = theta.new_empty(bsz, out, d) if with_jacobian else None
+        ja, jb = (da, db) if with_jacobian else (0, 0)  # derivative rows per group
+        for s0 in range(0, bsz, step):
+            xc = x[s0 : s0 + step]
+            bc = xc.shape[0]
+            table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
+            phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+            dphis = None
+            if with_jacobian:
+                dphis = [
+                    table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
+                    for k in range(d)
+                ]
+            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + j_a, chunk)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + j_b, chunk)
+            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + ja, bc)
+            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + jb, bc).transpose(1, 2)
+            # acc (1 + j_a + j_b, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
+            acc = theta.new_empty(1 + ja + jb, out, bc)
+            acc_a, acc_b = acc[: 1 + ja], acc[1 + ja :]
+            torch.mul(sa[0][:, None, :], mb[0, 0][None], out=acc_a)
+            if jb:
+                torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
+            for i in range(1, r):
+                acc_a.addcmul_(sa[i][:, None, :], mb[i, 0][None])
+                if jb:
+                    acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
+            value_out[s0 : s0 + bc] = acc[0].T
+            if jac_out is not None:
+                jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
+        return value_out, jac_out
+
+    @staticmethod
+    def _kr_rows_t(
+        phis: Sequence[Tensor], dphis: Sequence[Tensor] | None, lo: int, hi: int, bc: int
+    ) -> Tensor:
+        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``,
+        row 0 the value ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j``
+        (prefix ⊗ ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
+        n = hi - lo
+        if n == 0:
+            return phis[0].new_ones(1, 1, bc)
+        if dphis is None:
+            only = phis[lo]
+            for k in range(lo + 1, hi):
+                only = _kr_t(only, phis[k])
+            return only.view(-1, 1, bc)
+        prefix: list[Tensor | None] = [None] * (n + 1)  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
+        for j in range(n):
+            p, f = prefix[j], phis[lo + j]
+            prefix[j + 1] = f if p is None else _kr_t(p, f)
+        suffix: list[Tensor | None] = [None] * (n + 1)  # suffix[j] = φ_{lo+j} ⊗ ... ⊗ φ_{hi-1}
+        for j in range(n - 1, 0, -1):
+            s_, f = suffix[j + 1], phis[lo + j]
+            suffix[j] = f if s_ is None else _kr_t(f, s_)
+        value = prefix[n]
+        assert value is not None
+        ng = value.shape[0]
+        rows = value.new_empty(ng, 1 + n, bc)
+        rows[:, 0] = value
+        for j in range(n):
+            p, s_, f = prefix[j], suffix[j + 1], dphis[lo + j]
+            row = f if p is None else _kr_t(p, f)
+            if s_ is None:
+                rows[:, 1 + j] = row
+            else:  # the last product written in place (no temporary)
+                torch.mul(row[:, None, :], s_[None], out=rows[:, 1 + j].view(-1, s_.shape[0], bc))
+        return rows
+
+    def _lowrank_eligible(self, theta: Tensor) -> bool:
+        """The factored path needs no autograd graph (its factors are constants) and runs
+        outside ``torch.compile`` / ``torch.func`` (it caches an SVD)."""
+        if torch.is_grad_enabled() and (theta.requires_grad or self.control_net.requires_grad):
+            return False
+        if torch.compiler.is_compiling() or torch.jit.is_tracing():
+            return False
+        return type(theta) is Tensor and not _is_functorch_wrapped(theta)
+
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.
 
-        Dispatches to the few-kernel path (small batches, any Jacobian-free call) or the block
-        path (large batches with the Jacobian, ``d >= 6``). Both are tested against
+        Dispatches to the low-rank path (large batches of a net that is low rank at the
+        dtype's rounding level, no autograd graph; :meth:`_lowrank_factors`), else the block
+        path (large batches with the Jacobian, ``d >= 6``), the literal contraction (large
+        value-only batches) or the few-kernel path. All are tested against
         :meth:`_contract_reference` and ``torch.func.jacrev``.
         """
         bsz = theta.shape[0]
-        if with_jacobian and bsz > _SMALL_BATCH:
+        if with_jacobian and bsz > _SMALL_BATCH and self.n_joints >= 2:
+            if self._lowrank_eligible(theta):
+                factors = self._lowrank_factors()
+                if factors is not None:
+                    return self._contract_lowrank(theta, factors)
             if self._eval_constants(theta.dtype, theta.device).blocks is not None:
                 return self._contract_blocks(theta)
+        if not with_jacobian and bsz > _SMALL_FORWARD and self.n_joints >= 2:
+            if self._lowrank_eligible(theta):
+                factors = self._lowrank_factors()
+                if factors is not None:
+                    return self._contract_lowrank(theta, factors, with_jacobian=False)
         if not with_jacobian and bsz > _SMALL_FORWARD:
             # Large value-only batches: the literal contraction (batch-major Khatri-Rao rows,
             # one GEMM) was measured faster than the few-kernel gather here (iiwa14, B = 4096
@@ -830,13 +1052,14 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         """The small-batch inference path (:mod:`kbmap_torch._small_eval`), or ``None`` when
         ``theta`` is not eligible (autograd, a large batch, ...) or fails the validation (the
         torch path then raises the error)."""
-        if not numpy_eligible(theta, self.control_net, len(self.joint_types)):
+        net = self.control_net
+        if not numpy_eligible(theta, net, len(self.joint_types)):
             return None
-        ev = self._numpy_evaluator()
-        th = theta.detach().numpy()
+        ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
+        th = theta.detach().numpy() if theta.requires_grad else theta.numpy()
         if self.validate and not ev.valid(th):
             return None
-        value, jac = ev.evaluate(th, self.control_net, with_jacobian)
+        value, jac = ev.evaluate(th, net, with_jacobian)
         return torch.from_numpy(value), (torch.from_numpy(jac) if jac is not None else None)
 
     def forward(self, theta: Tensor) -> Tensor:

@@ -17,13 +17,19 @@ damping, counters and acceptance test as Python scalars (no masks at all). Opera
 call beside the general loop's: ``scripts/bench_ik.py`` (latency rows).
 
 On a CPU :class:`~kbmap_torch.KBMapLayer` (of at most ``SMALL_NUMPY_BATCH`` rows) the whole
-solve runs in numpy (:func:`solve_small_np`: :func:`_np_lean_one` / :func:`_np_lean`, then the
-result as ``finish`` builds it): the model through its numpy evaluator
-(:mod:`kbmap_torch._small_eval`), the residual (rotation log by
-:func:`kbmap_torch.so3.log_fast_np`), the damped ``d x d`` solve and the projection in the
-model's dtype, as in the torch loop; a numpy call costs ~0.5-1 µs against a torch operator's
-2-5 µs. Same rules, tested against the torch loop and the general loop
-(``tests/test_small_paths.py``); any other model keeps the torch loop.
+solve runs in numpy (:func:`solve_small_lean`, called by ``solve`` before any restart table
+is built: :func:`restart_table`, then :func:`_np_lean_one` / :func:`_np_lean`, then the
+result as ``finish`` builds it): the restarts (the uniform draw of ``initial_configs`` cached
+per limits, seed and shape, since a fresh generator makes it a constant; ``q0`` projected; the
+seed bank's nearest configuration from numpy copies of the bank), the model through its numpy
+evaluator (:mod:`kbmap_torch._small_eval`), the residual (rotation log by
+:func:`kbmap_torch.so3.log_fast_np`, on Python floats for one row), the damped ``d x d`` solve
+(numpy's LAPACK ``gesv`` gufunc called directly: ~1 µs against the ``np.linalg.solve``
+wrapper's ~7; a singular system gives a NaN row, counted as a failed solve as torch's
+``info``) and the projection in the model's dtype, as in the torch loop; a numpy call costs
+~0.5-1 µs against a torch operator's 2-5 µs. Same rules, tested against the torch loop, the
+general loop and ``initial_configs`` + ``seed_restarts`` (``tests/test_small_paths.py``);
+any other model keeps the torch loop (timings: ``scripts/bench_ik.py``, latency rows).
 
 A warm start ``q0`` runs alone first (one row per target); a target's other restarts are
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
@@ -42,12 +48,23 @@ import torch
 from torch import Tensor
 
 from .. import so3
-from .._small_eval import SMALL_NUMPY_BATCH
+from .._small_eval import _NUMPY_GEMM_MACS, SMALL_NUMPY_BATCH
 from ..layer import KBMapLayer
-from ._common import IKResult, JointLimits, Task, pose_step_terms
+from ._common import IKResult, JointLimits, Task, initial_configs, pose_step_terms
 from ._model import evaluate
+from ._seeds import _bank
 
-__all__ = ["run_small", "solve_small_np"]
+__all__ = ["restart_table", "run_small", "solve_small_lean"]
+
+# numpy's LAPACK gufuncs behind np.linalg.solve / det, called directly: ~1 µs against the
+# wrappers' ~5-7 µs of Python checks (a singular system gives NaN instead of an exception).
+try:
+    from numpy.linalg import _umath_linalg
+
+    _SOLVE1: Any = _umath_linalg.solve1
+    _det3: Any = _umath_linalg.det
+except (ImportError, AttributeError):  # pragma: no cover - a numpy without them
+    _SOLVE1, _det3 = None, np.linalg.det
 
 
 def run_small(
@@ -310,6 +327,7 @@ class _NpProblem:
         if levi is None:
             levi = _LEVI_NP[wt.itemsize] = _half_levi_civita().astype(wt)
         self.levi = levi
+        self.eye3 = _EYE3.astype(wt)
         npl = _NP_LIMITS.get(lim)
         if npl is None:
             npl = _NP_LIMITS[lim] = _NpLimits(lim)
@@ -320,7 +338,7 @@ class _NpProblem:
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
-        out = np.clip(q, self.clamp_lo, self.clamp_hi)
+        out = np.minimum(np.maximum(q, self.clamp_lo), self.clamp_hi)  # (np.clip: 2 µs more)
         if self.any_wrap:
             wrapped = np.remainder(q - self.wrap_lo, 2.0 * math.pi) + self.wrap_lo
             out = np.where(self.wrap, wrapped, out)
@@ -349,33 +367,145 @@ class _NpProblem:
         return e, j_e, err_pos, err_rot, (e * e * self.w).sum(axis=-1)
 
 
+def _solve_nan(h: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """``x (..., d)`` with ``h (..., d, d) x = g (..., d)`` (LU); a singular system gives a
+    NaN row (``torch.linalg.solve_ex``'s non-zero ``info``: a failed solve), the others are
+    unaffected. Call under ``np.errstate(invalid="ignore")``."""
+    if _SOLVE1 is not None:
+        return _SOLVE1(h, g)  # type: ignore[no-any-return]
+    if h.ndim == 2:  # pragma: no cover - the fallback
+        try:
+            return np.linalg.solve(h, g)
+        except np.linalg.LinAlgError:
+            return np.full_like(g, math.nan)
+    out = np.full_like(g, math.nan)  # pragma: no cover - the fallback
+    for i in range(h.shape[0]):  # pragma: no cover
+        try:
+            out[i] = np.linalg.solve(h[i], g[i])
+        except np.linalg.LinAlgError:
+            pass
+    return out
+
+
 def _solve_batched(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(solution (m, d), failed (m,))`` of ``h (m, d, d) x = g (m, d)`` (LU); a singular row
     fails alone (``torch.linalg.solve_ex``'s ``info``)."""
-    try:
-        return np.linalg.solve(h, g[:, :, None])[:, :, 0], np.zeros(h.shape[0], dtype=bool)
-    except np.linalg.LinAlgError:
-        sol = np.zeros_like(g)
-        bad = np.zeros(h.shape[0], dtype=bool)
-        for i in range(h.shape[0]):
-            try:
-                sol[i] = np.linalg.solve(h[i], g[i])
-            except np.linalg.LinAlgError:
-                bad[i] = True
-        return sol, bad
+    sol = _solve_nan(h, g)
+    return sol, ~np.isfinite(sol).all(axis=-1)
 
 
-def solve_small_np(
-    solver: Any, task: Task, lim: JointLimits, q_init: Tensor, warm: bool
-) -> IKResult | None:
-    """The whole small solve on the numpy route: :func:`run_small`'s structure, then
+def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
+    """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
+    the restart table (:func:`restart_table`: the values of
+    :func:`~kbmap_torch.ik._common.initial_configs` and, without ``q0``,
+    :func:`~kbmap_torch.ik._seeds.seed_restarts`), :func:`run_small`'s structure, then
     :func:`~kbmap_torch.ik._common.finish`'s choice of the best restart (exact errors in the
     model's dtype). ``None`` when the route does not apply (the caller takes the torch loop)."""
-    n, big_r, d = q_init.shape
+    n, big_r = task.n, solver.num_restarts
     if n == 0 or not _numpy_route(solver.model, n * big_r):
         return None
     prob = _NpProblem(solver.model, task, lim)
-    qi = q_init.detach().cpu().numpy().astype(prob.dtype)
+    qi = restart_table(solver, task, lim, prob.project, q0)
+    return _solve_np(solver, prob, task, qi, q0 is not None)
+
+
+def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any) -> np.ndarray:
+    """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
+    ``seed_restarts``, in numpy (``project``: the limits' projection on arrays). The
+    uniform draw (a fresh generator seeded with the solver's seed: a constant) is cached per
+    limits, seed and shape; the bank's scaled outputs beside the bank. A ``q0`` that is not a
+    finite CPU tensor of the right shape goes through ``initial_configs`` (whose checks raise
+    the errors)."""
+    n, big_r, d = task.n, solver.num_restarts, lim.n_joints
+    dt = _lim_np_dtype(lim)
+    qi = _uniform_restarts(lim, n, big_r, solver.seed).astype(dt)  # a fresh copy
+    if q0 is not None:
+        want = tuple(task.batch) + (d,)
+        q0n = None
+        if (
+            type(q0) is Tensor
+            and q0.is_cpu
+            and tuple(q0.shape) == want
+            and q0.is_floating_point()
+            and not q0.is_neg()
+        ):
+            q0n = q0.detach().numpy().reshape(n, d)
+            if not np.isfinite(q0n).all():
+                q0n = None
+        if q0n is None:  # the general conversion and its errors
+            qi = initial_configs(lim, n, big_r, solver.seed, q0, task.batch).numpy().astype(dt)
+        else:
+            qi[:, 0] = project(q0n.astype(dt))
+    elif solver.batching.seeds > 0:
+        _seed_np(solver, task, lim, qi)
+    return qi
+
+
+def _lim_np_dtype(lim: JointLimits) -> Any:
+    """The numpy dtype of the limits' (the model's) dtype."""
+    return np.float32 if lim.dtype == torch.float32 else np.float64
+
+
+# The uniform restarts of initial_configs: a function of the limits, the seed and the shape
+# only (a fresh generator per call), so they are drawn once; JointLimits are immutable.
+_UNIFORM: weakref.WeakKeyDictionary[JointLimits, dict[tuple[int, int, int], np.ndarray]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _uniform_restarts(lim: JointLimits, n: int, big_r: int, seed: int) -> np.ndarray:
+    """``(n, R, d)`` read-only: ``lim.sample((n, R), Generator().manual_seed(seed))``."""
+    per = _UNIFORM.setdefault(lim, {})
+    key = (seed, n, big_r)
+    hit = per.get(key)
+    if hit is None:
+        if len(per) >= 16:  # many shapes: keep the cache small
+            per.clear()
+        gen = torch.Generator(device=lim.device)
+        gen.manual_seed(int(seed))
+        hit = per[key] = lim.sample((n, big_r), gen).cpu().numpy()
+        hit.setflags(write=False)
+    return hit
+
+
+def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
+    """:func:`~kbmap_torch.ik._seeds.seed_restarts` on ``qi (N, R, d)`` in numpy (same bank,
+    same count, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, nearest first)."""
+    q_b, f_b = _bank(solver, lim, solver.batching.seeds)
+    count = min(solver.batching.seeded_restarts, qi.shape[1], q_b.shape[0])
+    if count <= 0:  # no seeds asked, or the model is not finite anywhere in the bank
+        return
+    w = task.weight
+    wkey = (task.k, tuple(w.tolist()))
+    # numpy copies of the bank (scaled outputs, their squared norms, configurations), cached on
+    # the solver beside the bank: valid while the bank is the same tensor (a rebuilt bank is a
+    # new one) and the task's weights are the same
+    hit = getattr(solver, "_seed_bank_np", None)
+    if hit is None or hit[0] is not q_b or hit[1] != wkey:
+        sw = w.sqrt()
+        b = f_b[:, : task.k] * sw
+        hit = (q_b, wkey, b.numpy(), (b * b).sum(-1).numpy(), q_b.numpy())
+        solver._seed_bank_np = hit
+    _, _, b_np, bb_np, qb_np = hit
+    a = task.y.numpy() * np.sqrt(w.numpy())  # (N, k)
+    if a.size * b_np.shape[0] < _NUMPY_GEMM_MACS:
+        ab = a @ b_np.T
+    else:  # above OpenBLAS's single-thread limit: torch's GEMM (follows set_num_threads)
+        ab = (torch.from_numpy(a) @ torch.from_numpy(b_np).T).numpy()
+    dist = bb_np[None] - 2.0 * ab.astype(bb_np.dtype)
+    if qi.shape[1] > count:
+        qi[:, count:] = qi[:, :-count].copy()
+    if count == 1:
+        qi[:, 0] = qb_np[dist.argmin(axis=-1)]
+    else:  # the count nearest, nearest first (topk's order; a stable sort breaks ties by index)
+        near = np.argpartition(dist, count - 1, axis=-1)[:, :count]
+        order = np.take_along_axis(dist, near, axis=-1).argsort(axis=-1, kind="stable")
+        qi[:, :count] = qb_np[np.take_along_axis(near, order, axis=-1)]
+
+
+def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: bool) -> IKResult:
+    """:func:`solve_small_lean` on the restart table ``qi (n, R, d)`` (the model's dtype)."""
+    n, big_r, d = qi.shape
     out = np.array(qi)
     loops = failures = 0
     todo = None
@@ -423,27 +553,25 @@ def _finish_np(
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     flat = q_all.reshape(-1, d)
     f, _ = prob.ev.evaluate(flat, prob.net, False)
-    y = np.repeat(task.y.detach().cpu().numpy().astype(dt), big_r, axis=0)
-    e_p = f[:, :3] - y[:, :3]
-    ep = np.sqrt((e_p * e_p).sum(axis=-1))
-    if task.rot is None:
+    f3 = f.reshape(n, big_r, -1)  # rows are target-major: the targets broadcast over restarts
+    e_p = f3[:, :, :3] - prob.y[:, None, :3]
+    ep = np.sqrt((e_p * e_p).sum(axis=-1))  # (n, R)
+    if prob.rot is None:
         er = np.zeros_like(ep)
     else:
         m = f[:, 3:12].reshape(-1, 3, 3)
         r = so3.polar_newton_schulz_np(m, iterations=3)
-        off = np.abs(r.swapaxes(-1, -2) @ r - _EYE3).max(axis=(-2, -1))
-        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(np.linalg.det(r) > 0)
+        off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(-1, 9).max(axis=-1)
+        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(_det3(r) > 0)
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
             r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
-        rot_t = np.repeat(task.rot.detach().cpu().numpy().astype(dt), big_r, axis=0)
-        diff = (r - rot_t).reshape(-1, 9)
+        diff = r.reshape(n, big_r, 9) - prob.rot.reshape(n, 1, 9)
         dist = np.sqrt((diff * diff).sum(axis=-1))
         er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
-    ep, er = ep.reshape(n, big_r), er.reshape(n, big_r)
     conv = (ep <= pos_tol) & (er <= rot_tol)
-    with np.errstate(all="ignore"):
-        score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
+    # (NaN / tol and the maximum of NaN raise no floating-point warning: no errstate needed)
+    score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
     score = np.where(np.isnan(score), math.inf, score)
     best = score.argmin(axis=1)
     if prefer_first:
@@ -499,11 +627,8 @@ def _np_lean_one(
                 g = jw.T @ e[0]  # JᵀWe (d,)
                 diag = a_mat.diagonal().copy()
                 a_mat[diag_i, diag_i] += lam * diag + (dmp.floor + rel_floor * diag.max())
-                ok = True
-                try:
-                    dq = np.linalg.solve(a_mat, g)
-                except np.linalg.LinAlgError:
-                    ok, dq = False, g
+                dq = _solve_nan(a_mat, g)  # NaN: a failed solve
+                ok = bool(np.isfinite(dq).all())
                 if ok and prob.bounded:
                     q0 = q[0]
                     held = ((q0 <= prob.lo_b) & (dq < 0)) | ((q0 >= prob.hi_b) & (dq > 0))
@@ -511,12 +636,10 @@ def _np_lean_one(
                         free = (~held).astype(q.dtype)
                         h_r = a_mat * (free[:, None] * free[None, :])
                         h_r[diag_i, diag_i] += 1.0 - free
-                        try:
-                            dq = np.linalg.solve(h_r, g * free) * free
-                        except np.linalg.LinAlgError:
-                            ok = False
+                        dq = _solve_nan(h_r, g * free) * free
+                        ok = bool(np.isfinite(dq).all())
                 it += 1
-                if not (ok and np.isfinite(dq).all()):
+                if not ok:
                     fails += 1
                     lam, stall = lam * dmp.increase, stall + 1  # a rejected step
                     continue
@@ -572,6 +695,11 @@ def _np_lean(
             if per == 1:
                 conv_t |= conv
                 live = go
+            elif t_n == 1:  # one target (a cold call): it is done when any row converged
+                if conv.any():
+                    conv_t[0] = True
+                    break
+                live = go
             else:
                 conv_t |= conv.reshape(t_n, per).any(axis=1)
                 live = (go.reshape(t_n, per) & ~conv_t[:, None]).reshape(m)
@@ -605,13 +733,16 @@ def _np_lean(
             e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
             accept = accept & (cost_t < cost)
             rel = (cost - cost_t) / cost
-            a1 = accept[:, None]
-            q = np.where(a1, q_try, q)
-            e = np.where(a1, e_t, e)
-            je = np.where(a1[:, :, None], je_t, je)
-            ep = np.where(accept, ep_t, ep)
-            er = np.where(accept, er_t, er)
-            cost = np.where(accept, cost_t, cost)
+            if accept.all():  # every row stepped (all restarts running): no masks needed
+                q, e, je, ep, er, cost = q_try, e_t, je_t, ep_t, er_t, cost_t
+            else:
+                a1 = accept[:, None]
+                q = np.where(a1, q_try, q)
+                e = np.where(a1, e_t, e)
+                je = np.where(a1[:, :, None], je_t, je)
+                ep = np.where(accept, ep_t, ep)
+                er = np.where(accept, er_t, er)
+                cost = np.where(accept, cost_t, cost)
             lam = np.where(accept, np.maximum(lam * dmp.decrease, lam_min), lam * dmp.increase)
             stall = np.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
             it += 1
