@@ -54,6 +54,11 @@ _NUMPY_GEMM_MACS = 65536 * 4
 _is_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
 
 
+def is_functorch_wrapped(t: Tensor) -> bool:
+    """Whether ``t`` is a ``torch.func`` transform's wrapper (vmap, grad, jacrev, ...)."""
+    return _is_wrapped is not None and bool(_is_wrapped(t))
+
+
 def numpy_eligible(theta: Any, net: Tensor, d: int) -> bool:
     """Whether ``theta`` may take the numpy path of a module with control net ``net``: a plain
     CPU tensor ``(B, d)`` of the net's dtype, ``1 ≤ B ≤ SMALL_NUMPY_BATCH``, no autograd graph
@@ -70,7 +75,7 @@ def numpy_eligible(theta: Any, net: Tensor, d: int) -> bool:
         return False
     if theta.is_neg() or torch.compiler.is_compiling() or torch.jit.is_tracing():
         return False
-    return not (_is_wrapped is not None and _is_wrapped(theta))
+    return not is_functorch_wrapped(theta)
 
 
 class SmallEvaluator:

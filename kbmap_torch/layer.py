@@ -72,7 +72,7 @@ from ._joints import HALF_DTYPES, check_module_dtype
 from ._joints import JointLayoutMixin as JointLayoutMixin
 from ._joints import parse_joint_types as parse_joint_types
 from ._model_file import read_model_file, write_model_file
-from ._small_eval import SmallEvaluator, numpy_eligible
+from ._small_eval import SmallEvaluator, is_functorch_wrapped, numpy_eligible
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
@@ -88,16 +88,6 @@ _MAX_BASIS_COND = 1e6
 # (hi - lo) would lose the digits), and a forward input when it lies this many widths outside.
 _MAX_RANGE_OFFSET = 1e6
 _MAX_EXTRAPOLATION = 1e6
-
-
-_is_functorch_wrapped_fn = getattr(
-    getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None
-)
-
-
-def _is_functorch_wrapped(t: Tensor) -> bool:
-    """Whether ``t`` is a ``torch.func`` transform's wrapper (vmap, grad, jacrev, ...)."""
-    return _is_functorch_wrapped_fn is not None and bool(_is_functorch_wrapped_fn(t))
 
 
 def _khatri_rao(factors: Sequence[Tensor]) -> Tensor:
@@ -972,7 +962,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             return False
         if torch.compiler.is_compiling() or torch.jit.is_tracing():
             return False
-        return type(theta) is Tensor and not _is_functorch_wrapped(theta)
+        return type(theta) is Tensor and not is_functorch_wrapped(theta)
 
     def _contract(self, theta: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` for ``theta (B, d)``.

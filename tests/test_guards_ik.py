@@ -18,9 +18,10 @@ import math
 
 import pytest
 import torch
+from learned import fast_and_general
 
 from kbmap_torch import KBMapLayer
-from kbmap_torch.ik import Batching, DampedLeastSquaresIK, JointLimits, Stopping
+from kbmap_torch.ik import DampedLeastSquaresIK, JointLimits, Stopping
 from kbmap_torch.robots import load
 
 F64 = torch.float64
@@ -206,13 +207,7 @@ def test_small_path_matches_the_general_loop_with_unequal_weights(arm6, pose6, n
         "seed": 3,
         "stopping": Stopping(max_iterations=40),
     }
-    fast = DampedLeastSquaresIK(pose6, joint_limits=arm6, **kw)  # type: ignore[arg-type]
-    general = DampedLeastSquaresIK(
-        pose6,
-        joint_limits=arm6,
-        batching=Batching(small_rows=0),
-        **kw,  # type: ignore[arg-type]
-    )
+    fast, general = fast_and_general(pose6, arm6, **kw)
     g = torch.Generator().manual_seed(11)
     q_true = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(n, 6, generator=g, dtype=F64)
     target = arm6.fk(q_true)
@@ -234,13 +229,7 @@ def test_single_warm_start_matches_the_general_loop_in_hard_cases(arm6, pose6, c
     # (mutation scan: tracking tests converge in a few accepted steps, so a rejected step
     # that decreased the damping, `break` for `continue`, or `it - 1` survived).
     kw = {"num_restarts": 1, "seed": 3, "stopping": Stopping(max_iterations=25)}
-    fast = DampedLeastSquaresIK(pose6, joint_limits=arm6, **kw)  # type: ignore[arg-type]
-    general = DampedLeastSquaresIK(
-        pose6,
-        joint_limits=arm6,
-        batching=Batching(small_rows=0),
-        **kw,  # type: ignore[arg-type]
-    )
+    fast, general = fast_and_general(pose6, arm6, **kw)
     g = torch.Generator().manual_seed(5)
     q = arm6.lower + (arm6.upper - arm6.lower) * torch.rand(1, 6, generator=g, dtype=F64)
     target = arm6.fk(q)

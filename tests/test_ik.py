@@ -9,6 +9,9 @@ import math
 
 import pytest
 import torch
+from learned import fast_and_general as _both
+from learned import learn_exact as _learn
+from learned import uniform as _uniform
 
 from kbmap_torch import KBMapLayer, so3
 from kbmap_torch.ik import (
@@ -30,20 +33,6 @@ from kbmap_torch.robots import dh_urdf, load, load_urdf
 from kbmap_torch.so3 import log_fast
 
 F64 = torch.float64
-
-
-def _uniform(robot, n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    lo, hi = robot.lower, robot.upper
-    return lo + (hi - lo) * torch.rand(n, robot.n_joints, generator=g, dtype=F64)
-
-
-def _learn(robot, outputs: str, seed: int = 0) -> KBMapLayer:
-    theta = _uniform(robot, int(1.5 * 3**robot.n_joints), seed)
-    model = KBMapLayer.from_robot(robot, outputs, dtype=F64)
-    target = robot.pose_features(theta) if outputs == "pose" else robot.position(theta)
-    model.fit_exact(theta, target)
-    return model
 
 
 def _true_errors(robot, q, target):
@@ -739,15 +728,6 @@ def test_latency_rows_quick(arm6):
 
 # ---------------------------------------------------------------------------------------------
 # issue 14: the small-problem (latency / tracking) loop against the general loop
-def _both(model, arm, **kw):
-    """The same solver twice: the lean small-problem loop and the general loop (reference)."""
-    fast = DampedLeastSquaresIK(model, joint_limits=arm, **kw)
-    general = DampedLeastSquaresIK(
-        model, joint_limits=arm, batching=Batching(small_rows=0), surrogate="none", **kw
-    )
-    return fast, general
-
-
 def _at_bounds(arm, q):
     """``q`` with its first and third non-continuous joints put on their upper/lower limits."""
     q = q.clone()

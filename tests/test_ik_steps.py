@@ -107,22 +107,15 @@ def test_gauss_newton_terms_match_the_batched_products() -> None:
 def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch, dtype) -> None:
     """The whole solve (pose targets, joint limits, restarts) with every step batch-last and
     with none: the same steps, so the same iterations and answers up to round-off."""
-    import copy
+    from learned import learn_exact, uniform
 
     import kbmap_torch.ik._dls as dls
-    from kbmap_torch import KBMapLayer
     from kbmap_torch.ik import DampedLeastSquaresIK
     from kbmap_torch.robots import load
 
     robot = load("paper_6r")
-    gen = torch.Generator().manual_seed(0)
-    lo, hi = robot.lower, robot.upper
-    theta = lo + (hi - lo) * torch.rand(1100, 6, generator=gen, dtype=F64)
-    model = KBMapLayer.from_robot(robot, "pose", dtype=F64)
-    model.fit_exact(theta, robot.pose_features(theta))
-    model = copy.deepcopy(model).to(dtype)
-    q_true = lo + (hi - lo) * torch.rand(60, 6, generator=gen, dtype=F64)
-    target = robot.fk(q_true).to(dtype)
+    model = learn_exact(robot, "pose").to(dtype)
+    target = robot.fk(uniform(robot, 60, 1)).to(dtype)
     tol = {"pos_tol": 1e-4, "rot_tol": 1e-3} if dtype == F64 else {"pos_tol": 1e-3, "rot_tol": 1e-2}
     out = {}
     for name, rows in (("row-major", 10**9), ("batch-last", 0)):

@@ -12,6 +12,7 @@ import copy
 
 import pytest
 import torch
+from learned import uniform as _uniform
 
 from kbmap_torch import KBMapLayer
 from kbmap_torch.ik import ChainModel, DampedLeastSquaresIK, geodesic_angle
@@ -19,12 +20,6 @@ from kbmap_torch.ik._surrogate import tt_twin
 from kbmap_torch.robots import load
 
 F64 = torch.float64
-
-
-def _uniform(robot, n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    lo, hi = robot.lower, robot.upper
-    return lo + (hi - lo) * torch.rand(n, robot.n_joints, generator=g, dtype=F64)
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from learned import learn_exact as _learn
+from learned import uniform as _uniform
 
 from kbmap_torch import KBMapLayer, so3
 from kbmap_torch._small_eval import SMALL_NUMPY_BATCH
@@ -220,20 +222,6 @@ def test_so3_numpy_twins_match_the_torch_helpers():
 
 # ---------------------------------------------------------------------------------------------
 # the IK's numpy small-problem route
-def _uniform(robot, n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    lo, hi = robot.lower, robot.upper
-    return lo + (hi - lo) * torch.rand(n, robot.n_joints, generator=g, dtype=F64)
-
-
-def _learn(robot, outputs: str, seed: int = 0) -> KBMapLayer:
-    theta = _uniform(robot, int(1.5 * 3**robot.n_joints), seed)
-    model = KBMapLayer.from_robot(robot, outputs, dtype=F64)
-    target = robot.pose_features(theta) if outputs == "pose" else robot.position(theta)
-    model.fit_exact(theta, target)
-    return model
-
-
 @pytest.fixture(scope="module")
 def arm5():
     """Revolute with limits, one prismatic, one continuous joint."""

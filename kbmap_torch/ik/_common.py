@@ -197,6 +197,15 @@ class JointLimits:
         out = ((q < lo - tol) | (q > hi + tol)) & ~self.wrap
         return out.sum(-1)
 
+    def free(self, q: Tensor, dq: Tensor) -> Tensor:
+        """``(..., d)`` in ``q``'s dtype: 0 for a joint on a bound whose step ``dq`` points
+        outward (held there by the damped step's active set), 1 for the others. The limits'
+        tensors are used as they are (the solver's loops keep them in ``q``'s dtype)."""
+        held = ((q <= self.clamp_lo + self.bound_tol) & (dq < 0)) | (
+            (q >= self.clamp_hi - self.bound_tol) & (dq > 0)
+        )
+        return (~held).to(dq.dtype)
+
     def at_bound(self, q: Tensor) -> Tensor:
         """``q (..., d) -> (..., d)`` bool: clamped joints sitting on a bound (to round-off)."""
         lo, hi, tol = self.clamp_lo.to(q), self.clamp_hi.to(q), self.bound_tol.to(q)

@@ -283,7 +283,7 @@ class DampedLeastSquaresIK(TaskMixin):
                 filled, ctx.reloads = True, False
             elif s.m - m_live >= 32 and 2 * m_live <= s.m:
                 s = ctx.select(s, s.live)
-            if ctx.model is not self.model and s.m * _control_points(self.model) <= _DENSE_WORK:
+            if ctx.model is not self.model and s.m * self.model.num_control_points <= _DENSE_WORK:
                 # Few rows left: the dense model costs less than the twin (whose evaluation has
                 # a fixed cost of ~0.5 ms); the reduced tolerances are kept (conservative).
                 ctx.model = self.model
@@ -350,14 +350,10 @@ class DampedLeastSquaresIK(TaskMixin):
         s.fresh = reload
 
 
-# rows x control points below which an iteration evaluates the dense model rather than its TT
-# twin (measured, panda pose model, float32, one thread: forward + Jacobian of the twin ~0.5 ms
+# rows x control points below which an iteration evaluates the dense model (a KBMapLayer: only
+# a KBMapLayer has a twin) rather than its TT twin (measured, panda pose model, float32, one thread: forward + Jacobian of the twin ~0.5 ms
 # nearly flat up to 150 rows, the dense model's 36 µs at 1 row, 195 µs at 38, 553 µs at 150)
 _DENSE_WORK = 128 * 3**7
-
-
-def _control_points(model: Any) -> int:
-    return int(getattr(model, "num_control_points", 0)) or 1 << 62
 
 
 def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
@@ -379,10 +375,7 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
         # Active set: a joint on a bound whose step points outward is held there and the step
         # re-solved for the other joints (clamping the full step stalls along the boundary).
         # Re-solved for every slot: with nothing held the system and the answer are the same.
-        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
-            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
-        )
-        free = (~held).to(dq.dtype)
+        free = lim.free(s.q, dq)
         h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
         sol_r, info_r = torch.linalg.solve_ex(h_r, (g * free)[:, :, None])
         ok = (info == 0) & (info_r == 0)
@@ -404,10 +397,7 @@ def _damped_step_batch_last(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     x, ok = ldl_solve(h, g)
     dq = x.T
     if lim.bounded:
-        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
-            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
-        )
-        free = (~held).to(dq.dtype)
+        free = lim.free(s.q, dq)
         free_t = free.T
         h_r = h * (free_t[:, None, :] * free_t[None, :, :])
         h_r.diagonal(dim1=0, dim2=1).add_(1.0 - free)
@@ -449,10 +439,7 @@ def _damped_step_dual3(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     winv = 1.0 / w
     dq, ok = _solve_dual3(s.je, dinv, winv, s.e)
     if lim.bounded:
-        held = ((s.q <= lim.clamp_lo + lim.bound_tol) & (dq < 0)) | (
-            (s.q >= lim.clamp_hi - lim.bound_tol) & (dq > 0)
-        )
-        free = (~held).to(dq.dtype)
+        free = lim.free(s.q, dq)
         dq, ok_r = _solve_dual3(s.je * free[:, None, :], dinv, winv, s.e)
         ok = ok & ok_r
     ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh

@@ -21,7 +21,7 @@ the same success; three to six seeds gave the same as two.
 
 Cost: ``K`` model evaluations when the bank is (re)built (cached on the solver, rebuilt when the
 model's parameters, dtype, device, the limits or the seed change), then one ``(N, k) @ (k, K)``
-product and an ``argmin`` (a ``topk`` for ``s > 1``) per solve, in chunks of targets.
+product and a ``topk`` per solve, in chunks of targets.
 """
 
 from __future__ import annotations
@@ -82,8 +82,5 @@ def seed_restarts(
         a = task.y[lo : lo + _CHUNK] * sw  # (c, k)
         # ||a - b||² up to the per-target constant ||a||²
         dist = torch.addmm(bb[None], a, b.T, alpha=-2.0)
-        if count == 1:
-            q_init[lo : lo + _CHUNK, 0] = q_b[dist.argmin(dim=-1)]
-        else:
-            near = dist.topk(count, dim=-1, largest=False, sorted=True).indices  # (c, count)
-            q_init[lo : lo + _CHUNK, :count] = q_b[near]
+        near = dist.topk(count, dim=-1, largest=False, sorted=True).indices  # (c, count)
+        q_init[lo : lo + _CHUNK, :count] = q_b[near]

@@ -83,15 +83,15 @@ def _build(model: KBMapLayer, lim: JointLimits) -> TwinCheck:
     gen.manual_seed(0)
     q = lim.sample((PROBES,), gen)
     with torch.no_grad():
-        diff = (twin(q) - model(q)).abs()
+        f_twin = twin(q)
+        diff = (f_twin - model(q)).abs()
     if not bool(torch.isfinite(diff).all()):
         return TwinCheck(None, float("inf"), float("inf"))
     pos = float(diff[:, :3].max())
     rot = float(diff[:, 3:].max()) if diff.shape[1] > 3 else 0.0
     orth = 0.0
     if diff.shape[1] == 12:
-        with torch.no_grad():
-            r = twin(q)[:, 3:12].reshape(-1, 3, 3)
+        r = f_twin[:, 3:12].reshape(-1, 3, 3)
         eye = torch.eye(3, dtype=r.dtype, device=r.device)
         orth = float((r.mT @ r - eye).abs().max())
     return TwinCheck(twin, pos, rot, orth)
