@@ -104,6 +104,7 @@ class SmallEvaluator:
         self.all_revolute: bool = consts.all_revolute
         self.weight_t = np.ascontiguousarray(arr(consts.weight).T)  # (7d, 2d)
         self.bias_col = arr(consts.bias)[:, None]  # (7d, 1)
+        self.bias = self.bias_col[:, 0]  # (7d,)
         self.low = arr(consts.low)
         self.scale = arr(consts.scale)
         self.revolute = arr(consts.revolute)
@@ -111,6 +112,7 @@ class SmallEvaluator:
         nf = consts.n_factors
         self.index_val = arr(consts.index_val).reshape(nf, -1)
         self.index_jac = arr(consts.index_jac).reshape(nf, -1)
+        self.rev_cols = np.flatnonzero(self.revolute)  # (revolute joints, for evaluate_one)
         self.out = out_features
         self.pri = list(prismatic_columns)
         self.valid_low = arr(valid_low)
@@ -147,6 +149,50 @@ class SmallEvaluator:
         if g_np is not None and a.shape[0] * a.shape[1] * g_np.shape[1] < _NUMPY_GEMM_MACS:
             return a @ g_np
         return torch.mm(torch.from_numpy(np.ascontiguousarray(a)), g).numpy()
+
+    def g_array(self, net: Tensor) -> np.ndarray:
+        """``G`` as a numpy ``(N_a, N_b · out)`` view of ``net``'s memory (see :meth:`_net`);
+        valid while the parameter's storage is (take it again for every solve)."""
+        self._net(net)
+        assert self._g_np is not None
+        return self._g_np
+
+    def evaluate_one(self, th: np.ndarray, g_np: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` with the Jacobian for one row ``th (d,)``: value ``(out,)`` and the
+        *transposed* Jacobian ``(d, out)``, in the fewest numpy calls (~15; the IK's tracking
+        loop calls it once per iteration). ``g_np``: :meth:`g_array`. Same products as
+        :meth:`evaluate` at ``B = 1`` (the GEMM by torch above ``_NUMPY_GEMM_MACS``, as there)."""
+        d = th.shape[0]
+        x = np.empty((d, 2), dtype=self.dtype)  # (cos, sin) per revolute joint, (τ, τ²) else
+        if self.all_revolute:
+            np.cos(th, out=x[:, 0])
+            np.sin(th, out=x[:, 1])
+        else:
+            tau = (th - self.low) * self.scale
+            x[:, 0] = tau
+            x[:, 1] = tau * tau
+            rc = self.rev_cols
+            x[rc, 0] = np.cos(th[rc])
+            x[rc, 1] = np.sin(th[rc])
+        table = self.weight_t @ x.reshape(2 * d)  # (7d,)
+        table += self.bias
+        # the Khatri-Rao rows: the product over the factors, in order (a reduction over the
+        # outer axis multiplies row after row, as the loop of evaluate does)
+        rows = np.multiply.reduce(table.take(self.index_jac), axis=0)  # (L,)
+        na, nb, out, da = self.na, self.nb, self.out, self.da
+        off = (1 + da) * na
+        a = rows[:off].reshape(1 + da, na)
+        if a.size * g_np.shape[1] < _NUMPY_GEMM_MACS:
+            t_all = (a @ g_np).reshape(1 + da, nb, out)
+        else:  # a large model: torch's GEMM (follows set_num_threads)
+            t_all = torch.mm(torch.from_numpy(a), torch.from_numpy(g_np)).numpy()
+            t_all = t_all.reshape(1 + da, nb, out)
+        rows_b = rows[off:].reshape(1 + self.db, nb)
+        vb1 = rows_b @ t_all[0]  # (1 + d_b, out): value, then group-B derivatives
+        jac_t = np.empty((d, out), dtype=vb1.dtype)
+        jac_t[:da] = rows_b[0] @ t_all[1:]  # F_B · (F_A' @ G): (d_a, out)
+        jac_t[da:] = vb1[1:]
+        return vb1[0], jac_t
 
     def evaluate(
         self, th: np.ndarray, net: Tensor, with_jacobian: bool

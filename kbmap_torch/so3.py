@@ -25,6 +25,7 @@ Shapes follow the library's idiom: any leading batch dims ``...``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import roma
@@ -42,6 +43,7 @@ __all__ = [
     "polar_newton_schulz",
     "polar_newton_schulz_np",
     "log_fast_np",
+    "polar_newton_schulz_one",
 ]
 
 
@@ -193,6 +195,29 @@ def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
     for _ in range(iterations):
         x = 1.5 * x - 0.5 * (x @ (x.swapaxes(-1, -2) @ x))
     return x
+
+
+def polar_newton_schulz_one(m: Sequence[float], iterations: int = 3) -> list[float]:
+    """:func:`polar_newton_schulz` of one row-major ``3 x 3`` matrix given as 9 Python floats
+    (float64 arithmetic; ~2 µs for two steps against ~7 µs of numpy calls: the IK's tracking
+    loop). ``X ← 1.5 X - 0.5 X (XᵀX)`` written out with ``S = XᵀX`` symmetric."""
+    a, b, c, d, e, f, g, h, i = m
+    for _ in range(iterations):
+        s00, s11, s22 = a * a + d * d + g * g, b * b + e * e + h * h, c * c + f * f + i * i
+        s01, s02, s12 = a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i
+        # 1.5 X - 0.5 X S = X T with T = 1.5 I - 0.5 S
+        t00, t11, t22 = 1.5 - 0.5 * s00, 1.5 - 0.5 * s11, 1.5 - 0.5 * s22
+        t01, t02, t12 = -0.5 * s01, -0.5 * s02, -0.5 * s12
+        a, b, c = (
+            a * t00 + b * t01 + c * t02, a * t01 + b * t11 + c * t12, a * t02 + b * t12 + c * t22,
+        )  # fmt: skip
+        d, e, f = (
+            d * t00 + e * t01 + f * t02, d * t01 + e * t11 + f * t12, d * t02 + e * t12 + f * t22,
+        )  # fmt: skip
+        g, h, i = (
+            g * t00 + h * t01 + i * t02, g * t01 + h * t11 + i * t12, g * t02 + h * t12 + i * t22,
+        )  # fmt: skip
+    return [a, b, c, d, e, f, g, h, i]
 
 
 _SHEPPERD_NP: dict[int, np.ndarray] = {}

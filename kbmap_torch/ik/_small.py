@@ -291,6 +291,10 @@ class _NpLimits:
         self.any_wrap = lim._any_wrap
         self.wrap = lim.wrap.cpu().numpy()
         self.wrap_lo = lim._wrap_lo.cpu().numpy().astype(f64)
+        # in the limits' own dtype (the model's): a clamp there is exact, no rounding back
+        self.clamp_lo_dt = lim.clamp_lo.cpu().numpy().copy()
+        self.clamp_hi_dt = lim.clamp_hi.cpu().numpy().copy()
+        self.bounds_list = list(zip(self.lo_b.tolist(), self.hi_b.tolist(), strict=True))
 
 
 # JointLimits are immutable once built (the solver caches one per dtype/device): their numpy
@@ -335,6 +339,15 @@ class _NpProblem:
         self.lo_b, self.hi_b = npl.lo_b, npl.hi_b
         self.bounded, self.any_wrap = npl.bounded, npl.any_wrap
         self.wrap, self.wrap_lo = npl.wrap, npl.wrap_lo
+        self.npl = npl
+        self.eps = float(np.finfo(wt).eps)
+        # one target (a latency or tracking call): Python floats for the one-row loop
+        # (:meth:`terms_one`); G read once per solve (nothing runs in between)
+        self.g = self.ev.g_array(self.net)
+        self.w_list = self.w.tolist()
+        if task.n == 1:
+            self.y_list = self.y[0].tolist()
+            self.rot_list = self.rot[0].reshape(9).tolist() if self.rot is not None else None
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
@@ -343,6 +356,61 @@ class _NpProblem:
             wrapped = np.remainder(q - self.wrap_lo, 2.0 * math.pi) + self.wrap_lo
             out = np.where(self.wrap, wrapped, out)
         return out.astype(self.dtype)
+
+    def project_one(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`project` of one row ``q (d,)`` (without continuous joints: the clamp in the
+        limits' dtype, which is exact, so no rounding back)."""
+        if self.any_wrap:
+            return self.project(q)
+        npl = self.npl
+        return np.minimum(np.maximum(q, npl.clamp_lo_dt), npl.clamp_hi_dt)
+
+    def on_bound(self, q: np.ndarray) -> bool:
+        """Whether a clamped joint of ``q (d,)`` sits on a bound (to round-off)."""
+        if not self.bounded:
+            return False
+        return any(a <= lo or a >= hi for a, (lo, hi) in zip(q.tolist(), self.npl.bounds_list))
+
+    def terms_one(
+        self, q: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray]:
+        """:meth:`terms` of one row ``q (d,)`` of target 0: ``(e (k,), J_eᵀ (d, k), err_pos,
+        err_rot, cost, f (out,))``, the errors and the cost as Python floats. The rotation
+        part (two Newton-Schulz steps, ``R* R̂ᵀ``, its log) runs on Python floats; the angular
+        Jacobian is one product ``J_eᵀ = Jᵀ K`` with ``K = [[I₃, 0], [0, Mᵀ]] (12, 6)``,
+        ``ω = M vec(∂R)``, ``M[a, 3c + l] = ½ Σ_b ε_abc R̂_bl`` (the column cross products
+        of :func:`pose_step_terms`)."""
+        f, jt = self.ev.evaluate_one(q, self.g)
+        fl = f.tolist()
+        y, w = self.y_list, self.w_list
+        ex, ey, ez = y[0] - fl[0], y[1] - fl[1], y[2] - fl[2]
+        ep = math.sqrt(ex * ex + ey * ey + ez * ez)
+        cost = w[0] * ex * ex + w[1] * ey * ey + w[2] * ez * ez
+        t = self.rot_list
+        if t is None:
+            return np.array((ex, ey, ez), dtype=self.dtype), jt[:, :3], ep, 0.0, cost, f
+        r0, r1, r2, r3, r4, r5, r6, r7, r8 = so3.polar_newton_schulz_one(fl[3:12], 2)
+        t0, t1, t2, t3, t4, t5, t6, t7, t8 = t
+        wx, wy, wz = so3._log_one([
+            t0 * r0 + t1 * r1 + t2 * r2, t0 * r3 + t1 * r4 + t2 * r5, t0 * r6 + t1 * r7 + t2 * r8,
+            t3 * r0 + t4 * r1 + t5 * r2, t3 * r3 + t4 * r4 + t5 * r5, t3 * r6 + t4 * r7 + t5 * r8,
+            t6 * r0 + t7 * r1 + t8 * r2, t6 * r3 + t7 * r4 + t8 * r5, t6 * r6 + t7 * r7 + t8 * r8,
+        ])  # fmt: skip  (log(R* R̂ᵀ))
+        cost += w[3] * wx * wx + w[4] * wy * wy + w[5] * wz * wz
+        er = math.sqrt(wx * wx + wy * wy + wz * wz)
+        h0, h1, h2, h3, h4, h5, h6, h7, h8 = (0.5 * v for v in (r0, r1, r2, r3, r4, r5, r6, r7, r8))
+        k = np.array((
+            1.0, 0.0, 0.0, 0.0, 0.0, 0.0,  0.0, 1.0, 0.0, 0.0, 0.0, 0.0,
+            0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
+            0.0, 0.0, 0.0, 0.0, h6, -h3,  0.0, 0.0, 0.0, 0.0, h7, -h4,
+            0.0, 0.0, 0.0, 0.0, h8, -h5,  # c = 0: (0, ½ R̂_2l, -½ R̂_1l)
+            0.0, 0.0, 0.0, -h6, 0.0, h0,  0.0, 0.0, 0.0, -h7, 0.0, h1,
+            0.0, 0.0, 0.0, -h8, 0.0, h2,  # c = 1: (-½ R̂_2l, 0, ½ R̂_0l)
+            0.0, 0.0, 0.0, h3, -h0, 0.0,  0.0, 0.0, 0.0, h4, -h1, 0.0,
+            0.0, 0.0, 0.0, h5, -h2, 0.0,  # c = 2: (½ R̂_1l, -½ R̂_0l, 0)
+        ), dtype=self.dtype).reshape(12, 6)  # fmt: skip
+        e = np.array((ex, ey, ez, wx, wy, wz), dtype=self.dtype)
+        return e, jt.dot(k), ep, er, cost, f
 
     def terms(
         self, q: np.ndarray, y: np.ndarray, rot: np.ndarray | None
@@ -512,7 +580,7 @@ def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: b
     r0 = 0
     if warm:
         if n == 1:
-            q, conv, it, fl = _np_lean_one(solver, prob, qi[:, 0])
+            q, conv, it, fl, _ = _np_lean_one(solver, prob, qi[:, 0])
         else:
             q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
         out[:, 0] = q
@@ -598,63 +666,63 @@ def _finish_np(
 
 def _np_lean_one(
     solver: Any, prob: _NpProblem, q: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int, int]:
+) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray]:
     """:func:`_lean_one` in numpy: one row ``q (1, d)`` of target 0 (a tracking step's warm
-    start); damping, counters and the acceptance test are Python scalars, the state is
-    replaced, not masked."""
+    start); damping, counters, errors, cost and the acceptance test are Python scalars, the
+    state is replaced, not masked (:meth:`_NpProblem.terms_one`). Returns ``(q (1, d),
+    converged (1,), iterations, failures, f (out,))`` with ``f`` the model's value at ``q``."""
     dmp, stop = solver.damping, solver.stopping
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
-    d = q.shape[1]
-    y, rot = prob.y, prob.rot
-    rel_floor, lam_min = dmp.floors(np.finfo(prob.dtype).eps)
-    wcol = prob.w[:, None]
-    diag_i = np.arange(d)
+    max_it, patience, stall_tol = stop.max_iterations, stop.stall_patience, stop.stall_tol
+    lam_max, dec, inc, floor0 = dmp.maximum, dmp.decrease, dmp.increase, dmp.floor
+    rel_floor, lam_min = dmp.floors(prob.eps)
+    w = prob.w
+    q = q[0]
+    d1 = q.shape[0] + 1
     conv = False
     it = fails = 0
     with np.errstate(all="ignore"):
-        e, je, ep_a, er_a, cost_a = prob.terms(q, y, rot)
-        ep, er, cost = float(ep_a[0]), float(er_a[0]), float(cost_a[0])
+        e, je, ep, er, cost, f = prob.terms_one(q)
         if cost < math.inf:  # else: a non-finite start gives up at once (NaN compares False)
             lam, stall = dmp.initial, 0
+            at_bound = prob.on_bound(q)
             while True:
                 if ep <= pos_tol and er <= rot_tol:
                     conv = True
                     break
-                if it >= stop.max_iterations or lam > dmp.maximum or stall >= stop.stall_patience:
+                if it >= max_it or lam > lam_max or stall >= patience:
                     break
-                jw = je[0] * wcol
-                a_mat = je[0].T @ jw  # JᵀWJ (d, d)
-                g = jw.T @ e[0]  # JᵀWe (d,)
-                diag = a_mat.diagonal().copy()
-                a_mat[diag_i, diag_i] += lam * diag + (dmp.floor + rel_floor * diag.max())
+                jw = je * w
+                a_mat = jw.dot(je.T)  # JᵀWJ (d, d)
+                g = jw.dot(e)  # JᵀWe (d,)
+                dv = a_mat.reshape(-1)[::d1]  # a writable view of the diagonal
+                dv += dv * lam + (floor0 + rel_floor * max(dv.tolist()))
                 dq = _solve_nan(a_mat, g)  # NaN: a failed solve
-                ok = bool(np.isfinite(dq).all())
-                if ok and prob.bounded:
-                    q0 = q[0]
-                    held = ((q0 <= prob.lo_b) & (dq < 0)) | ((q0 >= prob.hi_b) & (dq > 0))
+                ok = all(map(math.isfinite, dq.tolist()))
+                if ok and at_bound:
+                    held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
                     if held.any():
                         free = (~held).astype(q.dtype)
                         h_r = a_mat * (free[:, None] * free[None, :])
-                        h_r[diag_i, diag_i] += 1.0 - free
+                        h_r.reshape(-1)[::d1] += 1.0 - free
                         dq = _solve_nan(h_r, g * free) * free
                         ok = bool(np.isfinite(dq).all())
                 it += 1
                 if not ok:
                     fails += 1
-                    lam, stall = lam * dmp.increase, stall + 1  # a rejected step
+                    lam, stall = lam * inc, stall + 1  # a rejected step
                     continue
-                q_try = prob.project(q + dq)
-                e_t, je_t, ep_t, er_t, cost_t_a = prob.terms(q_try, y, rot)
-                cost_t = float(cost_t_a[0])
+                q_try = prob.project_one(q + dq)
+                e_t, je_t, ep_t, er_t, cost_t, f_t = prob.terms_one(q_try)
                 if cost_t < cost:
                     rel = (cost - cost_t) / cost
-                    q, e, je, cost = q_try, e_t, je_t, cost_t
-                    ep, er = float(ep_t[0]), float(er_t[0])
-                    lam = max(lam * dmp.decrease, lam_min)
-                    stall = stall + 1 if rel < stop.stall_tol else 0
+                    q, e, je, ep, er, cost, f = q_try, e_t, je_t, ep_t, er_t, cost_t, f_t
+                    lam = max(lam * dec, lam_min)
+                    stall = stall + 1 if rel < stall_tol else 0
+                    at_bound = prob.on_bound(q)
                 else:
-                    lam, stall = lam * dmp.increase, stall + 1
-    return q, np.array([conv]), it + 1, fails
+                    lam, stall = lam * inc, stall + 1
+    return q[None], np.array([conv]), it + 1, fails, f
 
 
 def _np_lean(
