@@ -235,7 +235,17 @@ class Task:
         rot: ``(N, 3, 3)`` target rotations (pose targets) or ``None``.
         weight: ``(k,)`` the diagonal of ``W``.
         batch: the targets' leading batch shape (``N`` is its product).
+        one: for one CPU target without a graph (a latency or tracking call), its features
+            ``y[0]`` and row-major rotation ``rot[0]`` as Python floats (``None`` for a
+            position), else ``None``. Then ``y`` and ``rot`` are built on first use only:
+            the numpy small-problem route reads ``one`` and never needs them (~12 µs of torch
+            operators saved per call).
     """
+
+    one: tuple[list[float], list[float] | None] | None = None
+    _y: Tensor
+    _rot: Tensor | None
+    _t: Tensor | None
 
     def __init__(
         self,
@@ -259,17 +269,27 @@ class Task:
                     f"model has {out_features} outputs: pass positions (..., 3)"
                 )
             self.batch = t.shape[:-2]
-            flat = t.reshape(-1, 4, 4)
-            rot = flat[:, :3, :3]
-            if flat.shape[0]:
-                _check_poses(flat.detach())
-            self.y = torch.cat([flat[:, :3, 3], rot.reshape(-1, 9)], dim=-1)
-            self.rot: Tensor | None = rot
+            self._pose = True
+            m = t.tolist() if t.dim() == 2 and t.is_cpu and not t.requires_grad else None
+            if m is not None and _one_pose_fine(m):  # one CPU pose: checked on floats
+                (r0, r1, r2, px), (r3, r4, r5, py), (r6, r7, r8, pz), _ = m
+                rl = [r0, r1, r2, r3, r4, r5, r6, r7, r8]
+                self.one = ([px, py, pz, *rl], rl)
+                self._t = t  # y and rot: built from it on first use
+            else:
+                flat = t.reshape(-1, 4, 4)
+                if flat.shape[0]:
+                    _check_poses(flat.detach())
+                self._build(flat)
         elif t.dim() >= 1 and t.shape[-1] == 3:
             self.batch = t.shape[:-1]
-            self.y = t.reshape(-1, 3)
-            check_finite(self.y, "targets")
-            self.rot = None
+            self._pose = False
+            self._y, self._rot, self._t = t.reshape(-1, 3), None, None
+            pl = t.tolist() if t.dim() == 1 and t.is_cpu and not t.requires_grad else None
+            if pl is not None and all(map(math.isfinite, pl)):
+                self.one = (pl, None)
+            else:
+                check_finite(self._y, "targets")
         else:
             want = "(..., 3) positions or (..., 4, 4) poses" if out_features == 12 else "(..., 3)"
             raise ValueError(f"targets: expected {want}, got shape {tuple(t.shape)}")
@@ -277,20 +297,41 @@ class Task:
             raise ValueError(f"position_weight must be a positive float, got {position_weight}")
         if not (math.isfinite(orientation_weight) and orientation_weight >= 0):
             raise ValueError(f"orientation_weight must be >= 0, got {orientation_weight}")
-        if self.rot is not None and orientation_weight == 0:
+        if self._pose and orientation_weight == 0:
             raise ValueError(
                 "orientation_weight=0 with pose targets can never meet rot_tol; pass positions "
                 "(..., 3) for position-only IK"
             )
-        self.k = self.y.shape[1]
+        self.k = POSE_FEATURES if self._pose else 3
         self.weight, self.weight_geometric = _weights(
             float(position_weight), float(orientation_weight), self.k, dtype, device
         )
-        self.n = self.y.shape[0]
+        self.n = math.prod(self.batch)
+
+    def _build(self, flat: Tensor) -> None:
+        """``y`` and ``rot`` from checked pose targets ``flat (N, 4, 4)``."""
+        rot = flat[:, :3, :3]
+        self._y = torch.cat([flat[:, :3, 3], rot.reshape(-1, 9)], dim=-1)
+        self._rot = rot
+        self._t = None
+
+    @property
+    def y(self) -> Tensor:
+        """``(N, k)`` target features (position, then row-major rotation)."""
+        if self._t is not None:
+            self._build(self._t.reshape(-1, 4, 4))
+        return self._y
+
+    @property
+    def rot(self) -> Tensor | None:
+        """``(N, 3, 3)`` target rotations (pose targets) or ``None``."""
+        if self._t is not None:
+            self._build(self._t.reshape(-1, 4, 4))
+        return self._rot
 
     @property
     def pose(self) -> bool:
-        return self.rot is not None
+        return self._pose
 
     def errors(self, f: Tensor, index: Tensor | None, exact: bool) -> tuple[Tensor, Tensor]:
         """Position (m) and rotation (rad) error of model outputs ``f (M, out)``.

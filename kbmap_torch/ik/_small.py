@@ -301,6 +301,9 @@ class _NpLimits:
 # copies are cached beside them, dropped with them.
 _NP_LIMITS: weakref.WeakKeyDictionary[JointLimits, _NpLimits] = weakref.WeakKeyDictionary()
 _LEVI_NP: dict[int, np.ndarray] = {}
+# numpy copies of Task.weight_geometric (one tensor per weights, dtype and device, cached by
+# _common._weights): keyed by identity, the tensor kept beside its copy
+_WEIGHTS_NP: dict[int, tuple[Tensor, np.ndarray]] = {}
 
 
 def _half_levi_civita() -> np.ndarray:
@@ -324,9 +327,21 @@ class _NpProblem:
         self.net = model.control_net
         self.dtype = self.ev.dtype  # the model's: q lives in it, as in the torch loop
         wt = self.dtype  # the working dtype too, as the torch loops' (so float32 answers agree)
-        self.y = task.y.detach().cpu().numpy().astype(wt)
-        self.rot = task.rot.detach().cpu().numpy().astype(wt) if task.rot is not None else None
-        self.w = task.weight_geometric.cpu().numpy().astype(wt)
+        one = task.one
+        if one is not None:  # one CPU target: its floats (task.y and task.rot stay unbuilt)
+            self.y = np.array([one[0]], dtype=wt)
+            self.rot = np.array(one[1], dtype=wt).reshape(1, 3, 3) if one[1] is not None else None
+        else:
+            self.y = task.y.detach().cpu().numpy().astype(wt)
+            rot = task.rot
+            self.rot = rot.detach().cpu().numpy().astype(wt) if rot is not None else None
+        wg = task.weight_geometric  # (one tensor per weights, dtype and device: cached)
+        hit = _WEIGHTS_NP.get(id(wg))
+        if hit is None or hit[0] is not wg or hit[1].dtype != wt:
+            if len(_WEIGHTS_NP) >= 64:  # (as many as _weights keeps)
+                _WEIGHTS_NP.clear()
+            hit = _WEIGHTS_NP[id(wg)] = (wg, wg.cpu().numpy().astype(wt))
+        self.w = hit[1]
         levi = _LEVI_NP.get(wt.itemsize)
         if levi is None:
             levi = _LEVI_NP[wt.itemsize] = _half_levi_civita().astype(wt)
@@ -345,9 +360,9 @@ class _NpProblem:
         # (:meth:`terms_one`); G read once per solve (nothing runs in between)
         self.g = self.ev.g_array(self.net)
         self.w_list = self.w.tolist()
-        if task.n == 1:
+        if task.n == 1:  # (through the arrays: rounded to the working dtype)
             self.y_list = self.y[0].tolist()
-            self.rot_list = self.rot[0].reshape(9).tolist() if self.rot is not None else None
+            self.rot_list = self.rot.reshape(9).tolist() if self.rot is not None else None
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
@@ -555,7 +570,9 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
         hit = (q_b, wkey, b.numpy(), (b * b).sum(-1).numpy(), q_b.numpy())
         solver._seed_bank_np = hit
     _, _, b_np, bb_np, qb_np = hit
-    a = task.y.numpy() * np.sqrt(w.numpy())  # (N, k)
+    one = task.one  # one CPU target: its floats (task.y stays unbuilt)
+    y = np.array([one[0]], dtype=_lim_np_dtype(lim)) if one is not None else task.y.numpy()
+    a = y * np.sqrt(w.numpy())  # (N, k)
     if a.size * b_np.shape[0] < _NUMPY_GEMM_MACS:
         ab = a @ b_np.T
     else:  # above OpenBLAS's single-thread limit: torch's GEMM (follows set_num_threads)
@@ -580,7 +597,12 @@ def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: b
     r0 = 0
     if warm:
         if n == 1:
-            q, conv, it, fl, _ = _np_lean_one(solver, prob, qi[:, 0])
+            q, conv, it, fl, f0 = _np_lean_one(solver, prob, qi[:, 0])
+            out[:, 0] = q
+            if conv[0]:  # the other restarts never ran: no evaluation left (_finish_warm)
+                return _finish_one(
+                    solver, prob, task, out, it, fl, True, _finish_warm(prob, f0, out[0, 1:])
+                )
         else:
             q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
         out[:, 0] = q
@@ -614,13 +636,15 @@ def _finish_np(
     prefer_first: bool,
 ) -> IKResult:
     """:func:`~kbmap_torch.ik._common.finish` (no objective) on ``q_all (n, R, d)`` in numpy,
-    in the model's dtype as there: exact errors (three Newton-Schulz steps; SVD where they did
-    not converge), the best restart (a converged warm start wins with ``prefer_first``)."""
+    in the model's dtype as there: exact errors of every restart (three Newton-Schulz steps;
+    SVD where they did not converge), the best restart (a converged warm start wins with
+    ``prefer_first``); one target: :func:`_finish_one`."""
     n, big_r, d = q_all.shape
+    if n == 1:
+        return _finish_one(solver, prob, task, q_all, iterations, failures, prefer_first)
     dt = prob.dtype
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
-    flat = q_all.reshape(-1, d)
-    f, _ = prob.ev.evaluate(flat, prob.net, False)
+    f, _ = prob.ev.evaluate(q_all.reshape(-1, d), prob.net, False)
     f3 = f.reshape(n, big_r, -1)  # rows are target-major: the targets broadcast over restarts
     e_p = f3[:, :, :3] - prob.y[:, None, :3]
     ep = np.sqrt((e_p * e_p).sum(axis=-1))  # (n, R)
@@ -630,13 +654,14 @@ def _finish_np(
         m = f[:, 3:12].reshape(-1, 3, 3)
         r = so3.polar_newton_schulz_np(m, iterations=3)
         off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(-1, 9).max(axis=-1)
-        bad = ~(off <= 1e3 * float(np.finfo(dt).eps)) | ~(_det3(r) > 0)
+        bad = ~(off <= 1e3 * prob.eps) | ~(_det3(r) > 0)
         if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
             r = r.copy()
             r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
         diff = r.reshape(n, big_r, 9) - prob.rot.reshape(n, 1, 9)
         dist = np.sqrt((diff * diff).sum(axis=-1))
         er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
+    b = tuple(task.batch)
     conv = (ep <= pos_tol) & (er <= rot_tol)
     # (NaN / tol and the maximum of NaN raise no floating-point warning: no errstate needed)
     score = np.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
@@ -645,7 +670,6 @@ def _finish_np(
     if prefer_first:
         best = np.where(conv[:, 0], 0, best)
     rows = np.arange(n)
-    b = tuple(task.batch)
 
     def t(a: np.ndarray, shape: tuple[int, ...]) -> Tensor:
         return torch.from_numpy(np.ascontiguousarray(a).reshape(shape))
@@ -660,6 +684,139 @@ def _finish_np(
         err_pos_all=t(ep, b + (big_r,)),
         err_rot_all=t(er, b + (big_r,)),
         converged_all=t(conv, b + (big_r,)),
+        linear_solve_failures=int(failures),
+    )
+
+
+_INV_SQRT8 = 1.0 / math.sqrt(8.0)
+
+
+def _exact_outputs(prob: _NpProblem, f: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """What :func:`~kbmap_torch.ik._common.finish` measures errors on, from model values
+    ``f (m, out)``: the positions ``(m, 3)`` and (pose models) the exact rotations ``(m, 9)``,
+    the polar factors of the rotation blocks (three Newton-Schulz steps; the SVD projection
+    where they did not converge: off orthonormal beyond ``1e3 eps`` or ``det <= 0``)."""
+    m_rows = f.shape[0]
+    if f.shape[1] < 12:
+        return f[:, :3], None
+    m = f[:, 3:12].reshape(m_rows, 3, 3)
+    r = so3.polar_newton_schulz_np(m, iterations=3)
+    off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(m_rows, 9).max(axis=1)
+    tol = 1e3 * prob.eps
+    bad = [
+        i
+        for i, (o, det) in enumerate(zip(off.tolist(), _det3(r).tolist(), strict=True))
+        if not (o <= tol and det > 0)
+    ]
+    if bad:  # far from orthonormal: the SVD projection (torch, as in finish)
+        r = r.copy()
+        r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
+    return f[:, :3], r.reshape(m_rows, 9)
+
+
+# The exact outputs of rows that never ran, by content: (evaluator, rows, G) -> outputs (see
+# _finish_warm); a few entries, each with a full copy of G (models up to _OUTPUTS_MAX_NET).
+_OUTPUTS: dict[tuple[int, tuple[int, ...]], tuple[Any, ...]] = {}
+_OUTPUTS_MAX_NET = 1 << 19
+
+
+def _finish_warm(
+    prob: _NpProblem, f0: np.ndarray, rest: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_exact_outputs` of one target's restarts after its warm start converged: row 0
+    from the loop's last evaluation ``f0 (out,)`` (the model's value at the returned ``q``),
+    rows ``rest (R - 1, d)`` — restarts that never ran, so their initial values, the same
+    uniform draw at every call — evaluated as :func:`_finish_one` would, or taken from the
+    last call's result when the evaluator, ``rest`` and the control net ``G`` are *bitwise*
+    the same as then (``G`` compared in full against a copy: every write to the model is
+    seen, also through ``.data``; ~4 µs for a 7-joint pose model against ~50 µs of
+    evaluation and polar factors). The same values either way: the same computation on the
+    same inputs (tested)."""
+    p0, r0 = _exact_outputs(prob, f0[None])
+    if rest.shape[0] == 0:
+        return p0, r0
+    g = prob.g
+    key = (id(prob.ev), rest.shape)
+    hit = _OUTPUTS.get(key)
+    if (
+        hit is not None
+        and hit[0]() is prob.ev
+        and np.array_equal(hit[1], rest)
+        and np.array_equal(hit[2], g)
+    ):
+        p_r, r_r = hit[3], hit[4]
+    else:
+        f, _ = prob.ev.evaluate(rest, prob.net, False)
+        p_r, r_r = _exact_outputs(prob, f)
+        if g.size <= _OUTPUTS_MAX_NET:
+            if len(_OUTPUTS) >= 4:
+                _OUTPUTS.clear()
+            _OUTPUTS[key] = (weakref.ref(prob.ev), rest.copy(), g.copy(), p_r.copy(),
+                             None if r_r is None else r_r.copy())  # fmt: skip
+    p = np.concatenate([p0, p_r])
+    r = None if r0 is None or r_r is None else np.concatenate([r0, r_r])
+    return p, r
+
+
+def _finish_one(
+    solver: Any,
+    prob: _NpProblem,
+    task: Task,
+    q_all: np.ndarray,
+    iterations: int,
+    failures: int,
+    prefer_first: bool,
+    exact: tuple[np.ndarray, np.ndarray | None] | None = None,
+) -> IKResult:
+    """:func:`_finish_np` for one target, ``q_all (1, R, d)``: the same exact errors of every
+    restart (one value-only evaluation of the ``R`` rows and :func:`_exact_outputs`, unless
+    ``exact`` gives their outputs), the tests, the geodesic angle and the choice of the best
+    restart on Python floats (a NaN error never converges and scores as inf; ties go to the
+    first)."""
+    _, big_r, d = q_all.shape
+    dt = prob.dtype
+    pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
+    if exact is None:
+        f, _ = prob.ev.evaluate(q_all[0], prob.net, False)  # (R, out)
+        exact = _exact_outputs(prob, f)
+    p, r = exact
+    e_p = p - prob.y[:, :3]
+    ep = np.sqrt((e_p * e_p).sum(axis=1))  # (R,) in the model's dtype
+    epl = ep.tolist()
+    if prob.rot is None or r is None:
+        er = np.zeros_like(ep)
+        erl = [0.0] * big_r
+    else:
+        diff = r - prob.rot.reshape(1, 9)
+        dist = np.sqrt((diff * diff).sum(axis=1)).tolist()
+        # 2 asin(||R̂ - R*||_F / √8) (geodesic_angle), rounded to the model's dtype as there
+        er = np.array([2.0 * math.asin(min(v * _INV_SQRT8, 1.0)) for v in dist], dtype=dt)
+        erl = er.tolist()
+    convl = [a <= pos_tol and c <= rot_tol for a, c in zip(epl, erl, strict=True)]
+    if prefer_first and convl[0]:
+        k = 0
+    else:  # the smallest score, a NaN error scoring inf, the first of ties (finish's argmin)
+        if not task.pose:
+            erl = [0.0] * big_r
+        sc = [
+            max(a / pos_tol, c / rot_tol) if (a == a and c == c) else math.inf
+            for a, c in zip(epl, erl, strict=True)
+        ]
+        k = sc.index(min(sc))
+    conv = np.array(convl)
+    b = tuple(task.batch)
+    # copies (as finish's gathers: q shares no memory with q_all); slices k : k + 1 stay
+    # arrays (from_numpy takes no numpy scalar)
+    return IKResult(
+        q=torch.from_numpy(q_all[0, k].reshape(b + (d,)).copy()),
+        converged=torch.from_numpy(conv[k : k + 1].reshape(b).copy()),
+        err_pos=torch.from_numpy(ep[k : k + 1].reshape(b).copy()),
+        err_rot=torch.from_numpy(er[k : k + 1].reshape(b).copy()),
+        iterations=int(iterations),
+        q_all=torch.from_numpy(q_all.reshape(b + (big_r, d))),
+        err_pos_all=torch.from_numpy(ep.reshape(b + (big_r,))),
+        err_rot_all=torch.from_numpy(er.reshape(b + (big_r,))),
+        converged_all=torch.from_numpy(conv.reshape(b + (big_r,))),
         linear_solve_failures=int(failures),
     )
 
