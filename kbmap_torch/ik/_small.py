@@ -316,6 +316,8 @@ def _half_levi_civita() -> np.ndarray:
 
 
 _EYE3 = np.eye(3)
+# terms_one: (e, J_eᵀ, err_pos, err_rot, cost, f, Jᵀ)
+_OneTerms = tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray, np.ndarray]
 
 
 class _NpProblem:
@@ -386,16 +388,20 @@ class _NpProblem:
             return False
         return any(a <= lo or a >= hi for a, (lo, hi) in zip(q.tolist(), self.npl.bounds_list))
 
-    def terms_one(
-        self, q: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray]:
+    def terms_one(self, q: np.ndarray) -> _OneTerms:
         """:meth:`terms` of one row ``q (d,)`` of target 0: ``(e (k,), J_eᵀ (d, k), err_pos,
-        err_rot, cost, f (out,))``, the errors and the cost as Python floats. The rotation
+        err_rot, cost, f (out,), Jᵀ (d, out))``, the errors and the cost as Python floats (``f``
+        and ``Jᵀ``: the model's value and transposed Jacobian at ``q``). The rotation
         part (two Newton-Schulz steps, ``R* R̂ᵀ``, its log) runs on Python floats; the angular
         Jacobian is one product ``J_eᵀ = Jᵀ K`` with ``K = [[I₃, 0], [0, Mᵀ]] (12, 6)``,
         ``ω = M vec(∂R)``, ``M[a, 3c + l] = ½ Σ_b ε_abc R̂_bl`` (the column cross products
         of :func:`pose_step_terms`)."""
         f, jt = self.ev.evaluate_one(q, self.g)
+        return self.residual_one(f, jt)
+
+    def residual_one(self, f: np.ndarray, jt: np.ndarray) -> _OneTerms:
+        """:meth:`terms_one` from the model's value ``f (out,)`` and transposed Jacobian
+        ``jt (d, out)`` at the row."""
         fl = f.tolist()
         y, w = self.y_list, self.w_list
         ex, ey, ez = y[0] - fl[0], y[1] - fl[1], y[2] - fl[2]
@@ -403,7 +409,7 @@ class _NpProblem:
         cost = w[0] * ex * ex + w[1] * ey * ey + w[2] * ez * ez
         t = self.rot_list
         if t is None:
-            return np.array((ex, ey, ez), dtype=self.dtype), jt[:, :3], ep, 0.0, cost, f
+            return np.array((ex, ey, ez), dtype=self.dtype), jt[:, :3], ep, 0.0, cost, f, jt
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = so3.polar_newton_schulz_one(fl[3:12], 2)
         t0, t1, t2, t3, t4, t5, t6, t7, t8 = t
         wx, wy, wz = so3._log_one([
@@ -425,7 +431,7 @@ class _NpProblem:
             0.0, 0.0, 0.0, h5, -h2, 0.0,  # c = 2: (½ R̂_1l, -½ R̂_0l, 0)
         ), dtype=self.dtype).reshape(12, 6)  # fmt: skip
         e = np.array((ex, ey, ez, wx, wy, wz), dtype=self.dtype)
-        return e, jt.dot(k), ep, er, cost, f
+        return e, jt.dot(k), ep, er, cost, f, jt
 
     def terms(
         self, q: np.ndarray, y: np.ndarray, rot: np.ndarray | None
@@ -597,12 +603,12 @@ def _solve_np(solver: Any, prob: _NpProblem, task: Task, qi: np.ndarray, warm: b
     r0 = 0
     if warm:
         if n == 1:
-            q, conv, it, fl, f0 = _np_lean_one(solver, prob, qi[:, 0])
+            memo = _memo(prob)
+            q, conv, it, fl, f0 = _np_lean_one(solver, prob, qi[:, 0], memo)
             out[:, 0] = q
             if conv[0]:  # the other restarts never ran: no evaluation left (_finish_warm)
-                return _finish_one(
-                    solver, prob, task, out, it, fl, True, _finish_warm(prob, f0, out[0, 1:])
-                )
+                exact = _finish_warm(prob, f0, out[0, 1:], memo)
+                return _finish_one(solver, prob, task, out, it, fl, True, exact)
         else:
             q, conv, it, fl = _np_lean(solver, prob, qi[:, 0], prob.y, prob.rot, 1)
         out[:, 0] = q
@@ -691,14 +697,14 @@ def _finish_np(
 _INV_SQRT8 = 1.0 / math.sqrt(8.0)
 
 
-def _exact_outputs(prob: _NpProblem, f: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+def _exact_outputs(prob: _NpProblem, f: np.ndarray) -> np.ndarray:
     """What :func:`~kbmap_torch.ik._common.finish` measures errors on, from model values
-    ``f (m, out)``: the positions ``(m, 3)`` and (pose models) the exact rotations ``(m, 9)``,
-    the polar factors of the rotation blocks (three Newton-Schulz steps; the SVD projection
-    where they did not converge: off orthonormal beyond ``1e3 eps`` or ``det <= 0``)."""
+    ``f (m, out)``: ``(m, out)`` with the rotation blocks of a pose model replaced by their
+    polar factors (three Newton-Schulz steps; the SVD projection where they did not converge:
+    off orthonormal beyond ``1e3 eps`` or ``det <= 0``)."""
     m_rows = f.shape[0]
     if f.shape[1] < 12:
-        return f[:, :3], None
+        return f
     m = f[:, 3:12].reshape(m_rows, 3, 3)
     r = so3.polar_newton_schulz_np(m, iterations=3)
     off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(m_rows, 9).max(axis=1)
@@ -711,51 +717,92 @@ def _exact_outputs(prob: _NpProblem, f: np.ndarray) -> tuple[np.ndarray, np.ndar
     if bad:  # far from orthonormal: the SVD projection (torch, as in finish)
         r = r.copy()
         r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
-    return f[:, :3], r.reshape(m_rows, 9)
+    out = f.copy()
+    out[:, 3:12] = r.reshape(m_rows, 9)
+    return out
 
 
-# The exact outputs of rows that never ran, by content: (evaluator, rows, G) -> outputs (see
-# _finish_warm); a few entries, each with a full copy of G (models up to _OUTPUTS_MAX_NET).
-_OUTPUTS: dict[tuple[int, tuple[int, ...]], tuple[Any, ...]] = {}
-_OUTPUTS_MAX_NET = 1 << 19
+def _exact_output_one(prob: _NpProblem, f: np.ndarray) -> list[float]:
+    """:func:`_exact_outputs` of one row ``f (out,)`` on Python floats (float64 arithmetic):
+    the same three Newton-Schulz steps and the same test (the SVD projection otherwise)."""
+    fl = f.tolist()
+    if len(fl) < 12:
+        return fl
+    r = so3.polar_newton_schulz_one(fl[3:12], 3)
+    a, b, c, d, e, g, h, i, j = r
+    off = max(
+        abs(a * a + d * d + h * h - 1.0), abs(b * b + e * e + i * i - 1.0),
+        abs(c * c + g * g + j * j - 1.0), abs(a * b + d * e + h * i),
+        abs(a * c + d * g + h * j), abs(b * c + e * g + i * j),
+    )  # fmt: skip  (max |RᵀR - I|; NaN fails the test below)
+    det = a * (e * j - g * i) - b * (d * j - g * h) + c * (d * i - e * h)
+    if not (off <= 1e3 * prob.eps and det > 0):
+        m = np.ascontiguousarray(f[3:12].reshape(1, 3, 3))
+        r = so3.project(torch.from_numpy(m)).reshape(9).tolist()
+    return fl[:3] + r + fl[12:]
+
+
+class _Memo:
+    """What the last warm-started one-target solve on one evaluator computed, for the next
+    (a tracking step): ``last = (q bytes, f, Jᵀ)``, the model's value and transposed
+    Jacobian at its result, and ``rest = (rows bytes, outputs)``, the exact outputs of the
+    restarts that never ran. Valid while the control net is *bitwise* what it was: ``g``,
+    a full copy, is compared with it at every call (:func:`_memo`), so every write to the
+    model is seen, also through ``.data``; the same values either way (the same
+    computation on the same inputs)."""
+
+    __slots__ = ("ev", "g", "last", "rest")
+
+    def __init__(self, ev: Any, g: np.ndarray) -> None:
+        self.ev = weakref.ref(ev)
+        self.g = g.copy()
+        self.last: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        self.rest: tuple[bytes, np.ndarray] | None = None
+
+
+_MEMO: dict[int, _Memo] = {}
+_MEMO_MAX_NET = 1 << 19  # larger control nets: no memo (the copy and the comparison grow)
+
+
+def _memo(prob: _NpProblem) -> _Memo | None:
+    """The evaluator's :class:`_Memo`, emptied if the control net changed since (one full
+    comparison: ~4 µs for a 7-joint pose model, against ~25 µs for one evaluation)."""
+    g = prob.g
+    if g.size > _MEMO_MAX_NET:
+        return None
+    key = id(prob.ev)
+    m = _MEMO.get(key)
+    if m is None or m.ev() is not prob.ev or not np.array_equal(m.g, g):
+        if m is None and len(_MEMO) >= 4:
+            _MEMO.clear()
+        m = _MEMO[key] = _Memo(prob.ev, g)
+    return m
 
 
 def _finish_warm(
-    prob: _NpProblem, f0: np.ndarray, rest: np.ndarray
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """:func:`_exact_outputs` of one target's restarts after its warm start converged: row 0
-    from the loop's last evaluation ``f0 (out,)`` (the model's value at the returned ``q``),
-    rows ``rest (R - 1, d)`` — restarts that never ran, so their initial values, the same
-    uniform draw at every call — evaluated as :func:`_finish_one` would, or taken from the
-    last call's result when the evaluator, ``rest`` and the control net ``G`` are *bitwise*
-    the same as then (``G`` compared in full against a copy: every write to the model is
-    seen, also through ``.data``; ~4 µs for a 7-joint pose model against ~50 µs of
-    evaluation and polar factors). The same values either way: the same computation on the
-    same inputs (tested)."""
-    p0, r0 = _exact_outputs(prob, f0[None])
-    if rest.shape[0] == 0:
-        return p0, r0
-    g = prob.g
-    key = (id(prob.ev), rest.shape)
-    hit = _OUTPUTS.get(key)
-    if (
-        hit is not None
-        and hit[0]() is prob.ev
-        and np.array_equal(hit[1], rest)
-        and np.array_equal(hit[2], g)
-    ):
-        p_r, r_r = hit[3], hit[4]
+    prob: _NpProblem, f0: np.ndarray, rest: np.ndarray, memo: _Memo | None
+) -> np.ndarray:
+    """:func:`_exact_outputs` ``(R, out)`` of one target's restarts after its warm start
+    converged: row 0 from the loop's last evaluation ``f0 (out,)`` (the model's value at the
+    returned ``q``, :func:`_exact_output_one`), rows ``rest (R - 1, d)`` — restarts that never
+    ran, so their initial values, the same uniform draw at every call — evaluated as
+    :func:`_finish_one` would, or taken from the ``memo`` when ``rest`` is bitwise the same."""
+    row0 = _exact_output_one(prob, f0)
+    rb = rest.tobytes()
+    hit = memo.rest if memo is not None else None
+    if hit is not None and hit[0] == rb:
+        x_rest = hit[1]
+    elif rest.shape[0] == 0:  # one restart: the warm start alone
+        x_rest = np.empty((0, len(row0)), dtype=prob.dtype)
     else:
         f, _ = prob.ev.evaluate(rest, prob.net, False)
-        p_r, r_r = _exact_outputs(prob, f)
-        if g.size <= _OUTPUTS_MAX_NET:
-            if len(_OUTPUTS) >= 4:
-                _OUTPUTS.clear()
-            _OUTPUTS[key] = (weakref.ref(prob.ev), rest.copy(), g.copy(), p_r.copy(),
-                             None if r_r is None else r_r.copy())  # fmt: skip
-    p = np.concatenate([p0, p_r])
-    r = None if r0 is None or r_r is None else np.concatenate([r0, r_r])
-    return p, r
+        x_rest = _exact_outputs(prob, f)
+        if memo is not None:
+            memo.rest = (rb, x_rest)
+    out = np.empty((rest.shape[0] + 1, len(row0)), dtype=prob.dtype)
+    out[0] = row0
+    out[1:] = x_rest
+    return out
 
 
 def _finish_one(
@@ -766,38 +813,35 @@ def _finish_one(
     iterations: int,
     failures: int,
     prefer_first: bool,
-    exact: tuple[np.ndarray, np.ndarray | None] | None = None,
+    exact: np.ndarray | None = None,
 ) -> IKResult:
     """:func:`_finish_np` for one target, ``q_all (1, R, d)``: the same exact errors of every
     restart (one value-only evaluation of the ``R`` rows and :func:`_exact_outputs`, unless
-    ``exact`` gives their outputs), the tests, the geodesic angle and the choice of the best
-    restart on Python floats (a NaN error never converges and scores as inf; ties go to the
-    first)."""
+    ``exact`` gives them), the tests, the geodesic angle and the choice of the best restart
+    on Python floats (a NaN error never converges and scores as inf; ties go to the first)."""
     _, big_r, d = q_all.shape
     dt = prob.dtype
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     if exact is None:
         f, _ = prob.ev.evaluate(q_all[0], prob.net, False)  # (R, out)
         exact = _exact_outputs(prob, f)
-    p, r = exact
-    e_p = p - prob.y[:, :3]
-    ep = np.sqrt((e_p * e_p).sum(axis=1))  # (R,) in the model's dtype
-    epl = ep.tolist()
-    if prob.rot is None or r is None:
+    if prob.rot is None:
+        diff = exact[:, :3] - prob.y[:, :3]
+        ep = np.sqrt((diff * diff).sum(axis=1))  # (R,) in the model's dtype
         er = np.zeros_like(ep)
-        erl = [0.0] * big_r
-    else:
-        diff = r - prob.rot.reshape(1, 9)
-        dist = np.sqrt((diff * diff).sum(axis=1)).tolist()
+        epl, erl = ep.tolist(), [0.0] * big_r
+    else:  # [p - p*, R̂ - R*] at once
+        diff = exact - prob.y
+        diff *= diff
+        ep = np.sqrt(diff[:, :3].sum(axis=1))  # (R,) in the model's dtype
+        dist = np.sqrt(diff[:, 3:].sum(axis=1)).tolist()
         # 2 asin(||R̂ - R*||_F / √8) (geodesic_angle), rounded to the model's dtype as there
         er = np.array([2.0 * math.asin(min(v * _INV_SQRT8, 1.0)) for v in dist], dtype=dt)
-        erl = er.tolist()
+        epl, erl = ep.tolist(), er.tolist()
     convl = [a <= pos_tol and c <= rot_tol for a, c in zip(epl, erl, strict=True)]
     if prefer_first and convl[0]:
         k = 0
     else:  # the smallest score, a NaN error scoring inf, the first of ties (finish's argmin)
-        if not task.pose:
-            erl = [0.0] * big_r
         sc = [
             max(a / pos_tol, c / rot_tol) if (a == a and c == c) else math.inf
             for a, c in zip(epl, erl, strict=True)
@@ -822,12 +866,14 @@ def _finish_one(
 
 
 def _np_lean_one(
-    solver: Any, prob: _NpProblem, q: np.ndarray
+    solver: Any, prob: _NpProblem, q: np.ndarray, memo: _Memo | None = None
 ) -> tuple[np.ndarray, np.ndarray, int, int, np.ndarray]:
     """:func:`_lean_one` in numpy: one row ``q (1, d)`` of target 0 (a tracking step's warm
     start); damping, counters, errors, cost and the acceptance test are Python scalars, the
     state is replaced, not masked (:meth:`_NpProblem.terms_one`). Returns ``(q (1, d),
-    converged (1,), iterations, failures, f (out,))`` with ``f`` the model's value at ``q``."""
+    converged (1,), iterations, failures, f (out,))`` with ``f`` the model's value at ``q``.
+    With a ``memo``, a start bitwise equal to the last call's result (a tracking step's
+    ``q0``) takes its value and Jacobian from there, and the result's are left there."""
     dmp, stop = solver.damping, solver.stopping
     pos_tol, rot_tol = solver.pos_tol, solver.rot_tol
     max_it, patience, stall_tol = stop.max_iterations, stop.stall_patience, stop.stall_tol
@@ -839,7 +885,11 @@ def _np_lean_one(
     conv = False
     it = fails = 0
     with np.errstate(all="ignore"):
-        e, je, ep, er, cost, f = prob.terms_one(q)
+        last = memo.last if memo is not None else None
+        if last is not None and last[0] == q.tobytes():
+            e, je, ep, er, cost, f, jt = prob.residual_one(last[1], last[2])
+        else:
+            e, je, ep, er, cost, f, jt = prob.terms_one(q)
         if cost < math.inf:  # else: a non-finite start gives up at once (NaN compares False)
             lam, stall = dmp.initial, 0
             at_bound = prob.on_bound(q)
@@ -870,15 +920,17 @@ def _np_lean_one(
                     lam, stall = lam * inc, stall + 1  # a rejected step
                     continue
                 q_try = prob.project_one(q + dq)
-                e_t, je_t, ep_t, er_t, cost_t, f_t = prob.terms_one(q_try)
+                e_t, je_t, ep_t, er_t, cost_t, f_t, jt_t = prob.terms_one(q_try)
                 if cost_t < cost:
                     rel = (cost - cost_t) / cost
-                    q, e, je, ep, er, cost, f = q_try, e_t, je_t, ep_t, er_t, cost_t, f_t
+                    q, e, je, ep, er, cost, f, jt = q_try, e_t, je_t, ep_t, er_t, cost_t, f_t, jt_t
                     lam = max(lam * dec, lam_min)
                     stall = stall + 1 if rel < stall_tol else 0
                     at_bound = prob.on_bound(q)
                 else:
                     lam, stall = lam * inc, stall + 1
+    if memo is not None:  # (f and jt are never written to: kept as they are)
+        memo.last = (q.tobytes(), f, jt)
     return q[None], np.array([conv]), it + 1, fails, f
 
 
