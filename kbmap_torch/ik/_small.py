@@ -386,7 +386,8 @@ class _NpProblem:
         """Whether a clamped joint of ``q (d,)`` sits on a bound (to round-off)."""
         if not self.bounded:
             return False
-        return any(a <= lo or a >= hi for a, (lo, hi) in zip(q.tolist(), self.npl.bounds_list))
+        bounds = self.npl.bounds_list
+        return any(a <= lo or a >= hi for a, (lo, hi) in zip(q.tolist(), bounds, strict=True))
 
     def terms_one(self, q: np.ndarray) -> _OneTerms:
         """:meth:`terms` of one row ``q (d,)`` of target 0: ``(e (k,), J_eᵀ (d, k), err_pos,
@@ -412,11 +413,19 @@ class _NpProblem:
             return np.array((ex, ey, ez), dtype=self.dtype), jt[:, :3], ep, 0.0, cost, f, jt
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = so3.polar_newton_schulz_one(fl[3:12], 2)
         t0, t1, t2, t3, t4, t5, t6, t7, t8 = t
-        wx, wy, wz = so3._log_one([
-            t0 * r0 + t1 * r1 + t2 * r2, t0 * r3 + t1 * r4 + t2 * r5, t0 * r6 + t1 * r7 + t2 * r8,
-            t3 * r0 + t4 * r1 + t5 * r2, t3 * r3 + t4 * r4 + t5 * r5, t3 * r6 + t4 * r7 + t5 * r8,
-            t6 * r0 + t7 * r1 + t8 * r2, t6 * r3 + t7 * r4 + t8 * r5, t6 * r6 + t7 * r7 + t8 * r8,
-        ])  # fmt: skip  (log(R* R̂ᵀ))
+        wx, wy, wz = so3._log_one(
+            [
+                t0 * r0 + t1 * r1 + t2 * r2,
+                t0 * r3 + t1 * r4 + t2 * r5,
+                t0 * r6 + t1 * r7 + t2 * r8,
+                t3 * r0 + t4 * r1 + t5 * r2,
+                t3 * r3 + t4 * r4 + t5 * r5,
+                t3 * r6 + t4 * r7 + t5 * r8,
+                t6 * r0 + t7 * r1 + t8 * r2,
+                t6 * r3 + t7 * r4 + t8 * r5,
+                t6 * r6 + t7 * r7 + t8 * r8,
+            ]
+        )  # fmt: skip  (log(R* R̂ᵀ))
         cost += w[3] * wx * wx + w[4] * wy * wy + w[5] * wz * wz
         er = math.sqrt(wx * wx + wy * wy + wz * wz)
         h0, h1, h2, h3, h4, h5, h6, h7, h8 = (0.5 * v for v in (r0, r1, r2, r3, r4, r5, r6, r7, r8))
@@ -731,9 +740,12 @@ def _exact_output_one(prob: _NpProblem, f: np.ndarray) -> list[float]:
     r = so3.polar_newton_schulz_one(fl[3:12], 3)
     a, b, c, d, e, g, h, i, j = r
     off = max(
-        abs(a * a + d * d + h * h - 1.0), abs(b * b + e * e + i * i - 1.0),
-        abs(c * c + g * g + j * j - 1.0), abs(a * b + d * e + h * i),
-        abs(a * c + d * g + h * j), abs(b * c + e * g + i * j),
+        abs(a * a + d * d + h * h - 1.0),
+        abs(b * b + e * e + i * i - 1.0),
+        abs(c * c + g * g + j * j - 1.0),
+        abs(a * b + d * e + h * i),
+        abs(a * c + d * g + h * j),
+        abs(b * c + e * g + i * j),
     )  # fmt: skip  (max |RᵀR - I|; NaN fails the test below)
     det = a * (e * j - g * i) - b * (d * j - g * h) + c * (d * i - e * h)
     if not (off <= 1e3 * prob.eps and det > 0):
