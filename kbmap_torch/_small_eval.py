@@ -29,6 +29,11 @@ cached, so every write (in place, ``load_state_dict``, an optimiser step, even t
 Jacobian's group-A rows use ``F_B · ([F_A'] @ G)`` (one GEMM with the value rows) rather than
 the torch path's ``F_A' · (F_B @ Gᵀ)``, which would need a transposed copy of ``G``. Tested against the torch path
 (``tests/test_small_paths.py``) in float32 and float64, revolute and prismatic, B = 1 and more.
+
+:meth:`SmallEvaluator.evaluate_one` is the same contraction for one row with its Jacobian,
+returning a 1-D value and the transposed Jacobian ``(d, out)`` in ~15 numpy calls (the
+Khatri-Rao rows by one ``multiply.reduce``, 2-D ``dot`` products): the IK's tracking loop
+calls it once per iteration (``tests/test_tracking_step.py``).
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ would dominate the cost; :func:`log_fast` is :func:`log` for a flat batch withou
 in fewer (fused) operations, for the same loop (tested against :func:`log`).
 :func:`polar_newton_schulz_np` / :func:`log_fast_np` are their numpy twins (float32/float64 arrays, the
 same formulas and the same constant map) for the IK's small-problem loop, where a numpy call
-costs a fraction of a torch operator's dispatch (tested against the torch versions).
+costs a fraction of a torch operator's dispatch (tested against the torch versions);
+:func:`polar_newton_schulz_one` is the one-matrix twin on Python floats (the tracking loop).
 
 Shapes follow the library's idiom: any leading batch dims ``...``.
 """

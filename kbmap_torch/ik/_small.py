@@ -35,6 +35,25 @@ A warm start ``q0`` runs alone first (one row per target); a target's other rest
 launched only if its warm start gave up. A tracking step whose ``q0`` converges costs one row's
 iterations, and the warm start is returned (as by the general loop: a converged restart 0
 wins).
+
+The tracking step (one target, ``q0`` given; numpy route) is written for the fewest numpy
+calls, since each costs ~1 µs against ~5 µs of arithmetic per model evaluation:
+
+* the one-row loop (:func:`_np_lean_one`): the model by ``SmallEvaluator.evaluate_one`` (1-D
+  value, transposed Jacobian), the rotation part of the residual on Python floats
+  (:func:`kbmap_torch.so3.polar_newton_schulz_one`, ``R* R̂ᵀ``, its log), the angular
+  Jacobian as one product ``J_eᵀ = Jᵀ K(R̂)`` (:func:`_k_map`), errors, cost, damping and the
+  acceptance test as Python scalars; ~12 numpy calls per iteration besides the model's ~15;
+* the finish after a converged warm start evaluates nothing: the warm start's exact errors
+  come from the loop's last evaluation (:func:`_exact_output_one`), those of the restarts
+  that never ran (their initial values: the same uniform draw at every call) from the memo;
+* the memo (:class:`_Memo`, per evaluator): the last result's value and Jacobian (the next
+  step's ``q0`` is that result, so its first evaluation is skipped) and the never-ran rows'
+  exact outputs, used only when the start (or the rows) and the control net are *bitwise*
+  what they were; the net is compared in full with a copy at every call (~4 µs for a
+  7-joint pose model), so every write to the model is seen, also through ``.data``. Same
+  inputs, same computation: the results are bitwise those without the memo (tested).
+  Timings: ``scripts/bench_ik.py`` (the tracking row).
 """
 
 from __future__ import annotations
@@ -316,6 +335,24 @@ def _half_levi_civita() -> np.ndarray:
 
 
 _EYE3 = np.eye(3)
+_K_MAP_NP: dict[int, np.ndarray] = {}
+
+
+def _k_map() -> np.ndarray:
+    """``(72, 10)``: ``K = (_k_map() @ [vec R̂, 1]).reshape(12, 6)`` is the map of
+    :meth:`_NpProblem.residual_one`, ``J_eᵀ = Jᵀ K`` with ``K = [[I₃, 0], [0, Mᵀ]]`` and
+    ``M[a, 3c + l] = ½ Σ_b ε_abc R̂_bl`` (so ``ω = M vec(∂R)``, the angular-velocity
+    Jacobian of :func:`pose_step_terms`)."""
+    k = np.zeros((12, 6, 10))
+    for i in range(3):
+        k[i, i, 9] = 1.0  # the position rows: the identity (the constant column)
+    for a, b, c in ((0, 1, 2), (1, 2, 0), (2, 0, 1), (0, 2, 1), (1, 0, 2), (2, 1, 0)):
+        sign = 1.0 if (a, b, c) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
+        for l in range(3):  # K[3 + 3c + l, 3 + a] = ½ ε_abc R̂[b, l]
+            k[3 + 3 * c + l, 3 + a, 3 * b + l] = 0.5 * sign
+    return k.reshape(72, 10)
+
+
 # terms_one: (e, J_eᵀ, err_pos, err_rot, cost, f, Jᵀ)
 _OneTerms = tuple[np.ndarray, np.ndarray, float, float, float, np.ndarray, np.ndarray]
 
@@ -349,6 +386,10 @@ class _NpProblem:
             levi = _LEVI_NP[wt.itemsize] = _half_levi_civita().astype(wt)
         self.levi = levi
         self.eye3 = _EYE3.astype(wt)
+        k_map = _K_MAP_NP.get(wt.itemsize)
+        if k_map is None:
+            k_map = _K_MAP_NP[wt.itemsize] = _k_map().astype(wt)
+        self.k_map = k_map
         npl = _NP_LIMITS.get(lim)
         if npl is None:
             npl = _NP_LIMITS[lim] = _NpLimits(lim)
@@ -413,32 +454,23 @@ class _NpProblem:
             return np.array((ex, ey, ez), dtype=self.dtype), jt[:, :3], ep, 0.0, cost, f, jt
         r0, r1, r2, r3, r4, r5, r6, r7, r8 = so3.polar_newton_schulz_one(fl[3:12], 2)
         t0, t1, t2, t3, t4, t5, t6, t7, t8 = t
-        wx, wy, wz = so3._log_one(
-            [
-                t0 * r0 + t1 * r1 + t2 * r2,
-                t0 * r3 + t1 * r4 + t2 * r5,
-                t0 * r6 + t1 * r7 + t2 * r8,
-                t3 * r0 + t4 * r1 + t5 * r2,
-                t3 * r3 + t4 * r4 + t5 * r5,
-                t3 * r6 + t4 * r7 + t5 * r8,
-                t6 * r0 + t7 * r1 + t8 * r2,
-                t6 * r3 + t7 * r4 + t8 * r5,
-                t6 * r6 + t7 * r7 + t8 * r8,
-            ]
-        )  # fmt: skip  (log(R* R̂ᵀ))
+        rr = [
+            t0 * r0 + t1 * r1 + t2 * r2,
+            t0 * r3 + t1 * r4 + t2 * r5,
+            t0 * r6 + t1 * r7 + t2 * r8,
+            t3 * r0 + t4 * r1 + t5 * r2,
+            t3 * r3 + t4 * r4 + t5 * r5,
+            t3 * r6 + t4 * r7 + t5 * r8,
+            t6 * r0 + t7 * r1 + t8 * r2,
+            t6 * r3 + t7 * r4 + t8 * r5,
+            t6 * r6 + t7 * r7 + t8 * r8,
+        ]  # fmt: skip  (R* R̂ᵀ)
+        wx, wy, wz = so3._log_one(rr)
         cost += w[3] * wx * wx + w[4] * wy * wy + w[5] * wz * wz
         er = math.sqrt(wx * wx + wy * wy + wz * wz)
-        h0, h1, h2, h3, h4, h5, h6, h7, h8 = (0.5 * v for v in (r0, r1, r2, r3, r4, r5, r6, r7, r8))
-        k = np.array((
-            1.0, 0.0, 0.0, 0.0, 0.0, 0.0,  0.0, 1.0, 0.0, 0.0, 0.0, 0.0,
-            0.0, 0.0, 1.0, 0.0, 0.0, 0.0,
-            0.0, 0.0, 0.0, 0.0, h6, -h3,  0.0, 0.0, 0.0, 0.0, h7, -h4,
-            0.0, 0.0, 0.0, 0.0, h8, -h5,  # c = 0: (0, ½ R̂_2l, -½ R̂_1l)
-            0.0, 0.0, 0.0, -h6, 0.0, h0,  0.0, 0.0, 0.0, -h7, 0.0, h1,
-            0.0, 0.0, 0.0, -h8, 0.0, h2,  # c = 1: (-½ R̂_2l, 0, ½ R̂_0l)
-            0.0, 0.0, 0.0, h3, -h0, 0.0,  0.0, 0.0, 0.0, h4, -h1, 0.0,
-            0.0, 0.0, 0.0, h5, -h2, 0.0,  # c = 2: (½ R̂_1l, -½ R̂_0l, 0)
-        ), dtype=self.dtype).reshape(12, 6)  # fmt: skip
+        # K (12, 6) = _K_MAP · [vec R̂, 1]: one product (72 floats through np.array cost 4x more)
+        r1v = np.array((r0, r1, r2, r3, r4, r5, r6, r7, r8, 1.0), dtype=self.dtype)
+        k = self.k_map.dot(r1v).reshape(12, 6)
         e = np.array((ex, ey, ez, wx, wy, wz), dtype=self.dtype)
         return e, jt.dot(k), ep, er, cost, f, jt
 
@@ -527,13 +559,13 @@ def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: A
             and q0.is_floating_point()
             and not q0.is_neg()
         ):
-            q0n = q0.detach().numpy().reshape(n, d)
-            if not np.isfinite(q0n).all():
+            q0n = (q0.detach() if q0.requires_grad else q0).numpy().reshape(n, d)
+            if not all(map(math.isfinite, q0n.reshape(-1).tolist())):
                 q0n = None
         if q0n is None:  # the general conversion and its errors
             qi = initial_configs(lim, n, big_r, solver.seed, q0, task.batch).numpy().astype(dt)
         else:
-            qi[:, 0] = project(q0n.astype(dt))
+            qi[:, 0] = project(q0n if q0n.dtype == dt else q0n.astype(dt))
     elif solver.batching.seeds > 0:
         _seed_np(solver, task, lim, qi)
     return qi
@@ -776,6 +808,18 @@ _MEMO: dict[int, _Memo] = {}
 _MEMO_MAX_NET = 1 << 19  # larger control nets: no memo (the copy and the comparison grow)
 
 
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two arrays of one dtype are bitwise equal (compared as 8-byte words: half
+    the elements of a float32 comparison; NaN payloads and the sign of zero count)."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    a, b = a.reshape(-1), b.reshape(-1)  # (a view when contiguous)
+    if a.nbytes % 8 == 0 and a.flags.c_contiguous and b.flags.c_contiguous:
+        return bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))
+    word = {1: np.uint8, 2: np.uint16, 4: np.uint32}.get(a.itemsize, np.uint64)
+    return bool(np.array_equal(a.view(word), b.view(word)))
+
+
 def _memo(prob: _NpProblem) -> _Memo | None:
     """The evaluator's :class:`_Memo`, emptied if the control net changed since (one full
     comparison: ~4 µs for a 7-joint pose model, against ~25 µs for one evaluation)."""
@@ -784,7 +828,7 @@ def _memo(prob: _NpProblem) -> _Memo | None:
         return None
     key = id(prob.ev)
     m = _MEMO.get(key)
-    if m is None or m.ev() is not prob.ev or not np.array_equal(m.g, g):
+    if m is None or m.ev() is not prob.ev or not _same_bits(m.g, g):
         if m is None and len(_MEMO) >= 4:
             _MEMO.clear()
         m = _MEMO[key] = _Memo(prob.ev, g)
