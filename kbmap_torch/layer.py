@@ -869,54 +869,115 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         with_jacobian: bool = True,
     ) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and (if asked) Jacobian ``(B, out, d)`` through ``G = U_r V_r``
-        (see :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
+        (see :meth:`_lowrank_factors`), chunk by chunk.
 
-        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample,
-        ``f = sᵀ M``; ``∂f/∂θ_k = (U_rᵀ F_A'_k)ᵀ M`` for group A and ``sᵀ (V_r F_B'_k)`` for
-        group B. Two GEMMs (``K = N_a`` with ``(1 + d_a)`` rows per sample, ``K = N_b`` with
-        ``(1 + d_b)``), then ``r`` fused multiply-adds over the batch. The Khatri-Rao rows of
-        each group (value and derivative rows) are prefix/suffix products. Value only:
-        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``.
+        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample, ``f = sᵀ M``.
+        Value only (:meth:`_lowrank_value`): two GEMMs and ``r`` multiply-adds,
+        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``. With the
+        Jacobian: :meth:`_lowrank_jacobian`.
+        """
+        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
+        if with_jacobian:
+            value, jac = self._lowrank_jacobian(theta, factors, step)
+            return value, jac
+        return self._lowrank_value(theta, factors, step), None
+
+    def _lowrank_value(self, theta: Tensor, factors: tuple[Tensor, Tensor], step: int) -> Tensor:
+        """``f = sᵀ M`` in the feature-major layout: ``theta (B, d) -> (B, out)``."""
+        c = self._eval_constants(theta.dtype, theta.device)
+        ua, vb = factors
+        r = ua.shape[0]
+        bsz, d, out = theta.shape[0], self.n_joints, self.out_features
+        x = self._features_x(theta, c)
+        value_out = theta.new_empty(bsz, out)
+        for s0 in range(0, bsz, step):
+            xc = x[s0 : s0 + step]
+            bc = xc.shape[0]
+            table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
+            phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+            fa = self._kr_rows_t(phis, None, 0, c.da, bc).view(c.na, bc)
+            fb = self._kr_rows_t(phis, None, c.da, d, bc).view(c.nb, bc)
+            sa = ua @ fa  # (r, chunk)
+            mb = (vb @ fb).view(r, out, bc)
+            acc = sa[0][None] * mb[0]
+            for i in range(1, r):
+                acc.addcmul_(sa[i][None], mb[i])
+            value_out[s0 : s0 + bc] = acc.T
+        return value_out
+
+    def _lowrank_jacobian(
+        self, theta: Tensor, factors: tuple[Tensor, Tensor], step: int
+    ) -> tuple[Tensor, Tensor]:
+        """Value ``(B, out)`` and Jacobian ``(B, out, d)`` through ``G = U_r V_r``.
+
+        Joint ``m = d_a - 1`` (the last of group A) is split off group A: ``A' = [0, m)``, with
+        Khatri-Rao rows ``[F_A'; F_A''] ((1 + m), N_A')`` (value and derivative rows, as for
+        group B), and ``U_r`` viewed as ``(n_m, r, N_A')``. Per chunk (``b`` a sample):
+
+        * ``Y = U_r [F_A'; F_A''] (n_m, r, 1 + m)`` (one GEMM, ``K = N_A'``, constant left
+          operand) and ``S = [Σ_j φ_m,j Y_j ; Σ_j φ_m,j' Y_j[:, 0]] (r, 1 + d_a)``:
+          ``s = U_rᵀ F_A`` and its ``d_a`` derivatives, without the ``N_a``-wide rows;
+        * ``M = V_r F_B (r, out)`` and ``T = sᵀ V_r (N_b, out)`` (two GEMMs with the constant
+          factor as right operand, batch-major results);
+        * ``[f; ∂f/∂θ_A] = Sᵀ M`` and ``∂f/∂θ_B = F_B'ᵀ T``: two batched products per sample,
+          ``(1 + d_a, r) @ (r, out)`` and ``(d_b, N_b) @ (N_b, out)``.
+
+        MACs per sample: ``r (d_a N_a + 2 N_b · out + (1 + d_a) out) + d_b N_b · out`` (d = 7,
+        12 outputs, r = 12: 13 k) instead of ``r ((1 + d_a) N_a + (1 + d_b) N_b · out)``
+        (20 k) for contracting every derivative row with ``V_r``, and no ``r``-term
+        multiply-add sweep over the ``(1 + d, out)`` outputs. The element-wise products (the
+        Khatri-Rao rows, the sum over ``φ_m``) run feature-major (contiguous over the chunk);
+        the per-sample products batch-major; two transposing copies per chunk switch between
+        the two. The Jacobian is returned as a ``(B, d, out)`` buffer's transposed view (as
+        :meth:`_contract_blocks` does).
         """
         c = self._eval_constants(theta.dtype, theta.device)
         ua, vb = factors
         r = ua.shape[0]
         bsz, d, out = theta.shape[0], self.n_joints, self.out_features
         da, db, na, nb = c.da, c.db, c.na, c.nb
-        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
+        m = da - 1  # the joint split off group A
+        n_m = self.sizes[m]
+        n_ap = na // n_m  # N_A': control points of joints [0, m)
+        # U_r (r, N_A' · n_m) -> (n_m · r, N_A'); V_r (r · out, N_b) -> (N_b, r · out) and
+        # (r, N_b · out): rows ordered as the GEMM outputs are consumed below.
+        u_mix = ua.view(r, n_ap, n_m).permute(2, 0, 1).reshape(n_m * r, n_ap)
+        v3 = vb.view(r, out, nb)
+        v_m = v3.permute(2, 0, 1).reshape(nb, r * out)
+        v_t = v3.permute(0, 2, 1).reshape(r, nb * out)
         x = self._features_x(theta, c)
         value_out = theta.new_empty(bsz, out)
-        jac_out = theta.new_empty(bsz, out, d) if with_jacobian else None
-        ja, jb = (da, db) if with_jacobian else (0, 0)  # derivative rows per group
+        jac_out = theta.new_empty(bsz, d, out)
         for s0 in range(0, bsz, step):
             xc = x[s0 : s0 + step]
             bc = xc.shape[0]
             table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
             phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
-            dphis = None
-            if with_jacobian:
-                dphis = [
-                    table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
-                    for k in range(d)
-                ]
-            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + j_a, chunk)
-            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + j_b, chunk)
-            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + ja, bc)
-            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + jb, bc).transpose(1, 2)
-            # acc (1 + j_a + j_b, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
-            acc = theta.new_empty(1 + ja + jb, out, bc)
-            acc_a, acc_b = acc[: 1 + ja], acc[1 + ja :]
-            torch.mul(sa[0][:, None, :], mb[0, 0][None], out=acc_a)
-            if jb:
-                torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
-            for i in range(1, r):
-                acc_a.addcmul_(sa[i][:, None, :], mb[i, 0][None])
-                if jb:
-                    acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
-            value_out[s0 : s0 + bc] = acc[0].T
-            if jac_out is not None:
-                jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
-        return value_out, jac_out
+            dphis = [
+                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]] for k in range(d)
+            ]
+            rows_a = self._kr_rows_t(phis, dphis, 0, m, bc)  # (N_A', 1 + m, chunk)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + d_b, chunk)
+            y = (u_mix @ rows_a.view(n_ap, -1)).view(n_m, r, 1 + m, bc)
+            # S (r, 1 + d_a, chunk): [s, ∂s/∂θ_0 .. ∂s/∂θ_{m-1}, ∂s/∂θ_m]
+            s_fm = theta.new_empty(r, 1 + da, bc)
+            s_a, s_m = s_fm[:, : 1 + m], s_fm[:, 1 + m]
+            p, dp = phis[m], dphis[m]
+            torch.mul(y[0], p[0], out=s_a)
+            torch.mul(y[0, :, 0], dp[0], out=s_m)
+            for j in range(1, n_m):
+                s_a.addcmul_(y[j], p[j])
+                s_m.addcmul_(y[j, :, 0], dp[j])
+            s_bm = s_fm.view(r * (1 + da), bc).T.contiguous().view(bc, r, 1 + da)
+            rows_bm = rows_b.view(nb * (1 + db), bc).T.contiguous().view(bc, nb, 1 + db)
+            mb = (rows_b[:, 0].T @ v_m).view(bc, r, out)  # M per sample
+            t = (s_fm[:, 0].T @ v_t).view(bc, nb, out)  # T per sample
+            head = torch.bmm(s_bm.transpose(1, 2), mb)  # (chunk, 1 + d_a, out)
+            tail = torch.bmm(rows_bm[:, :, 1:].transpose(1, 2), t)  # (chunk, d_b, out)
+            value_out[s0 : s0 + bc] = head[:, 0]
+            jac_out[s0 : s0 + bc, :da] = head[:, 1:]
+            jac_out[s0 : s0 + bc, da:] = tail
+        return value_out, jac_out.transpose(1, 2)
 
     @staticmethod
     def _kr_rows_t(
