@@ -116,6 +116,11 @@ _BLOCK_CHUNK = 1024
 # shared machine, load 3.5-7): 1024 and 2048 within 10 % of each other (which wins depends on
 # the load), 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
 _LOWRANK_CHUNK = 1024
+# Samples per sub-chunk of the low-rank Jacobian's ``T = sᵀ V_r`` (N_b · out floats per sample,
+# its largest intermediate: 1.3 MB per 1024 float32 samples at d = 7, 12 outputs). Measured
+# (panda pose, float32, B = 10 000, 1 thread, medians of 21 interleaved runs, load 5):
+# chunk/sub 1024/256 16.1 ms, 1024/1024 18.7, 2048/512 17.5, 2048/2048 19.1, 4096/256 20.6.
+_LOWRANK_SUB = 256
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
 # The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
 # share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
@@ -956,36 +961,46 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             dphis = [
                 table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]] for k in range(d)
             ]
-            rows_a = self._kr_rows_t(phis, dphis, 0, m, bc)  # (N_A', 1 + m, chunk)
-            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + d_b, chunk)
+            # Khatri-Rao rows (N_A', 1 + m, chunk) and (1 + d_b, N_b, chunk)
+            rows_a = self._kr_rows_t(phis, dphis, 0, m, bc)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc, rows_first=True)
             y = (u_mix @ rows_a.view(n_ap, -1)).view(n_m, r, 1 + m, bc)
-            # S (r, 1 + d_a, chunk): [s, ∂s/∂θ_0 .. ∂s/∂θ_{m-1}, ∂s/∂θ_m]
-            s_fm = theta.new_empty(r, 1 + da, bc)
-            s_a, s_m = s_fm[:, : 1 + m], s_fm[:, 1 + m]
+            # S (1 + d_a, r, chunk): [s, ∂s/∂θ_0 .. ∂s/∂θ_{m-1}, ∂s/∂θ_m]
+            s_fm = theta.new_empty(1 + da, r, bc)
+            s_a, s_m = s_fm[: 1 + m], s_fm[1 + m]
             p, dp = phis[m], dphis[m]
-            torch.mul(y[0], p[0], out=s_a)
+            torch.mul(y[0].transpose(0, 1), p[0], out=s_a)
             torch.mul(y[0, :, 0], dp[0], out=s_m)
             for j in range(1, n_m):
-                s_a.addcmul_(y[j], p[j])
+                s_a.addcmul_(y[j].transpose(0, 1), p[j])
                 s_m.addcmul_(y[j, :, 0], dp[j])
-            s_bm = s_fm.view(r * (1 + da), bc).T.contiguous().view(bc, r, 1 + da)
-            rows_bm = rows_b.view(nb * (1 + db), bc).T.contiguous().view(bc, nb, 1 + db)
-            mb = (rows_b[:, 0].T @ v_m).view(bc, r, out)  # M per sample
-            t = (s_fm[:, 0].T @ v_t).view(bc, nb, out)  # T per sample
-            head = torch.bmm(s_bm.transpose(1, 2), mb)  # (chunk, 1 + d_a, out)
-            tail = torch.bmm(rows_bm[:, :, 1:].transpose(1, 2), t)  # (chunk, d_b, out)
+            # Batch-major copies (row-major per sample: the batched products' fast layout)
+            s_bm = s_fm.view((1 + da) * r, bc).T.contiguous().view(bc, 1 + da, r)
+            rows_bm = rows_b.view((1 + db) * nb, bc).T.contiguous().view(bc, 1 + db, nb)
+            mb = (rows_b[0].T @ v_m).view(bc, r, out)  # M per sample
+            head = torch.bmm(s_bm, mb)  # (chunk, 1 + d_a, out)
             value_out[s0 : s0 + bc] = head[:, 0]
             jac_out[s0 : s0 + bc, :da] = head[:, 1:]
-            jac_out[s0 : s0 + bc, da:] = tail
+            s_t = s_fm[0].T
+            for t0 in range(0, bc, _LOWRANK_SUB):
+                t1 = min(bc, t0 + _LOWRANK_SUB)
+                t = (s_t[t0:t1] @ v_t).view(t1 - t0, nb, out)  # T per sample
+                jac_out[s0 + t0 : s0 + t1, da:] = torch.bmm(rows_bm[t0:t1, 1:], t)
         return value_out, jac_out.transpose(1, 2)
 
     @staticmethod
     def _kr_rows_t(
-        phis: Sequence[Tensor], dphis: Sequence[Tensor] | None, lo: int, hi: int, bc: int
+        phis: Sequence[Tensor],
+        dphis: Sequence[Tensor] | None,
+        lo: int,
+        hi: int,
+        bc: int,
+        rows_first: bool = False,
     ) -> Tensor:
-        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``,
-        row 0 the value ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j``
-        (prefix ⊗ ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
+        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``
+        (``(1 + hi - lo, N_g, chunk)`` if ``rows_first``), row 0 the value
+        ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j`` (prefix ⊗
+        ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
         n = hi - lo
         if n == 0:
             return phis[0].new_ones(1, 1, bc)
@@ -994,26 +1009,34 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             for k in range(lo + 1, hi):
                 only = _kr_t(only, phis[k])
             return only.view(-1, 1, bc)
-        prefix: list[Tensor | None] = [None] * (n + 1)  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
-        for j in range(n):
+        prefix: list[Tensor | None] = [None] * n  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
+        for j in range(n - 1):
             p, f = prefix[j], phis[lo + j]
             prefix[j + 1] = f if p is None else _kr_t(p, f)
         suffix: list[Tensor | None] = [None] * (n + 1)  # suffix[j] = φ_{lo+j} ⊗ ... ⊗ φ_{hi-1}
         for j in range(n - 1, 0, -1):
             s_, f = suffix[j + 1], phis[lo + j]
             suffix[j] = f if s_ is None else _kr_t(f, s_)
-        value = prefix[n]
-        assert value is not None
-        ng = value.shape[0]
-        rows = value.new_empty(ng, 1 + n, bc)
-        rows[:, 0] = value
-        for j in range(n):
+        ng = math.prod(ph.shape[0] for ph in phis[lo:hi])
+        rows = phis[lo].new_empty((1 + n, ng, bc) if rows_first else (ng, 1 + n, bc))
+        for j in range(-1, n):  # j = -1: the value row; else the row of φ' for joint lo + j
+            dest = rows[1 + j] if rows_first else rows[:, 1 + j]
+            if j < 0:  # value = prefix[n - 1] ⊗ φ_{hi-1}
+                p, s_ = prefix[n - 1], phis[hi - 1]
+                if p is None:
+                    dest.copy_(s_)
+                else:
+                    torch.mul(p[:, None, :], s_[None], out=dest.view(-1, s_.shape[0], bc))
+                continue
             p, s_, f = prefix[j], suffix[j + 1], dphis[lo + j]
-            row = f if p is None else _kr_t(p, f)
-            if s_ is None:
-                rows[:, 1 + j] = row
-            else:  # the last product written in place (no temporary)
-                torch.mul(row[:, None, :], s_[None], out=rows[:, 1 + j].view(-1, s_.shape[0], bc))
+            if s_ is None:  # the last joint: prefix ⊗ φ' written in place
+                if p is None:
+                    dest.copy_(f)
+                else:
+                    torch.mul(p[:, None, :], f[None], out=dest.view(-1, f.shape[0], bc))
+            else:  # (prefix ⊗ φ') ⊗ suffix, the last product written in place
+                row = f if p is None else _kr_t(p, f)
+                torch.mul(row[:, None, :], s_[None], out=dest.view(-1, s_.shape[0], bc))
         return rows
 
     def _lowrank_eligible(self, theta: Tensor) -> bool:

@@ -185,10 +185,14 @@ def _factors(layer: KBMapLayer) -> tuple[torch.Tensor, torch.Tensor]:
         ("RRRRRRR", 12, "affine"),
         ("RRPRRRR", 12, "quadratic"),
         ("PRRRRP", 3, "affine"),
+        ("RRPRRR", 12, "affine"),  # the joint mixed into group A's GEMM is prismatic (2 points)
+        ("RPR", 4, "affine"),  # and here group A is that joint alone
         ("RR", 5, "affine"),
     ],
 )
-def test_low_rank_path_equals_the_literal_contraction(types: str, out: int, prismatic: str) -> None:
+def test_low_rank_path_equals_the_literal_contraction(
+    types: str, out: int, prismatic: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     layer = _low_rank_layer(types, out, rank=3, prismatic=prismatic)
     theta = _inputs(types, 29, seed=4)
     with torch.no_grad():
@@ -196,7 +200,8 @@ def test_low_rank_path_equals_the_literal_contraction(types: str, out: int, pris
     factors = _factors(layer)
     assert factors[0].shape[0] == 3
     scale = max(1.0, float(j_ref.abs().max()), float(v_ref.abs().max()))
-    for chunk in (None, 1, 6, 29, 64):
+    for chunk, sub in ((None, 256), (1, 256), (6, 4), (29, 4), (29, 7), (64, 256)):
+        monkeypatch.setattr(layer_mod, "_LOWRANK_SUB", sub)  # ragged sub-chunks of T = s^T V
         v, j = layer._contract_lowrank(theta, factors, chunk=chunk)
         assert j is not None
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
