@@ -25,8 +25,8 @@ after every sample (``λ`` the forgetting factor, ``δ`` the prior strength, ``G
 control net when the learner was created). With ``λ = 1`` this is the ridge-regularised batch
 least-squares fit of all data seen (``fit_exact(..., ridge=δ, prior=G_0)``); with ``λ < 1`` old
 samples fade and the model tracks a drifting robot. It keeps the covariance ``P`` with its
-rank-1 downdates pending (one read pass over ``P`` per sample; see the class docstring), stored
-exactly symmetric, with definiteness checked at every step.
+rank-1 downdates pending (one read pass over ``P``'s upper triangle per sample, BLAS ``dsymv``;
+see the class docstring), exactly symmetric, with definiteness checked at every step.
 
 Everything runs in float64 internally (the feature matrix of a 6-DoF map sampled locally has a
 condition number of ~1e12, MATH.md §5), whatever the model's dtype; the result is written back
@@ -46,6 +46,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import _blas
 from ._batch import (
     KBMapDtypeError,
     as_float_tensor,
@@ -57,6 +58,11 @@ from ._batch import (
 
 if TYPE_CHECKING:  # pragma: no cover
     from .layer import KBMapLayer
+
+try:  # bumps a tensor's autograd version counter as an in-place op does (torch >= 2.1)
+    from torch.autograd.graph import increment_version as _increment_version
+except ImportError:  # pragma: no cover - older torch: the copy_ write-back
+    _increment_version = None  # type: ignore[assignment]
 
 __all__ = ["RecursiveLeastSquares", "minibatch_nlms", "nlms_update"]
 
@@ -289,17 +295,20 @@ class _FeatureRow:
     def __call__(self, theta: Tensor) -> Tensor:
         """``theta (d,)`` float64 -> ``(N,)``."""
         if self._all_revolute:
-            th = theta.numpy()
-            phi = self._m0 + np.cos(th)[:, None] * self._m1 + np.sin(th)[:, None] * self._m2
-            out = phi[0]
-            for r in phi[1:]:
-                out = np.multiply.outer(out, r).reshape(-1)  # joint 1 most significant (C order)
-            return torch.from_numpy(out)
+            return torch.from_numpy(self.row_np(theta.numpy()))
         rows = tuple(r[0] for r in self._layer._joint_bases(theta[None], False))
         res = rows[0]
         for r in rows[1:]:
             res = torch.outer(res, r).view(-1)
         return res
+
+    def row_np(self, th: np.ndarray) -> np.ndarray:
+        """``th (d,)`` float64 numpy -> ``(N,)`` numpy (all-revolute layers only)."""
+        phi = self._m0 + np.cos(th)[:, None] * self._m1 + np.sin(th)[:, None] * self._m2
+        out = phi[0]
+        for r in phi[1:]:
+            out = np.multiply.outer(out, r).reshape(-1)  # joint 1 most significant (C order)
+        return out
 
     def batch(self, theta: Tensor) -> Tensor:
         """``theta (B, d)`` float64 -> ``(B, N)`` (the layer's exact features)."""
@@ -340,10 +349,14 @@ class RecursiveLeastSquares:
 
     One sample costs one read pass over ``P`` (the matrix-vector product, ``2 N²`` flops): the
     rank-1 downdates are kept pending, ``P = σ (P_b - Uᵀ U)`` with up to 32 rows in ``U``
-    (``u = g / √(α σ)``; ``O(N)`` extra work per pending row), and folded into ``P_b`` by one GEMM
-    every 32 samples (amortised ``2 N²`` flops at GEMM speed). Same recursion, re-associated.
-    The square-root (Potter) form of the same recursion, used before, reads its ``N x N``
-    factor twice per sample (``Sᵀ w``, then ``S (Sᵀ w)``); this form reads ``P`` once.
+    (``u = g / √(α σ)``; ``O(N)`` extra work per pending row), and folded into ``P_b`` every 32
+    samples (amortised ``N²`` flops at BLAS-3 speed). Same recursion, re-associated. Only the
+    upper triangle of ``P_b`` is stored and read: the product is BLAS ``dsymv`` and the fold
+    ``dsyrk`` (:mod:`kbmap_torch._blas`, SciPy's BLAS held at torch's thread count), half the
+    memory traffic of ``torch.mv`` over all of ``P_b`` (which the learner falls back to if SciPy's
+    BLAS cannot be used). The square-root (Potter) form of the same recursion, used before, reads
+    its ``N x N`` factor twice per sample (``Sᵀ w``, then ``S (Sᵀ w)``); this form reads half of
+    ``P`` once.
 
     Forms: this covariance form is used with ``λ = 1`` or a finite cap, where the condition
     number of ``P`` stays bounded (``λ = 1``: ``P ≼ I/δ`` and ``P ≽ (n max|w|² + δ)^{-1}``).
@@ -353,9 +366,10 @@ class RecursiveLeastSquares:
     instead, ``P = S Sᵀ`` with ``S`` updated as ``S <- (S - β g fᵀ)/√λ`` (``f = Sᵀ w``,
     ``β = 1/(α + √(λ α))``): positive semi-definite by construction, two read passes per sample.
 
-    Symmetry and definiteness: the pending part ``Uᵀ U`` is symmetric by construction, and the
-    stored ``P_b`` is rewritten as ``(P_b + P_bᵀ) / 2`` every 8 folds and whenever it is read
-    (:attr:`covariance`), which is therefore exactly symmetric. Definiteness is not structural as in the square-root form, so it
+    Symmetry and definiteness: the pending part ``Uᵀ U`` is symmetric by construction, and
+    :attr:`covariance` mirrors the stored upper triangle, so it is exactly symmetric (on the
+    ``torch.mv`` fallback the full ``P_b`` is rewritten as ``(P_b + P_bᵀ) / 2`` every 8 folds
+    and whenever it is read). Definiteness is not structural as in the square-root form, so it
     is checked: ``α = λ + wᵀ P w`` must exceed ``λ`` up to round-off (``wᵀ P w ≥ 0``), else a
     ``FloatingPointError`` is raised with the learner unchanged. The tests run 20 000 updates
     with forgetting and the covariance cap against an independent Potter square-root
@@ -374,9 +388,11 @@ class RecursiveLeastSquares:
     acts.
 
     Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
-    validation, computes one feature row from cached float64 constants and reuses its buffers;
-    the pass over ``P`` dominates (``N = 729``: 4.3 MB, twice the 2 MB L2 of a core;
-    ``N = 2187``: 38 MB, memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
+    validation, computes one feature row from cached float64 constants, works on numpy views of
+    its buffers and writes a CPU float64 model's net through a numpy view of the parameter
+    (autograd's version counter bumped as ``copy_`` would); the pass over ``P`` dominates
+    (``N = 729``: 2.1 MB for the triangle, about the 2 MB L2 of a core; ``N = 2187``: 19 MB,
+    memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
     prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads competing
     with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
 
@@ -428,6 +444,7 @@ class RecursiveLeastSquares:
         self.prior_strength = 1.0
         self.max_covariance_trace = math.inf
         self._force_sqrt_form = False
+        self._force_torch_mv = False  # tests / the benchmark: the torch route on demand
         self.reset(prior_strength, max_covariance_trace)
 
     def reset(
@@ -463,6 +480,18 @@ class RecursiveLeastSquares:
         buf = torch.zeros(n + self._rank, n, dtype=F64, device=dev)
         self._m, self._u = buf[:n], buf[n:]
         self._mu = buf
+        # The covariance form reads only P_b's upper triangle with BLAS dsymv / dsyrk when
+        # SciPy's BLAS is there (half the memory traffic of torch.mv; `_blas`); then the lower
+        # triangle of `_m` is not kept, and every read of P mirrors the upper one.
+        self._symv = not self._sqrt_form and not self._force_torch_mv and _blas.available()
+        self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
+        self._netn, self._en = self._net_t.numpy(), self._e.numpy()
+        # The model's own memory when it is a CPU float64 net: written with numpy (see
+        # `_write_back_fast`); any other net is written with copy_.
+        param = self.model.control_net
+        self._wb: tuple[Tensor, np.ndarray] | None = None
+        if param.device == _CPU and param.dtype == F64 and _increment_version is not None:
+            self._wb = (param, param.detach().numpy())
         if self._sqrt_form:
             self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
@@ -497,6 +526,8 @@ class RecursiveLeastSquares:
         self._flush(symmetrize=True)
         if self._sqrt_form:
             return self._m @ self._m.T
+        if self._symv:
+            return _blas.mirror_upper(self._m)
         return self._m.clone()
 
     @property
@@ -521,18 +552,21 @@ class RecursiveLeastSquares:
         then ``σ = 1``. ``symmetrize``: also store ``(P_b + P_bᵀ)/2``."""
         r = self._pending
         if r == 0 and self._sigma == 1.0:
-            if symmetrize and not self._sqrt_form:
+            if symmetrize and not (self._sqrt_form or self._symv):
                 _symmetrize_(self._m)
             return
         sig, p = self._sigma, self._m
         if r and self._sqrt_form:
             p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
+        elif r and self._symv:
+            with _blas.blas_threads():  # the upper triangle only: symmetric by construction
+                _blas.syrk_upper(self._mn, self._un[:r], -sig, sig)
         elif r:
             p.addmm_(self._u[:r].T, self._u[:r], beta=sig, alpha=-sig)
         else:
             p.mul_(sig)
         self._sigma, self._pending = 1.0, 0
-        if not self._sqrt_form:
+        if not (self._sqrt_form or self._symv):
             self._folds += 1
             if symmetrize or self._folds % _SYMMETRIZE_EVERY == 0:
                 # A GEMM may round (i, j) and (j, i) differently (blocked kernels); keep the
@@ -592,16 +626,36 @@ class RecursiveLeastSquares:
             raise KBMapDtypeError(
                 f"theta and target must be floating point, got {theta.dtype}, {target.dtype}"
             )
-        t = theta.to(dtype=F64, device=_CPU)
-        p = target.to(dtype=F64, device=_CPU)
+        tn = theta.to(dtype=F64, device=_CPU).numpy()
+        pn = target.to(dtype=F64, device=_CPU).numpy()
         # numpy: ~1 µs per check where two torch reductions and a host read-back cost ~10 µs
-        if not (np.isfinite(t.numpy()).all() and np.isfinite(p.numpy()).all()):
+        if not (np.isfinite(tn).all() and np.isfinite(pn).all()):
             raise ValueError("theta/target: contain NaN/inf values")
-        self._step(self._feat(t), p)
-        _write_back(self.model, self._net_t)
-        return self._e.clone()
+        feat = self._feat
+        # (an instance-level `_step`, the tests' and benchmark's literal reference, takes all)
+        if self._sqrt_form or not feat._all_revolute or "_step" in self.__dict__:
+            self._step(feat(torch.from_numpy(tn)), torch.from_numpy(pn))
+        else:
+            self._step_cov(feat.row_np(tn), pn, None)
+        self._write_back_fast()
+        return torch.from_numpy(self._en.copy())
 
-    def _finish(self, w: Tensor, p: Tensor, g: Tensor, wpw: float) -> tuple[float, float]:
+    def _write_back_fast(self) -> None:
+        """:func:`_write_back` for the single-sample path: a CPU float64 net is written through
+        a numpy view of the parameter's memory (~3 µs instead of ~10-60 µs for ``no_grad`` +
+        ``copy_`` just after the pass over ``P``), with autograd's version counter bumped as
+        ``copy_`` would (a graph that saved the old net still refuses to backward)."""
+        wb = self._wb
+        param = self.model._parameters.get("control_net")
+        if wb is not None and param is wb[0] and _increment_version is not None:
+            np.copyto(wb[1], self._netn.T)
+            _increment_version(param)
+        else:
+            _write_back(self.model, self._net_t)
+
+    def _finish(
+        self, wn: np.ndarray, pn: np.ndarray, gn: np.ndarray, wpw: float
+    ) -> tuple[float, float]:
         """Shared tail of both steps: checks, net update, trace; returns ``(α, scale)``.
 
         ``scale`` multiplies ``P - g gᵀ / α`` (``1/λ``, times the cap factor).
@@ -624,8 +678,8 @@ class RecursiveLeastSquares:
         # The O(out N) work in numpy on views of the same memory (a torch call's dispatch is
         # several times the arithmetic at this size); sizes stay below OpenBLAS's threading
         # threshold for position models, and none of it allocates more than an (out, N) temporary.
-        e, net, gn = self._e.numpy(), self._net_t.numpy(), g.numpy()
-        np.subtract(np.dot(net, w.numpy(), out=e), p.numpy(), out=e)  # a-priori e = Gᵀ w - p
+        e, net = self._en, self._netn
+        np.subtract(np.dot(net, wn, out=e), pn, out=e)  # a-priori e = Gᵀ w - p
         net -= np.multiply.outer(e * (1.0 / alpha), gn)  # G <- G - g eᵀ / α
         scale = 1.0 / lam
         if self._track_trace:
@@ -648,17 +702,32 @@ class RecursiveLeastSquares:
         """
         if self._sqrt_form:
             self._step_sqrt(w, p)
-            return
-        g, r, sig, n = self._g, self._pending, self._sigma, self._m.shape[0]
-        # [g; x] = [P_b; U] w: one pass over P_b (the cost floor of the step), U w with it
-        torch.mv(self._mu[: n + r], w, out=self._gx[: n + r])
-        if r:
-            g.addmv_(self._u[:r].T, self._x[:r], alpha=-1.0)  # torch: honours set_num_threads
-        gn = g.numpy()
+        else:
+            self._step_cov(w.numpy(), p.numpy(), w)
+
+    def _step_cov(self, wn: np.ndarray, pn: np.ndarray, w: Tensor | None) -> None:
+        """The covariance-form step on numpy views (``w``: the same row as a tensor, or None)."""
+        r, sig = self._pending, self._sigma
+        gn = self._gn
+        if self._symv:
+            # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then
+            # the pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
+            with _blas.blas_threads():
+                _blas.symv_upper(self._mn, wn, gn)
+                if r:
+                    u = self._un[:r]
+                    gn -= np.dot(np.dot(u, wn), u)
+        else:
+            n = self._m.shape[0]
+            w = torch.from_numpy(wn) if w is None else w
+            # [g; x] = [P_b; U] w: one pass over P_b (the cost floor of the step), U w with it
+            torch.mv(self._mu[: n + r], w, out=self._gx[: n + r])
+            if r:
+                self._g.addmv_(self._u[:r].T, self._x[:r], alpha=-1.0)  # honours set_num_threads
         gn *= sig  # g = P w
-        alpha, scale = self._finish(w, p, g, float(np.dot(w.numpy(), gn)))
+        alpha, scale = self._finish(wn, pn, gn, float(np.dot(wn, gn)))
         # P_new = scale (P - g gᵀ/α) = scale σ (P_b - Uᵀ U - u uᵀ), u = g / √(α σ) (α, σ > 0)
-        np.multiply(gn, 1.0 / math.sqrt(alpha * sig), out=self._u[r].numpy())
+        np.multiply(gn, 1.0 / math.sqrt(alpha * sig), out=self._un[r])
         self._end_step(sig * scale)
 
     def _step_sqrt(self, w: Tensor, p: Tensor) -> None:
@@ -679,13 +748,13 @@ class RecursiveLeastSquares:
         f.mul_(sig)  # f = Sᵀ w
         wpw = float(torch.dot(f, f))
         if not wpw < _ALPHA_MAX:  # before g = S f can overflow
-            self._finish(w, p, g, wpw)
+            self._finish(w.numpy(), p.numpy(), g.numpy(), wpw)
         torch.mv(s, f, out=g)
         if r:
             torch.mv(v, f, out=x)
             g.addmv_(u.T, x, alpha=-1.0)
         g.mul_(sig)  # g = S f = P w
-        alpha, scale = self._finish(w, p, g, wpw)
+        alpha, scale = self._finish(w.numpy(), p.numpy(), g.numpy(), wpw)
         beta = 1.0 / (alpha + math.sqrt(self.forgetting * alpha))
         # S_new = √scale (S - β g fᵀ) = √scale σ (S_b - Uᵀ V - (β/σ) g fᵀ)
         torch.mul(g, beta / sig, out=self._u[r])
@@ -708,15 +777,17 @@ class RecursiveLeastSquares:
         """The literal step on the materialised ``P`` (or ``S``): reference for :meth:`_step`."""
         self._flush()
         m = self._m
+        if self._symv:
+            m.copy_(_blas.mirror_upper(m))  # materialise P (its upper triangle is unchanged)
         if self._sqrt_form:
             f = m.T @ w
             g = m @ f
-            alpha, scale = self._finish(w, p, g, float(f @ f))
+            alpha, scale = self._finish(w.numpy(), p.numpy(), g.numpy(), float(f @ f))
             beta = 1.0 / (alpha + math.sqrt(self.forgetting * alpha))
             m.addr_(g, f, beta=math.sqrt(scale), alpha=-beta * math.sqrt(scale))
         else:
             g = m @ w
-            alpha, scale = self._finish(w, p, g, float(w @ g))
+            alpha, scale = self._finish(w.numpy(), p.numpy(), g.numpy(), float(w @ g))
             m.addr_(g, g, beta=scale, alpha=-scale / alpha)
         self.n_updates += 1
 

@@ -28,16 +28,21 @@ from kbmap_torch.online import RecursiveLeastSquares
 
 
 def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
-    """Median ms of ``update(theta (d,), p (3,))``: covariance form vs Potter form vs literal."""
+    """Median ms of ``update(theta (d,), p (3,))``: the covariance form (upper triangle, BLAS
+    ``dsymv``) vs the same form on ``torch.mv`` over all of ``P`` (the previous default) vs the
+    Potter square-root form vs the literal Potter step."""
     gen = torch.Generator().manual_seed(n_joints)
     theta = (
         torch.rand(warmup + n_updates, n_joints, generator=gen, dtype=torch.float64) - 0.5
     ) * 1.5
     target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
     learners = {}
-    for name in ("fast", "potter", "literal"):
+    for name in ("fast", "torch_mv", "potter", "literal"):
         rls = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
-        if name != "fast":
+        if name == "torch_mv":
+            rls._force_torch_mv = True  # the covariance form on torch.mv (the previous default)
+            rls.reset()
+        if name in ("potter", "literal"):
             rls._force_sqrt_form = True  # the square-root form (the previous implementation)
             rls.reset()
         if name == "literal":
@@ -52,7 +57,7 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
                 times[name].append(time.perf_counter() - t0)
     diff = max(
         float((learners["fast"].control_net - learners[k].control_net).abs().max())
-        for k in ("potter", "literal")
+        for k in ("torch_mv", "potter", "literal")
     )
     return {
         "n_joints": n_joints,
@@ -60,6 +65,9 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
         "n_updates": n_updates,
         "median_ms": statistics.median(times["fast"]) * 1e3,
         "mean_ms": statistics.fmean(times["fast"]) * 1e3,
+        "symmetric_kernel": bool(learners["fast"]._symv),
+        "torch_mv_median_ms": statistics.median(times["torch_mv"]) * 1e3,
+        "torch_mv_mean_ms": statistics.fmean(times["torch_mv"]) * 1e3,
         "potter_median_ms": statistics.median(times["potter"]) * 1e3,
         "literal_median_ms": statistics.median(times["literal"]) * 1e3,
         "max_net_difference": diff,
@@ -88,12 +96,13 @@ def main(argv: list[str] | None = None) -> None:
     if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
         print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print(
-        "== RLS single-sample update: covariance form vs Potter (previous) vs literal Potter "
-        "step (1 thread, interleaved) =="
+        "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv) vs the "
+        "same on torch.mv over all of P (previous default) vs Potter vs literal Potter step "
+        "(1 thread, interleaved sample by sample) =="
     )
     print(
-        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'Potter ms':>10} "
-        f"{'literal ms':>11} {'vs Potter':>9} {'max |ΔG|':>9}"
+        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'torch.mv ms':>11} "
+        f"{'mean':>7} {'vs mv':>6} {'Potter ms':>10} {'literal ms':>11} {'max |ΔG|':>9}"
     )
     torch.set_num_threads(1)
     versus = []
@@ -104,13 +113,17 @@ def main(argv: list[str] | None = None) -> None:
         versus.append(r)
         print(
             f"{d:>2} {r['num_control_points']:>5} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
-            f"{r['mean_ms']:>8.3f} {r['potter_median_ms']:>10.3f} {r['literal_median_ms']:>11.3f} "
-            f"{r['potter_median_ms'] / r['median_ms']:>9.2f} {r['max_net_difference']:>9.1e}"
+            f"{r['mean_ms']:>8.3f} {r['torch_mv_median_ms']:>11.3f} {r['torch_mv_mean_ms']:>7.3f} "
+            f"{r['torch_mv_median_ms'] / r['median_ms']:>6.2f} {r['potter_median_ms']:>10.3f} "
+            f"{r['literal_median_ms']:>11.3f} {r['max_net_difference']:>9.1e}"
         )
+        if not r["symmetric_kernel"]:
+            print("   (SciPy's BLAS / threadpoolctl unavailable: the first column is torch.mv too)")
     torch.set_num_threads(default_threads)
     print("== single-sample update time (float64 position model) ==")
     print(
-        f"{'d':>2} {'N':>5} {'method':>6} {'threads':>7} {'n':>5} {'median ms':>10} {'p90 ms':>8} {'max ms':>8}"
+        f"{'d':>2} {'N':>5} {'method':>6} {'threads':>7} {'n':>5} {'median ms':>10} {'mean ms':>8} "
+        f"{'p90 ms':>8} {'max ms':>8}"
     )
     timing_rows = []
     for th in threads:
@@ -119,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
             print(
                 f"{r['n_joints']:>2} {r['num_control_points']:>5} {r['method']:>6} "
                 f"{r['threads']:>7} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
-                f"{r['p90_ms']:>8.3f} {r['max_ms']:>8.3f}"
+                f"{r['mean_ms']:>8.3f} {r['p90_ms']:>8.3f} {r['max_ms']:>8.3f}"
             )
 
     print("\n== Fig. 14 protocol: tool change, errors in mm on the noise-free test set ==")

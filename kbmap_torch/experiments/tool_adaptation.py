@@ -345,7 +345,8 @@ def update_timings(
 
     Returns:
         One dict per (d, method): ``n_joints``, ``num_control_points``, ``method``,
-        ``threads``, ``n_updates``, ``median_ms``, ``p90_ms``, ``max_ms``.
+        ``threads``, ``n_updates``, ``median_ms``, ``mean_ms`` (the folds of the pending RLS
+        downdates, one sample in 32, are in the mean, not the median), ``p90_ms``, ``max_ms``.
     """
     from ..sampling import theta_in
 
@@ -387,6 +388,7 @@ def update_timings(
                         "threads": torch.get_num_threads(),
                         "n_updates": k,
                         "median_ms": 1e3 * times[k // 2],
+                        "mean_ms": 1e3 * math.fsum(times) / k,
                         "p90_ms": 1e3 * times[min(k - 1, (9 * k) // 10)],
                         "max_ms": 1e3 * times[-1],
                     }
