@@ -34,13 +34,21 @@ dense features and ``torch.func.jacrev`` in float64):
   ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
   unit round-off of the module's dtype (float64 range finder + SVD, cached per net; see
   :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
-  Jacobian are contracted through the factors: per sample ``s = U_rᵀ [F_A; F_A']`` and
-  ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
-  ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
-  fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
-  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load 0.9):
-  forward + Jacobian 17.3 ms vs 24.5 ms for the block path and 40.0 ms for
-  pytorch-kinematics' Jacobian; forward 5.3 ms vs 12.6 ms for the literal contraction.
+  Jacobian are contracted through the factors (:meth:`KBMapLayer._contract_lowrank`). Value:
+  per sample ``s = U_rᵀ F_A``, ``M = V_r F_B`` (two GEMMs), then ``r`` multiply-adds. Jacobian
+  (:meth:`KBMapLayer._lowrank_jacobian`): the last joint of group A is summed out of the
+  output of one GEMM with ``U_r`` (so group A needs the Khatri-Rao rows of ``d_a - 1`` joints
+  only), giving ``s`` and its ``d_a`` derivatives ``S``; then ``M = V_r F_B`` and
+  ``T = sᵀ V_r`` (GEMMs with a constant operand) and two batched per-sample products,
+  ``[f; ∂f/∂θ_A] = Sᵀ M`` and ``∂f/∂θ_B = F_B'ᵀ T``: 13 k MACs per sample for d = 7, 12
+  outputs, r = 12 (20 k when every derivative row is contracted with ``V_r``). A float32
+  model of a rigid chain fitted from exact data qualifies (rank ≤ 12 for a full pose);
+  full-rank nets never do. Measured (panda pose model, float32, B = 10 000, 1 thread, CPU
+  time, medians of 21 interleaved runs in one process, shared machine, load 3.3): forward +
+  Jacobian 21.1 ms vs 29.0 ms for the previous low-rank contraction (every derivative row
+  through ``V_r``, then ``r`` multiply-add sweeps), 41.6 ms for the block path and 60.7 ms
+  for pytorch-kinematics' Jacobian (2.9x); forward 5.6 ms vs 18.3 ms for the literal
+  contraction.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
