@@ -120,15 +120,21 @@ _SMALL_FORWARD = 2048
 _BLOCK_MIN_K = 81
 # Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
 _BLOCK_CHUNK = 1024
-# Samples per chunk of the low-rank path. Measured at B = 10 000 (panda pose, float32, 1 thread,
-# shared machine, load 3.5-7): 1024 and 2048 within 10 % of each other (which wins depends on
-# the load), 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
+# Samples per chunk of the low-rank path's value. Measured at B = 10 000 (panda pose, float32,
+# 1 thread, shared machine, load 3.5-7; then the value and Jacobian shared it): 1024 and 2048
+# within 10 % of each other, 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 %
+# slower.
 _LOWRANK_CHUNK = 1024
-# Samples per sub-chunk of the low-rank Jacobian's ``T = sᵀ V_r`` (N_b · out floats per sample,
-# its largest intermediate: 1.3 MB per 1024 float32 samples at d = 7, 12 outputs). Measured
-# (panda pose, float32, B = 10 000, 1 thread, medians of 21 interleaved runs, load 5):
-# chunk/sub 1024/256 16.1 ms, 1024/1024 18.7, 2048/512 17.5, 2048/2048 19.1, 4096/256 20.6.
-_LOWRANK_SUB = 256
+# Chunk and sub-chunk of the low-rank Jacobian: the Khatri-Rao rows and the sum over joint
+# d_a - 1 run per chunk (fewer, larger element-wise kernels), the products with M = V_r F_B and
+# T = sᵀ V_r (r · out and N_b · out floats per sample, 1.3 MB per 1024 float32 samples at
+# d = 7, 12 outputs) per sub-chunk, so they stay in cache. Measured (panda pose, float32,
+# B = 10 000, 1 thread, CPU time, medians of 21 interleaved runs in one process, load 3):
+# chunk/sub 2048/512 13.6 ms; 4096/512 14.3; 2048/1024 15.3; 4096/1024 15.8; 10 000/512 16.9;
+# 1024/256 16.2 (T alone sub-chunked: 16.9); and earlier (load 5, T alone sub-chunked)
+# 1024/256 16.1, 1024/1024 18.7, 2048/2048 19.1.
+_LOWRANK_JAC_CHUNK = 2048
+_LOWRANK_SUB = 512
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
 # The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
 # share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
@@ -889,7 +895,8 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``. With the
         Jacobian: :meth:`_lowrank_jacobian`.
         """
-        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
+        default = _LOWRANK_JAC_CHUNK if with_jacobian else _LOWRANK_CHUNK
+        step = default if chunk is None else max(1, int(chunk))
         if with_jacobian:
             value, jac = self._lowrank_jacobian(theta, factors, step)
             return value, jac
@@ -984,16 +991,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 s_m.addcmul_(y[j, :, 0], dp[j])
             # Batch-major copies (row-major per sample: the batched products' fast layout)
             s_bm = s_fm.view((1 + da) * r, bc).T.contiguous().view(bc, 1 + da, r)
-            rows_bm = rows_b.view((1 + db) * nb, bc).T.contiguous().view(bc, 1 + db, nb)
-            mb = (rows_b[0].T @ v_m).view(bc, r, out)  # M per sample
-            head = torch.bmm(s_bm, mb)  # (chunk, 1 + d_a, out)
-            value_out[s0 : s0 + bc] = head[:, 0]
-            jac_out[s0 : s0 + bc, :da] = head[:, 1:]
-            s_t = s_fm[0].T
+            d_bm = rows_b[1:].view(db * nb, bc).T.contiguous().view(bc, db, nb)  # F_B'
+            f_b, s_t = rows_b[0].T, s_fm[0].T  # (chunk, N_b), (chunk, r)
+            # Sub-chunks keep M and T (r · out and N_b · out floats per sample) in cache.
             for t0 in range(0, bc, _LOWRANK_SUB):
                 t1 = min(bc, t0 + _LOWRANK_SUB)
+                lo, hi = s0 + t0, s0 + t1
+                mb = (f_b[t0:t1] @ v_m).view(t1 - t0, r, out)  # M per sample
+                head = torch.bmm(s_bm[t0:t1], mb)  # (sub, 1 + d_a, out)
+                value_out[lo:hi] = head[:, 0]
+                jac_out[lo:hi, :da] = head[:, 1:]
                 t = (s_t[t0:t1] @ v_t).view(t1 - t0, nb, out)  # T per sample
-                jac_out[s0 + t0 : s0 + t1, da:] = torch.bmm(rows_bm[t0:t1, 1:], t)
+                jac_out[lo:hi, da:] = torch.bmm(d_bm[t0:t1], t)
         return value_out, jac_out.transpose(1, 2)
 
     @staticmethod
