@@ -126,15 +126,14 @@ _BLOCK_CHUNK = 1024
 # slower.
 _LOWRANK_CHUNK = 1024
 # Chunk and sub-chunk of the low-rank Jacobian: the Khatri-Rao rows and the sum over joint
-# d_a - 1 run per chunk (fewer, larger element-wise kernels), the products with M = V_r F_B and
-# T = sᵀ V_r (r · out and N_b · out floats per sample, 1.3 MB per 1024 float32 samples at
-# d = 7, 12 outputs) per sub-chunk, so they stay in cache. Measured (panda pose, float32,
-# B = 10 000, 1 thread, CPU time, medians of 21 interleaved runs in one process, load 3):
-# chunk/sub 2048/512 13.6 ms; 4096/512 14.3; 2048/1024 15.3; 4096/1024 15.8; 10 000/512 16.9;
-# 1024/256 16.2 (T alone sub-chunked: 16.9); and earlier (load 5, T alone sub-chunked)
-# 1024/256 16.1, 1024/1024 18.7, 2048/2048 19.1.
+# d_a - 1 run per chunk (fewer, larger element-wise kernels), the GEMMs for M = V_r F_B and
+# T = sᵀ V_r (r · out and N_b · out floats per sample) and the batched product per sub-chunk,
+# so they stay in cache. Measured (panda pose, float32, B = 10 000, 1 thread, CPU time,
+# medians of 21 interleaved runs in one process, load 3.5): chunk/sub 2048/256 13.2 ms,
+# 2048/128 14.5, 4096/256 16.5, 1024/256 16.1, 2048/512 14.6 (two products and copies into
+# the outputs instead of one product in place: 15.0-17.2 at 2048/512, 16.2-17.2 at 1024/256).
 _LOWRANK_JAC_CHUNK = 2048
-_LOWRANK_SUB = 512
+_LOWRANK_SUB = 256
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
 # The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
 # share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
@@ -955,7 +954,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         ua, vb = factors
         r = ua.shape[0]
         bsz, d, out = theta.shape[0], self.n_joints, self.out_features
-        da, db, na, nb = c.da, c.db, c.na, c.nb
+        da, na, nb = c.da, c.na, c.nb
         m = da - 1  # the joint split off group A
         n_m = self.sizes[m]
         n_ap = na // n_m  # N_A': control points of joints [0, m)
@@ -966,8 +965,14 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         v_m = v3.permute(2, 0, 1).reshape(nb, r * out)
         v_t = v3.permute(0, 2, 1).reshape(r, nb * out)
         x = self._features_x(theta, c)
-        value_out = theta.new_empty(bsz, out)
-        jac_out = theta.new_empty(bsz, d, out)
+        # res[b] = [f; ∂f/∂θ_0; ...; ∂f/∂θ_{d-1}] (1 + d, out), per sub-chunk one batched
+        # product lhs @ rhs with lhs = [[S, 0], [0, F_B']] (1 + d, r + N_b), rhs = [M; T]
+        # (r + N_b, out): ~2x the products' MACs of two separate ones, but written in place
+        # (measured faster than two products whose results are copied into the outputs).
+        res = theta.new_empty(bsz, 1 + d, out)
+        sub = min(_LOWRANK_SUB, step, bsz)
+        lhs = theta.new_zeros(sub, 1 + d, r + nb)
+        rhs = theta.new_empty(sub, r + nb, out)
         for s0 in range(0, bsz, step):
             xc = x[s0 : s0 + step]
             bc = xc.shape[0]
@@ -989,21 +994,20 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             for j in range(1, n_m):
                 s_a.addcmul_(y[j].transpose(0, 1), p[j])
                 s_m.addcmul_(y[j, :, 0], dp[j])
-            # Batch-major copies (row-major per sample: the batched products' fast layout)
-            s_bm = s_fm.view((1 + da) * r, bc).T.contiguous().view(bc, 1 + da, r)
-            d_bm = rows_b[1:].view(db * nb, bc).T.contiguous().view(bc, db, nb)  # F_B'
             f_b, s_t = rows_b[0].T, s_fm[0].T  # (chunk, N_b), (chunk, r)
             # Sub-chunks keep M and T (r · out and N_b · out floats per sample) in cache.
-            for t0 in range(0, bc, _LOWRANK_SUB):
-                t1 = min(bc, t0 + _LOWRANK_SUB)
-                lo, hi = s0 + t0, s0 + t1
-                mb = (f_b[t0:t1] @ v_m).view(t1 - t0, r, out)  # M per sample
-                head = torch.bmm(s_bm[t0:t1], mb)  # (sub, 1 + d_a, out)
-                value_out[lo:hi] = head[:, 0]
-                jac_out[lo:hi, :da] = head[:, 1:]
-                t = (s_t[t0:t1] @ v_t).view(t1 - t0, nb, out)  # T per sample
-                jac_out[lo:hi, da:] = torch.bmm(d_bm[t0:t1], t)
-        return value_out, jac_out.transpose(1, 2)
+            for t0 in range(0, bc, sub):
+                t1 = min(bc, t0 + sub)
+                n = t1 - t0
+                lh, rh = lhs[:n], rhs[:n]
+                # the blocks of lhs, batch-major (transposing copies); its zeros stay zero
+                lh[:, : 1 + da, :r].copy_(s_fm[:, :, t0:t1].permute(2, 0, 1))
+                lh[:, 1 + da :, r:].copy_(rows_b[1:, :, t0:t1].permute(2, 0, 1))
+                rh2 = rh.view(n, (r + nb) * out)
+                torch.mm(f_b[t0:t1], v_m, out=rh2[:, : r * out])  # M per sample
+                torch.mm(s_t[t0:t1], v_t, out=rh2[:, r * out :])  # T per sample
+                torch.bmm(lh, rh, out=res[s0 + t0 : s0 + t1])
+        return res[:, 0], res[:, 1:].transpose(1, 2)
 
     @staticmethod
     def _kr_rows_t(
