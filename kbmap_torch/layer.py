@@ -39,16 +39,15 @@ dense features and ``torch.func.jacrev`` in float64):
   (:meth:`KBMapLayer._lowrank_jacobian`): the last joint of group A is summed out of the
   output of one GEMM with ``U_r`` (so group A needs the Khatri-Rao rows of ``d_a - 1`` joints
   only), giving ``s`` and its ``d_a`` derivatives ``S``; then ``M = V_r F_B`` and
-  ``T = sᵀ V_r`` (GEMMs with a constant operand) and two batched per-sample products,
-  ``[f; ∂f/∂θ_A] = Sᵀ M`` and ``∂f/∂θ_B = F_B'ᵀ T``: 13 k MACs per sample for d = 7, 12
-  outputs, r = 12 (20 k when every derivative row is contracted with ``V_r``). A float32
-  model of a rigid chain fitted from exact data qualifies (rank ≤ 12 for a full pose);
+  ``T = sᵀ V_r`` (GEMMs with a constant operand) and, per sample, ``[f; ∂f/∂θ_A] = S M`` and
+  ``∂f/∂θ_B = F_B'ᵀ T`` (one batched product with a block-diagonal left operand): 15 k MACs
+  per sample for d = 7, 12 outputs, r = 12 (20 k when every derivative row is contracted
+  with ``V_r``). A float32 model of a rigid chain fitted from exact data qualifies (rank ≤ 12 for a full pose);
   full-rank nets never do. Measured (panda pose model, float32, B = 10 000, 1 thread, CPU
-  time, medians of 21 interleaved runs in one process, shared machine, load 3.3): forward +
-  Jacobian 21.1 ms vs 29.0 ms for the previous low-rank contraction (every derivative row
-  through ``V_r``, then ``r`` multiply-add sweeps), 41.6 ms for the block path and 60.7 ms
-  for pytorch-kinematics' Jacobian (2.9x); forward 5.6 ms vs 18.3 ms for the literal
-  contraction.
+  time, medians of 21 interleaved runs in one process, shared machine, load 2.8): forward +
+  Jacobian 16.6 ms vs 25.7 ms for the previous low-rank contraction (every derivative row
+  through ``V_r``, then ``r`` multiply-add sweeps), 34.9 ms for the block path and 64.3 ms
+  for pytorch-kinematics' Jacobian (3.9x; 2.5x before); forward 5.8 ms.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -934,21 +933,25 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         group B), and ``U_r`` viewed as ``(n_m, r, N_A')``. Per chunk (``b`` a sample):
 
         * ``Y = U_r [F_A'; F_A''] (n_m, r, 1 + m)`` (one GEMM, ``K = N_A'``, constant left
-          operand) and ``S = [Σ_j φ_m,j Y_j ; Σ_j φ_m,j' Y_j[:, 0]] (r, 1 + d_a)``:
+          operand) and ``S = [Σ_j φ_m,j Y_j ; Σ_j φ_m,j' Y_j[:, 0]] (1 + d_a, r)``:
           ``s = U_rᵀ F_A`` and its ``d_a`` derivatives, without the ``N_a``-wide rows;
         * ``M = V_r F_B (r, out)`` and ``T = sᵀ V_r (N_b, out)`` (two GEMMs with the constant
           factor as right operand, batch-major results);
-        * ``[f; ∂f/∂θ_A] = Sᵀ M`` and ``∂f/∂θ_B = F_B'ᵀ T``: two batched products per sample,
-          ``(1 + d_a, r) @ (r, out)`` and ``(d_b, N_b) @ (N_b, out)``.
+        * ``[f; ∂f/∂θ_A] = S M`` and ``∂f/∂θ_B = F_B'ᵀ T`` as one batched product per sample,
+          ``[[S, 0], [0, F_B'ᵀ]] (1 + d, r + N_b) @ [M; T] (r + N_b, out)``, written in place
+          into the result ``(B, 1 + d, out)``; value and Jacobian are returned as its views
+          (``(B, out)`` and ``(B, out, d)``, not contiguous, as :meth:`_contract_blocks`'s
+          Jacobian).
 
-        MACs per sample: ``r (d_a N_a + 2 N_b · out + (1 + d_a) out) + d_b N_b · out`` (d = 7,
-        12 outputs, r = 12: 13 k) instead of ``r ((1 + d_a) N_a + (1 + d_b) N_b · out)``
-        (20 k) for contracting every derivative row with ``V_r``, and no ``r``-term
-        multiply-add sweep over the ``(1 + d, out)`` outputs. The element-wise products (the
-        Khatri-Rao rows, the sum over ``φ_m``) run feature-major (contiguous over the chunk);
-        the per-sample products batch-major; two transposing copies per chunk switch between
-        the two. The Jacobian is returned as a ``(B, d, out)`` buffer's transposed view (as
-        :meth:`_contract_blocks` does).
+        MACs per sample: ``r (d_a N_a + 2 N_b · out) + (1 + d) (r + N_b) out`` (d = 7,
+        12 outputs, r = 12: 15 k, a quarter of it the zero blocks) instead of
+        ``r ((1 + d_a) N_a + (1 + d_b) N_b · out)`` (20 k) for contracting every derivative
+        row with ``V_r``, and no ``r``-term multiply-add sweep over the ``(1 + d, out)``
+        outputs. The element-wise products (the Khatri-Rao rows, the sum over ``φ_m``) run
+        feature-major (contiguous over the chunk), the per-sample products batch-major; two
+        transposing copies per sub-chunk fill the blocks of the left operand. The zero blocks
+        cost MACs but save copying two products' results into the outputs (measured faster);
+        an input that overflows ``M`` or ``T`` to inf gets NaN (0 · inf) in the other rows.
         """
         c = self._eval_constants(theta.dtype, theta.device)
         ua, vb = factors
