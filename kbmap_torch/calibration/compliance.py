@@ -13,6 +13,12 @@ metre of lever) per joint, a linear least-squares-like unknown fitted with the g
 (:mod:`kbmap_torch.calibration.geometric`). Prismatic joints get ``τ = 0`` (a vertical
 prismatic load never changes sign, so its deflection is a constant offset).
 
+The same load bends each joint's bearing: the moment's part perpendicular to the axis,
+``M⊥_k(θ)`` (:meth:`GravityLever.tilt_moments`, in the joint's frame after its motion), tilts
+the distal chain by the small rotation ``exp(e_k M⊥_k)``: one isotropic tilt compliance
+``e_k`` (rad per metre of moment) per revolute joint, fitted with the geometry (the
+``"geometric + compliance + tilt"`` candidate; :class:`~.geometric.CompliantChain`).
+
 :class:`GravityLever` computes ``τ (m, d)`` (differentiable in ``θ``: ``d`` small matrix
 products per sample); :class:`CompliantModel` puts the deflection in front of any forward model
 and gives the IK solvers its Jacobian ``J_f(θ') (I + diag(c) ∂τ/∂θ)``.
@@ -81,19 +87,29 @@ class GravityLever(nn.Module):
             self.prismatic_limits,  # type: ignore[arg-type]
         )
 
-    def forward(self, theta: Tensor) -> Tensor:
+    def _loads(self, theta: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
+        """Nominal joint frames before / after each joint's motion ``[(m, 4, 4)] * d`` and the
+        load point ``p (m, 3)`` in the base frame."""
         g = self.geometry
         th = theta.to(self.origins.dtype)
         m = th.shape[0]
         cores = g.cores()
         phis = _features(g, th)
         t = torch.eye(4, dtype=th.dtype, device=th.device).expand(m, 4, 4)
-        frames: list[Tensor] = []
+        before: list[Tensor] = []
+        after: list[Tensor] = []
         for k in range(g.n_joints):
-            frames.append(t @ g.origins[k])  # joint frame before its motion
+            before.append(t @ g.origins[k])  # joint frame before its motion
             t = t @ torch.einsum("bj,jac->bac", phis[k], cores[k])
+            after.append(t)
         te = t @ g.end
-        p = te[:, :3, :3] @ self.point + te[:, :3, 3]
+        return before, after, te[:, :3, :3] @ self.point + te[:, :3, 3]
+
+    def forward(self, theta: Tensor) -> Tensor:
+        g = self.geometry
+        th = theta.to(self.origins.dtype)
+        frames, _, p = self._loads(th)
+        m = th.shape[0]
         grav = torch.tensor([0.0, 0.0, -1.0], dtype=th.dtype, device=th.device).expand(m, 3)
         cols = []
         for k, kind in enumerate(g.joint_types):
@@ -105,6 +121,31 @@ class GravityLever(nn.Module):
             lever = torch.linalg.cross(p - fr[:, :3, 3], grav)
             cols.append((axis * lever).sum(-1))
         return torch.stack(cols, dim=1)
+
+    def tilt_moments(self, theta: Tensor) -> Tensor:
+        """``theta (m, d) -> (m, d, 3)``: the bending part of each joint's gravity moment.
+
+        ``M_k = (p(θ) - o_k) × g`` (metres, per unit weight at the load point) in joint
+        ``k``'s frame after its motion, minus its component along the joint axis (that one is
+        :meth:`forward`'s lever): the moment the joint's bearing carries. Zero for prismatic
+        joints. Float64, nominal kinematics.
+        """
+        g = self.geometry
+        th = theta.to(self.origins.dtype)
+        _, after, p = self._loads(th)
+        m = th.shape[0]
+        grav = torch.tensor([0.0, 0.0, -1.0], dtype=th.dtype, device=th.device).expand(m, 3)
+        out = []
+        for k, kind in enumerate(g.joint_types):
+            if kind == "prismatic":
+                out.append(torch.zeros(m, 3, dtype=th.dtype, device=th.device))
+                continue
+            fr = after[k]
+            mom = torch.linalg.cross(p - fr[:, :3, 3], grav)
+            local = (fr[:, :3, :3].mT @ mom[..., None])[..., 0]
+            a = g.axes[k] / g.axes[k].norm()
+            out.append(local - (local @ a)[:, None] * a)
+        return torch.stack(out, dim=1)
 
 
 class CompliantModel(nn.Module):

@@ -37,14 +37,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from .. import so3
 from ..tensor_train import ChainGeometry, TensorTrainKBMap
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import make_rigid
 
-__all__ = ["ChainFit", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
+__all__ = ["ChainFit", "CompliantChain", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
 
 F64 = torch.float64
 TWISTS = ("none", "offsets", "full")
@@ -70,6 +70,7 @@ class ChainFit:
         base: ``(4, 4)`` ``Y``; tool: ``(n, 3)`` points or ``(4, 4)`` ``X``.
         ridge: λ; n_parameters: free numbers; objective: the final objective.
         x: the solver's parameter vector (a warm start for the next λ).
+        tilt: ``(d,)`` bearing-tilt compliances ``e`` (rad per metre of moment) or ``None``.
     """
 
     form: str
@@ -85,6 +86,7 @@ class ChainFit:
     n_parameters: int
     objective: float
     x: Tensor
+    tilt: Tensor | None = None
 
 
 class _Problem:
@@ -105,7 +107,10 @@ class _Problem:
         ridge: float,
         weights: Tensor | None,
         rot_length: float,
+        tilt: bool = False,
     ) -> None:
+        if tilt and lever is None:
+            raise ValueError("tilt=True needs a lever (the gravity load of the bearing tilt)")
         self.g = geometry
         self.th = theta
         self.y = target
@@ -120,12 +125,18 @@ class _Problem:
         n_c = d if lever is not None else 0
         n_b = 6 if fit_base else 0
         n_t = 6 if form == "pose" else 3 * tool0.shape[0]
-        self.sizes = [n_tw, n_s, n_c, n_b, n_t]
+        n_e = d if tilt else 0
+        # tilt last: the frames keep their slots; penalised are [0, offs[3]) and the tilt
+        self.sizes = [n_tw, n_s, n_c, n_b, n_t, n_e]
         self.offs = [0]
         for z in self.sizes:
             self.offs.append(self.offs[-1] + z)
         self.n_pen = self.offs[3]
+        self.pen_idx = torch.cat(
+            [torch.arange(self.offs[3]), torch.arange(self.offs[5], self.offs[6])]
+        )
         self.tau = None if lever is None else lever(theta)
+        self.moments = None if not tilt or lever is None else lever.tilt_moments(theta)
         m = theta.shape[0]
         w = torch.ones(m, dtype=F64) if weights is None else weights.to(F64)
         n_rows = target.shape[1] if form == "points" else 1
@@ -166,6 +177,16 @@ class _Problem:
         tool = self.tool0 @ _twist(t) if self.form == "pose" else self.tool0 + t.reshape(-1, 3)
         return origins, sc, tw, comp, base, tool
 
+    def tilt_of(self, x: Tensor) -> Tensor | None:
+        """``x`` -> the tilt compliances ``e (d,)`` or ``None``."""
+        return x[self.offs[5] : self.offs[6]] if self.sizes[5] else None
+
+    def _tilt_vectors(self, x: Tensor) -> Tensor | None:
+        e = self.tilt_of(x)
+        if e is None or self.moments is None:
+            return None
+        return self.moments * e[:, None]
+
     def structure(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor, Tensor]:
         """``x`` -> base rows ``(3, 4)``, cores ``[(n_k, 4, 4)]``, right ``(4, q)``, ``c (d,)``."""
         origins, sc, _, comp, base, tool = self.unpack(x)
@@ -181,8 +202,11 @@ class _Problem:
     def predict(self, x: Tensor) -> Tensor:
         base, cores, right, c = self.structure(x)
         th = self.th if self.tau is None else self.th + self.tau * c
+        tilts = _tilt_matrices(self._tilt_vectors(x))
         w = right.expand(th.shape[0], *right.shape)
         for k, phi in reversed(list(enumerate(_features(self.g, th)))):
+            if tilts is not None:
+                w = tilts[:, k] @ w
             w = torch.einsum("bj,jac->bac", phi, cores[k]) @ w
         out = base @ w
         return out.transpose(1, 2) if self.form == "points" else out
@@ -249,7 +273,10 @@ class _Problem:
         th = self.th if comp is None else self.th + self.tau * comp  # type: ignore[operator]
         phis = self._phis(th, False)
         jth = torch.einsum("mkj,kjab->mkab", phis, jc)  # J_k(θ'_k)
-        cs = od[None] @ jth  # (m, d, 4, 4)
+        tv = self._tilt_vectors(x)
+        tilts = _tilt_matrices(tv)  # (m, d, 4, 4): the bearing tilt after joint k's motion
+        jtt = jth if tilts is None else jth @ tilts
+        cs = od[None] @ jtt  # (m, d, 4, 4)
         if self.form == "points":
             hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
             right = g.end @ hom
@@ -263,7 +290,7 @@ class _Problem:
         y, colw = self._target_blocks()
         scale = self.sw[:, None, None] * colw
         body = ((out - y) * scale).reshape(-1)
-        r = torch.cat([body, self.sqrt_lam * x[: self.n_pen]])
+        r = torch.cat([body, self.sqrt_lam * x[self.pen_idx]])
         if not jacobian:
             return r, None
         jac = torch.zeros(m, self.n, 3, q, dtype=F64)  # parameter-major: contiguous blocks
@@ -272,7 +299,8 @@ class _Problem:
         dexp = self._dexp(tw[:, :3])  # (d, 3, 3, 3): ∂exp(ω)/∂ω_i
         for k in range(d):
             pre_o = prefix @ g.origins[k]  # (m, 3, 4)
-            post = jth[:, k] @ suffix[k + 1]  # (m, 4, q)
+            s_t = suffix[k + 1] if tilts is None else tilts[:, k] @ suffix[k + 1]
+            post = jth[:, k] @ s_t  # (m, 4, q)
             if self.sizes[0]:
                 dd = torch.zeros(4, 4, 6, dtype=F64)
                 dd[:3, :3, :3] = dexp[k]
@@ -287,11 +315,16 @@ class _Problem:
             pre_od = prefix @ od[k]
             if self.sizes[1] and k in self.pri_index:
                 dj = torch.einsum("mj,jab->mab", phis[:, k], self.djc[k])
-                jac[:, o[1] + self.pri_index[k]] += pre_od @ dj @ suffix[k + 1]
+                jac[:, o[1] + self.pri_index[k]] += pre_od @ dj @ s_t
             if dphis is not None:
                 dj = torch.einsum("mj,jab->mab", dphis[:, k], jc[k])
                 assert self.tau is not None
-                jac[:, o[2] + k] += (pre_od @ dj @ suffix[k + 1]) * self.tau[:, k, None, None]
+                jac[:, o[2] + k] += (pre_od @ dj @ s_t) * self.tau[:, k, None, None]
+            if tilts is not None and self.moments is not None:
+                # d/de exp(e [v]×) = [v]× exp(e [v]×) (v = M⊥_k fixed)
+                dt = torch.zeros(m, 4, 4, dtype=F64)
+                dt[:, :3, :3] = so3.skew(self.moments[:, k]) @ tilts[:, k, :3, :3]
+                jac[:, o[5] + k] += pre_od @ jth[:, k] @ dt @ suffix[k + 1]
             prefix = prefix @ cs[:, k]
         if self.sizes[3]:
             b = x[o[3] : o[4]]
@@ -313,8 +346,8 @@ class _Problem:
             for i in range(q):
                 jac[:, o[4] + 3 * i : o[4] + 3 * i + 3, :, i] = pe.transpose(1, 2)
         jb = (jac * scale[:, None]).permute(0, 2, 3, 1).reshape(-1, self.n)
-        pen = torch.zeros(self.n_pen, self.n, dtype=F64)
-        pen[:, : self.n_pen] = self.sqrt_lam * torch.eye(self.n_pen, dtype=F64)
+        pen = torch.zeros(self.pen_idx.numel(), self.n, dtype=F64)
+        pen[torch.arange(self.pen_idx.numel()), self.pen_idx] = self.sqrt_lam
         return r, torch.cat([jb, pen], dim=0)
 
     def residual_jacobian_reference(self, x: Tensor) -> Tensor:
@@ -325,7 +358,7 @@ class _Problem:
             out = self.predict(z)
             out = out.transpose(1, 2) if self.form == "points" else out
             body = ((out - y) * (self.sw[:, None, None] * colw)).reshape(-1)
-            return torch.cat([body, self.sqrt_lam * z[: self.n_pen]])
+            return torch.cat([body, self.sqrt_lam * z[self.pen_idx]])
 
         return torch.func.jacfwd(res)(x)
 
@@ -356,8 +389,10 @@ def _chain(
     tool: Tensor,
     form: str,
     phis: list[Tensor],
+    tilt_vectors: Tensor | None = None,
 ) -> Tensor:
-    """``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of the chain (differentiable)."""
+    """``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of the chain (differentiable);
+    ``tilt_vectors (m, d, 3)``: rotation vectors of the bearing tilts after each joint."""
     cores = g.cores(origins, scale)
     if form == "points":
         right = g.end @ torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=tool.dtype)], 0)
@@ -365,10 +400,24 @@ def _chain(
         right = g.end @ tool
     m = phis[0].shape[0]
     w = right.expand(m, *right.shape)
+    tilts = _tilt_matrices(tilt_vectors)
     for k in range(g.n_joints - 1, -1, -1):
+        if tilts is not None:
+            w = tilts[:, k] @ w
         w = torch.einsum("bj,jac->bac", phis[k], cores[k]) @ w
     out = base[:3] @ w  # (m, 3, q)
     return out.transpose(1, 2) if form == "points" else out
+
+
+def _tilt_matrices(vectors: Tensor | None) -> Tensor | None:
+    """``(m, d, 3)`` rotation vectors -> ``(m, d, 4, 4)`` homogeneous rotations (or ``None``)."""
+    if vectors is None:
+        return None
+    m, d = vectors.shape[:2]
+    out = torch.zeros(m, d, 4, 4, dtype=vectors.dtype, device=vectors.device)
+    out[..., :3, :3] = so3.exp(vectors.reshape(-1, 3)).reshape(m, d, 3, 3)
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def _levenberg_marquardt(
@@ -430,6 +479,7 @@ def fit_chain(
     rot_length: float = 0.5,
     x0: Tensor | None = None,
     iterations: int = 50,
+    tilt: bool = False,
 ) -> ChainFit:
     """Fit a geometric model of the chain to measurements (see the module docstring).
 
@@ -449,6 +499,8 @@ def fit_chain(
         rot_length: ``ℓ`` (m) weighting rotation errors of poses.
         x0: warm-start parameter vector (from a :class:`ChainFit` with the same set-up).
         iterations: Levenberg-Marquardt iterations.
+        tilt: also fit one bearing-tilt compliance per joint (needs ``lever``; see
+            :mod:`~kbmap_torch.calibration.compliance`), ridge λ like the compliances.
     """
     if twists not in TWISTS:
         raise ValueError(f"twists must be one of {TWISTS}, got {twists!r}")
@@ -469,6 +521,7 @@ def fit_chain(
         ridge=float(ridge),
         weights=weights,
         rot_length=rot_length,
+        tilt=tilt,
     )
     start = torch.zeros(prob.n, dtype=F64) if x0 is None else x0.to(F64).clone()
     if start.shape != (prob.n,):
@@ -490,6 +543,7 @@ def fit_chain(
         n_parameters=prob.n,
         objective=cost,
         x=x.detach(),
+        tilt=None if (e := prob.tilt_of(x)) is None else e.detach().clone(),
     )
 
 
@@ -500,19 +554,132 @@ def chain_predict(geometry: ChainGeometry, fit: ChainFit, theta: Tensor) -> Tens
         assert fit.lever is not None
         th = th + fit.lever(th) * fit.compliance
     scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
+    tv = None
+    if fit.tilt is not None:
+        assert fit.lever is not None
+        tv = fit.lever.tilt_moments(theta.to(F64)) * fit.tilt[:, None]
     with torch.no_grad():
         return _chain(
-            geometry, fit.origins, scale, fit.base, fit.tool, fit.form, _features(geometry, th)
+            geometry, fit.origins, scale, fit.base, fit.tool, fit.form, _features(geometry, th), tv
         )
 
 
-def chain_model(geometry: ChainGeometry, fit: ChainFit) -> TensorTrainKBMap | CompliantModel:
+class CompliantChain(nn.Module):
+    r"""A calibrated chain with joint compliance and bearing tilt under gravity.
+
+    ``M(θ) = Y · Π_k (O_k Δ_k J_k(θ'_k) B_k(θ)) · right`` with ``θ' = θ + c ⊙ τ(θ)`` and
+    ``B_k = exp(e_k M⊥_k(θ))`` the tilt of joint ``k``'s bearing under the gravity moment
+    (:class:`~kbmap_torch.calibration.GravityLever`, nominal kinematics). Not a tensor train
+    (the tilt couples the joints), so it is evaluated as the chain product itself:
+    ``d`` small products per sample plus the lever's ``d``; the Jacobian by forward-mode
+    autograd (``d`` columns).
+
+    Args:
+        geometry: the nominal chain (its joint types, axes, end and prismatic limits).
+        fit: a :class:`ChainFit` (origins, prismatic scales, frames, ``compliance``,
+            ``tilt``).
+
+    Shapes: ``theta (..., d) -> (..., out_features)``: ``3 n`` (``[x1, y1, z1, x2, ...]``)
+    for points, 12 (``[x, y, z, R00, ..., R22]``) for a pose; satisfies
+    :class:`~kbmap_torch.IKModel`.
+    """
+
+    origins: Tensor
+    prismatic_scale: Tensor
+    base: Tensor
+    tool: Tensor
+    compliance: Tensor
+    tilt: Tensor
+
+    def __init__(self, geometry: ChainGeometry, fit: ChainFit) -> None:
+        super().__init__()
+        if fit.lever is None:
+            raise ValueError("CompliantChain: the fit has no gravity lever")
+        d = geometry.n_joints
+        self.form = fit.form
+        self.joint_types_ = tuple(geometry.joint_types)
+        self.lever = fit.lever
+        self.register_buffer("origins", fit.origins.detach().to(F64).cpu().clone())
+        self.register_buffer("prismatic_scale", fit.prismatic_scale.detach().to(F64).cpu().clone())
+        self.register_buffer("base", fit.base.detach().to(F64).cpu().clone())
+        self.register_buffer("tool", fit.tool.detach().to(F64).cpu().clone())
+        zero = torch.zeros(d, dtype=F64)
+        for name, v in (("compliance", fit.compliance), ("tilt", fit.tilt)):
+            t = zero if v is None else v.detach().to(F64).cpu().reshape(-1).clone()
+            if t.numel() != d:
+                raise ValueError(f"CompliantChain: {name} has {t.numel()} values, expected {d}")
+            self.register_buffer(name, t)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_types_)
+
+    @property
+    def joint_types(self) -> tuple[str, ...]:
+        return self.joint_types_
+
+    @property
+    def out_features(self) -> int:
+        return 12 if self.form == "pose" else 3 * int(self.tool.shape[0])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.origins.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.origins.device
+
+    def _flat(self, theta: Tensor) -> Tensor:
+        """``theta (B, d) -> (B, out_features)`` in the buffers' dtype (differentiable)."""
+        g = self.lever.geometry
+        th = theta.to(dtype=self.dtype, device=self.device)
+        corr = th + self.lever(th).to(th) * self.compliance
+        tv = self.lever.tilt_moments(th).to(th) * self.tilt[:, None]
+        scale = self.prismatic_scale if self.prismatic_scale.numel() else None
+        out = _chain(g, self.origins, scale, self.base, self.tool, self.form, _features(g, corr), tv)
+        if self.form == "points":
+            return out.reshape(th.shape[0], -1)
+        return torch.cat([out[:, :, 3], out[:, :, :3].reshape(-1, 9)], dim=1)
+
+    def forward(self, theta: Tensor) -> Tensor:
+        """``theta (..., d) -> (..., out_features)``."""
+        lead = theta.shape[:-1]
+        out = self._flat(theta.reshape(-1, theta.shape[-1]))
+        return out.to(dtype=theta.dtype).reshape(*lead, -1)
+
+    def forward_and_jacobian(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """``theta (B, d) -> (f (B, out), J (B, out, d))`` (forward-mode autograd)."""
+        lead = theta.shape[:-1]
+        th = theta.reshape(-1, theta.shape[-1]).detach().to(dtype=self.dtype, device=self.device)
+
+        def one(t: Tensor) -> Tensor:
+            return self._flat(t[None])[0]
+
+        jac = torch.func.vmap(torch.func.jacfwd(one))(th)
+        f = self._flat(th)
+        return (
+            f.to(dtype=theta.dtype).reshape(*lead, -1),
+            jac.to(dtype=theta.dtype).reshape(*lead, *jac.shape[-2:]),
+        )
+
+    def jacobian(self, theta: Tensor) -> Tensor:
+        """``theta (B, d) -> (B, out, d)``."""
+        return self.forward_and_jacobian(theta)[1]
+
+
+def chain_model(
+    geometry: ChainGeometry, fit: ChainFit
+) -> TensorTrainKBMap | CompliantModel | CompliantChain:
     """The fit as an exact :class:`~kbmap_torch.TensorTrainKBMap` in the measurement frame.
 
     ``layout="vector"`` (3 outputs) for one point, ``"points"`` (``3 n``) for several,
     ``"pose"`` (12) for a pose; wrapped in a :class:`CompliantModel` when the fit has
-    compliances. Float64 on the CPU.
+    compliances; a :class:`CompliantChain` (not a tensor train) when it has bearing tilts.
+    Float64 on the CPU.
     """
+    if fit.tilt is not None:
+        return CompliantChain(geometry, fit)
     scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
     tt: TensorTrainKBMap
     if fit.form == "points":

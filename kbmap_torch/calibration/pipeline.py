@@ -72,7 +72,7 @@ from ..pose import features_to_pose
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, chain_geometry
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import check_poses, hand_eye, make_rigid, register_points
-from .geometric import ChainFit, _chain, chain_model, chain_predict, fit_chain
+from .geometric import ChainFit, CompliantChain, _chain, chain_model, chain_predict, fit_chain
 
 __all__ = [
     "CANDIDATES",
@@ -88,6 +88,7 @@ CANDIDATES = (
     "joint offsets",
     "geometric",
     "geometric + compliance",
+    "geometric + compliance + tilt",
     "TT, nominal prior",
     "TT residual",
 )
@@ -324,19 +325,20 @@ class Calibration:
     def table(self) -> str:
         """The candidates table (one line each, the chosen one marked ``*``)."""
         pose = self.form == "pose"
-        head = f"  {'candidate':24s} {'params':>6s} {'rmse mm':>8s} {'max mm':>8s}"
+        nw = max([24] + [len(c.name) for c in self.candidates])
+        head = f"  {'candidate':{nw}s} {'params':>6s} {'rmse mm':>8s} {'max mm':>8s}"
         head += f" {'rot deg':>8s}" if pose else ""
         head += f" {'score':>7s} {'time s':>7s}  hyper-parameters / note"
         lines = [head]
         for c in self.candidates:
             mark = "*" if c.name == self.method else " "
             if c.skipped:
-                lines.append(f"{mark} {c.name:24s} {c.n_parameters:6d}  skipped: {c.note}")
+                lines.append(f"{mark} {c.name:{nw}s} {c.n_parameters:6d}  skipped: {c.note}")
                 continue
             hyp = ", ".join(
                 f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in c.hyper.items()
             )
-            row = f"{mark} {c.name:24s} {c.n_parameters:6d} {c.position_rmse_mm:8.3f} {c.position_max_mm:8.3f}"
+            row = f"{mark} {c.name:{nw}s} {c.n_parameters:6d} {c.position_rmse_mm:8.3f} {c.position_max_mm:8.3f}"
             row += f" {c.rotation_mean_deg:8.4f}" if pose else ""
             row += f" {c.score:7.3f} {c.seconds:7.2f}  {hyp}"
             lines.append(row)
@@ -385,6 +387,22 @@ class Calibration:
 
 # ============================================================================== model state
 def _model_state(model: nn.Module) -> dict[str, Any]:
+    if isinstance(model, CompliantChain):
+        lv = model.lever
+        return {
+            "kind": "compliant chain",
+            "form": model.form,
+            "lever": {
+                "joint_types": list(lv.joint_types),
+                "prismatic_limits": [list(p) for p in lv.prismatic_limits],
+                "origins": lv.origins.cpu(),
+                "axes": lv.axes.cpu(),
+                "end": lv.end.cpu(),
+                "point": lv.point.cpu(),
+            },
+            "buffers": {k: v.detach().cpu() for k, v in model.named_buffers() if "." not in k},
+            "dtype": str(model.dtype).replace("torch.", ""),
+        }
     tt = model.model if isinstance(model, CompliantModel) else model
     if not isinstance(tt, TensorTrainKBMap):
         raise TypeError(f"cannot save a {type(tt).__name__} model")
@@ -414,6 +432,34 @@ def _model_state(model: nn.Module) -> dict[str, Any]:
 
 
 def _model_from_state(st: dict[str, Any]) -> nn.Module:
+    if st.get("kind") == "compliant chain":
+        lv, b = st["lever"], st["buffers"]
+        geom = ChainGeometry(
+            tuple(lv["joint_types"]),
+            lv["origins"],
+            lv["axes"],
+            lv["end"],
+            tuple(tuple(p) for p in lv["prismatic_limits"]),
+        )
+        lever = GravityLever(geom, lv["point"])
+        n = len(geom.joint_types)
+        fit = ChainFit(
+            form=st["form"],
+            twists="full",
+            origins=b["origins"],
+            joint_twists=torch.zeros(n, 6, dtype=F64),
+            prismatic_scale=b["prismatic_scale"],
+            compliance=b["compliance"],
+            lever=lever,
+            base=b["base"],
+            tool=b["tool"],
+            ridge=0.0,
+            n_parameters=0,
+            objective=0.0,
+            x=torch.zeros(0, dtype=F64),
+            tilt=b["tilt"],
+        )
+        return CompliantChain(geom, fit).to(dtype=getattr(torch, st["dtype"]))
     cfg = dict(st["config"])
     dtype = getattr(torch, st["dtype"])
     tt = TensorTrainKBMap(
@@ -546,8 +592,15 @@ class _Setup:
         return y.shape[1] * 3 if self.form == "points" else 12
 
     def geom(
-        self, th: Tensor, y: Tensor, twists: str, ridge: float, compliance: bool, x0: Tensor | None
+        self,
+        th: Tensor,
+        y: Tensor,
+        twists: str,
+        ridge: float,
+        compliance: bool | str,
+        x0: Tensor | None,
     ) -> ChainFit:
+        """``compliance``: ``False``, ``True`` (joint compliance) or ``"tilt"`` (+ bearing tilt)."""
         return fit_chain(
             self.geometry,
             th,
@@ -558,6 +611,7 @@ class _Setup:
             fit_base=self.fit_base,
             twists=twists,
             lever=self.lever if compliance else None,
+            tilt=compliance == "tilt",
             ridge=ridge,
             rot_length=self.rot_length,
             x0=x0,
@@ -962,6 +1016,7 @@ def _calibrate(
         "joint offsets": n_frames + d,
         "geometric": n_frames + 6 * d + pri_count,
         "geometric + compliance": n_frames + 7 * d + pri_count,
+        "geometric + compliance + tilt": n_frames + 8 * d + pri_count,
     }
     notes: list[str] = []
 
@@ -1008,11 +1063,12 @@ def _calibrate(
         notes.append(f"{name}: skipped ({why})")
 
     # ---- geometric families
-    geo_specs = {
+    geo_specs: dict[str, tuple[str, bool | str, tuple[float, ...]]] = {
         "registration": ("none", False, (0.0,)),
         "joint offsets": ("offsets", False, (0.0,)),
         "geometric": ("full", False, _this.GEOMETRIC_RIDGES),
         "geometric + compliance": ("full", True, _this.GEOMETRIC_RIDGES),
+        "geometric + compliance + tilt": ("full", "tilt", _this.GEOMETRIC_RIDGES),
     }
     for name, (twists, comp, ridges) in geo_specs.items():
         if name not in plan:
