@@ -4,7 +4,8 @@ One idea per module, lowest first:
 
 * :mod:`~kbmap_torch.calibration.frames`: tool / base algebra on KB-Maps (exact control-net
   algebra), rigid registration of point sets, hand-eye ``A X = Y B`` in closed form;
-* :mod:`~kbmap_torch.calibration.compliance`: the gravity-lever joint compliance;
+* :mod:`~kbmap_torch.calibration.compliance`: the gravity-lever joint compliance and the
+  bearing tilt under the same load;
 * :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
   prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
@@ -30,6 +31,7 @@ from .frames import register_points as register_points
 from .frames import with_base_transform as with_base_transform
 from .frames import with_tool_offset as with_tool_offset
 from .geometric import ChainFit as ChainFit
+from .geometric import CompliantChain as CompliantChain
 from .geometric import chain_model as chain_model
 from .geometric import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
@@ -44,6 +46,7 @@ __all__ = [
     "Calibration",
     "CalibrationCandidate",
     "ChainFit",
+    "CompliantChain",
     "CompliantModel",
     "GravityLever",
     "calibrate",

@@ -414,10 +414,11 @@ def _tilt_matrices(vectors: Tensor | None) -> Tensor | None:
     if vectors is None:
         return None
     m, d = vectors.shape[:2]
-    out = torch.zeros(m, d, 4, 4, dtype=vectors.dtype, device=vectors.device)
-    out[..., :3, :3] = so3.exp(vectors.reshape(-1, 3)).reshape(m, d, 3, 3)
-    out[..., 3, 3] = 1.0
-    return out
+    rot = so3.exp(vectors.reshape(-1, 3)).reshape(m, d, 3, 3)
+    # out of place (vmap / forward-mode autograd of CompliantChain.jacobian)
+    col = torch.zeros(m, d, 3, 1, dtype=rot.dtype, device=rot.device)
+    row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=rot.device)
+    return torch.cat([torch.cat([rot, col], -1), row.expand(m, d, 1, 4)], -2)
 
 
 def _levenberg_marquardt(
