@@ -9,8 +9,8 @@ load point on the nominal chain.
 
 from __future__ import annotations
 
-import torch
 import pytest
+import torch
 
 from kbmap_torch import DampedLeastSquaresIK, so3
 from kbmap_torch.calibration import (
@@ -173,9 +173,7 @@ def test_fit_chain_with_tilt_reproduces_a_tilted_chain_exactly() -> None:
     assert (out[:, :3] - want[:, :3, 3]).abs().max() < 1e-9
     assert (out[:, 3:].reshape(-1, 3, 3) - want[:, :3, :3]).abs().max() < 1e-9
     # without the tilt the same data cannot be fitted exactly
-    plain = fit_chain(
-        tr.geom, th, y, "pose", base0=tr.y, tool0=tr.x, lever=lever, iterations=200
-    )
+    plain = fit_chain(tr.geom, th, y, "pose", base0=tr.y, tool0=tr.x, lever=lever, iterations=200)
     assert plain.objective > 1e3 * fit.objective
     with pytest.raises(ValueError, match="tilt=True needs a lever"):
         fit_chain(tr.geom, th, y, "pose", base0=tr.y, tool0=tr.x, tilt=True)

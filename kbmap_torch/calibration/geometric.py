@@ -638,7 +638,9 @@ class CompliantChain(nn.Module):
         corr = th + self.lever(th).to(th) * self.compliance
         tv = self.lever.tilt_moments(th).to(th) * self.tilt[:, None]
         scale = self.prismatic_scale if self.prismatic_scale.numel() else None
-        out = _chain(g, self.origins, scale, self.base, self.tool, self.form, _features(g, corr), tv)
+        out = _chain(
+            g, self.origins, scale, self.base, self.tool, self.form, _features(g, corr), tv
+        )
         if self.form == "points":
             return out.reshape(th.shape[0], -1)
         return torch.cat([out[:, :, 3], out[:, :, :3].reshape(-1, 9)], dim=1)

@@ -27,10 +27,14 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
    - ``geometric``: + a 6-D twist on every joint origin and the prismatic scales, ridge λ;
    - ``geometric + compliance``: + one gravity compliance per joint
      (:mod:`~.compliance`), ridge λ;
+   - ``geometric + compliance + tilt``: + one bearing-tilt compliance per joint (the same
+     gravity load bends the joint: the distal chain tilts by ``exp(e_k M⊥_k(θ))``), ridge λ;
+     its model is a :class:`~.geometric.CompliantChain` (the chain product, not a TT);
    - ``TT, nominal prior``: a rank-4 tensor-train KB-Map, all cores free with a ridge toward
      the nominal cores, frames from the registration as start, λ chosen;
-   - ``TT residual``: the same on top of the better geometric model (its cores as the prior,
-     its compliance in front), λ chosen.
+   - ``TT residual``: the same on top of the better of ``geometric`` and ``geometric +
+     compliance`` (its cores as the prior, its compliance in front; a tilt has no TT form),
+     λ chosen.
 
    Every λ is chosen inside, from a fixed half-decade grid walked from large to small
    (warm-started; stopped after ``RIDGE_PATIENCE`` values without improvement), on the data given: the ``validation`` set if

@@ -18,8 +18,9 @@ marker point are unknown.
 Everything is the generic :func:`kbmap_torch.calibration.calibrate` (this module holds only the
 protocol: which session plays which role, and the BL metric by posture group):
 ``calibrate(robot, training, validation=validation session)`` fits every candidate
-(registration, joint offsets, full geometric, geometric + gravity compliance, TT with a ridge
-toward the nominal cores, TT residual on the better geometric model) on training, chooses
+(registration, joint offsets, full geometric, geometric + gravity compliance, the same +
+bearing tilt, TT with a ridge toward the nominal cores, TT residual on the better geometric
+model) on training, chooses
 each λ and the model on validation, and the confirmation sessions are read once at the end.
 
 The upstream figures (registration only 4.87/4.58/4.22 mm, joint offsets 4.23/4.09/3.83, full
