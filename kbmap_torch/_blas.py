@@ -101,6 +101,11 @@ def _blas() -> Any:
     return be[0]
 
 
+def raw(name: str) -> Any:
+    """The SciPy BLAS routine ``name`` itself (hot paths that checked their arrays once)."""
+    return getattr(_blas(), name)
+
+
 def _check_square_c64(p: np.ndarray) -> int:
     if not (
         p.ndim == 2

@@ -485,6 +485,12 @@ class RecursiveLeastSquares:
         # triangle of `_m` is not kept, and every read of P mirrors the upper one.
         self._symv = not self._sqrt_form and not self._force_torch_mv and _blas.available()
         self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
+        if self._symv:  # the hot path calls BLAS directly (`_blas.symv_upper` without checks)
+            self._mnT, self._dsymv, self._threads = (
+                self._mn.T,
+                _blas.raw("dsymv"),
+                _blas.blas_threads(),
+            )
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
         # The model's own memory when it is a CPU float64 net: written with numpy (see
         # `_write_back_fast`); any other net is written with copy_.
@@ -712,8 +718,8 @@ class RecursiveLeastSquares:
         if self._symv:
             # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then
             # the pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
-            with _blas.blas_threads():
-                _blas.symv_upper(self._mn, wn, gn)
+            with self._threads:
+                self._dsymv(1.0, self._mnT, wn, beta=0.0, y=gn, lower=1, overwrite_y=1)
                 if r:
                     u = self._un[:r]
                     gn -= np.dot(np.dot(u, wn), u)
