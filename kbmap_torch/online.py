@@ -492,12 +492,8 @@ class RecursiveLeastSquares:
                 _blas.blas_threads(),
             )
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
-        # The model's own memory when it is a CPU float64 net: written with numpy (see
-        # `_write_back_fast`); any other net is written with copy_.
-        param = self.model.control_net
-        self._wb: tuple[Tensor, np.ndarray] | None = None
-        if param.device == _CPU and param.dtype == F64 and _increment_version is not None:
-            self._wb = (param, param.detach().numpy())
+        self._wb: tuple[Tensor, int, np.ndarray] | None = None
+        self._cache_write_back()
         if self._sqrt_form:
             self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
@@ -653,11 +649,28 @@ class RecursiveLeastSquares:
         ``copy_`` would (a graph that saved the old net still refuses to backward)."""
         wb = self._wb
         param = self.model._parameters.get("control_net")
-        if wb is not None and param is wb[0] and _increment_version is not None:
-            np.copyto(wb[1], self._netn.T)
+        # The same Parameter on the same storage (`.double()`, `.to()` or `.data =` swap the
+        # storage under the same object; the cached view keeps the old one alive, so its address
+        # cannot be reused) and still float64: else the general write-back, then re-cache.
+        if wb is not None and param is wb[0] and param.data_ptr() == wb[1] and param.dtype is F64:
+            np.copyto(wb[2], self._netn.T)
             _increment_version(param)
         else:
             _write_back(self.model, self._net_t)
+            self._cache_write_back()
+
+    def _cache_write_back(self) -> None:
+        """Cache a numpy view of the model's net if it is a CPU float64 tensor (else None)."""
+        param = self.model._parameters.get("control_net")
+        self._wb = None
+        if (
+            isinstance(param, Tensor)
+            and param.device == _CPU
+            and param.dtype == F64
+            and param.layout == torch.strided
+            and _increment_version is not None
+        ):
+            self._wb = (param, param.data_ptr(), param.detach().numpy())
 
     def _finish(
         self, wn: np.ndarray, pn: np.ndarray, gn: np.ndarray, wpw: float

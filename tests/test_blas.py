@@ -137,6 +137,16 @@ def test_rls_write_back_keeps_autograd_honest_and_follows_a_replaced_net() -> No
     model.control_net = torch.nn.Parameter(torch.zeros(27, 3, dtype=F64))
     rls.update(theta[1], torch.ones(3, dtype=F64))
     torch.testing.assert_close(model.control_net.detach(), rls.control_net, rtol=0, atol=0)
+    # conversions swap the storage under the same Parameter: every update still lands in the model
+    for conv in (torch.nn.Module.float, torch.nn.Module.double):
+        conv(model)
+        rls.update(theta[2], torch.ones(3, dtype=F64))
+        torch.testing.assert_close(
+            model.control_net.detach().double(), rls.control_net, rtol=0, atol=1e-6
+        )
+    assert model.control_net.dtype == F64
+    rls.update(theta[0], torch.zeros(3, dtype=F64))
+    torch.testing.assert_close(model.control_net.detach(), rls.control_net, rtol=0, atol=0)
     # a float32 model takes the copy_ write-back
     m32 = KBMapLayer("RRR", 3)
     r32 = RecursiveLeastSquares(m32)
