@@ -485,13 +485,15 @@ class RecursiveLeastSquares:
         # triangle of `_m` is not kept, and every read of P mirrors the upper one.
         self._symv = not self._sqrt_form and not self._force_torch_mv and _blas.available()
         self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
+        if self._symv:  # the hot path calls BLAS directly (`_blas.symv_upper` without checks)
+            self._mnT, self._dsymv, self._threads = (
+                self._mn.T,
+                _blas.raw("dsymv"),
+                _blas.blas_threads(),
+            )
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
-        # The model's own memory when it is a CPU float64 net: written with numpy (see
-        # `_write_back_fast`); any other net is written with copy_.
-        param = self.model.control_net
-        self._wb: tuple[Tensor, np.ndarray] | None = None
-        if param.device == _CPU and param.dtype == F64 and _increment_version is not None:
-            self._wb = (param, param.detach().numpy())
+        self._wb: tuple[Tensor, int, np.ndarray] | None = None
+        self._cache_write_back()
         if self._sqrt_form:
             self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
@@ -647,11 +649,28 @@ class RecursiveLeastSquares:
         ``copy_`` would (a graph that saved the old net still refuses to backward)."""
         wb = self._wb
         param = self.model._parameters.get("control_net")
-        if wb is not None and param is wb[0] and _increment_version is not None:
-            np.copyto(wb[1], self._netn.T)
+        # The same Parameter on the same storage (`.double()`, `.to()` or `.data =` swap the
+        # storage under the same object; the cached view keeps the old one alive, so its address
+        # cannot be reused) and still float64: else the general write-back, then re-cache.
+        if wb is not None and param is wb[0] and param.data_ptr() == wb[1] and param.dtype is F64:
+            np.copyto(wb[2], self._netn.T)
             _increment_version(param)
         else:
             _write_back(self.model, self._net_t)
+            self._cache_write_back()
+
+    def _cache_write_back(self) -> None:
+        """Cache a numpy view of the model's net if it is a CPU float64 tensor (else None)."""
+        param = self.model._parameters.get("control_net")
+        self._wb = None
+        if (
+            isinstance(param, Tensor)
+            and param.device == _CPU
+            and param.dtype == F64
+            and param.layout == torch.strided
+            and _increment_version is not None
+        ):
+            self._wb = (param, param.data_ptr(), param.detach().numpy())
 
     def _finish(
         self, wn: np.ndarray, pn: np.ndarray, gn: np.ndarray, wpw: float
@@ -712,8 +731,8 @@ class RecursiveLeastSquares:
         if self._symv:
             # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then
             # the pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
-            with _blas.blas_threads():
-                _blas.symv_upper(self._mn, wn, gn)
+            with self._threads:
+                self._dsymv(1.0, self._mnT, wn, beta=0.0, y=gn, lower=1, overwrite_y=1)
                 if r:
                     u = self._un[:r]
                     gn -= np.dot(np.dot(u, wn), u)
