@@ -34,13 +34,20 @@ dense features and ``torch.func.jacrev`` in float64):
   ``torch.compile`` / ``torch.func``): if ``G (N_a, N_b · out)`` equals ``U_r V_r`` up to the
   unit round-off of the module's dtype (float64 range finder + SVD, cached per net; see
   :meth:`KBMapLayer._lowrank_factors`) and ``r`` is small enough to be cheaper, the value and
-  Jacobian are contracted through the factors: per sample ``s = U_rᵀ [F_A; F_A']`` and
-  ``M = V_r [F_B; F_B']`` (two GEMMs with ``(1 + d_a) r N_a + (1 + d_b) r N_b out`` MACs), then
-  ``r`` multiply-adds; :meth:`KBMapLayer._contract_lowrank`. A float32 model of a rigid chain
-  fitted from exact data qualifies (rank ≤ 12 for a full pose); full-rank nets never do.
-  Measured (panda pose model, float32, B = 10 000, 1 thread, CPU time, one process, load 0.9):
-  forward + Jacobian 17.3 ms vs 24.5 ms for the block path and 40.0 ms for
-  pytorch-kinematics' Jacobian; forward 5.3 ms vs 12.6 ms for the literal contraction.
+  Jacobian are contracted through the factors (:meth:`KBMapLayer._contract_lowrank`). Value:
+  per sample ``s = U_rᵀ F_A``, ``M = V_r F_B`` (two GEMMs), then ``r`` multiply-adds. Jacobian
+  (:meth:`KBMapLayer._lowrank_jacobian`): the last joint of group A is summed out of the
+  output of one GEMM with ``U_r`` (so group A needs the Khatri-Rao rows of ``d_a - 1`` joints
+  only), giving ``s`` and its ``d_a`` derivatives ``S``; then ``M = V_r F_B`` and
+  ``T = sᵀ V_r`` (GEMMs with a constant operand) and, per sample, ``[f; ∂f/∂θ_A] = S M`` and
+  ``∂f/∂θ_B = F_B'ᵀ T`` (one batched product with a block-diagonal left operand): 15 k MACs
+  per sample for d = 7, 12 outputs, r = 12 (20 k when every derivative row is contracted
+  with ``V_r``). A float32 model of a rigid chain fitted from exact data qualifies (rank ≤ 12 for a full pose);
+  full-rank nets never do. Measured (panda pose model, float32, B = 10 000, 1 thread, CPU
+  time, medians of 21 interleaved runs in one process, shared machine, load 2.8): forward +
+  Jacobian 16.6 ms vs 25.7 ms for the previous low-rank contraction (every derivative row
+  through ``V_r``, then ``r`` multiply-add sweeps), 34.9 ms for the block path and 64.3 ms
+  for pytorch-kinematics' Jacobian (3.9x; 2.5x before); forward 5.8 ms.
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -112,10 +119,20 @@ _SMALL_FORWARD = 2048
 _BLOCK_MIN_K = 81
 # Samples per chunk of the block path (intermediates cache resident; measured at B = 10 000).
 _BLOCK_CHUNK = 1024
-# Samples per chunk of the low-rank path. Measured at B = 10 000 (panda pose, float32, 1 thread,
-# shared machine, load 3.5-7): 1024 and 2048 within 10 % of each other (which wins depends on
-# the load), 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
+# Samples per chunk of the low-rank path's value. Measured at B = 10 000 (panda pose, float32,
+# 1 thread, shared machine, load 3.5-7; then the value and Jacobian shared it): 1024 and 2048
+# within 10 % of each other, 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 %
+# slower.
 _LOWRANK_CHUNK = 1024
+# Chunk and sub-chunk of the low-rank Jacobian: the Khatri-Rao rows and the sum over joint
+# d_a - 1 run per chunk (fewer, larger element-wise kernels), the GEMMs for M = V_r F_B and
+# T = sᵀ V_r (r · out and N_b · out floats per sample) and the batched product per sub-chunk,
+# so they stay in cache. Measured (panda pose, float32, B = 10 000, 1 thread, CPU time,
+# medians of 21 interleaved runs in one process, load 3.5): chunk/sub 2048/256 13.2 ms,
+# 2048/128 14.5, 4096/256 16.5, 1024/256 16.1, 2048/512 14.6 (two products and copies into
+# the outputs instead of one product in place: 15.0-17.2 at 2048/512, 16.2-17.2 at 1024/256).
+_LOWRANK_JAC_CHUNK = 2048
+_LOWRANK_SUB = 256
 # Blocks with at most this many control points are finished by fused multiply-adds, not bmm.
 # The low-rank path is taken when its rank r satisfies r * _LOWRANK_COST(per sample) < this
 # share of the block path's GEMM work (see `KBMapLayer._lowrank_factors`).
@@ -869,62 +886,145 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         with_jacobian: bool = True,
     ) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and (if asked) Jacobian ``(B, out, d)`` through ``G = U_r V_r``
-        (see :meth:`_lowrank_factors`), in the feature-major layout, chunk by chunk.
+        (see :meth:`_lowrank_factors`), chunk by chunk.
 
-        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample,
-        ``f = sᵀ M``; ``∂f/∂θ_k = (U_rᵀ F_A'_k)ᵀ M`` for group A and ``sᵀ (V_r F_B'_k)`` for
-        group B. Two GEMMs (``K = N_a`` with ``(1 + d_a)`` rows per sample, ``K = N_b`` with
-        ``(1 + d_b)``), then ``r`` fused multiply-adds over the batch. The Khatri-Rao rows of
-        each group (value and derivative rows) are prefix/suffix products. Value only:
-        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``.
+        With ``s = U_rᵀ F_A (r,)`` and ``M = V_r F_B (r, out)`` per sample, ``f = sᵀ M``.
+        Value only (:meth:`_lowrank_value`): two GEMMs and ``r`` multiply-adds,
+        ``r (N_a + N_b · out)`` MACs per sample instead of the dense ``N · out``. With the
+        Jacobian: :meth:`_lowrank_jacobian`.
         """
+        default = _LOWRANK_JAC_CHUNK if with_jacobian else _LOWRANK_CHUNK
+        step = default if chunk is None else max(1, int(chunk))
+        if with_jacobian:
+            value, jac = self._lowrank_jacobian(theta, factors, step)
+            return value, jac
+        return self._lowrank_value(theta, factors, step), None
+
+    def _lowrank_value(self, theta: Tensor, factors: tuple[Tensor, Tensor], step: int) -> Tensor:
+        """``f = sᵀ M`` in the feature-major layout: ``theta (B, d) -> (B, out)``."""
         c = self._eval_constants(theta.dtype, theta.device)
         ua, vb = factors
         r = ua.shape[0]
         bsz, d, out = theta.shape[0], self.n_joints, self.out_features
-        da, db, na, nb = c.da, c.db, c.na, c.nb
-        step = _LOWRANK_CHUNK if chunk is None else max(1, int(chunk))
         x = self._features_x(theta, c)
         value_out = theta.new_empty(bsz, out)
-        jac_out = theta.new_empty(bsz, out, d) if with_jacobian else None
-        ja, jb = (da, db) if with_jacobian else (0, 0)  # derivative rows per group
         for s0 in range(0, bsz, step):
             xc = x[s0 : s0 + step]
             bc = xc.shape[0]
             table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
             phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
-            dphis = None
-            if with_jacobian:
-                dphis = [
-                    table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]]
-                    for k in range(d)
-                ]
-            rows_a = self._kr_rows_t(phis, dphis, 0, da, bc)  # (N_a, 1 + j_a, chunk)
-            rows_b = self._kr_rows_t(phis, dphis, da, d, bc)  # (N_b, 1 + j_b, chunk)
-            sa = (ua @ rows_a.view(na, -1)).view(r, 1 + ja, bc)
-            mb = (vb @ rows_b.view(nb, -1)).view(r, out, 1 + jb, bc).transpose(1, 2)
-            # acc (1 + j_a + j_b, out, chunk): [value; ∂/∂θ_A; ∂/∂θ_B], summed over the rank
-            acc = theta.new_empty(1 + ja + jb, out, bc)
-            acc_a, acc_b = acc[: 1 + ja], acc[1 + ja :]
-            torch.mul(sa[0][:, None, :], mb[0, 0][None], out=acc_a)
-            if jb:
-                torch.mul(sa[0, 0][None, None, :], mb[0, 1:], out=acc_b)
+            fa = self._kr_rows_t(phis, None, 0, c.da, bc).view(c.na, bc)
+            fb = self._kr_rows_t(phis, None, c.da, d, bc).view(c.nb, bc)
+            sa = ua @ fa  # (r, chunk)
+            mb = (vb @ fb).view(r, out, bc)
+            acc = sa[0][None] * mb[0]
             for i in range(1, r):
-                acc_a.addcmul_(sa[i][:, None, :], mb[i, 0][None])
-                if jb:
-                    acc_b.addcmul_(sa[i, 0][None, None, :], mb[i, 1:])
-            value_out[s0 : s0 + bc] = acc[0].T
-            if jac_out is not None:
-                jac_out[s0 : s0 + bc] = acc[1:].permute(2, 1, 0)
-        return value_out, jac_out
+                acc.addcmul_(sa[i][None], mb[i])
+            value_out[s0 : s0 + bc] = acc.T
+        return value_out
+
+    def _lowrank_jacobian(
+        self, theta: Tensor, factors: tuple[Tensor, Tensor], step: int
+    ) -> tuple[Tensor, Tensor]:
+        """Value ``(B, out)`` and Jacobian ``(B, out, d)`` through ``G = U_r V_r``.
+
+        Joint ``m = d_a - 1`` (the last of group A) is split off group A: ``A' = [0, m)``, with
+        Khatri-Rao rows ``[F_A'; F_A''] ((1 + m), N_A')`` (value and derivative rows, as for
+        group B), and ``U_r`` viewed as ``(n_m, r, N_A')``. Per chunk (``b`` a sample):
+
+        * ``Y = U_r [F_A'; F_A''] (n_m, r, 1 + m)`` (one GEMM, ``K = N_A'``, constant left
+          operand) and ``S = [Σ_j φ_m,j Y_j ; Σ_j φ_m,j' Y_j[:, 0]] (1 + d_a, r)``:
+          ``s = U_rᵀ F_A`` and its ``d_a`` derivatives, without the ``N_a``-wide rows;
+        * ``M = V_r F_B (r, out)`` and ``T = sᵀ V_r (N_b, out)`` (two GEMMs with the constant
+          factor as right operand, batch-major results);
+        * ``[f; ∂f/∂θ_A] = S M`` and ``∂f/∂θ_B = F_B'ᵀ T`` as one batched product per sample,
+          ``[[S, 0], [0, F_B'ᵀ]] (1 + d, r + N_b) @ [M; T] (r + N_b, out)``, written in place
+          into the result ``(B, 1 + d, out)``; value and Jacobian are returned as its views
+          (``(B, out)`` and ``(B, out, d)``, not contiguous, as :meth:`_contract_blocks`'s
+          Jacobian).
+
+        MACs per sample: ``r (d_a N_a + 2 N_b · out) + (1 + d) (r + N_b) out`` (d = 7,
+        12 outputs, r = 12: 15 k, a quarter of it the zero blocks) instead of
+        ``r ((1 + d_a) N_a + (1 + d_b) N_b · out)`` (20 k) for contracting every derivative
+        row with ``V_r``, and no ``r``-term multiply-add sweep over the ``(1 + d, out)``
+        outputs. The element-wise products (the Khatri-Rao rows, the sum over ``φ_m``) run
+        feature-major (contiguous over the chunk), the per-sample products batch-major; two
+        transposing copies per sub-chunk fill the blocks of the left operand. The zero blocks
+        cost MACs but save copying two products' results into the outputs (measured faster);
+        an input that overflows ``M`` or ``T`` to inf gets NaN (0 · inf) in the other rows.
+        """
+        c = self._eval_constants(theta.dtype, theta.device)
+        ua, vb = factors
+        r = ua.shape[0]
+        bsz, d, out = theta.shape[0], self.n_joints, self.out_features
+        da, na, nb = c.da, c.na, c.nb
+        m = da - 1  # the joint split off group A
+        n_m = self.sizes[m]
+        n_ap = na // n_m  # N_A': control points of joints [0, m)
+        # U_r (r, N_A' · n_m) -> (n_m · r, N_A'); V_r (r · out, N_b) -> (N_b, r · out) and
+        # (r, N_b · out): rows ordered as the GEMM outputs are consumed below.
+        u_mix = ua.view(r, n_ap, n_m).permute(2, 0, 1).reshape(n_m * r, n_ap)
+        v3 = vb.view(r, out, nb)
+        v_m = v3.permute(2, 0, 1).reshape(nb, r * out)
+        v_t = v3.permute(0, 2, 1).reshape(r, nb * out)
+        x = self._features_x(theta, c)
+        # res[b] = [f; ∂f/∂θ_0; ...; ∂f/∂θ_{d-1}] (1 + d, out), per sub-chunk one batched
+        # product lhs @ rhs with lhs = [[S, 0], [0, F_B']] (1 + d, r + N_b), rhs = [M; T]
+        # (r + N_b, out): ~2x the products' MACs of two separate ones, but written in place
+        # (measured faster than two products whose results are copied into the outputs).
+        res = theta.new_empty(bsz, 1 + d, out)
+        sub = min(_LOWRANK_SUB, step, bsz)
+        lhs = theta.new_zeros(sub, 1 + d, r + nb)
+        rhs = theta.new_empty(sub, r + nb, out)
+        for s0 in range(0, bsz, step):
+            xc = x[s0 : s0 + step]
+            bc = xc.shape[0]
+            table_t = torch.addmm(c.bias[:, None], c.weight.T, xc.T)  # (7d, chunk)
+            phis = [table_t[_TABLE_COLS * k : _TABLE_COLS * k + self.sizes[k]] for k in range(d)]
+            dphis = [
+                table_t[_TABLE_COLS * k + 3 : _TABLE_COLS * k + 3 + self.sizes[k]] for k in range(d)
+            ]
+            # Khatri-Rao rows (N_A', 1 + m, chunk) and (1 + d_b, N_b, chunk)
+            rows_a = self._kr_rows_t(phis, dphis, 0, m, bc)
+            rows_b = self._kr_rows_t(phis, dphis, da, d, bc, rows_first=True)
+            y = (u_mix @ rows_a.view(n_ap, -1)).view(n_m, r, 1 + m, bc)
+            # S (1 + d_a, r, chunk): [s, ∂s/∂θ_0 .. ∂s/∂θ_{m-1}, ∂s/∂θ_m]
+            s_fm = theta.new_empty(1 + da, r, bc)
+            s_a, s_m = s_fm[: 1 + m], s_fm[1 + m]
+            p, dp = phis[m], dphis[m]
+            torch.mul(y[0].transpose(0, 1), p[0], out=s_a)
+            torch.mul(y[0, :, 0], dp[0], out=s_m)
+            for j in range(1, n_m):
+                s_a.addcmul_(y[j].transpose(0, 1), p[j])
+                s_m.addcmul_(y[j, :, 0], dp[j])
+            f_b, s_t = rows_b[0].T, s_fm[0].T  # (chunk, N_b), (chunk, r)
+            # Sub-chunks keep M and T (r · out and N_b · out floats per sample) in cache.
+            for t0 in range(0, bc, sub):
+                t1 = min(bc, t0 + sub)
+                n = t1 - t0
+                lh, rh = lhs[:n], rhs[:n]
+                # the blocks of lhs, batch-major (transposing copies); its zeros stay zero
+                lh[:, : 1 + da, :r].copy_(s_fm[:, :, t0:t1].permute(2, 0, 1))
+                lh[:, 1 + da :, r:].copy_(rows_b[1:, :, t0:t1].permute(2, 0, 1))
+                rh2 = rh.view(n, (r + nb) * out)
+                torch.mm(f_b[t0:t1], v_m, out=rh2[:, : r * out])  # M per sample
+                torch.mm(s_t[t0:t1], v_t, out=rh2[:, r * out :])  # T per sample
+                torch.bmm(lh, rh, out=res[s0 + t0 : s0 + t1])
+        return res[:, 0], res[:, 1:].transpose(1, 2)
 
     @staticmethod
     def _kr_rows_t(
-        phis: Sequence[Tensor], dphis: Sequence[Tensor] | None, lo: int, hi: int, bc: int
+        phis: Sequence[Tensor],
+        dphis: Sequence[Tensor] | None,
+        lo: int,
+        hi: int,
+        bc: int,
+        rows_first: bool = False,
     ) -> Tensor:
-        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``,
-        row 0 the value ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j``
-        (prefix ⊗ ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
+        """Feature-major Khatri-Rao rows of joints ``[lo, hi)``: ``(N_g, 1 + hi - lo, chunk)``
+        (``(1 + hi - lo, N_g, chunk)`` if ``rows_first``), row 0 the value
+        ``φ_lo ⊗ ... ⊗ φ_{hi-1}``, row ``1 + j`` with ``φ'`` for joint ``lo + j`` (prefix ⊗
+        ``φ'`` ⊗ suffix products); ``(N_g, 1, chunk)`` (the value) without ``dphis``."""
         n = hi - lo
         if n == 0:
             return phis[0].new_ones(1, 1, bc)
@@ -933,26 +1033,34 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             for k in range(lo + 1, hi):
                 only = _kr_t(only, phis[k])
             return only.view(-1, 1, bc)
-        prefix: list[Tensor | None] = [None] * (n + 1)  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
-        for j in range(n):
+        prefix: list[Tensor | None] = [None] * n  # prefix[j] = φ_lo ⊗ ... ⊗ φ_{lo+j-1}
+        for j in range(n - 1):
             p, f = prefix[j], phis[lo + j]
             prefix[j + 1] = f if p is None else _kr_t(p, f)
         suffix: list[Tensor | None] = [None] * (n + 1)  # suffix[j] = φ_{lo+j} ⊗ ... ⊗ φ_{hi-1}
         for j in range(n - 1, 0, -1):
             s_, f = suffix[j + 1], phis[lo + j]
             suffix[j] = f if s_ is None else _kr_t(f, s_)
-        value = prefix[n]
-        assert value is not None
-        ng = value.shape[0]
-        rows = value.new_empty(ng, 1 + n, bc)
-        rows[:, 0] = value
-        for j in range(n):
+        ng = math.prod(ph.shape[0] for ph in phis[lo:hi])
+        rows = phis[lo].new_empty((1 + n, ng, bc) if rows_first else (ng, 1 + n, bc))
+        for j in range(-1, n):  # j = -1: the value row; else the row of φ' for joint lo + j
+            dest = rows[1 + j] if rows_first else rows[:, 1 + j]
+            if j < 0:  # value = prefix[n - 1] ⊗ φ_{hi-1}
+                p, s_ = prefix[n - 1], phis[hi - 1]
+                if p is None:
+                    dest.copy_(s_)
+                else:
+                    torch.mul(p[:, None, :], s_[None], out=dest.view(-1, s_.shape[0], bc))
+                continue
             p, s_, f = prefix[j], suffix[j + 1], dphis[lo + j]
-            row = f if p is None else _kr_t(p, f)
-            if s_ is None:
-                rows[:, 1 + j] = row
-            else:  # the last product written in place (no temporary)
-                torch.mul(row[:, None, :], s_[None], out=rows[:, 1 + j].view(-1, s_.shape[0], bc))
+            if s_ is None:  # the last joint: prefix ⊗ φ' written in place
+                if p is None:
+                    dest.copy_(f)
+                else:
+                    torch.mul(p[:, None, :], f[None], out=dest.view(-1, f.shape[0], bc))
+            else:  # (prefix ⊗ φ') ⊗ suffix, the last product written in place
+                row = f if p is None else _kr_t(p, f)
+                torch.mul(row[:, None, :], s_[None], out=dest.view(-1, s_.shape[0], bc))
         return rows
 
     def _lowrank_eligible(self, theta: Tensor) -> bool:
