@@ -14,11 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
+import tempfile
 
 import torch
 
 from kbmap_torch.ik.benchmark import (
+    LatencyRow,
     format_latency_rows,
     format_rows,
     rows_as_dicts,
@@ -39,6 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--no-rtb", action="store_true", help="skip the Robotics Toolbox rows")
     p.add_argument("--latency-only", action="store_true", help="only the latency rows")
+    p.add_argument(
+        "--same-process",
+        action="store_true",
+        help="time the latency rows in this process, after the batch rows (default: a fresh "
+        "process)",
+    )
     p.add_argument("--json", default=None, help="also write the rows as JSON to this path")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -68,15 +77,21 @@ def main(argv: list[str] | None = None) -> int:
         )  # fmt: skip
         print(format_rows(rows))
     print(
-        f"\n# latency: pose targets, one per call; cold = {args.latency_restarts} restarts, "
+        f"\n# latency (timed in a fresh process unless --same-process): pose targets, one per call; cold = {args.latency_restarts} restarts, "
         f"{n_lat} random targets; tracking = a path moving <= 1 cm / 2 deg per step, q0 = the "
         "previous solution",
         flush=True,
     )
-    lat = run_latency(
-        robots[:1], latency_targets=n_lat, tracking_steps=4 * n_lat if not args.quick else n_lat,
-        restarts=args.latency_restarts, repeats=repeats, with_rtb=not args.no_rtb, log=log,
-    )  # fmt: skip
+    if args.latency_only or args.same_process:
+        lat = run_latency(
+            robots[:1], latency_targets=n_lat, tracking_steps=4 * n_lat if not args.quick else n_lat,
+            restarts=args.latency_restarts, repeats=repeats, with_rtb=not args.no_rtb, log=log,
+        )  # fmt: skip
+    else:
+        # A fresh process, as a control loop doing one-target calls would be: right after the
+        # batch rows (1000-target solves, pytorch-kinematics, ik_LM) the same process ran the
+        # tracking row 1.3-1.6x slower (0.34-0.42 ms against 0.26-0.28 ms measured alone).
+        lat = _latency_in_fresh_process(args, argv)
     print(format_latency_rows(lat))
     if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
         print("# load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
@@ -84,6 +99,37 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as fh:
             json.dump({"batch": rows_as_dicts(rows), "latency": rows_as_dicts(lat)}, fh, indent=2)
     return 0
+
+
+def _latency_in_fresh_process(args: argparse.Namespace, argv: list[str] | None) -> list[LatencyRow]:
+    """Run this script with ``--latency-only`` in a child process; its rows (and log lines)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "latency.json")
+        rest = [a for a in (sys.argv[1:] if argv is None else argv)]
+        # the child gets the same options, its own JSON file, and only the latency rows
+        drop = {"--json"}
+        clean: list[str] = []
+        skip = False
+        for a in rest:
+            if skip:
+                skip = False
+                continue
+            if a in drop:
+                skip = True
+                continue
+            if a.startswith("--json="):
+                continue
+            clean.append(a)
+        cmd = [sys.executable, os.path.abspath(__file__), *clean, "--latency-only", "--json", out]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        for line in res.stdout.splitlines():
+            if line.startswith("# ") and not line.startswith(("# IK", "# latency", "# load")):
+                print(line, flush=True)  # the child's log lines (not its tables or headers)
+        if res.returncode != 0:
+            sys.stderr.write(res.stderr)
+            raise SystemExit(f"the latency child process failed (exit {res.returncode})")
+        with open(out) as fh:
+            return [LatencyRow(**d) for d in json.load(fh)["latency"]]
 
 
 if __name__ == "__main__":

@@ -439,6 +439,7 @@ def run_latency(
 
         fns: dict[tuple[str, str], Callable[[], tuple[Tensor, list[float]]]] = {}
         ops: dict[tuple[str, str], tuple[float, float]] = {}
+        counted: dict[str, Callable[[Tensor, Tensor | None], Tensor]] = {}
         for sname, one in (
             ("kbmap DLS (learned)", ours),
             ("kbmap DLS (learned, general loop)", ours_general),
@@ -449,9 +450,7 @@ def run_latency(
             fns[("cold", sname)] = functools.partial(_per_call, one, cold_t, None, seed)
             fns[("tracking", sname)] = functools.partial(_per_call, one, path_t, q_path[0], seed)
             if sname.startswith("kbmap"):
-                with torch.no_grad():
-                    ops[("cold", sname)] = _ops_per_call(one, cold_t[:5], None)
-                    ops[("tracking", sname)] = _ops_per_call(one, path_t[:6], q_path[0])
+                counted[sname] = one
         per_call: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
         all_calls: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
         last: dict[tuple[str, str], Tensor] = {}
@@ -463,6 +462,11 @@ def run_latency(
                     last[k], ts = fn()
                     per_call[k].append(statistics.median(ts))
                     all_calls[k].extend(ts)
+            # Operator counts after the timed rounds: a torch.profiler session leaves the process
+            # measurably slower for a while (a tracking step ~15 % slower right after one).
+            for sname, solve_one in counted.items():
+                ops[("cold", sname)] = _ops_per_call(solve_one, cold_t[:5], None)
+                ops[("tracking", sname)] = _ops_per_call(solve_one, path_t[:6], q_path[0])
         for mode, sname in fns:
             tg = cold_t if mode == "cold" else path_t
             q = last[(mode, sname)].double()
