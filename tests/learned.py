@@ -3,14 +3,29 @@ KB-Map of it, and a solver paired with its general-loop reference."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
 
 from kbmap_torch import KBMapLayer
 from kbmap_torch.ik import Batching, DampedLeastSquaresIK
+from kbmap_torch.robots import dh_urdf, load_urdf
 
 F64 = torch.float64
+
+
+def arm5_mixed() -> Any:
+    """A 5-joint DH arm: revolute with limits, one prismatic, one continuous joint."""
+    urdf = dh_urdf(
+        a=[0.0, 0.3, 0.0, 0.25, 0.0],
+        d=[0.2, 0.0, 0.1, 0.0, 0.08],
+        alpha=[math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, 0.0],
+        joint_types="RRPCR",
+        lower=[-2.5, -1.8, 0.0, None, -2.0],
+        upper=[2.5, 1.8, 0.3, None, 2.0],
+    )
+    return load_urdf(urdf, "tool0")
 
 
 def uniform(robot: Any, n: int, seed: int) -> torch.Tensor:

@@ -15,6 +15,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from learned import arm5_mixed
 from learned import learn_exact as _learn
 from learned import uniform as _uniform
 
@@ -23,7 +24,7 @@ from kbmap_torch._small_eval import SMALL_NUMPY_BATCH
 from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _small
 from kbmap_torch.ik._common import initial_configs
 from kbmap_torch.ik._seeds import seed_restarts
-from kbmap_torch.robots import dh_urdf, load, load_urdf
+from kbmap_torch.robots import load
 
 F64 = torch.float64
 
@@ -225,15 +226,7 @@ def test_so3_numpy_twins_match_the_torch_helpers():
 @pytest.fixture(scope="module")
 def arm5():
     """Revolute with limits, one prismatic, one continuous joint."""
-    urdf = dh_urdf(
-        a=[0.0, 0.3, 0.0, 0.25, 0.0],
-        d=[0.2, 0.0, 0.1, 0.0, 0.08],
-        alpha=[math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, 0.0],
-        joint_types="RRPCR",
-        lower=[-2.5, -1.8, 0.0, None, -2.0],
-        upper=[2.5, 1.8, 0.3, None, 2.0],
-    )
-    return load_urdf(urdf, "tool0")
+    return arm5_mixed()
 
 
 @pytest.fixture(scope="module")

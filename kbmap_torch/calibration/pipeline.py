@@ -390,20 +390,25 @@ class Calibration:
 
 
 # ============================================================================== model state
+def _lever_state(lv: Any) -> dict[str, Any]:
+    """A :class:`GravityLever`'s layout and tensors as plain data (model files)."""
+    return {
+        "joint_types": list(lv.joint_types),
+        "prismatic_limits": [list(p) for p in lv.prismatic_limits],
+        "origins": lv.origins.cpu(),
+        "axes": lv.axes.cpu(),
+        "end": lv.end.cpu(),
+        "point": lv.point.cpu(),
+    }
+
+
 def _model_state(model: nn.Module) -> dict[str, Any]:
     if isinstance(model, CompliantChain):
         lv = model.lever
         return {
             "kind": "compliant chain",
             "form": model.form,
-            "lever": {
-                "joint_types": list(lv.joint_types),
-                "prismatic_limits": [list(p) for p in lv.prismatic_limits],
-                "origins": lv.origins.cpu(),
-                "axes": lv.axes.cpu(),
-                "end": lv.end.cpu(),
-                "point": lv.point.cpu(),
-            },
+            "lever": _lever_state(lv),
             "buffers": {k: v.detach().cpu() for k, v in model.named_buffers() if "." not in k},
             "dtype": str(model.dtype).replace("torch.", ""),
         }
@@ -423,15 +428,7 @@ def _model_state(model: nn.Module) -> dict[str, Any]:
     }
     if isinstance(model, CompliantModel):
         lv = model.lever
-        out["compliance"] = {
-            "joint_types": list(lv.joint_types),
-            "prismatic_limits": [list(p) for p in lv.prismatic_limits],
-            "origins": lv.origins.cpu(),
-            "axes": lv.axes.cpu(),
-            "end": lv.end.cpu(),
-            "point": lv.point.cpu(),
-            "c": model.compliance.cpu(),
-        }
+        out["compliance"] = {**_lever_state(lv), "c": model.compliance.cpu()}
     return out
 
 
