@@ -26,12 +26,13 @@ If SciPy or threadpoolctl cannot be imported (both are declared dependencies),
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-__all__ = ["available", "blas_threads", "mirror_upper", "symv_upper", "syrk_upper"]
+__all__ = ["available", "blas_threads", "mirror_upper", "symv_upper", "symv_upper_fn", "syrk_upper"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -101,11 +102,6 @@ def _blas() -> Any:
     return be[0]
 
 
-def raw(name: str) -> Any:
-    """The SciPy BLAS routine ``name`` itself (hot paths that checked their arrays once)."""
-    return getattr(_blas(), name)
-
-
 def _check_square_c64(p: np.ndarray) -> int:
     if not (
         p.ndim == 2
@@ -129,10 +125,17 @@ def symv_upper(p: np.ndarray, w: np.ndarray, out: np.ndarray) -> np.ndarray:
     n = _check_square_c64(p)
     if w.shape != (n,) or out.shape != (n,) or out.dtype != np.float64:
         raise ValueError(f"symv_upper: expected w ({n},) and out ({n},) float64")
-    y = _blas().dsymv(1.0, p.T, w, beta=0.0, y=out, lower=1, overwrite_y=1)
+    y = symv_upper_fn(p)(w, y=out)
     if not np.shares_memory(y, out):  # pragma: no cover - f2py copies only non-contiguous y
         out[...] = y
     return out
+
+
+def symv_upper_fn(p: np.ndarray) -> Callable[..., np.ndarray]:
+    """:func:`symv_upper` bound to ``p`` (checked once): ``f(w, y=out)`` for a hot loop that
+    owns ``w (n,)`` and a contiguous float64 ``out (n,)`` (returns ``out``, written in place)."""
+    _check_square_c64(p)
+    return functools.partial(_blas().dsymv, 1.0, p.T, beta=0.0, lower=1, overwrite_y=1)
 
 
 def syrk_upper(p: np.ndarray, u: np.ndarray, alpha: float, beta: float) -> None:

@@ -896,8 +896,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         default = _LOWRANK_JAC_CHUNK if with_jacobian else _LOWRANK_CHUNK
         step = default if chunk is None else max(1, int(chunk))
         if with_jacobian:
-            value, jac = self._lowrank_jacobian(theta, factors, step)
-            return value, jac
+            return self._lowrank_jacobian(theta, factors, step)
         return self._lowrank_value(theta, factors, step), None
 
     def _lowrank_value(self, theta: Tensor, factors: tuple[Tensor, Tensor], step: int) -> Tensor:

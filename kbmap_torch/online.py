@@ -485,12 +485,8 @@ class RecursiveLeastSquares:
         # triangle of `_m` is not kept, and every read of P mirrors the upper one.
         self._symv = not self._sqrt_form and not self._force_torch_mv and _blas.available()
         self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
-        if self._symv:  # the hot path calls BLAS directly (`_blas.symv_upper` without checks)
-            self._mnT, self._dsymv, self._threads = (
-                self._mn.T,
-                _blas.raw("dsymv"),
-                _blas.blas_threads(),
-            )
+        if self._symv:  # P_b w: `_blas.symv_upper` with P_b checked once, here
+            self._symv_pb, self._threads = _blas.symv_upper_fn(self._mn), _blas.blas_threads()
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
         self._wb: tuple[Tensor, int, np.ndarray] | None = None
         self._cache_write_back()
@@ -561,7 +557,7 @@ class RecursiveLeastSquares:
         if r and self._sqrt_form:
             p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
         elif r and self._symv:
-            with _blas.blas_threads():  # the upper triangle only: symmetric by construction
+            with self._threads:  # the upper triangle only: symmetric by construction
                 _blas.syrk_upper(self._mn, self._un[:r], -sig, sig)
         elif r:
             p.addmm_(self._u[:r].T, self._u[:r], beta=sig, alpha=-sig)
@@ -732,7 +728,7 @@ class RecursiveLeastSquares:
             # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then
             # the pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
             with self._threads:
-                self._dsymv(1.0, self._mnT, wn, beta=0.0, y=gn, lower=1, overwrite_y=1)
+                self._symv_pb(wn, y=gn)
                 if r:
                     u = self._un[:r]
                     gn -= np.dot(np.dot(u, wn), u)

@@ -432,17 +432,23 @@ def _model_state(model: nn.Module) -> dict[str, Any]:
     return out
 
 
+def _lever_from_state(lv: dict[str, Any]) -> GravityLever:
+    """The inverse of :func:`_lever_state`."""
+    geom = ChainGeometry(
+        tuple(lv["joint_types"]),
+        lv["origins"],
+        lv["axes"],
+        lv["end"],
+        tuple(tuple(p) for p in lv["prismatic_limits"]),
+    )
+    return GravityLever(geom, lv["point"])
+
+
 def _model_from_state(st: dict[str, Any]) -> nn.Module:
     if st.get("kind") == "compliant chain":
-        lv, b = st["lever"], st["buffers"]
-        geom = ChainGeometry(
-            tuple(lv["joint_types"]),
-            lv["origins"],
-            lv["axes"],
-            lv["end"],
-            tuple(tuple(p) for p in lv["prismatic_limits"]),
-        )
-        lever = GravityLever(geom, lv["point"])
+        b = st["buffers"]
+        lever = _lever_from_state(st["lever"])
+        geom = lever.geometry
         n = len(geom.joint_types)
         fit = ChainFit(
             form=st["form"],
@@ -475,14 +481,7 @@ def _model_from_state(st: dict[str, Any]) -> nn.Module:
     c = st["compliance"]
     if c is None:
         return tt
-    geom = ChainGeometry(
-        tuple(c["joint_types"]),
-        c["origins"],
-        c["axes"],
-        c["end"],
-        tuple(tuple(p) for p in c["prismatic_limits"]),
-    )
-    return CompliantModel(tt, GravityLever(geom, c["point"]), c["c"])
+    return CompliantModel(tt, _lever_from_state(c), c["c"])
 
 
 # ============================================================================== input checks

@@ -698,13 +698,7 @@ def _finish_np(
     if prob.rot is None:
         er = np.zeros_like(ep)
     else:
-        m = f[:, 3:12].reshape(-1, 3, 3)
-        r = so3.polar_newton_schulz_np(m, iterations=3)
-        off = np.abs(r.swapaxes(-1, -2) @ r - prob.eye3).reshape(-1, 9).max(axis=-1)
-        bad = ~(off <= 1e3 * prob.eps) | ~(_det3(r) > 0)
-        if bad.any():  # far from orthonormal: the SVD projection (torch, as in finish)
-            r = r.copy()
-            r[bad] = so3.project(torch.from_numpy(np.ascontiguousarray(m[bad]))).numpy()
+        r = _exact_outputs(prob, f)[:, 3:12]  # polar factors (SVD where they did not converge)
         diff = r.reshape(n, big_r, 9) - prob.rot.reshape(n, 1, 9)
         dist = np.sqrt((diff * diff).sum(axis=-1))
         er = (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(dt)
