@@ -71,6 +71,48 @@ def test_first_restarts_are_the_nearest_bank_configurations() -> None:
         Batching(seeds=-1)
 
 
+@pytest.mark.parametrize("count", [1, 2, 5])
+def test_grouped_nearest_search_equals_topk(count: int) -> None:
+    """The two-stage search of ``_seeds._nearest`` (group minima, then ``topk`` inside the
+    nearest groups) against a plain ``topk`` on the whole row, with clustered rows (the nearest
+    entries in one group) and a bank that is not a multiple of the group size (the fallback)."""
+    from kbmap_torch.ik._seeds import _GROUP, _nearest
+
+    gen = torch.Generator().manual_seed(3)
+    for k in (16 * _GROUP, 16 * _GROUP + 5, 2 * _GROUP):
+        dist = torch.rand(300, k, generator=gen, dtype=F64)
+        dist[:100, 7 : 7 + count] -= 2.0  # every nearest entry in the same group
+        dist[100:200, ::_GROUP] -= 2.0  # one near entry per group
+        want = dist.topk(count, dim=-1, largest=False, sorted=True).indices
+        assert torch.equal(_nearest(dist, count), want)
+
+
+def test_seeding_with_a_large_bank_picks_the_nearest() -> None:
+    """The solver's seeding with a bank large enough for the grouped search: brute force."""
+    from kbmap_torch import KBMapLayer
+    from kbmap_torch.ik import Batching, DampedLeastSquaresIK
+    from kbmap_torch.ik._common import initial_configs
+    from kbmap_torch.ik._seeds import seed_restarts
+    from kbmap_torch.robots import load
+
+    arm = load("paper_2r")
+    model = KBMapLayer.from_robot(arm, "position", dtype=F64)
+    th = arm.lower + (arm.upper - arm.lower) * torch.rand(40, 2, dtype=F64)
+    model.fit_exact(th, arm.position(th))
+    solver = DampedLeastSquaresIK(
+        model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=2048)
+    )
+    targets = arm.position(arm.lower + (arm.upper - arm.lower) * torch.rand(50, 2, dtype=F64))
+    task, lim = solver.task(targets), solver.limits
+    q = initial_configs(lim, 50, 3, solver.seed, None, task.batch)
+    seed_restarts(solver, task, lim, q, 2048, count=2)
+    bank = lim.sample((2048,), torch.Generator().manual_seed(solver.seed))
+    cost = ((model(bank)[None] - targets[:, None]) ** 2 * task.weight).sum(-1)
+    order = cost.argsort(1)
+    torch.testing.assert_close(q[:, 0], bank[order[:, 0]])
+    torch.testing.assert_close(q[:, 1], bank[order[:, 1]])
+
+
 # ---------------------------------------------------------------------------------------------
 # the batch-last LDLᵀ step of large batches (ik/_ldl.py) against LAPACK and the row-major step
 @pytest.mark.parametrize("d", [1, 2, 6, 7, 9])

@@ -251,42 +251,30 @@ class DampedLeastSquaresIK(TaskMixin):
         Returns the iterations and which restarts were started ``(n R,)`` bool."""
         n, big_r, d = q_init.shape
         bt, stop = self.batching, self.stopping
+        # On the CPU an operator returns when its work is done: looking at the batch costs a
+        # few µs, less than one row of an iteration, so the batch is rescheduled every
+        # iteration; elsewhere a look waits for the device and only every compact_every.
         small = n * big_r <= bt.fill_batch
-        c = big_r if small else min(bt.parallel_restarts, big_r)
-        check_every = 1 if small else bt.compact_every
+        check_every = 1 if small or q_init.device.type == "cpu" else bt.compact_every
         ctx = _Context(self, task, lim, q_init, q_all)
         ctx.model = model
         ctx.pos_tol = self.pos_tol - pos_margin
         ctx.rot_tol = self.rot_tol - rot_margin
         ctx.polar_steps = polar_steps
-        s = ctx.launch(
-            torch.arange(n, device=q_init.device).repeat_interleave(c),
-            torch.arange(c, device=q_init.device).repeat(n),
-            stride=c,
-        )
-        filled = c == big_r
-        ctx.reloads = not filled
+        s = ctx.top_up(ctx.launch(*ctx.no_slots()))
         loops = 0
         max_loops = (stop.max_iterations + 1) * big_r
-        while loops < max_loops:
+        while loops < max_loops and s.m:
             self._iterate(s, ctx, failures, first=loops == 0)
             loops += 1
             if loops % check_every:
                 continue
-            m_live = int(s.live.sum())
-            if m_live == 0:
-                break
-            if not filled and m_live < bt.fill_batch:
-                # Few problems left: an iteration costs almost nothing more with more rows, so
-                # launch every remaining restart of the targets still running at once.
-                s = ctx.fill(s)
-                filled, ctx.reloads = True, False
-            elif s.m - m_live >= 32 and 2 * m_live <= s.m:
-                s = ctx.select(s, s.live)
+            s = ctx.reschedule(s)
             if ctx.model is not self.model and s.m * self.model.num_control_points <= _DENSE_WORK:
                 # Few rows left: the dense model costs less than the twin (whose evaluation has
                 # a fixed cost of ~0.5 ms); the reduced tolerances are kept (conservative).
                 ctx.model = self.model
+        ctx.q_all_flat.index_copy_(0, s.fi, s.q)
         return loops, ctx.ran
 
     def _iterate(self, s: _Slots, ctx: _Context, failures: Tensor, first: bool) -> None:
@@ -319,7 +307,7 @@ class DampedLeastSquaresIK(TaskMixin):
         slow = ~accept | (rel < self.stopping.stall_tol)
         s.stall = torch.where(slow & ~s.fresh, s.stall + 1, 0)
         s.it = s.it + (~s.fresh).long()
-        # ---- convergence, giving up, loading the next restart
+        # ---- convergence and giving up (a slot that ends stays dead until the next reschedule)
         conv = (s.ep <= ctx.pos_tol) & (s.er <= ctx.rot_tol) & s.live
         ctx.hits.index_add_(0, s.tidx, conv.to(ctx.hits.dtype))
         target_done = ctx.hits[s.tidx] > 0
@@ -329,25 +317,8 @@ class DampedLeastSquaresIK(TaskMixin):
             | (s.stall >= self.stopping.stall_patience)
             | (s.fresh & ~accept)  # the model is not finite at the restart's start
         )
-        ctx.q_all_flat.index_copy_(0, s.fi, s.q)  # every slot's restart as it stands
-        if not ctx.reloads:  # every restart has its own slot: a slot that ends stays dead
-            s.live = s.live & ~target_done & ~failed
-            s.fresh = torch.zeros_like(s.fresh)
-            return
-        nxt = s.fi + s.stride
-        reload = s.live & failed & ~target_done & (nxt < s.fi_end)
-        s.live = (s.live & ~target_done & ~failed) | reload
-        s.fi = torch.where(reload, nxt, s.fi)
-        ctx.ran[s.fi] = True  # every slot's current restart has been started
-        r1 = reload[:, None]
-        s.q = torch.where(r1, ctx.q_init_flat[s.fi], s.q)
-        s.cost = torch.where(reload, math.inf, s.cost)
-        s.ep = torch.where(reload, math.inf, s.ep)
-        s.er = torch.where(reload, math.inf, s.er)
-        s.lam = torch.where(reload, dmp.initial, s.lam)
-        s.it = torch.where(reload, 0, s.it)
-        s.stall = torch.where(reload, 0, s.stall)
-        s.fresh = reload
+        s.live = s.live & ~target_done & ~failed
+        s.fresh = torch.zeros_like(s.fresh)
 
 
 # rows x control points below which an iteration evaluates the dense model (a KBMapLayer: only
@@ -451,8 +422,6 @@ class _Slots:
 
     tidx: Tensor  # (m,) target
     fi: Tensor  # (m,) flat restart index target · R + restart
-    fi_end: Tensor  # (m,) (target + 1) · R: one past the target's last restart
-    stride: Tensor  # (m,) restarts between two launches of this slot
     y: Tensor  # (m, k) the target's features
     rot: Tensor | None  # (m, 3, 3) the target's rotation (pose targets)
     q: Tensor  # (m, d)
@@ -468,8 +437,8 @@ class _Slots:
     live: Tensor  # (m,) bool: running
 
     FIELDS = (
-        "tidx", "fi", "fi_end", "stride", "y", "rot", "q", "e", "je", "ep", "er", "cost", "lam",
-        "it", "stall", "fresh", "live",
+        "tidx", "fi", "y", "rot", "q", "e", "je", "ep", "er", "cost", "lam", "it", "stall",
+        "fresh", "live",
     )  # fmt: skip
 
     @property
@@ -477,41 +446,54 @@ class _Slots:
         return int(self.tidx.shape[0])
 
 
+# Dead slots are dropped once this many have gathered: carrying one dead row through an
+# iteration costs ~3 µs (panda pose, float32, one thread), dropping them all ~15 index_select
+# calls (~0.1-0.2 ms), so a few dozen dead rows pay for a compaction.
+_COMPACT_DEAD = 48
+
+
 class _Context:
-    """What the iterations share: the task, the limits, the restart table, the results."""
+    """What the iterations share: the task, the limits, the restart table, the results, and
+    the restart schedule (:meth:`top_up`, :meth:`reschedule`)."""
 
     def __init__(
         self, solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, q_init: Tensor,
         q_all: Tensor,
     ) -> None:  # fmt: skip
         n, big_r, d = q_init.shape
-        self.task, self.lim, self.big_r = task, lim, big_r
+        self.task, self.lim, self.n, self.big_r = task, lim, n, big_r
         self.q_init_flat = q_init.reshape(n * big_r, d)
         self.q_all_flat = q_all.view(n * big_r, d)
         self.w = task.weight_geometric
         self.ke = 6 if task.pose else 3
-        dt = q_init.dtype
+        dt, dev = q_init.dtype, q_init.device
         self.rel_floor, self.lam_min = solver.damping.floors(torch.finfo(dt).eps)
         self.floor = solver.damping.floor
         self.lam0 = solver.damping.initial
-        self.hits = torch.zeros(n, dtype=dt, device=q_init.device)  # converged restarts
-        self.ran = torch.zeros(n * big_r, dtype=torch.bool, device=q_init.device)  # started
-        self.reloads = True  # some slot may still load a later restart
+        self.hits = torch.zeros(n, dtype=dt, device=dev)  # converged restarts
+        self.ran = torch.zeros(n * big_r, dtype=torch.bool, device=dev)  # started
+        self.next = torch.zeros(n, dtype=torch.long, device=dev)  # restarts launched
+        self.targets = torch.arange(n, device=dev)
+        self.parallel = min(solver.batching.parallel_restarts, big_r)
+        self.rows = solver.batching.fill_batch
+        self.seen_live = -1  # live slots at the last top-up (-1: never)
         # position targets on an arm with more than 3 joints: the step in residual space
         self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
         self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
         self.pos_tol, self.rot_tol = solver.pos_tol, solver.rot_tol
         self.polar_steps = 2  # Newton-Schulz steps of the model's rotation block
 
-    def launch(self, t: Tensor, r: Tensor, stride: int | Tensor) -> _Slots:
+    def no_slots(self) -> tuple[Tensor, Tensor]:
+        e = self.targets[:0]
+        return e, e
+
+    def launch(self, t: Tensor, r: Tensor) -> _Slots:
         """Fresh slots for targets ``t`` and restarts ``r`` (``(k,)`` each)."""
         s = _Slots()
         k, dev, dt = t.numel(), t.device, self.q_init_flat.dtype
         d = self.q_init_flat.shape[1]
         s.tidx = t
         s.fi = t * self.big_r + r
-        s.fi_end = (t + 1) * self.big_r
-        s.stride = torch.as_tensor(stride, device=dev).expand(k).clone()
         s.y = self.task.y[t]
         s.rot = self.task.rot[t] if self.task.rot is not None else None
         s.q = self.q_init_flat[s.fi]
@@ -530,30 +512,59 @@ class _Context:
 
     @staticmethod
     def select(s: _Slots, keep: Tensor) -> _Slots:
+        """The slots at the indices ``keep (k,)``."""
         out = _Slots()
         for f in _Slots.FIELDS:
             v = getattr(s, f)
-            setattr(out, f, v[keep] if v is not None else None)
+            setattr(out, f, v.index_select(0, keep) if v is not None else None)
         return out
 
-    def fill(self, s: _Slots) -> _Slots:
-        """Live slots plus a fresh slot for every restart not launched yet of a target still
-        running; no slot reloads afterwards."""
-        big_r = self.big_r
-        running = (self.hits[s.tidx] == 0) & (s.stride < big_r)
-        k = torch.arange(1, big_r + 1, device=s.fi.device)
-        nxt = s.fi[:, None] + s.stride[:, None] * k  # later restarts of each slot
-        todo = running[:, None] & (nxt < s.fi_end[:, None])
-        t_new = s.tidx[:, None].expand_as(nxt)[todo]
-        fi_new = nxt[todo]
-        kept = self.select(s, s.live)
-        new = self.launch(t_new, fi_new - t_new * big_r, stride=big_r)
-        kept.stride = torch.full_like(kept.stride, big_r)
+    @staticmethod
+    def cat(a: _Slots, b: _Slots) -> _Slots:
         out = _Slots()
         for f in _Slots.FIELDS:
-            a, b = getattr(kept, f), getattr(new, f)
-            setattr(out, f, torch.cat([a, b]) if a is not None else None)
+            x, y = getattr(a, f), getattr(b, f)
+            setattr(out, f, torch.cat([x, y]) if x is not None else None)
         return out
+
+    def reschedule(self, s: _Slots) -> _Slots:
+        """On the host: drop the dead slots once enough have gathered, then :meth:`top_up`."""
+        m_live = int(s.live.sum())
+        if m_live == self.seen_live:  # no slot ended since the last top-up: nothing to do
+            return s
+        if s.m - m_live >= min(_COMPACT_DEAD, s.m) or m_live == 0:
+            self.q_all_flat.index_copy_(0, s.fi, s.q)  # every dropped slot's restart as it ended
+            s = self.select(s, s.live.nonzero()[:, 0])
+        return self.top_up(s)
+
+    def top_up(self, s: _Slots) -> _Slots:
+        r"""Launch the next restarts of the targets still running, in restart order.
+
+        Every running target (not converged, a restart running or left) gets
+        ``w = max(parallel_restarts, fill_batch // running)`` slots, as far as its restarts
+        last: while most targets run, ``parallel_restarts`` each (most targets converge from
+        their first restarts, so the others are launched only when needed); once few targets
+        remain, their restarts run side by side, so the batch keeps about ``fill_batch`` rows
+        and a hard target does not walk through its restarts one after the other (an
+        iteration's fixed cost is that of a few hundred rows). A problem of at most
+        ``fill_batch`` rows runs every restart at once.
+        """
+        cnt = torch.zeros(self.n, dtype=torch.long, device=self.targets.device)
+        cnt.index_add_(0, s.tidx, s.live.long())  # live slots per target
+        open_ = (self.hits == 0) & ((cnt > 0) | (self.next < self.big_r))
+        running = int(open_.sum())
+        width = max(self.parallel, self.rows // max(running, 1))
+        want = torch.minimum((width - cnt).clamp(min=0), self.big_r - self.next) * open_
+        total = int(want.sum())
+        self.seen_live = int(cnt.sum()) + total
+        if total == 0:
+            return s
+        t_new = torch.repeat_interleave(self.targets, want, output_size=total)
+        first = torch.cumsum(want, 0) - want  # each target's first new slot
+        r_new = self.next[t_new] + torch.arange(total, device=t_new.device) - first[t_new]
+        self.next += want
+        new = self.launch(t_new, r_new)
+        return new if s.m == 0 else self.cat(s, new)
 
 
 def _option(value: Any, cls: type, name: str) -> Any:

@@ -20,8 +20,10 @@ the rows x iterations by 13 % (panda) / 19 % (iiwa14) and the solve time by 16 %
 the same success; three to six seeds gave the same as two.
 
 Cost: ``K`` model evaluations when the bank is (re)built (cached on the solver, rebuilt when the
-model's parameters, dtype, device, the limits or the seed change), then one ``(N, k) @ (k, K)``
-product and a ``topk`` per solve, in chunks of targets.
+model's parameters, dtype, device, the limits or the seed change), then one ``(N, k + 1) @
+(k + 1, K)`` product and a two-stage nearest search (group minima, then ``topk`` inside the
+nearest groups: :func:`_nearest`) per solve, in chunks of targets (1000 targets, ``K = 4096``,
+float32, one thread: ~2.5 ms against ~11 ms for ``addmm`` + ``topk``).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from ._common import JointLimits, Task
 __all__ = ["seed_restarts"]
 
 _CHUNK = 4096  # targets per distance block ((chunk, K) floats)
+_GROUP = 64  # bank entries per group of the two-stage nearest search (_nearest)
 
 
 def _model_key(model: Any) -> tuple[Any, ...]:
@@ -77,10 +80,33 @@ def seed_restarts(
         q_init[:, count:] = q_init[:, :-count].clone()
     sw = task.weight.sqrt()
     b = f_b[:, : task.k] * sw  # (K, k)
-    bb = (b * b).sum(-1)
+    # ||a - b||² up to the per-target constant ||a||², as one product [a, 1] @ [-2 bᵀ; ||b||²]
+    # (one GEMM: ~4x cheaper than addmm's broadcast bias on the CPU)
+    b_aug = torch.cat([-2.0 * b.T, (b * b).sum(-1)[None]]).contiguous()  # (k + 1, K)
+    ones = b_aug.new_ones(min(task.n, _CHUNK), 1)
     for lo in range(0, task.n, _CHUNK):
         a = task.y[lo : lo + _CHUNK] * sw  # (c, k)
-        # ||a - b||² up to the per-target constant ||a||²
-        dist = torch.addmm(bb[None], a, b.T, alpha=-2.0)
-        near = dist.topk(count, dim=-1, largest=False, sorted=True).indices  # (c, count)
-        q_init[lo : lo + _CHUNK, :count] = q_b[near]
+        dist = torch.cat([a, ones[: a.shape[0]]], dim=1) @ b_aug
+        q_init[lo : lo + _CHUNK, :count] = q_b[_nearest(dist, count)]
+
+
+def _nearest(dist: Tensor, count: int) -> Tensor:
+    """``(c, count)``: the indices of the ``count`` smallest entries of each row of
+    ``dist (c, K)``, smallest first (as ``topk(count, largest=False, sorted=True)``).
+
+    ``topk`` partially sorts every row (~2 ns an entry); instead the row is cut into groups of
+    :data:`_GROUP`, each group's minimum taken (a vectorised reduction) and ``topk`` run on
+    the ``count`` groups with the smallest minima: they hold the ``count`` smallest entries
+    (an entry among them outside those groups would make its own group's minimum smaller than
+    one of theirs). Tested against ``topk`` (``tests/test_ik_steps.py``).
+    """
+    c, k = dist.shape
+    g = _GROUP
+    if k < 4 * g or k % g or count > k // g:
+        return dist.topk(count, dim=-1, largest=False, sorted=True).indices
+    groups = dist.view(c, k // g, g)
+    best = groups.amin(-1).topk(count, dim=-1, largest=False, sorted=False).indices  # (c, count)
+    cand = torch.gather(groups, 1, best[:, :, None].expand(c, count, g)).reshape(c, count * g)
+    pick = cand.topk(count, dim=-1, largest=False, sorted=True).indices
+    cols = (best[:, :, None] * g + torch.arange(g, device=dist.device)).reshape(c, count * g)
+    return cols.gather(1, pick)
