@@ -18,9 +18,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
+from .._small_eval import SMALL_NUMPY_BATCH
 from ._common import (
     IKResult,
     JointLimits,
@@ -38,7 +40,7 @@ from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._seeds import seed_restarts
-from ._small import run_small, solve_small_lean
+from ._small import _NpProblem, _numpy_route, _solve_batched, run_small, solve_small_lean
 from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
@@ -274,6 +276,12 @@ class DampedLeastSquaresIK(TaskMixin):
                 # Few rows left: the dense model costs less than the twin (whose evaluation has
                 # a fixed cost of ~0.5 ms); the reduced tolerances are kept (conservative).
                 ctx.model = self.model
+            if not small and ctx.exhausted and _tail_on_numpy(s, ctx, self.model):
+                # The last few rows of a large problem: the same iterations in numpy, where an
+                # iteration costs ~0.1 ms against ~1 ms of torch operators (the tail of a batch
+                # is a few hard targets running for tens of iterations).
+                loops = _np_tail(self, s, ctx, failures, loops, max_loops)
+                break
         ctx.q_all_flat.index_copy_(0, s.fi, s.q)
         return loops, ctx.ran
 
@@ -325,6 +333,105 @@ class DampedLeastSquaresIK(TaskMixin):
 # a KBMapLayer has a twin) rather than its TT twin (measured, panda pose model, float32, one thread: forward + Jacobian of the twin ~0.5 ms
 # nearly flat up to 150 rows, the dense model's 36 µs at 1 row, 195 µs at 38, 553 µs at 150)
 _DENSE_WORK = 128 * 3**7
+
+
+# the numpy tail (_np_tail) is used; a switch for the tests that compare it with the torch loop
+_NUMPY_TAIL = True
+
+
+def _tail_on_numpy(s: _Slots, ctx: _Context, model: Any) -> bool:
+    """Whether the slots ``s`` (every restart launched) go to :func:`_np_tail`: at most
+    ``SMALL_NUMPY_BATCH`` live rows, none fresh, on a CPU ``KBMapLayer`` (its numpy evaluator)."""
+    if not _NUMPY_TAIL or ctx.model is not model:
+        return False
+    m_live = int(s.live.sum())
+    return (
+        0 < m_live <= SMALL_NUMPY_BATCH
+        and _numpy_route(model, m_live)
+        and not bool((s.fresh & s.live).any())
+    )
+
+
+def _np_tail(
+    solver: DampedLeastSquaresIK, s: _Slots, ctx: _Context, failures: Tensor, loops: int,
+    max_loops: int,
+) -> int:  # fmt: skip
+    """The iterations of :meth:`DampedLeastSquaresIK._iterate` on the live slots of ``s``, in
+    numpy, to the end (every restart launched, none fresh): the same step, active set,
+    acceptance test, damping, stall and stopping rules and the same tolerances; the model by
+    its numpy evaluator (``_small.py``'s :class:`_NpProblem`, as the small-problem route).
+    Writes the slots' state back into ``s`` (``q``, ``live``) and ``failures``; returns the
+    iteration count. Tested against the torch loop (``tests/test_ik_tail.py``)."""
+    dmp, stop = solver.damping, solver.stopping
+    keep = s.live.nonzero()[:, 0]
+    prob = _NpProblem(solver.model, ctx.task, ctx.lim)
+    dt = prob.dtype
+    tidx = s.tidx[keep].numpy()
+    uniq, t_loc = np.unique(tidx, return_inverse=True)
+    y = prob.y[tidx]
+    rot = prob.rot[tidx] if prob.rot is not None else None
+
+    def arr(x: Tensor) -> np.ndarray:
+        return x[keep].numpy().astype(dt) if x.is_floating_point() else x[keep].numpy().copy()
+
+    q, e, je, ep, er, cost = (arr(x) for x in (s.q, s.e, s.je, s.ep, s.er, s.cost))
+    lam, it, stall = arr(s.lam), arr(s.it), arr(s.stall)
+    m, d = q.shape
+    live = np.ones(m, dtype=bool)
+    hits = np.zeros(uniq.shape[0], dtype=bool)
+    w = prob.w
+    diag_i = np.arange(d)
+    fails = 0
+    with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch
+        while loops < max_loops:
+            jw = je * w[:, None]
+            h = je.swapaxes(-1, -2) @ jw  # JᵀWJ
+            g = (jw.swapaxes(-1, -2) @ e[:, :, None])[:, :, 0]  # JᵀWe
+            diag = h[:, diag_i, diag_i]
+            floor = ctx.floor + ctx.rel_floor * diag.max(axis=-1, keepdims=True)
+            h[:, diag_i, diag_i] += lam[:, None] * diag + floor
+            dq, bad = _solve_batched(h, g)
+            if prob.bounded:
+                held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
+                if held.any():  # (with nothing held the re-solve is the same system)
+                    free = (~held).astype(dt)
+                    h_r = h * (free[:, :, None] * free[:, None, :])
+                    h_r[:, diag_i, diag_i] += 1.0 - free
+                    sol_r, bad_r = _solve_batched(h_r, g * free)
+                    bad |= bad_r
+                    dq = sol_r * free
+            ok = ~bad & np.isfinite(dq).all(axis=-1)
+            fails += int((~ok & live).sum())
+            dq = np.where(ok[:, None], dq, 0.0).astype(dt)
+            q_try = prob.project(q + dq)
+            e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
+            accept = ok & (cost_t < cost) & live
+            rel = (cost - cost_t) / cost
+            a1 = accept[:, None]
+            q = np.where(a1, q_try, q)
+            e = np.where(a1, e_t, e)
+            je = np.where(a1[:, :, None], je_t, je)
+            ep = np.where(accept, ep_t, ep)
+            er = np.where(accept, er_t, er)
+            cost = np.where(accept, cost_t, cost)
+            lam = np.where(
+                accept, np.maximum(lam * dmp.decrease, ctx.lam_min), lam * dmp.increase
+            ).astype(dt)
+            stall = np.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
+            it = it + 1
+            loops += 1
+            conv = (ep <= ctx.pos_tol) & (er <= ctx.rot_tol) & live
+            hits[t_loc[conv]] = True
+            failed = ~conv & (
+                (it >= stop.max_iterations) | (lam > dmp.maximum) | (stall >= stop.stall_patience)
+            )
+            live = live & ~hits[t_loc] & ~failed
+            if not live.any():
+                break
+    failures += fails
+    s.q = s.q.index_copy(0, keep, torch.from_numpy(q))
+    s.live = s.live.index_copy(0, keep, torch.from_numpy(live))
+    return loops
 
 
 def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
@@ -477,6 +584,7 @@ class _Context:
         self.parallel = min(solver.batching.parallel_restarts, big_r)
         self.rows = solver.batching.fill_batch
         self.seen_live = -1  # live slots at the last top-up (-1: never)
+        self.exhausted = False  # no restart left to launch
         # position targets on an arm with more than 3 joints: the step in residual space
         self.dual3 = self.ke == 3 and d > 3 and bool((self.w > 0).all())
         self.model: Any = solver.model  # what the iterations evaluate (or its TT twin)
@@ -532,9 +640,13 @@ class _Context:
         m_live = int(s.live.sum())
         if m_live == self.seen_live:  # no slot ended since the last top-up: nothing to do
             return s
-        if s.m - m_live >= min(_COMPACT_DEAD, s.m) or m_live == 0:
+        dead = s.m - m_live
+        if dead >= _COMPACT_DEAD or 2 * dead >= s.m:
             self.q_all_flat.index_copy_(0, s.fi, s.q)  # every dropped slot's restart as it ended
             s = self.select(s, s.live.nonzero()[:, 0])
+        if self.exhausted:
+            self.seen_live = m_live
+            return s
         return self.top_up(s)
 
     def top_up(self, s: _Slots) -> _Slots:
@@ -554,9 +666,12 @@ class _Context:
         open_ = (self.hits == 0) & ((cnt > 0) | (self.next < self.big_r))
         running = int(open_.sum())
         width = max(self.parallel, self.rows // max(running, 1))
-        want = torch.minimum((width - cnt).clamp(min=0), self.big_r - self.next) * open_
+        left = (self.big_r - self.next) * open_  # restarts not launched yet
+        want = torch.minimum((width - cnt).clamp(min=0), left)
         total = int(want.sum())
         self.seen_live = int(cnt.sum()) + total
+        # every open target's restarts launched: later reschedules only drop dead slots
+        self.exhausted = total == int(left.sum())
         if total == 0:
             return s
         t_new = torch.repeat_interleave(self.targets, want, output_size=total)
