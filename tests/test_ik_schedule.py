@@ -118,3 +118,43 @@ def test_top_up_widens_the_running_targets_in_restart_order() -> None:
     assert ctx.exhausted
     assert bool(s2.fresh[s.m :].all()) and bool(s2.live[s.m :].all())
     assert int(ctx.ran.view(10, 5)[:7, 2:].sum()) == 0  # converged targets: nothing launched
+
+
+def _independent_errors(model, q, targets):
+    from kbmap_torch import so3
+
+    f = model.forward(q.reshape(-1, q.shape[-1]))
+    t = targets.repeat_interleave(q.shape[-2], 0)
+    ep = torch.linalg.vector_norm(f[:, :3] - t[:, :3, 3], dim=-1)
+    r = so3.project(f[:, 3:12].reshape(-1, 3, 3))
+    return ep, so3.angle_between(r, t[:, :3, :3])
+
+
+@pytest.mark.parametrize("surrogate", ["none", "auto"])
+def test_restarts_that_never_ran_report_their_initial_errors(surrogate) -> None:
+    """A large problem leaves most restarts unstarted: ``finish`` takes their errors from the
+    cached outputs of the uniform restart table (``_seeds.restart_outputs``). Checked against
+    the model evaluated independently, at the first call (cache built), the second (cache
+    hit) and after the control net changed (cache rebuilt)."""
+    arm = _arm6()
+    model = copy.deepcopy(_pose6())
+    targets = arm.fk(_uniform(arm, 12, 5))
+    solver = DampedLeastSquaresIK(
+        model, joint_limits=arm, num_restarts=6, batching=Batching(fill_batch=8),
+        surrogate=surrogate,
+    )  # fmt: skip
+    atol = 1e-9 if surrogate == "none" else 1e-6  # the twin reproduces an exact fit to ~1e-10
+    for step in range(3):
+        if step == 2:
+            with torch.no_grad():
+                model.control_net.mul_(1.001)  # a different model: the cache must follow
+        res = solver.solve(targets)
+        ep, er = _independent_errors(model, res.q_all, targets)
+        torch.testing.assert_close(res.err_pos_all.reshape(-1), ep, rtol=0, atol=atol)
+        torch.testing.assert_close(res.err_rot_all.reshape(-1), er, rtol=0, atol=atol)
+        conv = (ep <= 1e-3) & (er <= 1e-2)
+        assert torch.equal(res.converged_all.reshape(-1)[conv], conv[conv])  # reported = true
+    q_init = initial_configs(solver.limits, 12, 6, 0, None, (12,))
+    seed_restarts(solver, solver.task(targets), solver.limits, q_init, 4096, 2)
+    never = res.q_all == q_init  # unstarted restarts keep their initial value
+    assert int(never.all(-1).sum()) >= 12  # the cache was exercised

@@ -16,11 +16,13 @@ from .._batch import as_float_tensor, check_finite
 from ..pose import POSE_FEATURES
 
 __all__ = [
+    "Cached",
     "IKResult",
     "JointLimits",
     "Task",
     "check_model",
     "check_seed",
+    "exact_rotation",
     "finish",
     "geodesic_angle",
     "initial_configs",
@@ -348,17 +350,16 @@ class Task:
             return err_pos, torch.zeros_like(err_pos)
         rot_t = self.rot if index is None else self.rot[index]
         m = f[:, 3:12].reshape(-1, 3, 3)
-        r = so3.polar_newton_schulz(m, iterations=3 if exact else 2)
-        if exact:
-            # Newton-Schulz converged (orthonormal to round-off, det > 0) equals the SVD polar
-            # factor; the SVD handles the rest (blocks far from orthonormal).
-            eye = torch.eye(3, dtype=r.dtype, device=r.device)
-            off = (r.mT @ r - eye).abs().amax(dim=(-2, -1))
-            bad = ~(off <= 1e3 * torch.finfo(r.dtype).eps) | ~(torch.linalg.det(r) > 0)
-            if bool(bad.any()):
-                r = r.clone()
-                r[bad] = so3.project(m[bad])
+        r = exact_rotation(m) if exact else so3.polar_newton_schulz(m, iterations=2)
         return err_pos, geodesic_angle(r, rot_t)
+
+    def errors_projected(self, p: Tensor, r: Tensor | None, index: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`errors` from positions ``p (M, 3)`` and rotation blocks already projected onto
+        SO(3) ``r (M, 3, 3)`` (``None``: position targets), rows mapped to targets by ``index``."""
+        err_pos = torch.linalg.vector_norm(p - self.y[index, :3], dim=-1)
+        if self.rot is None or r is None:
+            return err_pos, torch.zeros_like(err_pos)
+        return err_pos, geodesic_angle(r, self.rot[index])
 
 
 @functools.lru_cache(maxsize=64)
@@ -429,6 +430,20 @@ def _one_pose_fine(m: list[list[float]]) -> bool:
     if not abs(row[3] - 1.0) <= tol:
         return False
     return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) > 0
+
+
+def exact_rotation(m: Tensor) -> Tensor:
+    """The polar factor of model rotation blocks ``m (M, 3, 3)``: by Newton-Schulz where it
+    converged (orthonormal to round-off, det > 0: then it equals the SVD polar factor), by the
+    SVD (:func:`kbmap_torch.so3.project`) for the rest (blocks far from orthonormal)."""
+    r = so3.polar_newton_schulz(m, iterations=3)
+    eye = torch.eye(3, dtype=r.dtype, device=r.device)
+    off = (r.mT @ r - eye).abs().amax(dim=(-2, -1))
+    bad = ~(off <= 1e3 * torch.finfo(r.dtype).eps) | ~(torch.linalg.det(r) > 0)
+    if bool(bad.any()):
+        r = r.clone()
+        r[bad] = so3.project(m[bad])
+    return r
 
 
 def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
@@ -542,6 +557,25 @@ class TaskMixin:
         )
 
 
+@dataclass(frozen=True)
+class Cached:
+    """Outputs of restarts' initial configurations known before a solve (``_seeds.py``:
+    the uniform restart table's, cached per solver), for :func:`finish`.
+
+    Attributes:
+        known: ``(N R,)`` bool, the restarts whose initial outputs are given.
+        pos: ``(N R, 3)`` their positions (rows not ``known``: anything).
+        rot: ``(N R, 3, 3)`` their rotation blocks projected onto SO(3) (:func:`exact_rotation`),
+            ``None`` for a position model.
+        approx: the outputs are the TT twin's (near convergence is then asked of the model).
+    """
+
+    known: Tensor
+    pos: Tensor
+    rot: Tensor | None
+    approx: bool
+
+
 def finish(
     model: Any,
     task: Task,
@@ -555,14 +589,17 @@ def finish(
     prefer_first: bool = False,
     twin: Any = None,
     ran: Tensor | None = None,
+    cached: Cached | None = None,
 ) -> IKResult:
     """Exact errors of every restart ``q_all (N, R, d)``, best restart per target, the result.
 
-    With a ``twin`` (the TT twin the iterations ran on) and ``ran (N R,)`` (the restarts that
-    were started), only the started restarts are evaluated on ``model``; a restart that never
-    ran (its target had converged first) keeps its initial value and its errors come from the
-    twin, unless the twin puts it within twice the tolerances, when ``model`` is asked too. So
-    every convergence flag comes from ``model``.
+    With ``ran (N R,)`` (the restarts that were started) a restart that never ran (its target
+    had converged first) keeps its initial value, and its errors come from ``cached`` (the
+    outputs of its initial configuration, known beforehand: :class:`Cached`) if there, else
+    from evaluating it on the ``twin`` (the TT twin the iterations ran on) or, without one, on
+    ``model``. Errors taken from the twin (directly or cached) that put a restart within twice
+    the tolerances are asked of ``model`` again, so every convergence flag comes from ``model``.
+    Every restart that ran is evaluated on ``model``.
 
     The best restart is the converged one with the lowest ``objective (N, R)`` if given, else
     the one with the smallest ``max(err_pos / pos_tol, err_rot / rot_tol)``. With
@@ -574,14 +611,31 @@ def finish(
     if n * r:
         flat = q_all.reshape(-1, d)
         index = torch.arange(n, device=q_all.device).repeat_interleave(r)
-        if twin is None or ran is None:
+        if ran is None or (twin is None and cached is None):
             ep, er = task.errors(model.forward(flat), index, exact=True)
         else:
-            ep, er = task.errors(twin.forward(flat), index, exact=True)
-            near = ~ran & (ep <= 2.0 * pos_tol) & (er <= 2.0 * rot_tol)
-            rows = (ran | near).nonzero()[:, 0]
-            ep_x, er_x = task.errors(model.forward(flat[rows]), index[rows], exact=True)
-            ep, er = ep.index_copy(0, rows, ep_x), er.index_copy(0, rows, er_x)
+            ep, er = flat.new_empty(n * r), flat.new_empty(n * r)
+            on_model = ran.clone()
+            rest = ~ran
+
+            def put(rows: Tensor, e: tuple[Tensor, Tensor], approx: bool) -> None:
+                ep.index_copy_(0, rows, e[0])
+                er.index_copy_(0, rows, e[1])
+                if approx:  # near convergence on an approximation: ask the model itself
+                    near = (e[0] <= 2.0 * pos_tol) & (e[1] <= 2.0 * rot_tol)
+                    on_model.index_fill_(0, rows[near], True)
+
+            if cached is not None:
+                rows = (rest & cached.known).nonzero()[:, 0]
+                rot = cached.rot[rows] if cached.rot is not None else None
+                put(rows, task.errors_projected(cached.pos[rows], rot, index[rows]), cached.approx)
+                rest = rest & ~cached.known
+            rows = rest.nonzero()[:, 0]
+            if rows.numel():
+                ev = twin if twin is not None else model
+                put(rows, task.errors(ev.forward(flat[rows]), index[rows], exact=True), ev is twin)
+            rows = on_model.nonzero()[:, 0]
+            put(rows, task.errors(model.forward(flat[rows]), index[rows], exact=True), False)
     else:
         ep = er = q_all.new_zeros(0)
     ep, er = ep.reshape(n, r), er.reshape(n, r)

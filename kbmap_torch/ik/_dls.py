@@ -24,6 +24,7 @@ from torch import Tensor
 
 from .._small_eval import SMALL_NUMPY_BATCH
 from ._common import (
+    Cached,
     IKResult,
     JointLimits,
     Task,
@@ -39,7 +40,7 @@ from ._common import (
 from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
-from ._seeds import seed_restarts
+from ._seeds import restart_outputs, seed_restarts
 from ._small import _NpProblem, _numpy_route, _solve_batched, run_small, solve_small_lean
 from ._surrogate import tt_twin
 
@@ -195,8 +196,9 @@ class DampedLeastSquaresIK(TaskMixin):
             if res is not None:
                 return res
         q_init = initial_configs(lim, n, big_r, self.seed, q0, task.batch)
+        seeded = 0
         if q0 is None:
-            seed_restarts(
+            seeded = seed_restarts(
                 self, task, lim, q_init, self.batching.seeds, self.batching.seeded_restarts
             )
         q_all = q_init.clone()
@@ -204,6 +206,7 @@ class DampedLeastSquaresIK(TaskMixin):
         failures = torch.zeros((), dtype=torch.long, device=q_init.device)
         twin: Any = None
         ran: Tensor | None = None
+        cached: Cached | None = None
         if small:
             loops, fl = run_small(self, task, lim, q_init, q_all, warm=q0 is not None)
             failures += fl
@@ -214,7 +217,7 @@ class DampedLeastSquaresIK(TaskMixin):
                 else None
             )
             if chk is None:
-                loops, _ = self._run(task, lim, q_init, q_all, failures, self.model, 0.0, 0.0)
+                loops, ran = self._run(task, lim, q_init, q_all, failures, self.model, 0.0, 0.0)
             else:
                 twin = chk.twin
                 margin = (2.0 * chk.pos_diff, 2.0 * chk.rot_diff)
@@ -222,6 +225,11 @@ class DampedLeastSquaresIK(TaskMixin):
                     task, lim, q_init, q_all, failures, twin, *margin,
                     polar_steps=chk.polar_steps(self.rot_tol),
                 )  # fmt: skip
+            if not bool(ran.all()):  # restarts that never ran: their outputs, known beforehand
+                ev = twin if twin is not None else self.model
+                cached = restart_outputs(
+                    self, lim, ev, n, big_r, seeded, q0 is not None, approx=twin is not None
+                )
         return finish(
             self.model,
             task,
@@ -233,6 +241,7 @@ class DampedLeastSquaresIK(TaskMixin):
             prefer_first=q0 is not None,
             twin=twin,
             ran=ran,
+            cached=cached,
         )
 
     def _run(

@@ -33,9 +33,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._common import JointLimits, Task
+from ._common import Cached, JointLimits, Task, exact_rotation, initial_configs
 
-__all__ = ["seed_restarts"]
+__all__ = ["restart_outputs", "seed_restarts"]
 
 _CHUNK = 4096  # targets per distance block ((chunk, K) floats)
 _GROUP = 64  # bank entries per group of the two-stage nearest search (_nearest)
@@ -66,16 +66,17 @@ def _bank(solver: Any, lim: JointLimits, k: int) -> tuple[Tensor, Tensor]:
 
 def seed_restarts(
     solver: Any, task: Task, lim: JointLimits, q_init: Tensor, k: int, count: int = 1
-) -> None:
+) -> int:
     """Make each target's ``count`` nearest bank configurations (nearest first) its first
     restarts (in place, ``q_init (N, R, d)``): the uniform restarts move ``count`` places back
-    and the last ones are dropped, so the uniform restarts keep their order after the seeds."""
+    and the last ones are dropped, so the uniform restarts keep their order after the seeds.
+    Returns how many restarts were seeded."""
     if k <= 0 or task.n == 0 or count <= 0:
-        return
+        return 0
     q_b, f_b = _bank(solver, lim, k)
     count = min(count, q_init.shape[1], q_b.shape[0])
     if count == 0:  # the model is not finite anywhere in the bank: keep uniform restarts
-        return
+        return 0
     if q_init.shape[1] > count:
         q_init[:, count:] = q_init[:, :-count].clone()
     sw = task.weight.sqrt()
@@ -88,6 +89,58 @@ def seed_restarts(
         a = task.y[lo : lo + _CHUNK] * sw  # (c, k)
         dist = torch.cat([a, ones[: a.shape[0]]], dim=1) @ b_aug
         q_init[lo : lo + _CHUNK, :count] = q_b[_nearest(dist, count)]
+    return count
+
+
+# restarts (targets x restarts) up to which the uniform table's outputs are cached per solver
+_CACHED_ROWS = 1 << 18
+
+
+def restart_outputs(
+    solver: Any, lim: JointLimits, model: Any, n: int, big_r: int, seeded: int, warm: bool,
+    approx: bool,
+) -> Cached | None:  # fmt: skip
+    """The outputs of ``model`` at the uniform restarts of ``q_init (n, R, d)``
+    (:func:`~kbmap_torch.ik._common.initial_configs`: ``seeded`` restarts from
+    :func:`seed_restarts` moved them back that many places, or a ``warm`` start took restart
+    0), for :func:`~kbmap_torch.ik._common.finish`'s restarts that never ran.
+
+    Why: a large batch runs only a few of each target's restarts; the others keep their
+    initial values, whose errors ``finish`` reports. A fresh generator seeded with the
+    solver's seed makes the uniform table a function of the limits, the seed and the shape,
+    so its outputs (positions and projected rotations) are computed once and cached on the
+    solver (rebuilt when the model, its parameters, the limits, the seed or the shape change;
+    ``None`` beyond :data:`_CACHED_ROWS` rows). ``approx``: ``model`` is the TT twin."""
+    first = seeded if seeded else int(warm)  # restarts before it are not uniform
+    if n * big_r > _CACHED_ROWS or first >= big_r:
+        return None
+    key = (_model_key(model), lim.dtype, lim.device, id(lim), solver.seed, n, big_r)
+    hit = getattr(solver, "_uniform_outputs", None)
+    if hit is None or hit[0] != key:
+        q = initial_configs(lim, n, big_r, solver.seed, None, (n,)).reshape(n * big_r, -1)
+        with torch.no_grad():
+            f = torch.cat([model.forward(c) for c in q.split(_CHUNK * 16)])
+        rot = exact_rotation(f[:, 3:12].reshape(-1, 3, 3)) if f.shape[1] == 12 else None
+        hit = (
+            key,
+            f[:, :3].reshape(n, big_r, 3),
+            rot.reshape(n, big_r, 3, 3) if rot is not None else None,
+        )
+        solver._uniform_outputs = hit
+    pos_t, rot_t = hit[1], hit[2]
+    shift = seeded  # seeded restarts moved the table back
+    known = torch.zeros(n, big_r, dtype=torch.bool, device=lim.device)
+    known[:, first:] = True
+    pos = torch.empty(n, big_r, 3, dtype=pos_t.dtype, device=pos_t.device)
+    pos[:, first:] = pos_t[:, first - shift : big_r - shift]
+    rot: Tensor | None = None
+    if rot_t is not None:
+        rot = torch.empty(n, big_r, 3, 3, dtype=rot_t.dtype, device=rot_t.device)
+        rot[:, first:] = rot_t[:, first - shift : big_r - shift]
+    return Cached(
+        known=known.reshape(-1), pos=pos.reshape(-1, 3),
+        rot=rot.reshape(-1, 3, 3) if rot is not None else None, approx=approx,
+    )  # fmt: skip
 
 
 def _nearest(dist: Tensor, count: int) -> Tensor:
