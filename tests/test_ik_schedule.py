@@ -158,3 +158,41 @@ def test_restarts_that_never_ran_report_their_initial_errors(surrogate) -> None:
     seed_restarts(solver, solver.task(targets), solver.limits, q_init, 4096, 2)
     never = res.q_all == q_init  # unstarted restarts keep their initial value
     assert int(never.all(-1).sum()) >= 12  # the cache was exercised
+
+
+def test_active_set_resolve_of_the_held_rows_only_equals_the_full_resolve() -> None:
+    """``_damped_step`` on the CPU re-solves only the slots with a held joint; the reference
+    re-solves every slot (as on other devices, and ``_ldl.py``'s batch-last step)."""
+    from kbmap_torch.ik import ChainModel
+
+    arm = load("panda")  # bounded joints (paper_6r's are continuous)
+    solver = DampedLeastSquaresIK(ChainModel(arm, "pose"), joint_limits=arm, num_restarts=2)
+    targets = arm.fk(_uniform(arm, 40, 6))
+    task, lim = solver.task(targets), solver.limits
+    q_init = initial_configs(lim, 40, 2, 0, None, task.batch)
+    ctx = _dls._Context(solver, task, lim, q_init, q_init.clone())
+    s = ctx.top_up(ctx.launch(*ctx.no_slots()))
+    gen = torch.Generator().manual_seed(8)
+    m, d = s.q.shape
+    s.q = s.q.clone()
+    s.q[::3, 1] = lim.clamp_hi[1]  # every third slot on an upper bound, some on a lower one
+    s.q[::5, 4] = lim.clamp_lo[4]
+    s.je = torch.randn(m, 6, d, generator=gen, dtype=F64)
+    s.e = torch.randn(m, 6, generator=gen, dtype=F64)
+    s.lam = torch.rand(m, generator=gen, dtype=F64)
+    s.fresh = torch.zeros(m, dtype=torch.bool)
+    dq, ok = _dls._damped_step(s, ctx)
+    # reference: the full re-solve of every slot
+    jw = s.je * ctx.w[:, None]
+    a_mat = s.je.mT @ jw
+    g = (jw.mT @ s.e[:, :, None])[:, :, 0]
+    diag = a_mat.diagonal(dim1=-2, dim2=-1)
+    floor = ctx.floor + ctx.rel_floor * diag.amax(dim=-1, keepdim=True)
+    h = a_mat + torch.diag_embed(s.lam[:, None] * diag + floor)
+    free = lim.free(s.q, torch.linalg.solve(h, g))
+    h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+    want = torch.linalg.solve(h_r, g * free) * free
+    held = (free < 1).any(-1)
+    assert 5 <= int(held.sum()) < m  # both kinds of slots
+    assert bool(ok.all())
+    torch.testing.assert_close(dq, want, rtol=0, atol=1e-12)

@@ -458,17 +458,26 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
     h = a_mat + torch.diag_embed(s.lam[:, None] * diag + floor)
     sol, info = torch.linalg.solve_ex(h, g[:, :, None])
     dq = sol[:, :, 0]
+    ok = info == 0
     if lim.bounded:
         # Active set: a joint on a bound whose step points outward is held there and the step
         # re-solved for the other joints (clamping the full step stalls along the boundary).
-        # Re-solved for every slot: with nothing held the system and the answer are the same.
         free = lim.free(s.q, dq)
-        h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
-        sol_r, info_r = torch.linalg.solve_ex(h_r, (g * free)[:, :, None])
-        ok = (info == 0) & (info_r == 0)
-        dq = sol_r[:, :, 0] * free
-    else:
-        ok = info == 0
+        if s.q.device.type == "cpu":
+            # Only the slots with a held joint (a few in ten): with nothing held the system
+            # and the answer are the same. On the CPU the row selection costs no device wait.
+            rows = (free < 1).any(-1).nonzero()[:, 0]
+            if rows.numel():
+                fr = free[rows]
+                h_r = h[rows] * (fr[:, :, None] * fr[:, None, :]) + torch.diag_embed(1.0 - fr)
+                sol_r, info_r = torch.linalg.solve_ex(h_r, (g[rows] * fr)[:, :, None])
+                dq = dq.index_copy(0, rows, sol_r[:, :, 0] * fr)
+                ok = ok.index_copy(0, rows, ok[rows] & (info_r == 0))
+        else:  # every slot (fixed shapes, no host sync)
+            h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+            sol_r, info_r = torch.linalg.solve_ex(h_r, (g * free)[:, :, None])
+            ok = ok & (info_r == 0)
+            dq = sol_r[:, :, 0] * free
     ok = ok & torch.isfinite(dq).all(dim=-1) & ~s.fresh
     return torch.where(ok[:, None], dq, 0.0), ok | s.fresh
 

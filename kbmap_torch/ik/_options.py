@@ -102,7 +102,7 @@ class Batching:
     parallel_restarts: int = 2
     """Restarts per target running at the same time (most targets converge from their first
     restarts, so launching the others only when needed saves most of the work)."""
-    fill_batch: int = 1024
+    fill_batch: int = 768
     """When fewer rows than this remain (or the whole problem has fewer), every remaining
     restart of the targets still running is launched at once: an iteration on a few rows costs
     its fixed overhead whatever its size."""
