@@ -387,6 +387,8 @@ def _np_tail(
     lam, it, stall = arr(s.lam), arr(s.it), arr(s.stall)
     m, d = q.shape
     live = np.ones(m, dtype=bool)
+    rows = np.arange(m)  # the rows still in the arrays, as rows of q_out
+    q_out = q.copy()
     hits = np.zeros(uniq.shape[0], dtype=bool)
     w = prob.w
     diag_i = np.arange(d)
@@ -435,11 +437,21 @@ def _np_tail(
                 (it >= stop.max_iterations) | (lam > dmp.maximum) | (stall >= stop.stall_patience)
             )
             live = live & ~hits[t_loc] & ~failed
-            if not live.any():
-                break
+            if not live.all():  # drop the rows that ended (numpy indexing costs ~1 µs)
+                q_out[rows] = q
+                if not live.any():
+                    break
+                rows, q, e, je, ep, er, cost, lam, it, stall, t_loc, y = (
+                    x[live] for x in (rows, q, e, je, ep, er, cost, lam, it, stall, t_loc, y)
+                )
+                rot = rot[live] if rot is not None else None
+                live = live[live]
+    q_out[rows] = q
     failures += fails
-    s.q = s.q.index_copy(0, keep, torch.from_numpy(q))
-    s.live = s.live.index_copy(0, keep, torch.from_numpy(live))
+    s.q = s.q.index_copy(0, keep, torch.from_numpy(q_out))
+    alive = np.zeros(m, dtype=bool)
+    alive[rows[live]] = True
+    s.live = s.live.index_copy(0, keep, torch.from_numpy(alive))
     return loops
 
 
