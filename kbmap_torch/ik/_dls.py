@@ -2,15 +2,30 @@ r"""Damped-least-squares (Levenberg-Marquardt) IK on a learned or true forward m
 
 The paper's third way to use a KB-Map (Introduction; Appendix IV gives the Jacobian): invert
 the learned model numerically. Every running target/restart pair is one row (*slot*) of a
-single fixed-size batch; the small ``d x d`` systems are solved batched.
+single batch; the small ``d x d`` systems are solved batched.
 
 Cost per iteration on ``m`` slots: one ``forward_and_jacobian`` of the model on ``(m, d)``,
-two batched ``d x d`` LU solves and ``O(m k d²)`` elementwise work (``k = 3`` or ``6``
-residual rows); no host synchronisation and no data-dependent shape (finished slots are masked,
-a slot whose restart gave up loads the next restart in place). The batch is looked at on the
-host only every :attr:`Batching.compact_every` iterations (every iteration for a batch of at
-most :attr:`Batching.fill_batch` rows, where latency is what counts), to stop, to drop dead
-slots and to launch all remaining restarts at once when few rows remain.
+one batched ``d x d`` solve (LU, or ``LDLᵀ`` batch-last for large batches: ``_ldl.py``), a
+second one for the slots with a joint held on a bound, and ``O(m k d²)`` elementwise work
+(``k = 3`` or ``6`` residual rows); within an iteration no host synchronisation and no
+data-dependent shape (finished slots are masked).
+
+The restart schedule (:meth:`_Context.reschedule`, :meth:`_Context.top_up`) runs on the host
+between iterations: every iteration on the CPU, where an operator returns when its work is done
+and a look at the batch costs a few µs (less than one row of an iteration), else every
+:attr:`Batching.compact_every` iterations. It drops the dead slots once a few dozen have
+gathered, and gives every target still running ``max(parallel_restarts, fill_batch //
+running)`` slots, launching its next restarts in order: two per target while most targets
+run, then, as targets converge, the remaining hard ones side by side so that the batch keeps
+about ``fill_batch`` rows (an iteration costs a fixed ~1 ms plus ~5 µs a row: panda pose,
+float32, one thread). Once every restart is launched and at most 32 rows are live, a CPU
+``KBMapLayer`` finishes in numpy (:func:`_np_tail`: the same iterations at ~0.1-0.4 ms each).
+
+Measured (``scripts/bench_ik.py`` protocol, panda, 1000 pose targets, learned float32 model,
+16 restarts, one thread; A/B in one process against the schedule it replaced -- two slots
+per target reloading in place, checks every 4 iterations, all remaining restarts at once below
+256 live rows, the whole table evaluated in ``finish``): 0.75x the time (1.3x faster), the
+same success.
 """
 
 from __future__ import annotations

@@ -91,25 +91,29 @@ class Stopping:
 class Batching:
     """How :class:`~kbmap_torch.ik.DampedLeastSquaresIK` schedules its restarts in one batch.
 
-    Every running restart is one row (a *slot*) of a fixed-size batch; a slot whose restart
-    gives up loads its target's next restart in place and a finished slot is masked, so an
-    iteration has no data-dependent shapes and no host synchronisation. Only every
-    ``compact_every`` iterations the solver looks at the batch on the host: it stops when no
-    slot is live and drops dead slots when at most half are live (and at least 32 are dead:
-    below that an iteration costs the same with or without them).
+    Every running restart is one row (a *slot*) of the batch; within an iteration a finished
+    slot is masked, so an iteration has no data-dependent shapes and no host synchronisation.
+    Between iterations (every iteration on the CPU, where a look at the batch costs a few µs;
+    every ``compact_every`` iterations on other devices) the solver drops the dead slots once
+    a few dozen have gathered and launches the next restarts of the targets still running
+    (``ik/_dls.py``).
     """
 
     parallel_restarts: int = 2
-    """Restarts per target running at the same time (most targets converge from their first
-    restarts, so launching the others only when needed saves most of the work)."""
+    """Restarts per target running at the same time while many targets run (most targets
+    converge from their first restarts, so launching the others only when needed saves most
+    of the work)."""
     fill_batch: int = 768
-    """When fewer rows than this remain (or the whole problem has fewer), every remaining
-    restart of the targets still running is launched at once: an iteration on a few rows costs
-    its fixed overhead whatever its size."""
+    """The rows the targets still running share: each gets ``max(parallel_restarts,
+    fill_batch // running)`` slots (as far as its restarts last), so a problem of at most this
+    many rows runs every restart at once, and once few targets remain their restarts run side
+    by side (an iteration on a few rows costs its fixed overhead whatever its size; measured:
+    768 against 256 to 2048, panda and iiwa14 pose targets, other target draws than the
+    benchmark's)."""
     compact_every: int = 4
-    """Iterations between two host-side checks of a large batch (a batch of at most
-    ``fill_batch`` rows is checked every iteration: there a check costs less than the
-    iteration it may save)."""
+    """Iterations between two host-side reschedules on a device other than the CPU (there a
+    look at the batch waits for the device; on the CPU, and for a batch of at most
+    ``fill_batch`` rows, every iteration)."""
 
     seeds: int = 4096
     """The first restarts of each target without a warm start begin at the nearest of this many
