@@ -475,8 +475,11 @@ class IKResult:
         iterations: solver iterations run (the longest any problem ran, restarts included).
         q_all: ``(..., R, d)`` every restart's final value (a restart that was never started
             because another one of its target had converged keeps its initial value).
-        err_pos_all, err_rot_all: ``(..., R)`` their errors.
-        converged_all: ``(..., R)`` their convergence.
+        err_pos_all, err_rot_all: ``(..., R)`` their errors (of a restart that never ran:
+            those of its initial value, on the model, or on its TT twin when the iterations ran
+            on the twin -- then asked of the model too wherever the twin puts them within twice
+            the tolerances).
+        converged_all: ``(..., R)`` their convergence (on the model).
         linear_solve_failures: damped normal-equation solves that failed (non-zero ``info`` or
             a non-finite step; each counted as a rejected step with more damping; 0 for
             GradientIK).

@@ -385,7 +385,7 @@ def _np_tail(
     acceptance test, damping, stall and stopping rules and the same tolerances; the model by
     its numpy evaluator (``_small.py``'s :class:`_NpProblem`, as the small-problem route).
     Writes the slots' state back into ``s`` (``q``, ``live``) and ``failures``; returns the
-    iteration count. Tested against the torch loop (``tests/test_ik_tail.py``)."""
+    iteration count. Tested against the torch loop (``tests/test_ik_schedule.py``)."""
     dmp, stop = solver.damping, solver.stopping
     keep = s.live.nonzero()[:, 0]
     prob = _NpProblem(solver.model, ctx.task, ctx.lim)
@@ -491,7 +491,7 @@ def _damped_step(s: _Slots, ctx: _Context) -> tuple[Tensor, Tensor]:
         # re-solved for the other joints (clamping the full step stalls along the boundary).
         free = lim.free(s.q, dq)
         if s.q.device.type == "cpu":
-            # Only the slots with a held joint (a few in ten): with nothing held the system
+            # Only the slots with a held joint: with nothing held the system
             # and the answer are the same. On the CPU the row selection costs no device wait.
             rows = (free < 1).any(-1).nonzero()[:, 0]
             if rows.numel():
