@@ -120,11 +120,11 @@ def restart_outputs(
         q = initial_configs(lim, n, big_r, solver.seed, None, (n,)).reshape(n * big_r, -1)
         with torch.no_grad():
             f = torch.cat([model.forward(c) for c in q.split(_CHUNK * 16)])
-        rot = exact_rotation(f[:, 3:12].reshape(-1, 3, 3)) if f.shape[1] == 12 else None
+        r_f = exact_rotation(f[:, 3:12].reshape(-1, 3, 3)) if f.shape[1] == 12 else None
         hit = (
             key,
             f[:, :3].reshape(n, big_r, 3),
-            rot.reshape(n, big_r, 3, 3) if rot is not None else None,
+            r_f.reshape(n, big_r, 3, 3) if r_f is not None else None,
         )
         solver._uniform_outputs = hit
     pos_t, rot_t = hit[1], hit[2]
