@@ -16,7 +16,7 @@ LINT_PATHS := $(wildcard kbmap_torch tests scripts examples docs/_hooks)
 $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): pyproject.toml | $(VENV)/bin/python
+$(STAMP): pyproject.toml kbmap_torch/_ext/_rls_kernel.c | $(VENV)/bin/python
 	$(PY) -m pip install --quiet --disable-pip-version-check "$(TORCH)"
 	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test,plot,progress,robots,docs,wheel]"
 	@rm -f $(VENV)/.installed-*

@@ -50,6 +50,7 @@ from .io import save_model as save_model
 from .layer import KBMapLayer as KBMapLayer
 from .layer import parse_joint_types as parse_joint_types
 from .online import RecursiveLeastSquares as RecursiveLeastSquares
+from .online import compiled_step_available as compiled_step_available
 from .online import minibatch_nlms as minibatch_nlms
 from .online import nlms_update as nlms_update
 from .pose import features_to_pose as features_to_pose
@@ -82,6 +83,7 @@ __all__ = [
     "__version__",
     "check_model_for_robot",
     "calibrate",
+    "compiled_step_available",
     "differentiable_ik",
     "error_stats",
     "evaluate_on_data",

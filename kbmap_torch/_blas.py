@@ -32,7 +32,15 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["available", "blas_threads", "mirror_upper", "symv_upper", "symv_upper_fn", "syrk_upper"]
+__all__ = [
+    "available",
+    "blas_threads",
+    "capsules",
+    "mirror_upper",
+    "symv_upper",
+    "symv_upper_fn",
+    "syrk_upper",
+]
 
 
 @functools.lru_cache(maxsize=1)
@@ -65,6 +73,22 @@ def _backend() -> tuple[Any, list[tuple[Any, Any]]] | None:
 def available() -> bool:
     """Whether the symmetric kernels can run (SciPy's BLAS and threadpoolctl import)."""
     return _backend() is not None
+
+
+def capsules(*names: str) -> tuple[Any, ...] | None:
+    """The C entry points of the same BLAS as PyCapsules (``scipy.linalg.cython_blas``), for
+    compiled code that calls it directly (the RLS step, ``kbmap_torch/_ext/_rls_kernel.c``); ``None``
+    if SciPy's BLAS is unavailable or lacks one of ``names``."""
+    if _backend() is None:
+        return None
+    try:
+        from scipy.linalg import cython_blas
+    except ImportError:  # pragma: no cover - part of every SciPy that has scipy.linalg.blas
+        return None
+    table = getattr(cython_blas, "__pyx_capi__", {})
+    if not all(n in table for n in names):  # pragma: no cover
+        return None
+    return tuple(table[n] for n in names)
 
 
 class blas_threads:

@@ -59,24 +59,38 @@ from ._batch import (
 if TYPE_CHECKING:  # pragma: no cover
     from .layer import KBMapLayer
 
+try:  # the compiled single-sample step (an optional C extension, built at install when a C
+    # compiler is there; else the same step runs in numpy)
+    from ._ext import _rls_kernel
+except ImportError:  # pragma: no cover - exercised by the wheel-less fallback tests via a flag
+    _rls_kernel = None  # type: ignore[assignment]
+
 try:  # bumps a tensor's autograd version counter as an in-place op does (torch >= 2.1)
     from torch.autograd.graph import increment_version as _increment_version
 except ImportError:  # pragma: no cover - older torch: the copy_ write-back
     _increment_version = None  # type: ignore[assignment]
 
-__all__ = ["RecursiveLeastSquares", "minibatch_nlms", "nlms_update"]
+__all__ = ["RecursiveLeastSquares", "compiled_step_available", "minibatch_nlms", "nlms_update"]
 
 F64 = torch.float64
 _CPU = torch.device("cpu")
 _ALPHA_MAX = 1e150
 # Feature rows computed at once: (rows x N) float64 entries per chunk (2^22 -> 32 MiB).
 _CHUNK_ENTRIES = 1 << 22
-# Recompute trace(P) = ||S||_F² exactly every this many updates (the O(N) recurrence drifts).
+# Recompute trace(P) exactly every this many updates (the O(N) recurrence drifts; the covariance
+# form also takes the exact O(N) trace at every fold, the square-root form's costs O(N²)).
 _TRACE_REFRESH = 4096
 # Rank-1 downdates of P kept pending before one GEMM folds them in (see `_step`).
 _PENDING = 32
 # The stored covariance is re-symmetrised every this many folds (and whenever it is read).
 _SYMMETRIZE_EVERY = 8
+
+
+def compiled_step_available() -> bool:
+    """Whether :class:`RecursiveLeastSquares` can run its compiled single-sample step (the C
+    extension ``kbmap_torch._rls_kernel`` was built at install and SciPy's BLAS is usable). If
+    not, the same step runs in numpy, ~2x slower at 6 joints."""
+    return _rls_kernel is not None and _blas.capsules("dsymv", "dgemv") is not None
 
 
 # --------------------------------------------------------------------------- input handling
@@ -291,6 +305,7 @@ class _FeatureRow:
         # BLAS call, so no thread pool either).
         m = self._layer.basis_matrix.numpy()
         self._m0, self._m1, self._m2 = m[:, 0].copy(), m[:, 1].copy(), m[:, 2].copy()
+        self.basis_np = np.ascontiguousarray(m, dtype=np.float64)  # (3, 3): the compiled step's
 
     def __call__(self, theta: Tensor) -> Tensor:
         """``theta (d,)`` float64 -> ``(N,)``."""
@@ -380,7 +395,7 @@ class RecursiveLeastSquares:
     covariance grow as ``λ^{-n}`` (estimator wind-up; a locally sampled 6-DoF map has many such
     directions). To keep long runs bounded, ``P`` is scaled down whenever ``trace(P)`` would
     exceed ``max_covariance_trace`` (the constant-trace safeguard); ``trace(P)`` is tracked in
-    O(N) per update. The default cap is the prior's trace ``N / δ``: forgetting never makes the
+    O(N) per update (a recurrence, re-read exactly from ``P`` at every fold). The default cap is the prior's trace ``N / δ``: forgetting never makes the
     learner more uncertain overall than it started. One update multiplies the trace by about
     ``1/λ`` and removes about ``1/δ``, so the default cap binds at once when ``N (1 - λ) > 1``
     (e.g. every ``λ < 0.9986`` for a 6-DoF map): the learner then tracks, but is no longer the
@@ -445,6 +460,7 @@ class RecursiveLeastSquares:
         self.max_covariance_trace = math.inf
         self._force_sqrt_form = False
         self._force_torch_mv = False  # tests / the benchmark: the torch route on demand
+        self._force_numpy_step = False  # tests / the benchmark: the numpy step, not the C one
         self.reset(prior_strength, max_covariance_trace)
 
     def reset(
@@ -490,6 +506,18 @@ class RecursiveLeastSquares:
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
         self._wb: tuple[Tensor, int, np.ndarray] | None = None
         self._cache_write_back()
+        # The compiled step (`_rls_kernel`) on views of these same buffers: the covariance form
+        # on the symmetric route only (the square-root form and the torch.mv route stay Python).
+        self._kernel: Any = None
+        self._kernel_mod = _rls_kernel
+        caps = _blas.capsules("dsymv", "dgemv") if self._symv else None
+        if caps is not None and _rls_kernel is not None and not self._force_numpy_step:
+            self._wn = np.empty(n)  # the feature row (the kernel writes it, or it is copied in)
+            basis = self._feat.basis_np if self._feat._all_revolute else None
+            self._kernel = _rls_kernel.Stepper(
+                self._mn, self._un, self._netn, self._en, self._gn, self._wn, basis,
+                self.forgetting, *caps,
+            )  # fmt: skip
         if self._sqrt_form:
             self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
@@ -564,6 +592,11 @@ class RecursiveLeastSquares:
         else:
             p.mul_(sig)
         self._sigma, self._pending = 1.0, 0
+        if self._track_trace and not self._sqrt_form:
+            # After a fold P = P_b: its exact trace costs O(N). The recurrence between folds
+            # cancels badly when one sample removes most of the trace (a wound-up direction
+            # excited at last): measured 25% off after 3000 updates without this.
+            self._trace = float(np.trace(self._mn))
         if not (self._sqrt_form or self._symv):
             self._folds += 1
             if symmetrize or self._folds % _SYMMETRIZE_EVERY == 0:
@@ -626,17 +659,51 @@ class RecursiveLeastSquares:
             )
         tn = theta.to(dtype=F64, device=_CPU).numpy()
         pn = target.to(dtype=F64, device=_CPU).numpy()
+        feat = self._feat
+        # (an instance-level `_step`, the tests' and benchmark's literal reference, takes all)
+        if self._kernel is not None and "_step" not in self.__dict__:
+            self._step_kernel(tn, pn)  # checks finiteness itself
+            return torch.from_numpy(self._en.copy())
         # numpy: ~1 µs per check where two torch reductions and a host read-back cost ~10 µs
         if not (np.isfinite(tn).all() and np.isfinite(pn).all()):
             raise ValueError("theta/target: contain NaN/inf values")
-        feat = self._feat
-        # (an instance-level `_step`, the tests' and benchmark's literal reference, takes all)
         if self._sqrt_form or not feat._all_revolute or "_step" in self.__dict__:
             self._step(feat(torch.from_numpy(tn)), torch.from_numpy(pn))
         else:
             self._step_cov(feat.row_np(tn), pn, None)
         self._write_back_fast()
         return torch.from_numpy(self._en.copy())
+
+    def _step_kernel(self, tn: np.ndarray, pn: np.ndarray) -> None:
+        """The covariance-form step of :meth:`_step_cov` in one compiled call: feature row,
+        ``g = P w``, the checks, the net update, the new pending row and (on a cached CPU
+        float64 parameter, as :meth:`_write_back_fast`) the write-back; then the trace cap and
+        the bookkeeping here. Nothing changes if it raises."""
+        wb = self._wb
+        param = self.model._parameters.get("control_net")
+        # the parameter's memory if it is still the cached one (as in `_write_back_fast`)
+        view = None
+        if wb is not None and param is wb[0] and param.data_ptr() == wb[1] and param.dtype is F64:
+            view = wb[2]
+        sig, kernel = self._sigma, self._kernel
+        with self._threads:
+            if self._feat._all_revolute:
+                st, alpha, wpw, gg = kernel.step(tn, pn, self._pending, sig, view)
+            else:
+                np.copyto(self._wn, self._feat(torch.from_numpy(tn)).numpy())
+                st, alpha, wpw, gg = kernel.step_row(pn, self._pending, sig, view)
+        if st:  # ST_OK is 0; the codes of the module that built the kernel
+            k = self._kernel_mod
+            if st in (k.ST_THETA, k.ST_TARGET):
+                raise ValueError("theta/target: contain NaN/inf values")
+            self._check_alpha(alpha, wpw)  # raises: the kernel applies the same two tests
+            raise AssertionError(f"_rls_kernel: unknown status {st}")  # pragma: no cover
+        self._end_step(sig * self._scale_trace(alpha, gg))
+        if view is not None and wb is not None:
+            _increment_version(wb[0])
+        else:
+            _write_back(self.model, self._net_t)
+            self._cache_write_back()
 
     def _write_back_fast(self) -> None:
         """:func:`_write_back` for the single-sample path: a CPU float64 net is written through
@@ -675,36 +742,46 @@ class RecursiveLeastSquares:
 
         ``scale`` multiplies ``P - g gᵀ / α`` (``1/λ``, times the cap factor).
         """
-        lam = self.forgetting
-        alpha = lam + wpw
-        # α = λ + wᵀPw; past ~1e150 the next products overflow to inf/NaN, and the learner's
-        # predictions mean nothing long before: refuse while the state is finite. wᵀPw < 0
-        # (beyond round-off) means P lost definiteness: refuse too.
-        if not (alpha < _ALPHA_MAX):
-            raise FloatingPointError(
-                "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
-                "set max_covariance_trace or call reset()"
-            )
-        if not wpw >= -1e-12 * (lam + abs(wpw)):
-            raise FloatingPointError(
-                f"RecursiveLeastSquares: the covariance lost definiteness (wᵀPw = {wpw:.3g}); "
-                "call reset()"
-            )
+        alpha = self.forgetting + wpw
+        self._check_alpha(alpha, wpw)
         # The O(out N) work in numpy on views of the same memory (a torch call's dispatch is
         # several times the arithmetic at this size); sizes stay below OpenBLAS's threading
         # threshold for position models, and none of it allocates more than an (out, N) temporary.
         e, net = self._en, self._netn
         np.subtract(np.dot(net, wn, out=e), pn, out=e)  # a-priori e = Gᵀ w - p
         net -= np.multiply.outer(e * (1.0 / alpha), gn)  # G <- G - g eᵀ / α
+        return alpha, self._scale_trace(alpha, float(np.dot(gn, gn)) if self._track_trace else 0.0)
+
+    def _check_alpha(self, alpha: float, wpw: float) -> None:
+        """Refuse a step whose ``α = λ + wᵀPw`` is unusable (the compiled step, `_rls_kernel.c`,
+        applies the same two tests)."""
+        # Past ~1e150 the next products overflow to inf/NaN, and the learner's predictions mean
+        # nothing long before: refuse while the state is finite. wᵀPw < 0 (beyond round-off)
+        # means P lost definiteness: refuse too.
+        if not (alpha < _ALPHA_MAX):
+            raise FloatingPointError(
+                "RecursiveLeastSquares: the covariance overflowed (forgetting wind-up?); "
+                "set max_covariance_trace or call reset()"
+            )
+        if not wpw >= -1e-12 * (self.forgetting + abs(wpw)):
+            raise FloatingPointError(
+                f"RecursiveLeastSquares: the covariance lost definiteness (wᵀPw = {wpw:.3g}); "
+                "call reset()"
+            )
+
+    def _scale_trace(self, alpha: float, gg: float) -> float:
+        """The factor on ``P - g gᵀ / α`` (``1/λ``, times the cap factor); ``gg = |g|²``
+        (read only when the trace is tracked), and the tracked trace updated."""
+        lam = self.forgetting
         scale = 1.0 / lam
         if self._track_trace:
             # trace(P_new) = (trace(P) - |g|²/α) / λ; scale P down if it would exceed the cap.
-            tr = (self._trace - float(np.dot(gn, gn)) / alpha) / lam
+            tr = (self._trace - gg / alpha) / lam
             if tr > self.max_covariance_trace:
                 scale *= self.max_covariance_trace / tr
                 tr = self.max_covariance_trace
             self._trace = tr
-        return alpha, scale
+        return scale
 
     def _step(self, w: Tensor, p: Tensor) -> None:
         """One update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc).

@@ -3,10 +3,11 @@
 
 Usage: python scripts/bench_online.py [--quick] [--threads 1 2] [--json PATH]
 
-Part 0 times the RLS single-sample update (covariance form, one read pass over P per sample)
-against the square-root (Potter) form of the same recursion, the previous implementation (two
-passes over S; the learner still runs it for λ < 1 without a covariance cap), and its literal
-step, interleaved sample by sample in this process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
+Part 0 times the RLS single-sample update (covariance form, one read pass over P per sample, the
+compiled step when built) against the same step in numpy, the same form on torch.mv, the
+square-root (Potter) form of the same recursion (two passes over S; the learner still runs it
+for λ < 1 without a covariance cap), and its literal step, interleaved sample by sample in this
+process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
 2187), every update timed on its own (median, p90, max over many updates), for each requested
 torch thread count. Part 2 runs the paper's Fig. 14 protocol (tool change a_6 200 -> 400 mm,
 σ = 2° joint noise on the training angles, noise-free test set from Θ_in(δ)); errors in mm.
@@ -29,16 +30,20 @@ from kbmap_torch.online import RecursiveLeastSquares
 
 def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
     """Median ms of ``update(theta (d,), p (3,))``: the covariance form (upper triangle, BLAS
-    ``dsymv``) vs the same form on ``torch.mv`` over all of ``P`` (the previous default) vs the
-    Potter square-root form vs the literal Potter step."""
+    ``dsymv``; the compiled step, ``kbmap_torch/_ext/_rls_kernel.c``, when built) vs the same
+    step in numpy (the previous default) vs the same form on ``torch.mv`` over all of ``P`` vs
+    the Potter square-root form vs the literal Potter step."""
     gen = torch.Generator().manual_seed(n_joints)
     theta = (
         torch.rand(warmup + n_updates, n_joints, generator=gen, dtype=torch.float64) - 0.5
     ) * 1.5
     target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
     learners = {}
-    for name in ("fast", "torch_mv", "potter", "literal"):
+    for name in ("fast", "numpy", "torch_mv", "potter", "literal"):
         rls = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
+        if name == "numpy":
+            rls._force_numpy_step = True  # the same step in numpy (the previous default)
+            rls.reset()
         if name == "torch_mv":
             rls._force_torch_mv = True  # the covariance form on torch.mv (the previous default)
             rls.reset()
@@ -57,7 +62,7 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
                 times[name].append(time.perf_counter() - t0)
     diff = max(
         float((learners["fast"].control_net - learners[k].control_net).abs().max())
-        for k in ("torch_mv", "potter", "literal")
+        for k in ("numpy", "torch_mv", "potter", "literal")
     )
     return {
         "n_joints": n_joints,
@@ -66,6 +71,9 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
         "median_ms": statistics.median(times["fast"]) * 1e3,
         "mean_ms": statistics.fmean(times["fast"]) * 1e3,
         "symmetric_kernel": bool(learners["fast"]._symv),
+        "compiled_step": learners["fast"]._kernel is not None,
+        "numpy_median_ms": statistics.median(times["numpy"]) * 1e3,
+        "numpy_mean_ms": statistics.fmean(times["numpy"]) * 1e3,
         "torch_mv_median_ms": statistics.median(times["torch_mv"]) * 1e3,
         "torch_mv_mean_ms": statistics.fmean(times["torch_mv"]) * 1e3,
         "potter_median_ms": statistics.median(times["potter"]) * 1e3,
@@ -96,13 +104,15 @@ def main(argv: list[str] | None = None) -> None:
     if hasattr(os, "getloadavg"):  # shared machines: the load explains slow absolute figures
         print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print(
-        "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv) vs the "
-        "same on torch.mv over all of P (previous default) vs Potter vs literal Potter step "
-        "(1 thread, interleaved sample by sample) =="
+        "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv), "
+        "compiled step, vs the same step in numpy (previous default) vs the same form on "
+        "torch.mv over all of P vs Potter vs literal Potter step (1 thread, interleaved sample "
+        "by sample) =="
     )
     print(
-        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'torch.mv ms':>11} "
-        f"{'mean':>7} {'vs mv':>6} {'Potter ms':>10} {'literal ms':>11} {'max |ΔG|':>9}"
+        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'numpy ms':>9} "
+        f"{'mean':>7} {'vs np':>6} {'torch.mv ms':>11} {'mean':>7} {'vs mv':>6} "
+        f"{'Potter ms':>10} {'literal ms':>11} {'max |ΔG|':>9}"
     )
     torch.set_num_threads(1)
     versus = []
@@ -113,12 +123,16 @@ def main(argv: list[str] | None = None) -> None:
         versus.append(r)
         print(
             f"{d:>2} {r['num_control_points']:>5} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
-            f"{r['mean_ms']:>8.3f} {r['torch_mv_median_ms']:>11.3f} {r['torch_mv_mean_ms']:>7.3f} "
+            f"{r['mean_ms']:>8.3f} {r['numpy_median_ms']:>9.3f} {r['numpy_mean_ms']:>7.3f} "
+            f"{r['numpy_median_ms'] / r['median_ms']:>6.2f} "
+            f"{r['torch_mv_median_ms']:>11.3f} {r['torch_mv_mean_ms']:>7.3f} "
             f"{r['torch_mv_median_ms'] / r['median_ms']:>6.2f} {r['potter_median_ms']:>10.3f} "
             f"{r['literal_median_ms']:>11.3f} {r['max_net_difference']:>9.1e}"
         )
         if not r["symmetric_kernel"]:
             print("   (SciPy's BLAS / threadpoolctl unavailable: the first column is torch.mv too)")
+        elif not r["compiled_step"]:
+            print("   (the compiled step is not built: the first column is the numpy step too)")
     torch.set_num_threads(default_threads)
     print("== single-sample update time (float64 position model) ==")
     print(

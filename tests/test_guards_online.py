@@ -136,7 +136,7 @@ def test_bad_input_names_the_argument() -> None:
 
 def test_rls_trace_is_recomputed_exactly_every_4096_updates() -> None:
     # The O(N) trace recurrence drifts; every _TRACE_REFRESH = 4096 updates trace(P) is
-    # recomputed from S (mutation scan: only the deselected 10^5-update test reached this).
+    # recomputed (from S in the square-root form) (mutation scan: only the deselected 10^5-update test reached this).
     # Here the tracked trace is corrupted on purpose after the first update: it must stay
     # wrong through update 4095 and be exact again at update 4096.
     from kbmap_torch import online
@@ -149,6 +149,10 @@ def test_rls_trace_is_recomputed_exactly_every_4096_updates() -> None:
     rls = RecursiveLeastSquares(
         model, forgetting=0.999, prior_strength=1.0, max_covariance_trace=1e9
     )
+    # the square-root form (the covariance form also re-reads the trace at every fold:
+    # test_rls_kernel.py)
+    rls._force_sqrt_form = True
+    rls.reset(1.0, 1e9)
     rls.update(theta[0], target[0])
     rls._trace *= 1.5
 

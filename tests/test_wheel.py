@@ -3,7 +3,8 @@
 1. ``python -m build`` the sdist, and the wheel *from the sdist* (so a file missing from the
    sdist fails here too);
 2. ``twine check --strict`` both, ``check-wheel-contents`` the wheel; the wheel carries the
-   URDFs, the data set with its licence, ``py.typed`` and the project's ``LICENSE``;
+   URDFs, the data set with its licence, ``py.typed``, the project's ``LICENSE`` and the compiled
+   RLS step (a platform wheel; the sdist carries its C source);
 3. a fresh virtual environment in a temporary directory (outside the checkout), torch
    installed into it as ``make`` installs it (``$KBMAP_WHEEL_TORCH``, which the Makefile sets
    from its ``TORCH`` variable; default: this interpreter's torch version), then the wheel;
@@ -69,8 +70,12 @@ def test_dist_contents(dist: dict[str, Path]) -> None:
     import kbmap_torch
 
     version = kbmap_torch.__version__
-    assert dist["wheel"].name.startswith(f"kbmap_torch-{version}-py3-none-any")
+    # a platform wheel: it carries the compiled RLS step (kbmap_torch/_ext/_rls_kernel.c)
+    tag = sys.implementation.cache_tag.replace("cpython-", "cp")
+    assert dist["wheel"].name.startswith(f"kbmap_torch-{version}-{tag}-{tag}-")
     names = set(zipfile.ZipFile(dist["wheel"]).namelist())
+    assert [n for n in names if n.startswith("kbmap_torch/_ext/_rls_kernel.") and n.endswith(".so")]
+    assert "kbmap_torch/_ext/_rls_kernel.pyi" in names
     for shipped in (
         "kbmap_torch/py.typed",
         "kbmap_torch/robots/data/ur5.urdf",
@@ -85,7 +90,7 @@ def test_dist_contents(dist: dict[str, Path]) -> None:
     assert b"License-Expression: Apache-2.0" in metadata
     assert b"Classifier: Typing :: Typed" in metadata
     members = {m.split("/", 1)[1] for m in tarfile.open(dist["sdist"]).getnames() if "/" in m}
-    for f in ("LICENSE", "CHANGELOG.md", "CITATION.cff", "mkdocs.yml", "tests/test_docs.py"):
+    for f in ("LICENSE", "CHANGELOG.md", "CITATION.cff", "mkdocs.yml", "tests/test_docs.py", "kbmap_torch/_ext/_rls_kernel.c"):  # fmt: skip
         assert f in members, f"the sdist lacks {f}"
 
 
@@ -100,8 +105,10 @@ def test_installed_wheel_runs_outside_the_checkout(dist: dict[str, Path], tmp_pa
 
     work = tmp_path / "work"
     work.mkdir()
-    where = _run([py, "-c", "import kbmap_torch; print(kbmap_torch.__file__)"], work)
-    installed = Path(where.stdout.strip()).resolve()
+    where = _run([py, "-c", "import kbmap_torch as k; print(k.compiled_step_available()); print(k.__file__)"], work)  # fmt: skip
+    compiled, path = where.stdout.split()
+    assert compiled == "True"  # the wheel's compiled RLS step imports outside the checkout
+    installed = Path(path).resolve()
     assert installed.is_relative_to(venv.resolve()), installed
     assert not installed.is_relative_to(ROOT)
 
