@@ -395,17 +395,21 @@ class RecursiveLeastSquares:
     covariance grow as ``λ^{-n}`` (estimator wind-up; a locally sampled 6-DoF map has many such
     directions). To keep long runs bounded, ``P`` is scaled down whenever ``trace(P)`` would
     exceed ``max_covariance_trace`` (the constant-trace safeguard); ``trace(P)`` is tracked in
-    O(N) per update (a recurrence, re-read exactly from ``P`` at every fold). The default cap is the prior's trace ``N / δ``: forgetting never makes the
-    learner more uncertain overall than it started. One update multiplies the trace by about
+    O(N) per update (a recurrence, re-read exactly from ``P`` at every fold). The default cap is
+    the prior's trace ``N / δ``: forgetting never makes the learner more uncertain overall than it started. One update multiplies the trace by about
     ``1/λ`` and removes about ``1/δ``, so the default cap binds at once when ``N (1 - λ) > 1``
     (e.g. every ``λ < 0.9986`` for a 6-DoF map): the learner then tracks, but is no longer the
     exponentially weighted batch fit. With ``λ = 1`` the trace only decreases and the cap never
     acts.
 
     Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
-    validation, computes one feature row from cached float64 constants, works on numpy views of
-    its buffers and writes a CPU float64 model's net through a numpy view of the parameter
-    (autograd's version counter bumped as ``copy_`` would); the pass over ``P`` dominates
+    validation and runs the covariance-form step as one compiled call (``kbmap_torch/_ext/
+    _rls_kernel.c``: the feature row from cached float64 constants, ``P w``, the checks, the net
+    update, the new pending row, and the write-back of a CPU float64 model's net into the
+    parameter's memory, autograd's version counter bumped as ``copy_`` would). Without the
+    extension (:func:`compiled_step_available`) the same step runs on numpy views of the same
+    buffers, ~2x slower at 6 joints (its ~70 small numpy calls run with the caches cold from
+    the pass over ``P``). Either way the pass over ``P`` dominates
     (``N = 729``: 2.1 MB for the triangle, about the 2 MB L2 of a core; ``N = 2187``: 19 MB,
     memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
     prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads competing
