@@ -379,8 +379,7 @@ def test_evaluate_file_reads_the_columns_of_the_metadata_or_the_arguments(tmp_pa
     assert abs(expect - 2.0) > 1.0
 
 
-# with no candidate to draw, matplotlib warns that the legend is empty (the figure still comes)
-@pytest.mark.filterwarnings("ignore:No artists with labels found")
+@pytest.mark.filterwarnings("error:No artists with labels found")  # no empty legend
 def test_plot_calibration_errors_draws_registration_and_the_chosen_model(tmp_path, monkeypatch):
     pytest.importorskip("matplotlib")
     import matplotlib.figure
@@ -433,7 +432,9 @@ def test_plot_calibration_errors_draws_registration_and_the_chosen_model(tmp_pat
     saved.clear()
     cands[0] = cand("registration", (1.0,), 1.0, note="skipped: too few samples")
     plot_calibration_errors(_calibration(candidates=cands), out)
-    assert saved[0][0].axes[0].get_lines() == []
+    (ax,) = saved[0][0].axes
+    assert ax.get_lines() == [] and ax.get_legend() is None  # a note instead
+    assert [t.get_text() for t in ax.texts] == ["no per-sample held-out errors in this calibration"]
 
 
 # ----------------------------------------------------------------------------- frames.py helpers

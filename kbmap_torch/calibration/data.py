@@ -188,7 +188,11 @@ def plot_calibration_errors(cal: Calibration, path: str | os.PathLike[str]) -> N
         xlabel="sample",
         ylabel="mm",
     )
-    ax.legend()
+    if ax.lines:
+        ax.legend()
+    else:  # no candidate kept per-sample held-out errors: say so instead of an empty legend
+        ax.text(0.5, 0.5, "no per-sample held-out errors in this calibration", ha="center",
+                va="center", transform=ax.transAxes)  # fmt: skip
     fig.tight_layout()
     fig.savefig(str(path), dpi=120)
     plt.close(fig)
