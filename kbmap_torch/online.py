@@ -735,6 +735,7 @@ class RecursiveLeastSquares:
             and param.device == _CPU
             and param.dtype == F64
             and param.layout == torch.strided
+            and param.is_contiguous()  # (the compiled step writes it as a C array)
             and _increment_version is not None
         ):
             self._wb = (param, param.data_ptr(), param.detach().numpy())

@@ -161,6 +161,17 @@ def test_the_tracked_trace_is_exact_at_every_fold() -> None:
     assert rls._trace == pytest.approx(float(rls.covariance.trace()), rel=1e-12)
 
 
+def test_a_non_contiguous_net_is_written_back_too() -> None:
+    model = KBMapLayer("RRR", 3, dtype=F64)
+    model.control_net = torch.nn.Parameter(torch.zeros(3, 27, dtype=F64).T)  # (27, 3) strided
+    rls = RecursiveLeastSquares(model, prior_strength=1e-2)
+    assert rls._wb is None  # the general write-back, not the kernel's
+    theta = box(5, 3, 1.0, gen(16))
+    for j in range(5):
+        rls.update(theta[j], torch.ones(3, dtype=F64))
+    torch.testing.assert_close(model.control_net.detach(), rls.control_net, rtol=0, atol=0)
+
+
 def test_without_the_extension_the_numpy_step_runs(monkeypatch: pytest.MonkeyPatch) -> None:
     theta = box(40, 3, 1.0, gen(14))
     target = torch.randn(40, 3, generator=gen(15), dtype=F64)
