@@ -107,9 +107,9 @@ class Batching:
     """The rows the targets still running share: each gets ``max(parallel_restarts,
     fill_batch // running)`` slots (as far as its restarts last), so a problem of at most this
     many rows runs every restart at once, and once few targets remain their restarts run side
-    by side (an iteration on a few rows costs its fixed overhead whatever its size; measured:
-    768 against 256 to 2048, panda and iiwa14 pose targets, other target draws than the
-    benchmark's)."""
+    by side (an iteration on a few rows costs its fixed overhead whatever its size). Measured
+    (1000 pose targets, float32, one thread, two target draws): on panda 768 took 3-10 % less
+    time than 256, 512, 1024 or 1536; on iiwa14 512 to 1024 were the same."""
     compact_every: int = 4
     """Iterations between two host-side reschedules on a device other than the CPU (there a
     look at the batch waits for the device; on the CPU, and for a batch of at most
