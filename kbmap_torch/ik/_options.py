@@ -108,8 +108,9 @@ class Batching:
     fill_batch // running)`` slots (as far as its restarts last), so a problem of at most this
     many rows runs every restart at once, and once few targets remain their restarts run side
     by side (an iteration on a few rows costs its fixed overhead whatever its size). Measured
-    (1000 pose targets, float32, one thread, two target draws): on panda 768 took 3-10 % less
-    time than 256, 512, 1024 or 1536; on iiwa14 512 to 1024 were the same."""
+    (1000 pose targets, float32, one thread): on panda 768 took ~7 % less time than 1024 on
+    two target draws and ~6 % less than 256 (512 and 1536 within the noise); on iiwa14 512 to
+    1024 were the same."""
     compact_every: int = 4
     """Iterations between two host-side reschedules on a device other than the CPU (there a
     look at the batch waits for the device; on the CPU, and for a batch of at most
