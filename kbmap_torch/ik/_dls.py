@@ -24,8 +24,8 @@ float32, one thread). Once every restart is launched and at most 32 rows are liv
 Measured (``scripts/bench_ik.py`` protocol, panda, 1000 pose targets, learned float32 model,
 16 restarts, one thread; A/B in one process against the schedule it replaced -- two slots
 per target reloading in place, checks every 4 iterations, all remaining restarts at once below
-256 live rows, the whole table evaluated in ``finish``): 0.75x the time (1.3x faster), the
-same success.
+256 live rows, the whole table evaluated in ``finish``): 0.69-0.78x the time over three
+restart seeds, the same success per seed; iiwa14 0.72x, position targets 0.72-0.75x.
 """
 
 from __future__ import annotations
