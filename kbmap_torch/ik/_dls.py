@@ -56,7 +56,7 @@ from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._seeds import restart_outputs, seed_restarts
-from ._small import _NpProblem, _numpy_route, _solve_batched, run_small, solve_small_lean
+from ._small import _np_damped_step, _NpProblem, _numpy_route, run_small, solve_small_lean
 from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
@@ -405,28 +405,10 @@ def _np_tail(
     rows = np.arange(m)  # the rows still in the arrays, as rows of q_out
     q_out = q.copy()
     hits = np.zeros(uniq.shape[0], dtype=bool)
-    w = prob.w
-    diag_i = np.arange(d)
     fails = 0
     with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch
         while loops < max_loops:
-            jw = je * w[:, None]
-            h = je.swapaxes(-1, -2) @ jw  # JᵀWJ
-            g = (jw.swapaxes(-1, -2) @ e[:, :, None])[:, :, 0]  # JᵀWe
-            diag = h[:, diag_i, diag_i]
-            floor = ctx.floor + ctx.rel_floor * diag.max(axis=-1, keepdims=True)
-            h[:, diag_i, diag_i] += lam[:, None] * diag + floor
-            dq, bad = _solve_batched(h, g)
-            if prob.bounded:
-                held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
-                if held.any():  # (with nothing held the re-solve is the same system)
-                    free = (~held).astype(dt)
-                    h_r = h * (free[:, :, None] * free[:, None, :])
-                    h_r[:, diag_i, diag_i] += 1.0 - free
-                    sol_r, bad_r = _solve_batched(h_r, g * free)
-                    bad |= bad_r
-                    dq = sol_r * free
-            ok = ~bad & np.isfinite(dq).all(axis=-1)
+            dq, ok = _np_damped_step(prob, q, e, je, lam, ctx.floor, ctx.rel_floor)
             fails += int((~ok & live).sum())
             dq = np.where(ok[:, None], dq, 0.0).astype(dt)
             q_try = prob.project(q + dq)

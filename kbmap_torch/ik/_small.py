@@ -524,6 +524,37 @@ def _solve_batched(h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return sol, ~np.isfinite(sol).all(axis=-1)
 
 
+def _np_damped_step(
+    prob: _NpProblem, q: np.ndarray, e: np.ndarray, je: np.ndarray, lam: np.ndarray,
+    floor: float, rel_floor: float,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The damped step of ``_dls._damped_step`` in numpy: ``(dq (m, d), ok (m,))`` for rows
+    ``q (m, d)`` with residuals ``e (m, k)``, Jacobians ``je (m, k, d)`` and damping ``lam
+    (m,)`` (``JᵀWJ + λ diag + floor`` solved, then re-solved with the held joints fixed where a
+    joint sits on a bound and the step pushes out); ``ok`` False where a solve failed (``dq``
+    there is not usable). Shared by the small-problem loop and the large loop's numpy tail."""
+    d = q.shape[1]
+    diag_i = np.arange(d)
+    jw = je * prob.w[:, None]
+    h = je.swapaxes(-1, -2) @ jw  # JᵀWJ
+    g = (jw.swapaxes(-1, -2) @ e[:, :, None])[:, :, 0]  # JᵀWe
+    diag = h[:, diag_i, diag_i]
+    h[:, diag_i, diag_i] += lam[:, None] * diag + (
+        floor + rel_floor * diag.max(axis=-1, keepdims=True)
+    )
+    dq, bad = _solve_batched(h, g)
+    if prob.bounded:
+        held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
+        if held.any():  # (with nothing held the re-solve is the same system)
+            free = (~held).astype(q.dtype)
+            h_r = h * (free[:, :, None] * free[:, None, :])
+            h_r[:, diag_i, diag_i] += 1.0 - free
+            sol_r, bad_r = _solve_batched(h_r, g * free)
+            bad |= bad_r
+            dq = sol_r * free
+    return dq, ~bad & np.isfinite(dq).all(axis=-1)
+
+
 def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
     """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
     the restart table (:func:`restart_table`: the values of
@@ -1001,8 +1032,6 @@ def _np_lean(
     t_n = m // per
     pose = rot is not None
     rel_floor, lam_min = dmp.floors(np.finfo(prob.dtype).eps)
-    wcol = prob.w[:, None]
-    diag_i = np.arange(d)
     with np.errstate(all="ignore"):  # NaN / inf are handled by the masks, as in torch
         e, je, ep, er, cost = prob.terms(q, y, rot)
         live = cost < math.inf  # a non-finite start gives up at once (NaN compares False)
@@ -1033,25 +1062,8 @@ def _np_lean(
             if not live.any():
                 break
             # ---- the damped step (as _dls._damped_step)
-            jw = je * wcol
-            a_mat = je.swapaxes(-1, -2) @ jw  # JᵀWJ
-            g = (jw.swapaxes(-1, -2) @ e[:, :, None])[:, :, 0]  # JᵀWe
-            diag = a_mat[:, diag_i, diag_i]
-            floor = dmp.floor + rel_floor * diag.max(axis=-1, keepdims=True)
-            h = a_mat
-            h[:, diag_i, diag_i] += lam[:, None] * diag + floor
-            dq, bad = _solve_batched(h, g)
-            if prob.bounded:
-                held = ((q <= prob.lo_b) & (dq < 0)) | ((q >= prob.hi_b) & (dq > 0))
-                if held.any():
-                    free = (~held).astype(q.dtype)
-                    h_r = h * (free[:, :, None] * free[:, None, :])
-                    h_r[:, diag_i, diag_i] += 1.0 - free
-                    sol_r, bad_r = _solve_batched(h_r, g * free)
-                    bad |= bad_r
-                    dq = sol_r * free
+            dq, ok = _np_damped_step(prob, q, e, je, lam, dmp.floor, rel_floor)
             accept = live
-            ok = ~bad & np.isfinite(dq).all(axis=-1)
             if not ok.all():  # a failed solve: a rejected step (counted on live rows)
                 fails += int((~ok & live).sum())
                 dq = np.where(ok[:, None], dq, 0.0)
