@@ -64,6 +64,8 @@ try:  # the compiled single-sample step (an optional C extension, built at insta
     from ._ext import _rls_kernel
 except ImportError:  # pragma: no cover - exercised by the wheel-less fallback tests via a flag
     _rls_kernel = None  # type: ignore[assignment]
+# the compiled step's statuses that mean a NaN/inf input (kept: tests switch the module off)
+_ST_BAD_INPUT = (_rls_kernel.ST_THETA, _rls_kernel.ST_TARGET) if _rls_kernel is not None else ()
 
 try:  # bumps a tensor's autograd version counter as an in-place op does (torch >= 2.1)
     from torch.autograd.graph import increment_version as _increment_version
@@ -88,7 +90,7 @@ _SYMMETRIZE_EVERY = 8
 
 def compiled_step_available() -> bool:
     """Whether :class:`RecursiveLeastSquares` can run its compiled single-sample step (the C
-    extension ``kbmap_torch._rls_kernel`` was built at install and SciPy's BLAS is usable). If
+    extension ``kbmap_torch._ext._rls_kernel`` was built at install and SciPy's BLAS is usable). If
     not, the same step runs in numpy, ~2x slower at 6 joints."""
     return _rls_kernel is not None and _blas.capsules("dsymv", "dgemv") is not None
 
@@ -396,7 +398,8 @@ class RecursiveLeastSquares:
     directions). To keep long runs bounded, ``P`` is scaled down whenever ``trace(P)`` would
     exceed ``max_covariance_trace`` (the constant-trace safeguard); ``trace(P)`` is tracked in
     O(N) per update (a recurrence, re-read exactly from ``P`` at every fold). The default cap is
-    the prior's trace ``N / δ``: forgetting never makes the learner more uncertain overall than it started. One update multiplies the trace by about
+    the prior's trace ``N / δ``: forgetting never makes the learner more uncertain overall than
+    it started. One update multiplies the trace by about
     ``1/λ`` and removes about ``1/δ``, so the default cap binds at once when ``N (1 - λ) > 1``
     (e.g. every ``λ < 0.9986`` for a 6-DoF map): the learner then tracks, but is no longer the
     exponentially weighted batch fit. With ``λ = 1`` the trace only decreases and the cap never
@@ -513,7 +516,6 @@ class RecursiveLeastSquares:
         # The compiled step (`_rls_kernel`) on views of these same buffers: the covariance form
         # on the symmetric route only (the square-root form and the torch.mv route stay Python).
         self._kernel: Any = None
-        self._kernel_mod = _rls_kernel
         caps = _blas.capsules("dsymv", "dgemv") if self._symv else None
         if caps is not None and _rls_kernel is not None and not self._force_numpy_step:
             self._wn = np.empty(n)  # the feature row (the kernel writes it, or it is copied in)
@@ -683,12 +685,8 @@ class RecursiveLeastSquares:
         ``g = P w``, the checks, the net update, the new pending row and (on a cached CPU
         float64 parameter, as :meth:`_write_back_fast`) the write-back; then the trace cap and
         the bookkeeping here. Nothing changes if it raises."""
-        wb = self._wb
-        param = self.model._parameters.get("control_net")
-        # the parameter's memory if it is still the cached one (as in `_write_back_fast`)
-        view = None
-        if wb is not None and param is wb[0] and param.data_ptr() == wb[1] and param.dtype is F64:
-            view = wb[2]
+        pv = self._param_view()
+        view = pv[1] if pv is not None else None
         sig, kernel = self._sigma, self._kernel
         with self._threads:
             if self._feat._all_revolute:
@@ -696,15 +694,14 @@ class RecursiveLeastSquares:
             else:
                 np.copyto(self._wn, self._feat(torch.from_numpy(tn)).numpy())
                 st, alpha, wpw, gg = kernel.step_row(pn, self._pending, sig, view)
-        if st:  # ST_OK is 0; the codes of the module that built the kernel
-            k = self._kernel_mod
-            if st in (k.ST_THETA, k.ST_TARGET):
+        if st:  # (ST_OK is 0)
+            if st in _ST_BAD_INPUT:
                 raise ValueError("theta/target: contain NaN/inf values")
             self._check_alpha(alpha, wpw)  # raises: the kernel applies the same two tests
             raise AssertionError(f"_rls_kernel: unknown status {st}")  # pragma: no cover
         self._end_step(sig * self._scale_trace(alpha, gg))
-        if view is not None and wb is not None:
-            _increment_version(wb[0])
+        if pv is not None:
+            _increment_version(pv[0])
         else:
             _write_back(self.model, self._net_t)
             self._cache_write_back()
@@ -714,17 +711,25 @@ class RecursiveLeastSquares:
         a numpy view of the parameter's memory (~3 µs instead of ~10-60 µs for ``no_grad`` +
         ``copy_`` just after the pass over ``P``), with autograd's version counter bumped as
         ``copy_`` would (a graph that saved the old net still refuses to backward)."""
+        pv = self._param_view()
+        if pv is not None:
+            np.copyto(pv[1], self._netn.T)
+            _increment_version(pv[0])
+        else:
+            _write_back(self.model, self._net_t)
+            self._cache_write_back()
+
+    def _param_view(self) -> tuple[Tensor, np.ndarray] | None:
+        """``(parameter, numpy view of it)`` if the cached view still is the model's net's
+        memory, else None (then: the general write-back, and re-cache)."""
         wb = self._wb
         param = self.model._parameters.get("control_net")
         # The same Parameter on the same storage (`.double()`, `.to()` or `.data =` swap the
         # storage under the same object; the cached view keeps the old one alive, so its address
-        # cannot be reused) and still float64: else the general write-back, then re-cache.
+        # cannot be reused) and still float64.
         if wb is not None and param is wb[0] and param.data_ptr() == wb[1] and param.dtype is F64:
-            np.copyto(wb[2], self._netn.T)
-            _increment_version(param)
-        else:
-            _write_back(self.model, self._net_t)
-            self._cache_write_back()
+            return wb[0], wb[2]
+        return None
 
     def _cache_write_back(self) -> None:
         """Cache a numpy view of the model's net if it is a CPU float64 tensor (else None)."""

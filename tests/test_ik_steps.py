@@ -34,11 +34,12 @@ def test_dual_step_equals_the_joint_space_step_with_held_joints(d: int) -> None:
     assert bool((dq[free == 0] == 0).all())  # held joints do not move
 
 
-def test_first_restarts_are_the_nearest_bank_configurations() -> None:
+def _seeding_problem(n_targets: int, seeds: int) -> tuple:
+    """``(model, solver, targets, task, limits, uniform restarts (n, 3, 2))`` on the paper's 2R
+    arm (exact position model, 3 restarts, a seed bank of ``seeds``)."""
     from kbmap_torch import KBMapLayer
     from kbmap_torch.ik import Batching, DampedLeastSquaresIK
     from kbmap_torch.ik._common import initial_configs
-    from kbmap_torch.ik._seeds import seed_restarts
     from kbmap_torch.robots import load
 
     arm = load("paper_2r")
@@ -46,11 +47,20 @@ def test_first_restarts_are_the_nearest_bank_configurations() -> None:
     th = arm.lower + (arm.upper - arm.lower) * torch.rand(40, 2, dtype=F64)
     model.fit_exact(th, arm.position(th))
     solver = DampedLeastSquaresIK(
-        model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=64)
+        model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=seeds)
     )
-    targets = arm.position(arm.lower + (arm.upper - arm.lower) * torch.rand(5, 2, dtype=F64))
+    q = arm.lower + (arm.upper - arm.lower) * torch.rand(n_targets, 2, dtype=F64)
+    targets = arm.position(q)
     task, lim = solver.task(targets), solver.limits
-    uniform = initial_configs(lim, 5, 3, solver.seed, None, task.batch)
+    uniform = initial_configs(lim, n_targets, 3, solver.seed, None, task.batch)
+    return model, solver, targets, task, lim, uniform
+
+
+def test_first_restarts_are_the_nearest_bank_configurations() -> None:
+    from kbmap_torch.ik import Batching
+    from kbmap_torch.ik._seeds import seed_restarts
+
+    model, solver, targets, task, lim, uniform = _seeding_problem(5, 64)
     q = uniform.clone()
     seed_restarts(solver, task, lim, q, 64)
     gen = torch.Generator().manual_seed(solver.seed)
@@ -89,22 +99,9 @@ def test_grouped_nearest_search_equals_topk(count: int) -> None:
 
 def test_seeding_with_a_large_bank_picks_the_nearest() -> None:
     """The solver's seeding with a bank large enough for the grouped search: brute force."""
-    from kbmap_torch import KBMapLayer
-    from kbmap_torch.ik import Batching, DampedLeastSquaresIK
-    from kbmap_torch.ik._common import initial_configs
     from kbmap_torch.ik._seeds import seed_restarts
-    from kbmap_torch.robots import load
 
-    arm = load("paper_2r")
-    model = KBMapLayer.from_robot(arm, "position", dtype=F64)
-    th = arm.lower + (arm.upper - arm.lower) * torch.rand(40, 2, dtype=F64)
-    model.fit_exact(th, arm.position(th))
-    solver = DampedLeastSquaresIK(
-        model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=2048)
-    )
-    targets = arm.position(arm.lower + (arm.upper - arm.lower) * torch.rand(50, 2, dtype=F64))
-    task, lim = solver.task(targets), solver.limits
-    q = initial_configs(lim, 50, 3, solver.seed, None, task.batch)
+    model, solver, targets, task, lim, q = _seeding_problem(50, 2048)
     seed_restarts(solver, task, lim, q, 2048, count=2)
     bank = lim.sample((2048,), torch.Generator().manual_seed(solver.seed))
     cost = ((model(bank)[None] - targets[:, None]) ** 2 * task.weight).sum(-1)

@@ -56,7 +56,14 @@ from ._ldl import BATCH_LAST_ROWS, gauss_newton_terms, ldl_solve
 from ._model import evaluate
 from ._options import Batching, Damping, Stopping
 from ._seeds import restart_outputs, seed_restarts
-from ._small import _np_damped_step, _NpProblem, _numpy_route, run_small, solve_small_lean
+from ._small import (
+    _np_accept,
+    _np_damped_step,
+    _NpProblem,
+    _numpy_route,
+    run_small,
+    solve_small_lean,
+)
 from ._surrogate import tt_twin
 
 __all__ = ["DampedLeastSquaresIK"]
@@ -415,13 +422,9 @@ def _np_tail(
             e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
             accept = ok & (cost_t < cost) & live
             rel = (cost - cost_t) / cost
-            a1 = accept[:, None]
-            q = np.where(a1, q_try, q)
-            e = np.where(a1, e_t, e)
-            je = np.where(a1[:, :, None], je_t, je)
-            ep = np.where(accept, ep_t, ep)
-            er = np.where(accept, er_t, er)
-            cost = np.where(accept, cost_t, cost)
+            q, e, je, ep, er, cost = _np_accept(
+                accept, (q, e, je, ep, er, cost), (q_try, e_t, je_t, ep_t, er_t, cost_t)
+            )
             lam = np.where(
                 accept, np.maximum(lam * dmp.decrease, ctx.lam_min), lam * dmp.increase
             ).astype(dt)

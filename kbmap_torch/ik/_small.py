@@ -555,6 +555,23 @@ def _np_damped_step(
     return dq, ~bad & np.isfinite(dq).all(axis=-1)
 
 
+_NpState = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _np_accept(accept: np.ndarray, cur: _NpState, trial: _NpState) -> _NpState:
+    """``(q, e, J_e, err_pos, err_rot, cost)`` of the trial rows where ``accept (m,)``, of the
+    current rows elsewhere (the acceptance update of both numpy loops)."""
+    if accept.all():  # every row stepped (all restarts running): no masks needed
+        return trial
+    q, e, je, ep, er, cost = cur
+    q_t, e_t, je_t, ep_t, er_t, cost_t = trial
+    a1 = accept[:, None]
+    return (
+        np.where(a1, q_t, q), np.where(a1, e_t, e), np.where(a1[:, :, None], je_t, je),
+        np.where(accept, ep_t, ep), np.where(accept, er_t, er), np.where(accept, cost_t, cost),
+    )  # fmt: skip
+
+
 def solve_small_lean(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
     """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
     the restart table (:func:`restart_table`: the values of
@@ -1072,16 +1089,9 @@ def _np_lean(
             e_t, je_t, ep_t, er_t, cost_t = prob.terms(q_try, y, rot)
             accept = accept & (cost_t < cost)
             rel = (cost - cost_t) / cost
-            if accept.all():  # every row stepped (all restarts running): no masks needed
-                q, e, je, ep, er, cost = q_try, e_t, je_t, ep_t, er_t, cost_t
-            else:
-                a1 = accept[:, None]
-                q = np.where(a1, q_try, q)
-                e = np.where(a1, e_t, e)
-                je = np.where(a1[:, :, None], je_t, je)
-                ep = np.where(accept, ep_t, ep)
-                er = np.where(accept, er_t, er)
-                cost = np.where(accept, cost_t, cost)
+            q, e, je, ep, er, cost = _np_accept(
+                accept, (q, e, je, ep, er, cost), (q_try, e_t, je_t, ep_t, er_t, cost_t)
+            )
             lam = np.where(accept, np.maximum(lam * dmp.decrease, lam_min), lam * dmp.increase)
             stall = np.where(~accept | (rel < stop.stall_tol), stall + 1, 0)
             it += 1
