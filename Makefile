@@ -34,8 +34,33 @@ typecheck: $(STAMP)
 
 # The suite includes the docs build (tests/test_docs.py) and the wheel smoke test
 # (tests/test_wheel.py), which installs $(TORCH) into a fresh venv outside the checkout.
+# Random order (pytest-randomly; the seed is printed first, `make test SEED=N` repeats an order);
+# KBMAP_REQUIRE_COMPILED_STEP=1: here the optional C extension must have been built.
+SEED ?=
+ifeq ($(SEED),)
+SEED := $(shell od -An -N4 -tu4 /dev/urandom | tr -d ' ')
+endif
 pytest: $(STAMP)
-	KBMAP_WHEEL_TORCH='$(TORCH)' $(PY) -m pytest -q
+	@echo "test order: pytest-randomly seed $(SEED) (make test SEED=$(SEED) repeats it)"
+	KBMAP_WHEEL_TORCH='$(TORCH)' KBMAP_REQUIRE_COMPILED_STEP=1 $(PY) -m pytest -q \
+		-p randomly --randomly-seed=$(SEED)
+
+# The numerically sensitive tests (exactness, fits, IK accuracy, the executed doc pages) again on
+# other BLAS / ATen code paths than this CPU's default: the bounds must follow from the numerics,
+# not from one machine (issue 23). .ci/run runs it after `make test`.
+NUMERICS_TESTS := tests/test_basis.py tests/test_layer.py tests/test_dense_paths.py \
+	tests/test_tensor_train.py tests/test_online.py tests/test_rls_kernel.py tests/test_blas.py \
+	tests/test_so3.py tests/test_robots.py tests/test_guards_fit.py tests/test_guards_pose.py \
+	tests/test_ik.py tests/test_small_paths.py tests/test_tracking_step.py tests/test_ik_steps.py \
+	tests/test_calibration.py tests/test_calibration_unit.py tests/test_calibration_tilt.py \
+	tests/test_evaluation.py tests/test_psom.py tests/test_tiago.py tests/test_docs.py
+NUMERICS_SETTINGS := MKL_CBWR=COMPATIBLE MKL_CBWR=AVX2 ATEN_CPU_CAPABILITY=default
+.PHONY: test-numerics
+test-numerics: $(STAMP)
+	@set -e; for s in $(NUMERICS_SETTINGS); do \
+		echo "== $$s (pytest-randomly seed $(SEED))"; \
+		env $$s $(PY) -m pytest -q -p randomly --randomly-seed=$(SEED) -m "not slow" -k "not bench_script and not quick_runs and not latency_rows and not site_builds_strict" $(NUMERICS_TESTS); \
+	done
 
 test: lint typecheck pytest
 

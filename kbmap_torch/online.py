@@ -86,6 +86,8 @@ _TRACE_REFRESH = 4096
 _PENDING = 32
 # The stored covariance is re-symmetrised every this many folds (and whenever it is read).
 _SYMMETRIZE_EVERY = 8
+# RecursiveLeastSquares(backend=...): see the class docstring.
+_BACKENDS = ("auto", "compiled", "numpy", "torch", "potter", "reference", "reference-potter")
 
 
 def compiled_step_available() -> bool:
@@ -327,10 +329,6 @@ class _FeatureRow:
             out = np.multiply.outer(out, r).reshape(-1)  # joint 1 most significant (C order)
         return out
 
-    def batch(self, theta: Tensor) -> Tensor:
-        """``theta (B, d)`` float64 -> ``(B, N)`` (the layer's exact features)."""
-        return self._layer._features_exact(theta)
-
 
 def _symmetrize_(p: Tensor, block: int = 256) -> None:
     """``P <- (P + Pᵀ) / 2`` in place, block by block (no ``N x N`` temporary)."""
@@ -405,18 +403,18 @@ class RecursiveLeastSquares:
     exponentially weighted batch fit. With ``λ = 1`` the trace only decreases and the cap never
     acts.
 
-    Speed: the single-sample path (:meth:`update` with ``theta (d,)``) skips the batch
-    validation and runs the covariance-form step as one compiled call (``kbmap_torch/_ext/
-    _rls_kernel.c``: the feature row from cached float64 constants, ``P w``, the checks, the net
-    update, the new pending row, and the write-back of a CPU float64 model's net into the
-    parameter's memory, autograd's version counter bumped as ``copy_`` would). Without the
-    extension (:func:`compiled_step_available`) the same step runs on numpy views of the same
-    buffers, ~2x slower at 6 joints (its ~70 small numpy calls run with the caches cold from
-    the pass over ``P``). Either way the pass over ``P`` dominates
-    (``N = 729``: 2.1 MB for the triangle, about the 2 MB L2 of a core; ``N = 2187``: 19 MB,
-    memory bound). ``scripts/bench_online.py`` measures it. On cores shared with other work,
-    prefer ``torch.set_num_threads(1)`` in a control loop: with two OpenMP threads competing
-    with another process each pass was measured at 10-40 ms instead of 0.05-0.2 ms.
+    Speed: a single sample (:meth:`update` with ``theta (d,)``, or any leading shape holding
+    one sample) skips the batch validation; every sample, alone or in a batch, runs the
+    covariance-form step as one compiled call (``kbmap_torch/_ext/_rls_kernel.c``: the feature
+    row from cached float64 constants, ``P w``, the checks, the net update, the new pending
+    row, and the write-back of a CPU float64 model's net into the parameter's memory,
+    autograd's version counter bumped as ``copy_`` would). Without the extension
+    (:func:`compiled_step_available`) the same step runs on numpy views of the same buffers.
+    Either way the pass over ``P`` dominates (``N = 729``: 2.1 MB for the triangle, about the
+    L2 of a core; ``N = 2187``: 19 MB, memory bound). ``scripts/bench_online.py`` measures the
+    routes against each other (docs/benchmarks.md). On cores shared with other work, prefer
+    ``torch.set_num_threads(1)`` in a control loop: OpenMP threads competing with another
+    process make each pass many times slower.
 
     The learner owns the model's control net while in use: every :meth:`update` overwrites
     ``model.control_net`` with its own float64 state (cast to the model's dtype). If the net is
@@ -429,6 +427,15 @@ class RecursiveLeastSquares:
             small value means a weak prior: with fewer samples than control points the result
             then approaches the interpolating solution closest to the prior (paper III-A).
         max_covariance_trace: cap on ``trace(P)`` (``None``: ``N / δ``; ``math.inf``: no cap).
+        backend: how each sample's step runs, chosen once (``"auto"``: the compiled
+            covariance-form step when built, else the same step in numpy on BLAS ``dsymv``;
+            the square-root form for ``λ < 1`` without a cap). The others exist for tests and
+            ``scripts/bench_online.py``, which time and check them against each other:
+            ``"compiled"`` (refused if not built), ``"numpy"``, ``"torch"`` (the covariance
+            form on ``torch.mv`` over all of ``P``, the fallback without SciPy's BLAS),
+            ``"potter"`` (the square-root form), ``"reference"`` / ``"reference-potter"`` (the
+            literal step on the materialised ``P`` / ``S``, in the form ``"auto"`` would use /
+            in the square-root form).
     """
 
     def __init__(
@@ -438,8 +445,18 @@ class RecursiveLeastSquares:
         forgetting: float = 1.0,
         prior_strength: float = 1e-6,
         max_covariance_trace: float | None = None,
+        backend: str = "auto",
     ) -> None:
         _check_model(model)
+        if backend not in _BACKENDS:
+            raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
+        if backend == "compiled" and not compiled_step_available():
+            raise ValueError(
+                "backend='compiled': the compiled step is not available (the C extension "
+                "kbmap_torch._ext._rls_kernel was not built at install, or SciPy's BLAS "
+                "cannot be used); use backend='auto'"
+            )
+        self.backend = backend
         lam = float(forgetting)
         if not (0.0 < lam <= 1.0):
             raise ValueError(f"forgetting must lie in (0, 1], got {forgetting!r}")
@@ -465,9 +482,6 @@ class RecursiveLeastSquares:
         self._e = torch.empty(model.out_features, dtype=F64, device=dev)
         self.prior_strength = 1.0
         self.max_covariance_trace = math.inf
-        self._force_sqrt_form = False
-        self._force_torch_mv = False  # tests / the benchmark: the torch route on demand
-        self._force_numpy_step = False  # tests / the benchmark: the numpy step, not the C one
         self.reset(prior_strength, max_covariance_trace)
 
     def reset(
@@ -494,9 +508,9 @@ class RecursiveLeastSquares:
         self._prior = self._net_t.T.clone()
         # λ < 1 without a cap lets P wind up without bound (condition numbers past 1/ε, where
         # the covariance form loses definiteness): that case keeps the square-root form.
-        # (``_force_sqrt_form``: the benchmark and tests run the square-root form on demand.)
-        self._sqrt_form = self._force_sqrt_form or (
-            self.forgetting < 1.0 and not math.isfinite(cap)
+        be = self.backend
+        self._sqrt_form = be in ("potter", "reference-potter") or (
+            be in ("auto", "reference") and self.forgetting < 1.0 and not math.isfinite(cap)
         )
         # P_b (or S_b) and the pending rows U stored stacked, ``[P_b; U] (N + 32, N)``, so that
         # ``[P_b; U] w`` (the step's one pass over P_b, plus U w) is a single mv call.
@@ -506,7 +520,7 @@ class RecursiveLeastSquares:
         # The covariance form reads only P_b's upper triangle with BLAS dsymv / dsyrk when
         # SciPy's BLAS is there (half the memory traffic of torch.mv; `_blas`); then the lower
         # triangle of `_m` is not kept, and every read of P mirrors the upper one.
-        self._symv = not self._sqrt_form and not self._force_torch_mv and _blas.available()
+        self._symv = not self._sqrt_form and be != "torch" and _blas.available()
         self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
         if self._symv:  # P_b w: `_blas.symv_upper` with P_b checked once, here
             self._symv_pb, self._threads = _blas.symv_upper_fn(self._mn), _blas.blas_threads()
@@ -517,13 +531,22 @@ class RecursiveLeastSquares:
         # on the symmetric route only (the square-root form and the torch.mv route stay Python).
         self._kernel: Any = None
         caps = _blas.capsules("dsymv", "dgemv") if self._symv else None
-        if caps is not None and _rls_kernel is not None and not self._force_numpy_step:
+        if caps is not None and _rls_kernel is not None and be in ("auto", "compiled"):
             self._wn = np.empty(n)  # the feature row (the kernel writes it, or it is copied in)
             basis = self._feat.basis_np if self._feat._all_revolute else None
             self._kernel = _rls_kernel.Stepper(
                 self._mn, self._un, self._netn, self._en, self._gn, self._wn, basis,
                 self.forgetting, *caps,
             )  # fmt: skip
+        # The per-sample step, chosen once: every update (one sample or a batch) runs it.
+        if be.startswith("reference"):
+            self._row = self._row_reference
+        elif self._kernel is not None:
+            self._row = self._row_kernel
+        elif self._sqrt_form or not self._feat._all_revolute:
+            self._row = self._row_general
+        else:
+            self._row = self._row_numpy
         if self._sqrt_form:
             self._m.diagonal().fill_(1.0 / math.sqrt(delta))  # S_b
             if self._v.shape[0] != self._rank:
@@ -614,73 +637,89 @@ class RecursiveLeastSquares:
     def update(self, theta: Tensor, target: Tensor) -> Tensor:
         """Learn one sample ``theta (n_joints,)``, ``target (out,)`` or a batch ``(..., n_joints)``.
 
-        A batch is presented sample by sample in C order (so forgetting weights each sample).
-        Writes the new net into ``model.control_net``. If a sample fails part way through a
-        batch (``FloatingPointError``: covariance wind-up or lost definiteness), the samples
-        before it stay learned and the model holds exactly the learner's state (the message
-        says how many). Inputs that require grad are refused (``ValueError``): the update is not
-        differentiable.
+        A batch is presented sample by sample in C order (so forgetting weights each sample),
+        each sample by the same step as a single one: one sample in any leading shape
+        (``(1, d)``, ``(1, 1, d)``) costs what ``(d,)`` costs, and a batch costs that per
+        sample. Writes the new net into ``model.control_net``. If a sample fails part way
+        through a batch (``FloatingPointError``: covariance wind-up or lost definiteness), the
+        samples before it stay learned and the model holds exactly the learner's state (the
+        message says how many). Inputs that require grad are refused (``ValueError``): the
+        update is not differentiable.
 
         Returns:
             The a-priori errors ``f(θ_j; G_{j-1}) - p_j``, shape ``(..., out_features)``
             (``(out_features,)`` for a single sample), float64.
         """
         _check_no_grad(theta, target, "RecursiveLeastSquares.update")
-        if isinstance(theta, Tensor) and theta.dim() == 1 and isinstance(target, Tensor):
+        if (
+            isinstance(theta, Tensor)
+            and isinstance(target, Tensor)
+            and theta.dim() >= 1
+            and theta.shape[:-1] == target.shape[:-1]
+            and theta.shape[:-1].numel() == 1
+        ):
             return self._update_one(theta, target)
         t, p, batch = _pairs(self.model, theta, target)
-        t, p = t.to(_CPU), p.to(_CPU)
-        errors = torch.empty_like(p)
-        rows = max(1, _CHUNK_ENTRIES // self.model.num_control_points)
-        done = 0
-        try:
-            for s in range(0, t.shape[0], rows):
-                w = self._feat.batch(t[s : s + rows])
-                for j in range(w.shape[0]):
-                    self._step(w[j], p[s + j])
-                    errors[s + j] = self._e
-                    done += 1
-        except FloatingPointError as exc:
-            raise FloatingPointError(
-                f"{exc} (after {done} of {t.shape[0]} samples: the model holds the learner's "
-                "state after those)"
-            ) from exc
-        finally:
-            # Learner and model stay in sync even if a sample fails part way (a failing step
-            # changes nothing, so the state is the one after the last learned sample).
-            _write_back(self.model, self._net_t)
-        return unflatten(errors, batch)
+        tn, pn = t.to(_CPU).numpy(), p.to(_CPU).numpy()
+        errors = np.empty_like(pn)
+        row = self._row
+        for j in range(tn.shape[0]):
+            try:
+                row(tn[j], pn[j])
+            except FloatingPointError as exc:
+                # the failing step changed nothing: the model holds the state after sample j - 1
+                raise FloatingPointError(
+                    f"{exc} (after {j} of {tn.shape[0]} samples: the model holds the learner's "
+                    "state after those)"
+                ) from exc
+            errors[j] = self._en
+        return unflatten(torch.from_numpy(errors), batch)
 
     def _update_one(self, theta: Tensor, target: Tensor) -> Tensor:
-        """The single-sample hot path: minimal validation, one feature row, one step."""
+        """The single-sample hot path: ``theta (..., d)``, ``target (..., out)`` holding one
+        sample; minimal validation, one step. Returns the error in ``target``'s shape."""
         d, o = self.model.n_joints, self.model.out_features
-        if theta.shape != (d,) or target.shape != (o,):
+        if theta.shape[-1] != d or target.shape[-1] != o:
             raise ValueError(
-                f"single-sample update: expected theta ({d},) and target ({o},), "
+                f"single-sample update: expected theta (..., {d}) and target (..., {o}), "
                 f"got {tuple(theta.shape)} and {tuple(target.shape)}"
             )
         if not (theta.is_floating_point() and target.is_floating_point()):
             raise KBMapDtypeError(
                 f"theta and target must be floating point, got {theta.dtype}, {target.dtype}"
             )
-        tn = theta.to(dtype=F64, device=_CPU).numpy()
-        pn = target.to(dtype=F64, device=_CPU).numpy()
-        feat = self._feat
-        # (an instance-level `_step`, the tests' and benchmark's literal reference, takes all)
-        if self._kernel is not None and "_step" not in self.__dict__:
-            self._step_kernel(tn, pn)  # checks finiteness itself
-            return torch.from_numpy(self._en.copy())
+        tn = theta.detach().to(dtype=F64, device=_CPU).reshape(d).numpy()
+        pn = target.detach().to(dtype=F64, device=_CPU).reshape(o).numpy()
+        self._row(tn, pn)
+        return torch.from_numpy(self._en.reshape(target.shape).copy())
+
+    # The per-sample steps (one is bound to ``_row`` in :meth:`reset`): ``tn (d,)``, ``pn (out,)``
+    # float64 numpy; each checks finiteness, learns the sample, writes the model's net and
+    # leaves the a-priori error in ``_en``. Nothing changes if one raises.
+    def _check_row(self, tn: np.ndarray, pn: np.ndarray) -> None:
         # numpy: ~1 µs per check where two torch reductions and a host read-back cost ~10 µs
         if not (np.isfinite(tn).all() and np.isfinite(pn).all()):
             raise ValueError("theta/target: contain NaN/inf values")
-        if self._sqrt_form or not feat._all_revolute or "_step" in self.__dict__:
-            self._step(feat(torch.from_numpy(tn)), torch.from_numpy(pn))
-        else:
-            self._step_cov(feat.row_np(tn), pn, None)
-        self._write_back_fast()
-        return torch.from_numpy(self._en.copy())
 
-    def _step_kernel(self, tn: np.ndarray, pn: np.ndarray) -> None:
+    def _row_numpy(self, tn: np.ndarray, pn: np.ndarray) -> None:
+        """The covariance-form step in numpy (all-revolute layers)."""
+        self._check_row(tn, pn)
+        self._step_cov(self._feat.row_np(tn), pn, None)
+        self._write_back_fast()
+
+    def _row_general(self, tn: np.ndarray, pn: np.ndarray) -> None:
+        """Either form, any joint types (feature row through the layer's bases)."""
+        self._check_row(tn, pn)
+        self._step(self._feat(torch.from_numpy(tn)), torch.from_numpy(pn))
+        self._write_back_fast()
+
+    def _row_reference(self, tn: np.ndarray, pn: np.ndarray) -> None:
+        """The literal step on the materialised ``P`` (or ``S``): the tests' reference."""
+        self._check_row(tn, pn)
+        self._step_reference(self._feat(torch.from_numpy(tn)), torch.from_numpy(pn))
+        self._write_back_fast()
+
+    def _row_kernel(self, tn: np.ndarray, pn: np.ndarray) -> None:
         """The covariance-form step of :meth:`_step_cov` in one compiled call: feature row,
         ``g = P w``, the checks, the net update, the new pending row and (on a cached CPU
         float64 parameter, as :meth:`_write_back_fast`) the write-back; then the trace cap and

@@ -235,13 +235,15 @@ def main(argv: list[str] | None = None) -> dict:
     old_threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     try:
-        return _run(args)
+        # anything that draws from the global RNG is repeatable, and the caller's state is kept
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            return _run(args)
     finally:
         torch.set_num_threads(old_threads)
 
 
 def _run(args: argparse.Namespace) -> dict:
-    torch.manual_seed(0)
     batches = [1, 100] if args.quick else [1, 10, 100, 10_000]
     repeats = 3 if args.quick else 9
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, robot {args.robot}")

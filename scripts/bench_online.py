@@ -38,31 +38,36 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
         torch.rand(warmup + n_updates, n_joints, generator=gen, dtype=torch.float64) - 0.5
     ) * 1.5
     target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
-    learners = {}
-    for name in ("fast", "numpy", "torch_mv", "potter", "literal"):
-        rls = RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64))
-        if name == "numpy":
-            rls._force_numpy_step = True  # the same step in numpy (the previous default)
-            rls.reset()
-        if name == "torch_mv":
-            rls._force_torch_mv = True  # the covariance form on torch.mv (the previous default)
-            rls.reset()
-        if name in ("potter", "literal"):
-            rls._force_sqrt_form = True  # the square-root form (the previous implementation)
-            rls.reset()
-        if name == "literal":
-            rls._step = rls._step_reference  # type: ignore[method-assign]
-        learners[name] = rls
+    backends = {"fast": "auto", "batch1": "auto", "batch16": "auto", "numpy": "numpy"}
+    backends |= {"torch_mv": "torch", "potter": "potter", "literal": "reference-potter"}
+    learners = {
+        name: RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64), backend=b)
+        for name, b in backends.items()
+    }
     times: dict[str, list[float]] = {name: [] for name in learners}
-    for j in range(warmup + n_updates):
+    total = warmup + n_updates
+    for j in range(total):
         for name, rls in learners.items():
+            if name == "batch16":  # a batch of 16 every 16 samples, timed per sample
+                if (j + 1) % 16 == 0:
+                    t0 = time.perf_counter()
+                    rls.update(theta[j - 15 : j + 1], target[j - 15 : j + 1])
+                    if j >= warmup:
+                        times[name].append((time.perf_counter() - t0) / 16)
+                continue
+            # "batch1": the same sample as a batch of one, (1, d) and (1, 3)
+            t, p = (
+                (theta[j : j + 1], target[j : j + 1]) if name == "batch1" else (theta[j], target[j])
+            )
             t0 = time.perf_counter()
-            rls.update(theta[j], target[j])
+            rls.update(t, p)
             if j >= warmup:
                 times[name].append(time.perf_counter() - t0)
+    others = ["batch1", "numpy", "torch_mv", "potter", "literal"]
+    if total % 16 == 0:  # then the batch learner saw every sample too
+        others.append("batch16")
     diff = max(
-        float((learners["fast"].control_net - learners[k].control_net).abs().max())
-        for k in ("numpy", "torch_mv", "potter", "literal")
+        float((learners["fast"].control_net - learners[k].control_net).abs().max()) for k in others
     )
     return {
         "n_joints": n_joints,
@@ -72,6 +77,8 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
         "mean_ms": statistics.fmean(times["fast"]) * 1e3,
         "symmetric_kernel": bool(learners["fast"]._symv),
         "compiled_step": learners["fast"]._kernel is not None,
+        "batch1_median_ms": statistics.median(times["batch1"]) * 1e3,
+        "batch16_per_sample_median_ms": statistics.median(times["batch16"]) * 1e3,
         "numpy_median_ms": statistics.median(times["numpy"]) * 1e3,
         "numpy_mean_ms": statistics.fmean(times["numpy"]) * 1e3,
         "torch_mv_median_ms": statistics.median(times["torch_mv"]) * 1e3,
@@ -97,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
 
     default_threads = torch.get_num_threads()
     threads = args.threads or sorted({default_threads, 1}, reverse=True)
-    n_updates = 20 if args.quick else 500
+    n_updates = 29 if args.quick else 492  # with the warm-up a multiple of 16 (the batch rows)
     warmup = 3 if args.quick else 20
 
     print(f"torch {torch.__version__}, default threads {default_threads}")
@@ -105,12 +112,14 @@ def main(argv: list[str] | None = None) -> None:
         print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print(
         "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv), "
-        "compiled step, vs the same step in numpy (previous default) vs the same form on "
+        "compiled step; the same call with (1, d) inputs and per sample in batches of 16; "
+        "vs the same step in numpy (previous default) vs the same form on "
         "torch.mv over all of P vs Potter vs literal Potter step (1 thread, interleaved sample "
         "by sample) =="
     )
     print(
-        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'numpy ms':>9} "
+        f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'(1,d) ms':>9} "
+        f"{'16/call':>8} {'numpy ms':>9} "
         f"{'mean':>7} {'vs np':>6} {'torch.mv ms':>11} {'mean':>7} {'vs mv':>6} "
         f"{'Potter ms':>10} {'literal ms':>11} {'max |ΔG|':>9}"
     )
@@ -118,12 +127,16 @@ def main(argv: list[str] | None = None) -> None:
     versus = []
     for d in (6, 7):
         r = rls_versus_literal(
-            d, n_updates=n_updates if d == 6 else max(n_updates // 2, 10), warmup=warmup
+            d,
+            n_updates=n_updates if d == 6 else max(16, (n_updates + warmup) // 32 * 16) - warmup,
+            warmup=warmup,
         )
         versus.append(r)
         print(
             f"{d:>2} {r['num_control_points']:>5} {r['n_updates']:>5} {r['median_ms']:>10.3f} "
-            f"{r['mean_ms']:>8.3f} {r['numpy_median_ms']:>9.3f} {r['numpy_mean_ms']:>7.3f} "
+            f"{r['mean_ms']:>8.3f} {r['batch1_median_ms']:>9.3f} "
+            f"{r['batch16_per_sample_median_ms']:>8.3f} "
+            f"{r['numpy_median_ms']:>9.3f} {r['numpy_mean_ms']:>7.3f} "
             f"{r['numpy_median_ms'] / r['median_ms']:>6.2f} "
             f"{r['torch_mv_median_ms']:>11.3f} {r['torch_mv_mean_ms']:>7.3f} "
             f"{r['torch_mv_median_ms'] / r['median_ms']:>6.2f} {r['potter_median_ms']:>10.3f} "

@@ -102,9 +102,7 @@ def test_rls_symmetric_route_equals_the_torch_route(forgetting: float, cap: floa
         models[0].control_net.copy_(0.3 * torch.randn(81, 3, generator=gen(4), dtype=F64))
     models[1].load_state_dict(models[0].state_dict())
     fast = RecursiveLeastSquares(models[0], **kw)
-    ref = RecursiveLeastSquares(models[1], **kw)
-    ref._force_torch_mv = True
-    ref.reset(1e-3, cap)  # (reset re-derives the cap unless given)
+    ref = RecursiveLeastSquares(models[1], **kw, backend="torch")
     assert fast._symv and not ref._symv
     fast._m.numpy()[np.tril_indices(81, -1)] = np.nan  # the route never reads below
     theta = box(150, 4, 1.2, gen(5))

@@ -180,7 +180,7 @@ def test_tool_offset_errors(pose_model) -> None:
     with pytest.raises(ValueError, match="do not determine t"):
         fit_tool_offset(zero, torch.zeros(2, 4, dtype=F64), torch.zeros(2, 3, dtype=F64))
     with pytest.raises(TypeError, match="KBMapLayer"):
-        with_tool_offset(torch.nn.Linear(2, 2), torch.zeros(3))  # type: ignore[arg-type]
+        with_tool_offset(torch.nn.Linear(2, 2, device="meta"), torch.zeros(3))  # type: ignore[arg-type]
 
 
 # ----------------------------------------------------------------------------- base

@@ -189,11 +189,19 @@ def test_sample_targets_are_the_closed_form_fk() -> None:
     torch.testing.assert_close(obs, th)  # no joint noise asked
     torch.testing.assert_close(tgt, p2r(th), atol=1e-12, rtol=0)
     assert float(th.abs().max()) <= math.pi / 4 + 1e-12  # Θ_in(45°)
-    _, tgt12, th12 = sample_targets(arm, 10, RegionSpec("limits"), outputs="pose")
+    _, tgt12, th12 = sample_targets(
+        arm, 10, RegionSpec("limits"), outputs="pose", generator=torch.Generator().manual_seed(1)
+    )
     pose = p2r_pose(th12)
     torch.testing.assert_close(tgt12[:, :3], pose[:, :3, 3], atol=1e-12, rtol=0)
     torch.testing.assert_close(tgt12[:, 3:], pose[:, :3, :3].reshape(-1, 9), atol=1e-12, rtol=0)
-    noisy, _, true_th = sample_targets(arm, 500, RegionSpec("limits"), joint_noise_deg=2.0)
+    noisy, _, true_th = sample_targets(
+        arm,
+        500,
+        RegionSpec("limits"),
+        joint_noise_deg=2.0,
+        generator=torch.Generator().manual_seed(2),
+    )
     sd = math.degrees(float((noisy - true_th).std()))
     assert 1.7 < sd < 2.3
     with pytest.raises(ValueError, match="must be positive"):
@@ -213,7 +221,7 @@ def test_evaluate_on_robot_exact_model(outputs: str) -> None:
             assert s.rot_max_deg < 1e-6
     # a wrong model is reported, not averaged away: errors of a zero net are the arm's reach
     zero = KBMapLayer("RR", 3, dtype=F64)
-    s0 = evaluate_on_robot(zero, arm, "limits", 200)
+    s0 = evaluate_on_robot(zero, arm, "limits", 200, generator=torch.Generator().manual_seed(3))
     assert 50.0 <= s0.mean_mm <= 150.0
 
 

@@ -146,13 +146,11 @@ def test_rls_trace_is_recomputed_exactly_every_4096_updates() -> None:
     n = 4096
     theta = box(n, 1, math.pi, torch.Generator().manual_seed(5))
     target = torch.cat([torch.cos(theta), torch.sin(theta), 0.1 * theta], dim=-1)
-    rls = RecursiveLeastSquares(
-        model, forgetting=0.999, prior_strength=1.0, max_covariance_trace=1e9
-    )
     # the square-root form (the covariance form also re-reads the trace at every fold:
     # test_rls_kernel.py)
-    rls._force_sqrt_form = True
-    rls.reset(1.0, 1e9)
+    rls = RecursiveLeastSquares(
+        model, forgetting=0.999, prior_strength=1.0, max_covariance_trace=1e9, backend="potter"
+    )
     rls.update(theta[0], target[0])
     rls._trace *= 1.5
 

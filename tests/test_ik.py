@@ -471,11 +471,46 @@ def test_benchmark_quick_runs_and_reports(arm6):
     assert {(r.targets, r.solver.split()[0]) for r in rows} == {
         ("pose", "kbmap"), ("pose", "pk"), ("position", "kbmap"), ("position", "pk")
     }  # fmt: skip
-    for r in rows:
-        assert 0.0 <= r.success_true <= 1.0 and r.time_s > 0 and r.limit_violations == 0
+    # the library's rows only: the anchor's numerics are pytorch-kinematics' (its batched solve
+    # may meet a singular matrix on another BLAS path; that row then carries the error)
     ours = [r for r in rows if r.solver.startswith("kbmap")]
-    assert all(r.success_true >= 0.95 for r in ours)
+    for r in ours:
+        assert r.success_true >= 0.95 and r.time_s > 0 and r.limit_violations == 0
+        assert r.error is None
     assert "| robot | targets | solver |" in format_rows(rows)
+
+
+def test_an_anchor_that_raises_counts_as_failed_and_the_run_goes_on(monkeypatch):
+    from kbmap_torch.ik import benchmark as bench
+
+    def singular(*args, **kwargs):
+        def solve():
+            raise torch.linalg.LinAlgError("torch.linalg.solve: The solver failed (singular)")
+
+        return solve
+
+    monkeypatch.setattr(bench, "_pk_solver", singular)
+    logs: list[str] = []
+    rows = bench.run_benchmark(
+        ("paper_2r",), n_targets=10, repeats=1, dtypes=(F64,), with_rtb=False, log=logs.append
+    )
+    pk_rows = [r for r in rows if r.solver.startswith("pk")]
+    assert len(pk_rows) == 2 and all(r.error and "LinAlgError" in r.error for r in pk_rows)
+    assert all(r.success_true == 0.0 and r.nan_solutions == 10 for r in pk_rows)
+    assert all(
+        r.error is None and r.success_true >= 0.9 for r in rows if r.solver.startswith("kbmap")
+    )
+    table = bench.format_rows(rows)
+    assert table.count("LinAlgError: torch.linalg.solve") == 2 and "count as failed" in table
+    assert any("LinAlgError" in line and "count as failed" in line for line in logs)
+
+    # our own solver's exceptions are not swallowed
+    def broken(self, *args, **kwargs):
+        raise RuntimeError("ours broke")
+
+    monkeypatch.setattr(bench.DampedLeastSquaresIK, "solve", broken)
+    with pytest.raises(RuntimeError, match="ours broke"):
+        bench.run_benchmark(("paper_2r",), n_targets=4, repeats=1, dtypes=(F64,), with_rtb=False)
 
 
 def test_gradient_ik_returns_the_converged_warm_start(arm4, pos4):

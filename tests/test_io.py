@@ -290,7 +290,7 @@ def test_save_refuses_bad_input(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="keys must be strings"):
         save_model(layer, tmp_path / "m.pt", metadata={1: "a"})  # type: ignore[dict-item]
     with pytest.raises(ValueError, match="unsupported model type Linear"):
-        save_model(torch.nn.Linear(2, 2), tmp_path / "m.pt")
+        save_model(torch.nn.Linear(2, 2, device="meta"), tmp_path / "m.pt")
     with pytest.raises(ValueError, match="is a directory"):
         save_model(layer, tmp_path)
     with pytest.raises(FileNotFoundError, match="does not exist"):

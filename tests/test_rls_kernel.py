@@ -1,14 +1,19 @@
 """The compiled single-sample RLS step (`kbmap_torch/_ext/_rls_kernel.c`) against the numpy step.
 
-Ground truths: the learner's numpy step (``_force_numpy_step``; itself tested against the
+Ground truths: the learner's numpy step (``backend="numpy"``; itself tested against the
 literal step, an independent Potter recursion and the batch fit in test_online.py and
-test_blas.py), the literal step on the materialised ``P`` (``_step_reference``), and the batch
-ridge fit. The lower triangle of ``P_b`` is NaN wherever only the upper one may be read.
+test_blas.py), the literal step on the materialised ``P`` (``backend="reference"``), and the
+batch ridge fit. The lower triangle of ``P_b`` is NaN wherever only the upper one may be read.
+
+The extension is optional (no C compiler at install, or the source tree on ``PYTHONPATH``):
+without it these tests skip, except the check that `make test` built it
+(``KBMAP_REQUIRE_COMPILED_STEP=1``, set by the Makefile) and the numpy fallback's own test.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -20,22 +25,27 @@ from kbmap_torch import online as online_mod
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(not _blas.available(), reason="scipy / threadpoolctl missing")
+needs_kernel = pytest.mark.skipif(
+    not compiled_step_available(),
+    reason="the optional C extension kbmap_torch._ext._rls_kernel is not built here (no C "
+    "compiler at install, or the source tree on PYTHONPATH): the numpy step runs instead",
+)
 
 
 def gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def _pair(joints: str, seed: int = 4, **kw) -> tuple[RecursiveLeastSquares, RecursiveLeastSquares]:
-    """(compiled, numpy) learners on two identical models with a random prior net."""
+def _pair(
+    joints: str, seed: int = 4, ref_backend: str = "numpy", **kw
+) -> tuple[RecursiveLeastSquares, RecursiveLeastSquares]:
+    """(compiled, reference) learners on two identical models with a random prior net."""
     models = [KBMapLayer(joints, 3, dtype=F64) for _ in range(2)]
     with torch.no_grad():
         models[0].control_net.normal_(0.0, 0.3, generator=gen(seed))
     models[1].load_state_dict(models[0].state_dict())
-    fast = RecursiveLeastSquares(models[0], **kw)
-    ref = RecursiveLeastSquares(models[1], **kw)
-    ref._force_numpy_step = True
-    ref.reset(ref.prior_strength, kw.get("max_covariance_trace"))
+    fast = RecursiveLeastSquares(models[0], **kw, backend="compiled")
+    ref = RecursiveLeastSquares(models[1], **kw, backend=ref_backend)
     assert fast._kernel is not None and ref._kernel is None
     return fast, ref
 
@@ -57,9 +67,11 @@ def _assert_same(before: tuple, after: tuple) -> None:
 
 
 def test_the_compiled_step_is_built_here() -> None:
-    # `make test` installs with a C compiler: a silently missing build would leave every other
-    # test here skipped or on the numpy step.
-    assert compiled_step_available()
+    # `make test` installs with a C compiler and sets KBMAP_REQUIRE_COMPILED_STEP=1: a silently
+    # missing build would leave every other test here skipped. Elsewhere it is optional.
+    if os.environ.get("KBMAP_REQUIRE_COMPILED_STEP") != "1" and not compiled_step_available():
+        pytest.skip("the compiled step is not built here (optional; `make test` requires it)")
+    assert compiled_step_available(), "make test: the C extension _rls_kernel was not built"
     assert RecursiveLeastSquares(KBMapLayer("RR", 3, dtype=F64))._kernel is not None
     # λ < 1 without a cap runs the square-root form, which has no compiled step
     sqrt = RecursiveLeastSquares(
@@ -70,6 +82,7 @@ def test_the_compiled_step_is_built_here() -> None:
 
 @pytest.mark.parametrize("joints", ["RRRR", "RPRR"])  # the kernel's own row; a row copied in
 @pytest.mark.parametrize(("forgetting", "cap"), [(1.0, None), (0.97, None), (0.999, 50.0)])
+@needs_kernel
 def test_compiled_step_equals_the_numpy_step(joints: str, forgetting: float, cap: float | None) -> None:  # fmt: skip
     # 150 samples cross four folds (every 32); the cap binds for (0.97, N/δ) and (0.999, 50).
     kw = dict(forgetting=forgetting, prior_strength=1e-3, max_covariance_trace=cap)
@@ -90,10 +103,10 @@ def test_compiled_step_equals_the_numpy_step(joints: str, forgetting: float, cap
     assert torch.isfinite(cov).all() and torch.equal(cov, cov.T)
 
 
+@needs_kernel
 def test_compiled_step_equals_the_literal_step_and_the_batch_fit() -> None:
     # the literal step on the materialised P (an instance-level `_step` takes every sample)
-    fast, lit = _pair("RRR", prior_strength=1e-2)
-    lit._step = lit._step_reference  # type: ignore[method-assign]
+    fast, lit = _pair("RRR", ref_backend="reference", prior_strength=1e-2)
     theta = box(80, 3, 2.5, gen(8))
     target = torch.randn(80, 3, generator=gen(9), dtype=F64)
     for j in range(80):
@@ -107,6 +120,7 @@ def test_compiled_step_equals_the_literal_step_and_the_batch_fit() -> None:
     torch.testing.assert_close(fast.control_net, model.control_net.detach(), rtol=1e-8, atol=1e-8)
 
 
+@needs_kernel
 def test_a_refused_step_changes_nothing_and_says_why() -> None:
     theta = box(40, 3, 1.0, gen(10))
     target = torch.randn(40, 3, generator=gen(11), dtype=F64)
@@ -141,6 +155,7 @@ def test_a_refused_step_changes_nothing_and_says_why() -> None:
         _assert_same(before, _state(r))
 
 
+@needs_kernel
 def test_the_tracked_trace_is_exact_at_every_fold() -> None:
     # The O(N) recurrence cancels badly under wind-up (25% off after 3000 updates was measured
     # on a 5-joint map): the covariance form re-reads the exact trace at every fold.
@@ -161,6 +176,7 @@ def test_the_tracked_trace_is_exact_at_every_fold() -> None:
     assert rls._trace == pytest.approx(float(rls.covariance.trace()), rel=1e-12)
 
 
+@needs_kernel
 def test_a_non_contiguous_net_is_written_back_too() -> None:
     model = KBMapLayer("RRR", 3, dtype=F64)
     model.control_net = torch.nn.Parameter(torch.zeros(3, 27, dtype=F64).T)  # (27, 3) strided
@@ -187,6 +203,7 @@ def test_without_the_extension_the_numpy_step_runs(monkeypatch: pytest.MonkeyPat
     torch.testing.assert_close(fast.control_net, slow.control_net, rtol=1e-9, atol=1e-9)
 
 
+@needs_kernel
 def test_the_stepper_refuses_buffers_and_arguments_it_cannot_use() -> None:
     from kbmap_torch._ext import _rls_kernel
 

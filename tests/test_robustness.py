@@ -52,7 +52,7 @@ def test_robot_to_returns_a_converted_copy() -> None:
     r32 = robot.to(torch.float32)
     assert r32.dtype == torch.float32 and robot.dtype == F64
     assert r32.lower.dtype == torch.float32 and r32.chain is not robot.chain
-    theta = torch.rand(5, 6, dtype=F64)
+    theta = torch.rand(5, 6, generator=torch.Generator().manual_seed(54), dtype=F64)
     assert r32.position(theta).dtype == torch.float32
     torch.testing.assert_close(
         r32.position(theta).double(), robot.position(theta), atol=1e-5, rtol=0
@@ -71,7 +71,7 @@ def test_robot_to_returns_a_converted_copy() -> None:
 
 def test_mutating_robot_chain_does_not_break_the_robot() -> None:
     robot = load("paper_6r")
-    theta = torch.rand(4, 6, dtype=F64)
+    theta = torch.rand(4, 6, generator=torch.Generator().manual_seed(73), dtype=F64)
     before = robot.pose_features(theta)
     robot.chain.to(dtype=torch.float32)  # what scripts/bench_core.py used to do
     after = robot.pose_features(theta)
@@ -112,8 +112,8 @@ def test_write_data_keeps_columns_named_like_numpy_arguments(tmp_path, name: str
     from kbmap_torch.data_files import column_names, read_data, write_data
 
     path = tmp_path / "d.npz"
-    theta = torch.rand(4, 2, dtype=F64)
-    target = torch.rand(4, 3, dtype=F64)
+    theta = torch.rand(4, 2, generator=torch.Generator().manual_seed(114), dtype=F64)
+    target = torch.rand(4, 3, generator=torch.Generator().manual_seed(115), dtype=F64)
     write_data(path, theta, target, joint_columns=[name, "q2"])
     assert column_names(path) == (name, "q2", "x", "y", "z")
     table = read_data(path, joint_columns=[name, "q2"])
@@ -136,31 +136,31 @@ def test_npy_file_renamed_npz_is_refused_clearly(tmp_path) -> None:
 def test_solve_least_squares_refuses_nonfinite_features_with_a_value_error() -> None:
     from kbmap_torch.fit import solve_least_squares
 
-    w = torch.rand(20, 4, dtype=F64)
+    w = torch.rand(20, 4, generator=torch.Generator().manual_seed(138), dtype=F64)
     w[3, 1] = math.nan
     w[5, 2] = math.inf
     for ridge in (0.0, 1e-3, "gcv"):
         with pytest.raises(ValueError, match=r"feature matrix.*2 NaN/inf.*rows \[3, 5\]"):
-            solve_least_squares(w, torch.rand(20, 3, dtype=F64), ridge=ridge)
+            solve_least_squares(w, torch.rand(20, 3, generator=torch.Generator().manual_seed(143), dtype=F64), ridge=ridge)
     with pytest.raises(ValueError, match="target"):
-        solve_least_squares(torch.rand(5, 2, dtype=F64), torch.full((5, 1), math.nan))
+        solve_least_squares(torch.rand(5, 2, generator=torch.Generator().manual_seed(145), dtype=F64), torch.full((5, 1), math.nan))
 
 
 def test_fit_exact_with_inf_features_is_a_value_error_not_an_internal_assert() -> None:
     from kbmap_torch import KBMapLayer
 
     layer = KBMapLayer("P", 3, prismatic="quadratic", dtype=F64)
-    theta = torch.rand(30, 1, dtype=F64)
+    theta = torch.rand(30, 1, generator=torch.Generator().manual_seed(152), dtype=F64)
     theta[0, 0] = 1e200  # finite, far outside the limits (0, 1): the quadratic basis overflows
     with pytest.raises(ValueError, match="NaN/inf"):
-        layer.fit_exact(theta, torch.rand(30, 3, dtype=F64))
+        layer.fit_exact(theta, torch.rand(30, 3, generator=torch.Generator().manual_seed(155), dtype=F64))
 
 
 def test_solve_least_squares_works_in_cpu_float64_whatever_the_inputs() -> None:
     from kbmap_torch.fit import solve_least_squares
 
-    w = torch.rand(30, 4)
-    target = torch.rand(30, 3)
+    w = torch.rand(30, 4, generator=torch.Generator().manual_seed(161))
+    target = torch.rand(30, 3, generator=torch.Generator().manual_seed(162))
     g, report = solve_least_squares(
         w, target, prior=torch.zeros(4, 3), sample_weight=torch.ones(30)
     )
@@ -183,8 +183,8 @@ def test_rls_update_with_requires_grad_inputs_is_refused_clearly() -> None:
     from kbmap_torch.online import RecursiveLeastSquares
 
     rls = RecursiveLeastSquares(_rr_layer())
-    theta = torch.rand(4, 2, dtype=F64, requires_grad=True)
-    target = torch.rand(4, 3, dtype=F64)
+    theta = torch.rand(4, 2, generator=torch.Generator().manual_seed(185), dtype=F64, requires_grad=True)
+    target = torch.rand(4, 3, generator=torch.Generator().manual_seed(186), dtype=F64)
     with pytest.raises(ValueError, match=r"requires grad.*detach"):
         rls.update(theta, target)
     with pytest.raises(ValueError, match=r"requires grad.*detach"):
@@ -217,7 +217,7 @@ def test_rls_batch_failing_halfway_keeps_learner_and_model_in_sync() -> None:
     # sample until it overflows, part way through the batch.
     rls = RecursiveLeastSquares(layer, forgetting=0.01, max_covariance_trace=math.inf)
     theta = torch.full((400, 2), 0.3, dtype=F64)
-    target = torch.rand(400, 3, dtype=F64)
+    target = torch.rand(400, 3, generator=torch.Generator().manual_seed(219), dtype=F64)
     with pytest.raises(FloatingPointError, match=r"after \d+ of 400 samples"):
         rls.update(theta, target)
     assert 0 < rls.n_updates < 400
@@ -412,7 +412,7 @@ def test_adam_step_on_a_translation_loss_through_pose_stays_finite(fitted: bool)
     else:  # a fresh model: the rotation block is zero (all singular values equal)
         robot, layer = load("paper_6r"), KBMapLayer("RRRRRR", 12, dtype=F64)
     opt = torch.optim.Adam(layer.parameters(), lr=1e-3)
-    theta = torch.rand(16, 6, dtype=F64)
+    theta = torch.rand(16, 6, generator=torch.Generator().manual_seed(414), dtype=F64)
     goal = robot.position(theta) + 0.01
     for _ in range(2):
         loss = (layer.pose(theta)[..., :3, 3] - goal).pow(2).sum()

@@ -52,13 +52,13 @@ def test_validate_switch_and_same_behaviour_eager_and_compiled(cls) -> None:
     fast = cls("RR", 3, dtype=F64, validate=False)
     assert bool(torch.isnan(fast(bad)).any())
     assert bool(torch.isnan(torch.compile(fast, backend="eager")(bad)).any())
-    good = torch.rand(5, 2, dtype=F64)
+    good = torch.rand(5, 2, generator=torch.Generator().manual_seed(54), dtype=F64)
     torch.testing.assert_close(compiled(good), checked(good))
 
 
 def test_validate_false_forward_makes_no_host_sync(monkeypatch) -> None:
     layer = KBMapLayer("RRR", 3, dtype=F64, validate=False)
-    theta = torch.rand(8, 3, dtype=F64)
+    theta = torch.rand(8, 3, generator=torch.Generator().manual_seed(60), dtype=F64)
 
     def no_sync(self, *a, **k):
         raise AssertionError("host sync in the forward pass")
@@ -164,7 +164,7 @@ def test_tt_fit_from_too_few_samples_warns_and_reports_underdetermined(n: int) -
     from kbmap_torch.robots import load
 
     robot = load("paper_6r")
-    theta = torch.rand(n, 6, dtype=F64)
+    theta = torch.rand(n, 6, generator=torch.Generator().manual_seed(166), dtype=F64)
     tt = TensorTrainKBMap("RRRRRR", 3, rank=3, dtype=F64)
     with pytest.warns(UnderdeterminedFitWarning, match=f"{n} samples"):
         report = tt.fit(theta, robot.position(theta))
@@ -174,7 +174,7 @@ def test_tt_fit_from_too_few_samples_warns_and_reports_underdetermined(n: int) -
 
 def test_tt_fit_with_all_zero_targets() -> None:
     tt = TensorTrainKBMap("RR", 3, rank=2, dtype=F64)
-    theta = torch.rand(200, 2, dtype=F64)
+    theta = torch.rand(200, 2, generator=torch.Generator().manual_seed(176), dtype=F64)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         report = tt.fit(theta, torch.zeros(200, 3, dtype=F64))
@@ -210,8 +210,8 @@ def test_cli_fit_refuses_an_output_that_is_an_input(tmp_path, capsys) -> None:
     from kbmap_torch.data_files import write_data
 
     data = tmp_path / "d.csv"
-    theta = torch.rand(40, 2, dtype=F64)
-    write_data(data, theta, torch.rand(40, 3, dtype=F64))
+    theta = torch.rand(40, 2, generator=torch.Generator().manual_seed(212), dtype=F64)
+    write_data(data, theta, torch.rand(40, 3, generator=torch.Generator().manual_seed(213), dtype=F64))
     before = data.read_bytes()
     _one_error(
         capsys,
@@ -311,7 +311,7 @@ def test_check_device_script(device: str) -> None:
 @pytest.mark.parametrize("cls", [KBMapLayer, TensorTrainKBMap])
 def test_export_still_works_with_validation_on(cls) -> None:
     model = cls("RRP", 3, dtype=F64)
-    theta = torch.rand(4, 3, dtype=F64)
+    theta = torch.rand(4, 3, generator=torch.Generator().manual_seed(313), dtype=F64)
     program = torch.export.export(model, (theta,))
     assert torch.equal(program.module()(theta), model(theta))
 

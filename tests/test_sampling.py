@@ -83,7 +83,7 @@ def test_theta_in_membership_and_uniformity() -> None:
     assert th.max().item() == pytest.approx(D45, abs=1e-3)
     assert th.mean().item() == pytest.approx(0.0, abs=0.01)
     assert th.var().item() == pytest.approx(D45**2 / 3, rel=0.02)  # var of U[-δ, δ]
-    assert theta_in(0.5, 3, 2, dtype=torch.float32).dtype == torch.float32
+    assert theta_in(0.5, 3, 2, gen(1), dtype=torch.float32).dtype == torch.float32
 
 
 def test_theta_out_membership_and_disjointness() -> None:
@@ -201,7 +201,10 @@ def test_uniform_in_limits(stanford: Robot) -> None:
     torch.testing.assert_close(
         half.max(0).values, centre + width / 4, rtol=0, atol=0.002 * float(width.max())
     )
-    assert uniform_in_limits(load("paper_2r", dtype=torch.float32), 3).dtype == torch.float32
+    assert (
+        uniform_in_limits(load("paper_2r", dtype=torch.float32), 3, generator=gen(2)).dtype
+        == torch.float32
+    )
 
 
 @pytest.mark.parametrize("shrink", [0.0, -0.5, 1.5, float("inf")])
@@ -221,9 +224,9 @@ def test_joint_noise_statistics_and_mask() -> None:
     assert noisy.mean().abs().item() < 1e-3
     masked = joint_noise(theta[:10], 2.0, gen(13), mask=[True, False, True])
     assert bool((masked[:, 1] == 0).all()) and bool((masked[:, [0, 2]] != 0).all())
-    assert torch.equal(joint_noise(theta[:4], 0.0), theta[:4])
-    assert joint_noise(theta[:4].float(), 1.0).dtype == torch.float32
-    assert joint_noise(torch.zeros(2, 5, 3, dtype=F64), 1.0).shape == (2, 5, 3)
+    assert torch.equal(joint_noise(theta[:4], 0.0, gen(5)), theta[:4])
+    assert joint_noise(theta[:4].float(), 1.0, gen(3)).dtype == torch.float32
+    assert joint_noise(torch.zeros(2, 5, 3, dtype=F64), 1.0, gen(4)).shape == (2, 5, 3)
     with pytest.raises(ValueError, match="sigma_deg"):
         joint_noise(theta, -1.0)
     with pytest.raises(ValueError, match="mask"):

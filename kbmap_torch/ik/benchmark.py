@@ -21,6 +21,11 @@ What ``scripts/bench_ik.py`` prints (and its test runs in ``quick`` mode). For e
 4. check every returned solution on the TRUE chain with the limits enforced: position/rotation
    error, success, limit violations.
 
+An anchor (pk, ``ik_LM``) that raises (pytorch-kinematics' batched solve can meet a singular
+matrix; a package may be missing) does not end the run: its targets count as failed, its row
+carries the exception in ``error`` and the printed table says so beneath. Our own solver's
+exceptions are not caught.
+
 Two latency rows per arm and solver (pose targets, ``latency_targets`` of them, medians per
 call over interleaved rounds): *cold* — one target per call, ``restarts`` restarts (float32);
 *tracking* — a target path moving at most 1 cm and 2° per step, each call warm-started with the
@@ -37,13 +42,14 @@ and early stopping look at the position only).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import math
 import statistics
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -88,6 +94,82 @@ class BenchRow:
     nan_solutions: int
     time_s: float
     iterations: int
+    error: str | None = None  # an anchor that raised: the exception (its targets count as failed)
+
+
+@contextlib.contextmanager
+def _seeded_global_rng(seed: int) -> Iterator[None]:
+    """Seed torch's and numpy's global RNGs (pk and ``ik_LM`` draw their starts from them) for
+    the block, and restore both afterwards: an anchor's run is repeatable and leaves the
+    caller's random state as it was."""
+    import numpy as np
+
+    np_state = np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)
+
+
+def _describe(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".strip()
+
+
+def _failed_row(
+    name: str, kind: str, solver: str, dtype: torch.dtype, n: int, error: str
+) -> BenchRow:
+    """The row of an anchor that raised: every target failed, no timing."""
+    nan = math.nan
+    return BenchRow(
+        robot=name, targets=kind, solver=solver, dtype=str(dtype).replace("torch.", ""),
+        n_targets=n, success_reported=0.0, success_true=0.0, median_pos_err_mm=nan,
+        max_pos_err_mm=nan, median_rot_err_mrad=nan, max_rot_err_mrad=nan, limit_violations=0,
+        nan_solutions=n, time_s=nan, iterations=0, error=error,
+    )  # fmt: skip
+
+
+def _timed_rounds(
+    fns: dict[Any, Callable[[], Any]],
+    anchors: set[Any],
+    repeats: int,
+    log: Callable[[str], None] | None,
+) -> tuple[dict[Any, list[float]], dict[Any, list[Any]], dict[Any, str]]:
+    """Warm up, then ``repeats`` interleaved timed rounds (machine noise hits all alike).
+
+    Returns ``(seconds per round, results per round, errors)``: an anchor (a key in
+    ``anchors``) that raises is dropped from the rounds with its exception in ``errors``; ours
+    re-raise."""
+    times: dict[Any, list[float]] = {k: [] for k in fns}
+    outs: dict[Any, list[Any]] = {k: [] for k in fns}
+    errors: dict[Any, str] = {}
+
+    def call(k: Any, fn: Callable[[], Any]) -> Any:
+        try:
+            return fn()
+        except Exception as exc:
+            if k not in anchors:
+                raise
+            errors[k] = _describe(exc)
+            if log:
+                log(f"anchor {k} raised {errors[k]}: its targets count as failed")
+            return None
+
+    with torch.no_grad():
+        for k, fn in fns.items():  # warm-up
+            call(k, fn)
+        for _ in range(repeats):
+            for k, fn in fns.items():
+                if k in errors:
+                    continue
+                t1 = time.perf_counter()
+                out = call(k, fn)
+                if k not in errors:
+                    times[k].append(time.perf_counter() - t1)
+                    outs[k].append(out)
+    return times, outs, errors
 
 
 def learn_models(
@@ -229,16 +311,8 @@ def run_benchmark(
                 fns["rtb"] = functools.partial(
                     _rtb_solve_all, ets, target, kind, pos_tol=pos_tol, seed=seed
                 )
-            times: dict[str, list[float]] = {k: [] for k in fns}
-            last: dict[str, Any] = {}
-            with torch.no_grad():
-                for fn in fns.values():  # warm-up
-                    fn()
-                for _ in range(repeats):  # interleaved: machine noise hits all alike
-                    for k, fn in fns.items():
-                        t1 = time.perf_counter()
-                        last[k] = fn()
-                        times[k].append(time.perf_counter() - t1)
+            times, outs, errors = _timed_rounds(fns, {"pk", "rtb"}, repeats, log)
+            last = {k: v[-1] for k, v in outs.items() if v}
             for dt in dtypes:
                 res = last[f"ours-{dt}"]
                 rows.append(
@@ -246,17 +320,27 @@ def run_benchmark(
                          target, times[f"ours-{dt}"], res.iterations, pos_tol, rot_tol)
                 )  # fmt: skip
             if with_pk:
-                q_pk, conv_pk = _pk_best(last["pk"], kind)
-                rows.append(
-                    _row(robot, name, kind, "pk PseudoInverseIK (true)", torch.float32, q_pk,
-                         conv_pk, target, times["pk"], last["pk"].iterations, pos_tol, rot_tol)
-                )  # fmt: skip
+                pk_name = "pk PseudoInverseIK (true)"
+                if "pk" in errors:
+                    rows.append(_failed_row(name, kind, pk_name, torch.float32, n_targets,
+                                            errors["pk"]))  # fmt: skip
+                else:
+                    q_pk, conv_pk = _pk_best(last["pk"], kind)
+                    rows.append(
+                        _row(robot, name, kind, pk_name, torch.float32, q_pk, conv_pk, target,
+                             times["pk"], last["pk"].iterations, pos_tol, rot_tol)
+                    )  # fmt: skip
             if ets is not None:
-                q_rtb, conv_rtb, it_rtb = last["rtb"]
-                rows.append(
-                    _row(robot, name, kind, "rtb ik_LM (true, C++)", torch.float64, q_rtb,
-                         conv_rtb, target, times["rtb"], it_rtb, pos_tol, rot_tol)
-                )  # fmt: skip
+                rtb_name = "rtb ik_LM (true, C++)"
+                if "rtb" in errors:
+                    rows.append(_failed_row(name, kind, rtb_name, torch.float64, n_targets,
+                                            errors["rtb"]))  # fmt: skip
+                else:
+                    q_rtb, conv_rtb, it_rtb = last["rtb"]
+                    rows.append(
+                        _row(robot, name, kind, rtb_name, torch.float64, q_rtb, conv_rtb,
+                             target, times["rtb"], it_rtb, pos_tol, rot_tol)
+                    )  # fmt: skip
             if log:
                 log(f"{name} {kind}: done")
     return rows
@@ -317,14 +401,14 @@ def _rtb_solve_all(
     """``ik_LM`` per target: ``(q (N, d), success (N,), max iterations)``."""
     import numpy as np
 
-    np.random.seed(seed)  # ik_LM draws its searches' starts from numpy's global RNG
     tn = target.double().numpy()
     qs, ok, its = [], [], 0
-    for t in tn:
-        sol = _rtb_solve(ets, t, kind, pos_tol)
-        qs.append(np.asarray(sol.q, dtype=np.float64))
-        ok.append(bool(sol.success))
-        its = max(its, int(sol.iterations))
+    with _seeded_global_rng(seed):  # ik_LM draws its searches' starts from numpy's global RNG
+        for t in tn:
+            sol = _rtb_solve(ets, t, kind, pos_tol)
+            qs.append(np.asarray(sol.q, dtype=np.float64))
+            ok.append(bool(sol.success))
+            its = max(its, int(sol.iterations))
     q = torch.from_numpy(np.stack(qs)) if qs else torch.zeros(0, target.shape[-1])
     return q, torch.tensor(ok, dtype=torch.bool), its
 
@@ -348,6 +432,7 @@ class LatencyRow:
     p90_ms: float
     ops_per_call: float | None = None
     model_op_share: float | None = None
+    error: str | None = None  # an anchor that raised: the exception (its calls count as failed)
 
 
 def tracking_path(
@@ -451,30 +536,30 @@ def run_latency(
             fns[("tracking", sname)] = functools.partial(_per_call, one, path_t, q_path[0], seed)
             if sname.startswith("kbmap"):
                 counted[sname] = one
-        per_call: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
-        all_calls: dict[tuple[str, str], list[float]] = {k: [] for k in fns}
-        last: dict[tuple[str, str], Tensor] = {}
+        anchors = {k for k in fns if k[1].startswith("rtb")}
+        _, outs, errors = _timed_rounds(fns, anchors, repeats, log)
         with torch.no_grad():
-            for fn in fns.values():  # warm-up
-                fn()
-            for _ in range(repeats):
-                for k, fn in fns.items():
-                    last[k], ts = fn()
-                    per_call[k].append(statistics.median(ts))
-                    all_calls[k].extend(ts)
             # Operator counts after the timed rounds: a torch.profiler session leaves the process
             # measurably slower for a while (a tracking step ~15 % slower right after one).
             for sname, solve_one in counted.items():
                 ops[("cold", sname)] = _ops_per_call(solve_one, cold_t[:5], None)
                 ops[("tracking", sname)] = _ops_per_call(solve_one, path_t[:6], q_path[0])
         for mode, sname in fns:
+            if (mode, sname) in errors:
+                rows.append(
+                    LatencyRow(robot=name, mode=mode, solver=sname, dtype="float64",
+                               calls=0, success_true=0.0, limit_violations=0, median_ms=math.nan,
+                               p90_ms=math.nan, error=errors[(mode, sname)])
+                )  # fmt: skip
+                continue
             tg = cold_t if mode == "cold" else path_t
-            q = last[(mode, sname)].double()
+            rounds = outs[(mode, sname)]
+            q = rounds[-1][0].double()
             ep, er = _true_errors(robot, torch.nan_to_num(q), tg)
             viol = int(((q < lo - 1e-6) | (q > hi + 1e-6)).any(-1).sum())
             ok = (ep <= pos_tol) & (er <= rot_tol) & ~torch.isnan(q).any(-1)
             ok &= ~((q < lo - 1e-6) | (q > hi + 1e-6)).any(-1)
-            allt = sorted(all_calls[(mode, sname)])
+            allt = sorted(t for _, ts in rounds for t in ts)
             rows.append(
                 LatencyRow(
                     robot=name,
@@ -484,7 +569,7 @@ def run_latency(
                     calls=int(q.shape[0]),
                     success_true=float(ok.double().mean()),
                     limit_violations=viol,
-                    median_ms=1e3 * statistics.median(per_call[(mode, sname)]),
+                    median_ms=1e3 * statistics.median(statistics.median(ts) for _, ts in rounds),
                     p90_ms=1e3 * allt[int(0.9 * (len(allt) - 1))],
                     ops_per_call=ops[(mode, sname)][0] if (mode, sname) in ops else None,
                     model_op_share=ops[(mode, sname)][1] if (mode, sname) in ops else None,
@@ -503,18 +588,16 @@ def _per_call(
 ) -> tuple[Tensor, list[float]]:
     """One call per target, timed: cold (``q_start`` None) or warm-started with the previous
     solution (tracking). Returns ``(solutions (N, d), seconds per call)``."""
-    import numpy as np
-
-    np.random.seed(seed)  # ik_LM's search starts
     q = q_start
     qs, ts = [], []
-    for t in targets:
-        t0 = time.perf_counter()
-        sol = solve_one(t, q)
-        ts.append(time.perf_counter() - t0)
-        qs.append(sol.double())
-        if q_start is not None:
-            q = sol
+    with _seeded_global_rng(seed):  # ik_LM's search starts
+        for t in targets:
+            t0 = time.perf_counter()
+            sol = solve_one(t, q)
+            ts.append(time.perf_counter() - t0)
+            qs.append(sol.double())
+            if q_start is not None:
+                q = sol
     return torch.stack(qs), ts
 
 
@@ -566,6 +649,16 @@ def _ops_per_call(
     return float(statistics.median(counts)), float(statistics.median(shares))
 
 
+def _error_notes(rows: Sequence[BenchRow | LatencyRow]) -> list[str]:
+    """One line per anchor row that raised (under the table)."""
+    return [
+        f"\n{r.solver} on {r.robot} ({getattr(r, 'targets', None) or getattr(r, 'mode', '')}) "
+        f"raised {r.error}: its targets count as failed (no timing)."
+        for r in rows
+        if r.error
+    ]
+
+
 def format_latency_rows(rows: Sequence[LatencyRow]) -> str:
     """The latency table (GitHub markdown)."""
     headers = [
@@ -581,7 +674,7 @@ def format_latency_rows(rows: Sequence[LatencyRow]) -> str:
             "-" if r.model_op_share is None else f"{100 * r.model_op_share:.0f}%",
         ]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return "\n".join(lines + _error_notes(rows))
 
 
 def _pk_solver(
@@ -600,19 +693,19 @@ def _pk_solver(
 
     robot32 = load(name, dtype=torch.float32)
     limits = torch.stack([robot32.lower, robot32.upper], dim=1)
-    torch.manual_seed(seed)  # pk draws its retry configurations from the global RNG
     kw: dict[str, Any] = {}
     if kind == "position":
         kw = {"orientation_weight": 0.0}
-    ik = pk.PseudoInverseIK(
-        robot32.chain,
-        pos_tolerance=pos_tol,
-        rot_tolerance=1e9 if kind == "position" else rot_tol,
-        num_retries=restarts,
-        joint_limits=limits,
-        early_stopping_any_converged=True,
-        **kw,
-    )
+    with _seeded_global_rng(seed):  # pk draws its retry configurations (here) from it
+        ik = pk.PseudoInverseIK(
+            robot32.chain,
+            pos_tolerance=pos_tol,
+            rot_tolerance=1e9 if kind == "position" else rot_tol,
+            num_retries=restarts,
+            joint_limits=limits,
+            early_stopping_any_converged=True,
+            **kw,
+        )
     goal = pk.Transform3d(matrix=target.to(torch.float32))
     return lambda: ik.solve(goal)
 
@@ -632,7 +725,7 @@ def format_rows(rows: Sequence[BenchRow]) -> str:
 
         def ratio(table: dict[tuple[str, str], float], r: BenchRow = r, ours: bool = ours) -> str:
             t = table.get((r.robot, r.targets))
-            return "-" if t is None or not ours else f"{t / r.time_s:.2f}x"
+            return "-" if t is None or not math.isfinite(t) or not ours else f"{t / r.time_s:.2f}x"
 
         cells = [
             r.robot,
@@ -653,7 +746,7 @@ def format_rows(rows: Sequence[BenchRow]) -> str:
             ratio(rtb_time),
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return "\n".join(lines + _error_notes(rows))
 
 
 def rows_as_dicts(rows: Sequence[Any]) -> list[dict[str, Any]]:

@@ -647,7 +647,8 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
                 ``"prior"`` or ``"current"`` (this module's parameters).
             tol: train RMSE (target units) counted as an exact fit; default
                 ``1e-9 · RMS(target)``.
-            generator: a seeded ``torch.Generator`` for the random starts (deterministic).
+            generator: a seeded ``torch.Generator`` for the random starts (``None``: one
+                seeded with 0, so that a fit is repeatable and leaves the global RNG alone).
             sample_weight: ``(m,)`` non-negative weights.
 
         Returns:
@@ -728,6 +729,6 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
                 als_sweeps,
                 max_iterations,
                 tol_eff,
-                generator,
+                torch.Generator().manual_seed(0) if generator is None else generator,
                 t0,
             )

@@ -1,0 +1,56 @@
+"""Tolerances that follow from the numerics (issue 23), for tests and their reviewers.
+
+A check near the rounding level passes on one CPU and fails on the next (other BLAS code paths
+block and vectorise sums differently; ``MKL_CBWR``, ``ATEN_CPU_CAPABILITY``): each bound here
+is a first-order error estimate times a stated margin, never a number just above what one
+machine printed. ``make test-numerics`` re-runs the sensitive tests on other code paths.
+
+* :func:`roundoff`: two evaluations of the same formula in a different order (a fast path
+  against its reference, a compiled step against numpy). Each of ``ops`` sequential
+  operations contributes at most ``u`` relative to the magnitudes involved
+  (Higham, *Accuracy and Stability of Numerical Algorithms*, §3.1: ``|fl(xᵀy) - xᵀy| ≤
+  γ_n |x|ᵀ|y|``), so ``|a - b| ≤ 2 γ_ops · scale`` with ``scale`` the size of the terms summed
+  (not of the result, which may cancel).
+* :func:`lstsq`: the forward error of a least-squares fit with a zero (or tiny) residual by a
+  backward-stable solver (QR / SVD), ``|δx| / |x| ≲ κ(W) · u`` times a modest function of the
+  dimensions (Higham §20.1); on outputs of size ``scale``. Fits with a real residual add
+  ``κ² u · |r| / |W||x|``, which callers with noise pass as their own scale.
+
+The margin (default 10) absorbs the dimension-dependent constants, which no test tightens:
+it is stated once here rather than chosen per test.
+"""
+
+from __future__ import annotations
+
+import torch
+
+F64 = torch.float64
+MARGIN = 10.0
+
+
+def unit_roundoff(dtype: torch.dtype = F64) -> float:
+    """``u = ε / 2`` of a floating dtype (1.1e-16 for float64, 6.0e-8 for float32)."""
+    return float(torch.finfo(dtype).eps) / 2.0
+
+
+def gamma(n: int, dtype: torch.dtype = F64) -> float:
+    """Higham's ``γ_n = n u / (1 - n u)``: the relative error bound of ``n`` sequential
+    roundings."""
+    nu = n * unit_roundoff(dtype)
+    if nu >= 1.0:
+        raise ValueError(f"gamma({n}): n u = {nu:.3g} >= 1, no bound")
+    return nu / (1.0 - nu)
+
+
+def roundoff(scale: float, ops: int = 1, dtype: torch.dtype = F64, margin: float = MARGIN) -> float:
+    """Bound on ``|a - b|`` for two orderings of the same ``ops``-deep computation whose terms
+    have magnitude ``scale``: ``margin · 2 γ_ops · scale``."""
+    return margin * 2.0 * gamma(max(int(ops), 1), dtype) * float(scale)
+
+
+def lstsq(
+    condition_number: float, scale: float, dtype: torch.dtype = F64, margin: float = MARGIN
+) -> float:
+    """Forward-error bound of a backward-stable zero-residual least-squares fit on outputs of
+    size ``scale``: ``margin · κ · u · scale``."""
+    return margin * float(condition_number) * unit_roundoff(dtype) * float(scale)
