@@ -44,12 +44,16 @@ def _seeding_problem(n_targets: int, seeds: int) -> tuple:
 
     arm = load("paper_2r")
     model = KBMapLayer.from_robot(arm, "position", dtype=F64)
-    th = arm.lower + (arm.upper - arm.lower) * torch.rand(40, 2, generator=torch.Generator().manual_seed(46), dtype=F64)
+    th = arm.lower + (arm.upper - arm.lower) * torch.rand(
+        40, 2, generator=torch.Generator().manual_seed(46), dtype=F64
+    )
     model.fit_exact(th, arm.position(th))
     solver = DampedLeastSquaresIK(
         model, joint_limits=arm, num_restarts=3, batching=Batching(seeds=seeds)
     )
-    q = arm.lower + (arm.upper - arm.lower) * torch.rand(n_targets, 2, generator=torch.Generator().manual_seed(51), dtype=F64)
+    q = arm.lower + (arm.upper - arm.lower) * torch.rand(
+        n_targets, 2, generator=torch.Generator().manual_seed(51), dtype=F64
+    )
     targets = arm.position(q)
     task, lim = solver.task(targets), solver.limits
     uniform = initial_configs(lim, n_targets, 3, solver.seed, None, task.batch)

@@ -10,9 +10,9 @@ import importlib.util
 import math
 from pathlib import Path
 
+import numerics
 import pytest
 import torch
-import numerics
 from reference import PAPER_2R, box, dh_fk
 
 from kbmap_torch import KBMapDtypeError, KBMapLayer

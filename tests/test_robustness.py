@@ -141,9 +141,16 @@ def test_solve_least_squares_refuses_nonfinite_features_with_a_value_error() -> 
     w[5, 2] = math.inf
     for ridge in (0.0, 1e-3, "gcv"):
         with pytest.raises(ValueError, match=r"feature matrix.*2 NaN/inf.*rows \[3, 5\]"):
-            solve_least_squares(w, torch.rand(20, 3, generator=torch.Generator().manual_seed(143), dtype=F64), ridge=ridge)
+            solve_least_squares(
+                w,
+                torch.rand(20, 3, generator=torch.Generator().manual_seed(143), dtype=F64),
+                ridge=ridge,
+            )
     with pytest.raises(ValueError, match="target"):
-        solve_least_squares(torch.rand(5, 2, generator=torch.Generator().manual_seed(145), dtype=F64), torch.full((5, 1), math.nan))
+        solve_least_squares(
+            torch.rand(5, 2, generator=torch.Generator().manual_seed(145), dtype=F64),
+            torch.full((5, 1), math.nan),
+        )
 
 
 def test_fit_exact_with_inf_features_is_a_value_error_not_an_internal_assert() -> None:
@@ -153,7 +160,9 @@ def test_fit_exact_with_inf_features_is_a_value_error_not_an_internal_assert() -
     theta = torch.rand(30, 1, generator=torch.Generator().manual_seed(152), dtype=F64)
     theta[0, 0] = 1e200  # finite, far outside the limits (0, 1): the quadratic basis overflows
     with pytest.raises(ValueError, match="NaN/inf"):
-        layer.fit_exact(theta, torch.rand(30, 3, generator=torch.Generator().manual_seed(155), dtype=F64))
+        layer.fit_exact(
+            theta, torch.rand(30, 3, generator=torch.Generator().manual_seed(155), dtype=F64)
+        )
 
 
 def test_solve_least_squares_works_in_cpu_float64_whatever_the_inputs() -> None:
@@ -183,7 +192,9 @@ def test_rls_update_with_requires_grad_inputs_is_refused_clearly() -> None:
     from kbmap_torch.online import RecursiveLeastSquares
 
     rls = RecursiveLeastSquares(_rr_layer())
-    theta = torch.rand(4, 2, generator=torch.Generator().manual_seed(185), dtype=F64, requires_grad=True)
+    theta = torch.rand(
+        4, 2, generator=torch.Generator().manual_seed(185), dtype=F64, requires_grad=True
+    )
     target = torch.rand(4, 3, generator=torch.Generator().manual_seed(186), dtype=F64)
     with pytest.raises(ValueError, match=r"requires grad.*detach"):
         rls.update(theta, target)

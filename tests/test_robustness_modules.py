@@ -211,7 +211,9 @@ def test_cli_fit_refuses_an_output_that_is_an_input(tmp_path, capsys) -> None:
 
     data = tmp_path / "d.csv"
     theta = torch.rand(40, 2, generator=torch.Generator().manual_seed(212), dtype=F64)
-    write_data(data, theta, torch.rand(40, 3, generator=torch.Generator().manual_seed(213), dtype=F64))
+    write_data(
+        data, theta, torch.rand(40, 3, generator=torch.Generator().manual_seed(213), dtype=F64)
+    )
     before = data.read_bytes()
     _one_error(
         capsys,

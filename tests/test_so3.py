@@ -50,7 +50,9 @@ def test_project_is_a_proper_rotation_even_for_a_reflection_neighbourhood(shape)
 def test_project_gradient_is_finite_at_a_rotation():
     r = _random_rotations(4).requires_grad_()
     out = project_to_so3(r)
-    (out * torch.randn(out.shape, generator=torch.Generator().manual_seed(52), dtype=out.dtype)).sum().backward()
+    (
+        out * torch.randn(out.shape, generator=torch.Generator().manual_seed(52), dtype=out.dtype)
+    ).sum().backward()
     assert r.grad is not None and torch.isfinite(r.grad).all()
     assert torch.autograd.gradcheck(so3.project, (_random_rotations(3, 5).requires_grad_(),))
 

@@ -458,4 +458,8 @@ def test_fit_rejects_all_zero_weights() -> None:
     model = TensorTrainKBMap("RRR", 3, dtype=torch.float64)
     th = torch.rand(30, 3, generator=torch.Generator().manual_seed(458), dtype=torch.float64)
     with pytest.raises(ValueError, match="all weights are zero"):
-        model.fit(th, torch.rand(30, 3, generator=torch.Generator().manual_seed(460), dtype=torch.float64), sample_weight=torch.zeros(30))
+        model.fit(
+            th,
+            torch.rand(30, 3, generator=torch.Generator().manual_seed(460), dtype=torch.float64),
+            sample_weight=torch.zeros(30),
+        )
