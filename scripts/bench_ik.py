@@ -30,7 +30,7 @@ from kbmap_torch.ik.benchmark import (
 )
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="paper_6r, 50 targets, 1 round")
     p.add_argument("--robots", default=None, help="comma-separated shipped arms")
@@ -130,6 +130,15 @@ def _latency_in_fresh_process(args: argparse.Namespace, argv: list[str] | None) 
             raise SystemExit(f"the latency child process failed (exit {res.returncode})")
         with open(out) as fh:
             return [LatencyRow(**d) for d in json.load(fh)["latency"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; torch's thread count is restored afterwards (tests call this in-process)."""
+    threads = torch.get_num_threads()
+    try:
+        return _main(argv)
+    finally:
+        torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

@@ -89,7 +89,7 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
     }
 
 
-def main(argv: list[str] | None = None) -> None:
+def _main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="small sizes (seconds)")
     ap.add_argument(
@@ -182,6 +182,15 @@ def main(argv: list[str] | None = None) -> None:
                 fh,
                 indent=1,
             )
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the benchmark; torch's thread count is restored afterwards (tests call this in-process)."""
+    threads = torch.get_num_threads()
+    try:
+        return _main(argv)
+    finally:
+        torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
 QUICK_METHODS = ("registration", "joint offsets")
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", metavar="PATH", help="write the results as JSON")
     parser.add_argument(
@@ -47,6 +47,15 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(result.to_json(), fh, indent=2)
         print(f"wrote {args.json}")
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; torch's thread count is restored afterwards (tests call this in-process)."""
+    threads = torch.get_num_threads()
+    try:
+        return _main(argv)
+    finally:
+        torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":
