@@ -11,6 +11,8 @@ machine printed. ``make test-numerics`` re-runs the sensitive tests on other cod
   (Higham, *Accuracy and Stability of Numerical Algorithms*, §3.1: ``|fl(xᵀy) - xᵀy| ≤
   γ_n |x|ᵀ|y|``), so ``|a - b| ≤ 2 γ_ops · scale`` with ``scale`` the size of the terms summed
   (not of the result, which may cancel).
+* :func:`recursion`: two implementations of the same ``steps``-step recursion (RLS forms and
+  steps), first order in ``u`` with the gain of the state's condition number.
 * :func:`lstsq`: the forward error of a least-squares fit with a zero (or tiny) residual by a
   backward-stable solver (QR / SVD), ``|δx| / |x| ≲ κ(W) · u`` times a modest function of the
   dimensions (Higham §20.1); on outputs of size ``scale``. Fits with a real residual add
@@ -40,6 +42,59 @@ def gamma(n: int, dtype: torch.dtype = F64) -> float:
     if nu >= 1.0:
         raise ValueError(f"gamma({n}): n u = {nu:.3g} >= 1, no bound")
     return nu / (1.0 - nu)
+
+
+def recursion(
+    condition_number: float,
+    steps: int,
+    scale: float,
+    dtype: torch.dtype = F64,
+    margin: float = MARGIN,
+) -> float:
+    """Bound on ``|a - b|`` between two implementations of the same ``steps``-step recursion
+    (a recursive least-squares learner against its literal step, its compiled step, another
+    form): each step adds a relative error ``u`` which later steps carry with gain up to the
+    condition number of the state they multiply by (``P``'s for RLS, a normal-equations
+    quantity: ``κ(P) = κ(W)²`` at worst), so ``margin · steps · κ · u · scale`` (first order)."""
+    return margin * int(steps) * float(condition_number) * unit_roundoff(dtype) * float(scale)
+
+
+def rls_tolerances(
+    features: torch.Tensor,
+    targets: torch.Tensor,
+    prior_strength: float,
+    forgetting: float = 1.0,
+    net: torch.Tensor | None = None,
+    margin: float = MARGIN,
+) -> tuple[float, float, float]:
+    """``(errors / net, covariance, condition bound)`` tolerances for two implementations of
+    the same recursive least-squares run over ``features (n, N)`` / ``targets (n, out)``.
+
+    ``P_n^{-1} = Σ λ^{n-j} w_j w_jᵀ + λ^n δ I``, so ``λ_max(P) ≤ 1 / (δ λ^n)`` and
+    ``λ_min(P) ≥ 1 / (max|w|² Σ_k λ^k + δ)``: ``κ(P)`` is bounded a priori (a trace cap only
+    rescales ``P``, which leaves ``κ`` alone). Values are compared on the scale of the
+    targets plus the net's contribution ``max|G| · max|w|`` (``net``: the final net of the
+    run; without it the targets' scale stands in for ``max|G|``).
+    """
+    n = int(features.shape[0])
+    lam, delta = float(forgetting), float(prior_strength)
+    w2 = float(features.pow(2).sum(-1).max())
+    info_max = w2 * sum(lam**k for k in range(n)) + delta
+    p_max = 1.0 / (delta * lam**n)
+    kappa = info_max * p_max
+    g = float(targets.abs().max()) if net is None else float(net.abs().max())
+    scale = float(targets.abs().max()) + g * w2**0.5
+    return (
+        recursion(kappa, n, scale, margin=margin),
+        recursion(kappa, n, p_max, margin=margin),
+        kappa,
+    )
+
+
+def dot_scale(w: torch.Tensor, g: torch.Tensor) -> float:
+    """The size of the terms summed in ``w @ g`` (``max |w| @ |g|``): the ``scale`` of
+    :func:`roundoff` for a product with features ``w (..., N)`` and a net ``g (N, out)``."""
+    return float((w.detach().abs().double() @ g.detach().abs().double()).max())
 
 
 def roundoff(scale: float, ops: int = 1, dtype: torch.dtype = F64, margin: float = MARGIN) -> float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import numpy as np
 import pytest
 import torch
@@ -45,7 +46,9 @@ def test_symv_upper_reads_only_the_upper_triangle(n: int) -> None:
     with _blas.blas_threads():
         res = _blas.symv_upper(p, w, out)
     assert res is out
-    np.testing.assert_allclose(out, a @ w, rtol=1e-12, atol=1e-12)
+    # a dot product of n terms in another order: γ_n on the sum of |a_ij w_j|
+    tol = numerics.roundoff(float((np.abs(a) @ np.abs(w)).max()), ops=n)
+    np.testing.assert_allclose(out, a @ w, rtol=0, atol=tol)
 
 
 def test_syrk_upper_updates_the_upper_triangle_in_place() -> None:
@@ -57,10 +60,14 @@ def test_syrk_upper_updates_the_upper_triangle_in_place() -> None:
         _blas.syrk_upper(p, u, -0.7, 1.3)
     want = 1.3 * a - 0.7 * (u.T @ u)
     iu = np.triu_indices(n)
-    np.testing.assert_allclose(p[iu], want[iu], rtol=1e-12, atol=1e-12)
+    # r products and two scalings per entry, on terms of |1.3 a| + |0.7 uᵀu|
+    tol = numerics.roundoff(
+        float((1.3 * np.abs(a) + 0.7 * np.abs(u).T @ np.abs(u)).max()), ops=r + 2
+    )
+    np.testing.assert_allclose(p[iu], want[iu], rtol=0, atol=tol)
     assert np.isnan(p[np.tril_indices(n, -1)]).all()  # never written
     full = _blas.mirror_upper(torch.from_numpy(p))
-    torch.testing.assert_close(full, torch.from_numpy(want), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(full, torch.from_numpy(want), rtol=0, atol=tol)
     assert torch.equal(full, full.T)  # exactly symmetric
 
 
@@ -107,17 +114,19 @@ def test_rls_symmetric_route_equals_the_torch_route(forgetting: float, cap: floa
     fast._m.numpy()[np.tril_indices(81, -1)] = np.nan  # the route never reads below
     theta = box(150, 4, 1.2, gen(5))
     target = torch.randn(150, 3, generator=gen(6), dtype=F64)
-    for j in range(100):
-        torch.testing.assert_close(
-            fast.update(theta[j], target[j]), ref.update(theta[j], target[j]), rtol=1e-9, atol=1e-9
-        )
-    torch.testing.assert_close(fast.update(theta[100:], target[100:]), ref.update(theta[100:], target[100:]), rtol=1e-9, atol=1e-9)  # fmt: skip
-    torch.testing.assert_close(fast.control_net, ref.control_net, rtol=1e-9, atol=1e-9)
-    torch.testing.assert_close(models[0].control_net, models[1].control_net, rtol=1e-9, atol=1e-9)
+    errs = [(fast.update(theta[j], target[j]), ref.update(theta[j], target[j])) for j in range(100)]
+    errs.append((fast.update(theta[100:], target[100:]), ref.update(theta[100:], target[100:])))
+    tol, tol_p, _ = numerics.rls_tolerances(
+        models[0].features(theta), target, 1e-3, forgetting, net=fast.control_net
+    )
+    for ef, er in errs:
+        torch.testing.assert_close(ef, er, rtol=0, atol=tol)
+    torch.testing.assert_close(fast.control_net, ref.control_net, rtol=0, atol=tol)
+    torch.testing.assert_close(models[0].control_net, models[1].control_net, rtol=0, atol=tol)
     cov = fast.covariance
     assert torch.isfinite(cov).all() and torch.equal(cov, cov.T)
-    torch.testing.assert_close(cov, ref.covariance, rtol=1e-9, atol=1e-6)
-    assert fast._trace == pytest.approx(ref._trace, rel=1e-9)
+    torch.testing.assert_close(cov, ref.covariance, rtol=0, atol=tol_p)
+    assert fast._trace == pytest.approx(ref._trace, abs=81 * tol_p)  # the sum of N entries
 
 
 def test_rls_write_back_keeps_autograd_honest_and_follows_a_replaced_net() -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk
@@ -51,8 +52,11 @@ def test_float32_samples_are_learned_in_float64() -> None:
         a, b = _model(), _model()
         ea, eb = learn(a, t32, p32), learn(b, t64, p64)
         assert ea.dtype == F64
-        assert torch.allclose(ea, eb, rtol=0, atol=1e-13)
-        assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=1e-12)
+        # the same float64 values either way: at most the rounding of one run against another
+        # (the RLS bound covers the NLMS contractions, whose gain is below 1, too)
+        tol, _, _ = numerics.rls_tolerances(a.features(t64), p64, 1e-6, net=a.control_net)
+        assert torch.allclose(ea, eb, rtol=0, atol=tol)
+        assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=tol)
 
 
 def test_documented_defaults() -> None:
@@ -77,9 +81,11 @@ def test_rls_batch_errors_and_update_count() -> None:
     rls, ref = RecursiveLeastSquares(model), RecursiveLeastSquares(ref_model)
     errors = rls.update(theta, target)
     one_by_one = torch.stack([ref.update(theta[j], target[j]) for j in range(12)])
-    assert torch.allclose(errors, one_by_one, rtol=0, atol=1e-13)
-    # and each is the a-priori error of its own sample
-    assert torch.allclose(errors[0], _model()(theta[0]).detach() - target[0], atol=1e-14)
+    tol, _, _ = numerics.rls_tolerances(model.features(theta), target, 1e-6, net=rls.control_net)
+    assert torch.allclose(errors, one_by_one, rtol=0, atol=tol)
+    # and each is the a-priori error of its own sample (one product of N = 9 terms)
+    first = _model()(theta[0]).detach() - target[0]
+    assert torch.allclose(errors[0], first, rtol=0, atol=numerics.roundoff(1.0, ops=9))
     assert rls.n_updates == 12 and ref.n_updates == 12
     rls.update(theta[0], target[0])
     assert rls.n_updates == 13

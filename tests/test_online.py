@@ -83,19 +83,29 @@ def test_nlms_mu0_one_learns_the_presented_sample_exactly(basis: str) -> None:
     theta = box(1, 6, 1.0, gen(1))[0]
     target = torch.tensor([0.3, -0.2, 0.5], dtype=F64)
     before = model(theta).detach()
+    net0 = model.control_net.detach().clone()
     err = nlms_update(model, theta, target, mu0=1.0)
     assert err.shape == (3,)
-    torch.testing.assert_close(err, before - target, rtol=0, atol=1e-14)
-    assert float((model(theta).detach() - target).abs().max()) <= 1e-12
+    # one product wᵀG (N terms) and one step (3 operations per entry), on terms of the size of
+    # |w|ᵀ|G| (before and after the step) plus the target
+    w = model.features(theta[None])
+    scale = max(numerics.dot_scale(w, net0), numerics.dot_scale(w, model.control_net)) + 0.5
+    tol = numerics.roundoff(scale, ops=model.num_control_points + 3)
+    torch.testing.assert_close(err, before - target, rtol=0, atol=tol)
+    assert float((model(theta).detach() - target).abs().max()) <= tol
 
 
 def test_nlms_mu0_scales_the_a_posteriori_error() -> None:
     model = KBMapLayer("RRR", 3, dtype=F64)
     random_net(model)
     theta, target = box(1, 3, 2.0, gen(2))[0], torch.tensor([0.1, 0.2, 0.3], dtype=F64)
+    w = model.features(theta[None])
+    scale = numerics.dot_scale(w, model.control_net) + 0.3
     e0 = nlms_update(model, theta, target, mu0=0.3)
     # linear model: the error after the step is (1 - μ0) times the error before it
-    torch.testing.assert_close(model(theta).detach() - target, 0.7 * e0, rtol=0, atol=1e-14)
+    scale = max(scale, numerics.dot_scale(w, model.control_net) + 0.3)
+    tol = numerics.roundoff(scale, ops=model.num_control_points + 3)
+    torch.testing.assert_close(model(theta).detach() - target, 0.7 * e0, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("mu0", [1.0, 0.3])
@@ -107,8 +117,12 @@ def test_nlms_batch_equals_the_per_sample_reference(mu0: float) -> None:
     target = torch.randn(40, 3, generator=gen(5), dtype=F64)
     g_ref, e_ref = nlms_reference(model, theta, target, mu0)
     errs = nlms_update(model, theta, target, mu0=mu0)
-    torch.testing.assert_close(model.control_net.detach(), g_ref, rtol=0, atol=1e-12)
-    torch.testing.assert_close(errs, e_ref, rtol=0, atol=1e-12)
+    # 40 steps of a contraction (|1 - μ0| < 1): the rounding of each step adds up at most
+    w = model.features(theta)
+    scale = max(numerics.dot_scale(w, g_ref), float(target.abs().max()))
+    tol = numerics.roundoff(scale, ops=40 * (model.num_control_points + 3))
+    torch.testing.assert_close(model.control_net.detach(), g_ref, rtol=0, atol=tol)
+    torch.testing.assert_close(errs, e_ref, rtol=0, atol=tol)
 
 
 def test_nlms_leading_batch_dims_are_presented_in_c_order() -> None:
@@ -129,7 +143,9 @@ def test_nlms_chunked_features_give_the_same_result(monkeypatch: pytest.MonkeyPa
     nlms_update(a, theta, target)
     monkeypatch.setattr(online_mod, "_CHUNK_ENTRIES", 27 * 7)  # chunks of 7 rows
     nlms_update(b, theta, target)
-    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=1e-14)
+    scale = max(numerics.dot_scale(a.features(theta), a.control_net), float(target.abs().max()))
+    tol = numerics.roundoff(scale, ops=50 * (27 + 3))  # 50 steps (features in other chunks)
+    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=tol)
 
 
 def test_nlms_converges_on_many_samples() -> None:
@@ -141,6 +157,8 @@ def test_nlms_converges_on_many_samples() -> None:
         nlms_update(model, theta[k : k + 1000], pos3(theta[k : k + 1000]))
         errs.append(float((model(test).detach() - pos3(test)).norm(dim=-1).max()))
     assert all(b < a for a, b in zip(errs[:-1], errs[1:], strict=True)), errs
+    # a convergence level, not a rounding bound: 1e-7 m is eight orders above float64 rounding
+    # on this 0.5 m arm, and the error still falls by ~10x per 1000 samples here
     assert errs[-1] < 1e-7, errs  # whole joint range, 3R arm
 
 
@@ -150,9 +168,11 @@ def test_nlms_on_a_float32_model_works_in_float64_and_writes_back() -> None:
     nlms_update(m32, theta, pos3(theta))
     nlms_update(m64, theta, pos3(theta))
     assert m32.control_net.dtype == torch.float32
-    torch.testing.assert_close(
-        m32.control_net.double(), m64.control_net.detach(), atol=1e-6, rtol=0
-    )
+    # the float32 net is re-read (rounded to float32) at each of the 300 steps: at most one
+    # float32 rounding of the net's size per step
+    scale = float(m64.control_net.detach().abs().max())
+    tol = numerics.roundoff(scale, ops=300, dtype=torch.float32)
+    torch.testing.assert_close(m32.control_net.double(), m64.control_net.detach(), atol=tol, rtol=0)
 
 
 # ----------------------------------------------------------------------------- mini-batch
@@ -168,8 +188,11 @@ def test_minibatch_equals_blocks_of_repeated_nlms() -> None:
             e = nlms_update(b, theta[s : s + 5], target[s : s + 5], mu0=0.7)
             if r == 0:
                 first.append(e)
-    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=1e-13)
-    torch.testing.assert_close(errs, torch.cat(first), rtol=0, atol=1e-13)
+    # 23 x 3 NLMS steps in the same order, the features of each block computed at once
+    scale = max(numerics.dot_scale(a.features(theta), a.control_net), float(target.abs().max()))
+    tol = numerics.roundoff(scale, ops=69 * (27 + 3))
+    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=tol)
+    torch.testing.assert_close(errs, torch.cat(first), rtol=0, atol=tol)
 
 
 def test_minibatch_with_one_repeat_is_plain_nlms() -> None:
@@ -177,7 +200,9 @@ def test_minibatch_with_one_repeat_is_plain_nlms() -> None:
     a, b = KBMapLayer("RR", 3, dtype=F64), KBMapLayer("RR", 3, dtype=F64)
     minibatch_nlms(a, theta, target, block_size=7, repeats=1, mu0=0.4)
     nlms_update(b, theta, target, mu0=0.4)
-    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=1e-14)
+    scale = max(numerics.dot_scale(a.features(theta), a.control_net), float(target.abs().max()))
+    tol = numerics.roundoff(scale, ops=30 * (9 + 3))  # 30 steps in the same order
+    torch.testing.assert_close(a.control_net, b.control_net, rtol=0, atol=tol)
 
 
 def test_minibatch_many_repeats_converge_to_the_closest_interpolant() -> None:

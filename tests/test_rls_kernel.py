@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 
+import numerics
 import numpy as np
 import pytest
 import torch
@@ -91,13 +92,16 @@ def test_compiled_step_equals_the_numpy_step(joints: str, forgetting: float, cap
     fast._m.numpy()[np.tril_indices(n, -1)] = np.nan  # the kernel never reads below
     theta = box(150, 4, 1.2, gen(5))
     big = torch.randn(3, 150, generator=gen(6), dtype=F64)  # targets as strided columns
-    for j in range(150):
-        ef, er = fast.update(theta[j], big[:, j]), ref.update(theta[j], big[:, j])
-        torch.testing.assert_close(ef, er, rtol=1e-9, atol=1e-9)
+    errs = [(fast.update(theta[j], big[:, j]), ref.update(theta[j], big[:, j])) for j in range(150)]
     sf, sr = _state(fast), _state(ref)
-    for a, b in zip(sf[:3], sr[:3], strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-6)
-    assert sf[3] == pytest.approx(sr[3], rel=1e-9) and sf[4:] == sr[4:]
+    tol, tol_p, _ = numerics.rls_tolerances(
+        fast.model.features(theta), big.T, 1e-3, forgetting, net=sf[0]
+    )
+    for ef, er in errs:
+        torch.testing.assert_close(ef, er, rtol=0, atol=tol)
+    for a, b, t in zip(sf[:3], sr[:3], (tol, tol, tol_p), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=t)
+    assert sf[3] == pytest.approx(sr[3], abs=n * tol_p) and sf[4:] == sr[4:]  # trace: N entries
     torch.testing.assert_close(sf[1], sf[0], rtol=0, atol=0)  # the model holds the state
     cov = sf[2]
     assert torch.isfinite(cov).all() and torch.equal(cov, cov.T)
@@ -109,15 +113,19 @@ def test_compiled_step_equals_the_literal_step_and_the_batch_fit() -> None:
     fast, lit = _pair("RRR", ref_backend="reference", prior_strength=1e-2)
     theta = box(80, 3, 2.5, gen(8))
     target = torch.randn(80, 3, generator=gen(9), dtype=F64)
-    for j in range(80):
-        torch.testing.assert_close(
-            fast.update(theta[j], target[j]), lit.update(theta[j], target[j]), rtol=1e-9, atol=1e-9
-        )
-    torch.testing.assert_close(fast.control_net, lit.control_net, rtol=1e-9, atol=1e-9)
-    # λ = 1: the exact ridge fit toward the prior of everything seen
+    errs = [(fast.update(theta[j], target[j]), lit.update(theta[j], target[j])) for j in range(80)]
+    tol, _, kappa = numerics.rls_tolerances(
+        fast.model.features(theta), target, 1e-2, net=fast.control_net
+    )
+    for ef, el in errs:
+        torch.testing.assert_close(ef, el, rtol=0, atol=tol)
+    torch.testing.assert_close(fast.control_net, lit.control_net, rtol=0, atol=tol)
+    # λ = 1: the exact ridge fit toward the prior of everything seen (the batch solve adds its
+    # own least-squares error, κ(P) being that of its normal equations)
     model = KBMapLayer("RRR", 3, dtype=F64)
     model.fit_exact(theta, target, ridge=1e-2, prior=fast.prior)
-    torch.testing.assert_close(fast.control_net, model.control_net.detach(), rtol=1e-8, atol=1e-8)
+    tol_fit = tol + numerics.lstsq(kappa, float(fast.control_net.abs().max()))
+    torch.testing.assert_close(fast.control_net, model.control_net.detach(), rtol=0, atol=tol_fit)
 
 
 @needs_kernel
@@ -173,7 +181,10 @@ def test_the_tracked_trace_is_exact_at_every_fold() -> None:
     assert abs(rls._trace - exact) > 0.1 * exact
     rls.update(theta[26], target[26])
     assert rls.n_updates == 27 and rls._pending == 0
-    assert rls._trace == pytest.approx(float(rls.covariance.trace()), rel=1e-12)
+    # the O(N) trace re-read at the fold is the sum of N stored diagonal entries
+    assert rls._trace == pytest.approx(
+        float(rls.covariance.trace()), rel=numerics.roundoff(1.0, ops=27)
+    )
 
 
 @needs_kernel
@@ -196,11 +207,13 @@ def test_without_the_extension_the_numpy_step_runs(monkeypatch: pytest.MonkeyPat
     assert not compiled_step_available()
     slow = RecursiveLeastSquares(KBMapLayer("RRR", 3, dtype=F64), prior_strength=1e-2)
     assert slow._kernel is None
-    for j in range(40):
-        torch.testing.assert_close(
-            fast.update(theta[j], target[j]), slow.update(theta[j], target[j]), rtol=1e-9, atol=1e-9
-        )
-    torch.testing.assert_close(fast.control_net, slow.control_net, rtol=1e-9, atol=1e-9)
+    errs = [(fast.update(theta[j], target[j]), slow.update(theta[j], target[j])) for j in range(40)]
+    tol, _, _ = numerics.rls_tolerances(
+        fast.model.features(theta), target, 1e-2, net=fast.control_net
+    )
+    for ef, es in errs:
+        torch.testing.assert_close(ef, es, rtol=0, atol=tol)
+    torch.testing.assert_close(fast.control_net, slow.control_net, rtol=0, atol=tol)
 
 
 @needs_kernel
