@@ -14,8 +14,8 @@ The kernels are SciPy's BLAS (``scipy.linalg.blas``). Its thread pool is not tor
 call here runs inside :class:`blas_threads`, which holds the BLAS libraries' thread count at
 ``torch.get_num_threads()`` for the call (``threadpoolctl``) and restores it: with
 ``torch.set_num_threads(1)`` these kernels use one thread too. (Left at its default of one
-thread per core next to torch's pool on a loaded 2-core machine, an OpenBLAS ``dsymv`` of
-``N = 729`` was measured at ~4 ms a call instead of ~0.05 ms.) Changing a BLAS library's thread
+thread per core next to torch's pool on a loaded machine, the two pools oversubscribe the cores
+and each call waits on thread synchronisation, many times its arithmetic.) Changing a BLAS library's thread
 count is process-wide: another Python thread calling the same BLAS during the call runs with
 that count.
 

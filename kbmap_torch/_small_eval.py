@@ -1,9 +1,10 @@
 r"""The inference fast path of a dense KB-Map at small batches: the few-kernel contraction in numpy.
 
 At ``B ≲ 32`` a ``KBMapLayer`` evaluation is dispatch-bound: its arithmetic (one
-``(B, 81) @ (81, 324)`` GEMM and a ``(27, 12)`` contraction for 7 joints) takes a few µs, but
-each of the ~25 torch operators of the few-kernel path (``layer.py``) costs 2-5 µs of dispatch
-whatever its size, and autograd bookkeeping comes on top. A numpy operator costs ~0.5-1 µs.
+``(B, 81) @ (81, 324)`` GEMM and a ``(27, 12)`` contraction for 7 joints) is tiny, but each of
+the ~25 torch operators of the few-kernel path (``layer.py``) pays a fixed dispatch cost
+whatever its size, and autograd bookkeeping comes on top; a numpy operator's is several times
+smaller (``scripts/bench_core.py`` measures the B = 1 rows, docs/benchmarks.md).
 So when no autograd graph is needed (grad mode off, or neither ``theta`` nor the control net
 requires grad), on the CPU, outside ``torch.compile`` / ``torch.func`` transforms / tensor
 subclasses, :class:`KBMapLayer` runs the *same* contraction here, on numpy views of its

@@ -203,7 +203,7 @@ def solve_least_squares(
         rcond: relative singular value cut-off for the rank (default ``eps · max(m, N)``).
         driver: ``torch.linalg.lstsq`` driver for ``λ = 0``: ``"gelsd"`` (SVD; exact rank and
             condition number) or ``"gelsy"`` (QR with column pivoting, also rank-revealing and
-            ~5x faster for a 7-DoF map; the report's condition number is then NaN: not computed).
+            faster for many joints; the report's condition number is then NaN: not computed).
 
     Returns:
         ``(G (N, o) float64 on the CPU, FitReport)``. The report's errors are unweighted, over

@@ -43,11 +43,8 @@ dense features and ``torch.func.jacrev`` in float64):
   ``∂f/∂θ_B = F_B'ᵀ T`` (one batched product with a block-diagonal left operand): 15 k MACs
   per sample for d = 7, 12 outputs, r = 12 (20 k when every derivative row is contracted
   with ``V_r``). A float32 model of a rigid chain fitted from exact data qualifies (rank ≤ 12 for a full pose);
-  full-rank nets never do. Measured (panda pose model, float32, B = 10 000, 1 thread, CPU
-  time, medians of 21 interleaved runs in one process, shared machine, load 2.8): forward +
-  Jacobian 16.6 ms vs 25.7 ms for the previous low-rank contraction (every derivative row
-  through ``V_r``, then ``r`` multiply-add sweeps), 34.9 ms for the block path and 64.3 ms
-  for pytorch-kinematics' Jacobian (3.9x; 2.5x before); forward 5.8 ms.
+  full-rank nets never do. Its gain over the block path and pytorch-kinematics' Jacobian is
+  measured by ``scripts/bench_core.py`` (docs/benchmarks.md).
 * *literal* (forward at B > 2048): :meth:`KBMapLayer._contract_reference` itself, measured
   faster than the few-kernel gather for large value-only batches.
 
@@ -1218,7 +1215,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
                 the same layout to regularise toward.
             sample_weight: ``(m,)`` non-negative weights ``w_j``.
             driver: ``"gelsd"`` (default; SVD, reports the exact condition number) or
-                ``"gelsy"`` (pivoted QR, ~5x faster for d = 7; condition number not computed).
+                ``"gelsy"`` (pivoted QR, faster for many joints; condition number not computed).
 
         Returns:
             A :class:`FitReport` (rank, condition number, λ, train RMSE and max error). Warns

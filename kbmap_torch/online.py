@@ -84,16 +84,14 @@ _CHUNK_ENTRIES = 1 << 22
 _TRACE_REFRESH = 4096
 # Rank-1 downdates of P kept pending before one GEMM folds them in (see `_step`).
 _PENDING = 32
-# The stored covariance is re-symmetrised every this many folds (and whenever it is read).
-_SYMMETRIZE_EVERY = 8
 # RecursiveLeastSquares(backend=...): see the class docstring.
-_BACKENDS = ("auto", "compiled", "numpy", "torch", "potter", "reference", "reference-potter")
+_BACKENDS = ("auto", "compiled", "numpy", "potter", "reference", "reference-potter")
 
 
 def compiled_step_available() -> bool:
     """Whether :class:`RecursiveLeastSquares` can run its compiled single-sample step (the C
     extension ``kbmap_torch._ext._rls_kernel`` was built at install and SciPy's BLAS is usable). If
-    not, the same step runs in numpy, ~2x slower at 6 joints."""
+    not, the same step runs in numpy (``scripts/bench_online.py`` times both)."""
     return _rls_kernel is not None and _blas.capsules("dsymv", "dgemv") is not None
 
 
@@ -330,17 +328,6 @@ class _FeatureRow:
         return out
 
 
-def _symmetrize_(p: Tensor, block: int = 256) -> None:
-    """``P <- (P + Pᵀ) / 2`` in place, block by block (no ``N x N`` temporary)."""
-    n = p.shape[0]
-    for i in range(0, n, block):
-        for j in range(i, n, block):
-            a, b = p[i : i + block, j : j + block], p[j : j + block, i : i + block]
-            m = a.add(b.T).mul_(0.5)  # (a + bᵀ)/2: the same rounding for both triangles
-            a.copy_(m)
-            b.copy_(m.T)
-
-
 class RecursiveLeastSquares:
     r"""Exact online least squares for a KB-Map's control net (recursive least squares).
 
@@ -368,8 +355,7 @@ class RecursiveLeastSquares:
     samples (amortised ``N²`` flops at BLAS-3 speed). Same recursion, re-associated. Only the
     upper triangle of ``P_b`` is stored and read: the product is BLAS ``dsymv`` and the fold
     ``dsyrk`` (:mod:`kbmap_torch._blas`, SciPy's BLAS held at torch's thread count), half the
-    memory traffic of ``torch.mv`` over all of ``P_b`` (which the learner falls back to if SciPy's
-    BLAS cannot be used). The square-root (Potter) form of the same recursion, used before, reads
+    memory traffic of ``torch.mv`` over all of ``P_b``. The square-root (Potter) form of the same recursion, used before, reads
     its ``N x N`` factor twice per sample (``Sᵀ w``, then ``S (Sᵀ w)``); this form reads half of
     ``P`` once.
 
@@ -382,9 +368,8 @@ class RecursiveLeastSquares:
     ``β = 1/(α + √(λ α))``): positive semi-definite by construction, two read passes per sample.
 
     Symmetry and definiteness: the pending part ``Uᵀ U`` is symmetric by construction, and
-    :attr:`covariance` mirrors the stored upper triangle, so it is exactly symmetric (on the
-    ``torch.mv`` fallback the full ``P_b`` is rewritten as ``(P_b + P_bᵀ) / 2`` every 8 folds
-    and whenever it is read). Definiteness is not structural as in the square-root form, so it
+    :attr:`covariance` mirrors the stored upper triangle, so it is exactly symmetric.
+    Definiteness is not structural as in the square-root form, so it
     is checked: ``α = λ + wᵀ P w`` must exceed ``λ`` up to round-off (``wᵀ P w ≥ 0``), else a
     ``FloatingPointError`` is raised with the learner unchanged. The tests run 20 000 updates
     with forgetting and the covariance cap against an independent Potter square-root
@@ -431,9 +416,7 @@ class RecursiveLeastSquares:
             covariance-form step when built, else the same step in numpy on BLAS ``dsymv``;
             the square-root form for ``λ < 1`` without a cap). The others exist for tests and
             ``scripts/bench_online.py``, which time and check them against each other:
-            ``"compiled"`` (refused if not built), ``"numpy"``, ``"torch"`` (the covariance
-            form on ``torch.mv`` over all of ``P``, the fallback without SciPy's BLAS),
-            ``"potter"`` (the square-root form), ``"reference"`` / ``"reference-potter"`` (the
+            ``"compiled"`` (refused if not built), ``"numpy"``, ``"potter"`` (the square-root form), ``"reference"`` / ``"reference-potter"`` (the
             literal step on the materialised ``P`` / ``S``, in the form ``"auto"`` would use /
             in the square-root form).
     """
@@ -456,6 +439,11 @@ class RecursiveLeastSquares:
                 "kbmap_torch._ext._rls_kernel was not built at install, or SciPy's BLAS "
                 "cannot be used); use backend='auto'"
             )
+        if not _blas.available():  # pragma: no cover - SciPy and threadpoolctl are dependencies
+            raise ImportError(
+                "RecursiveLeastSquares needs SciPy's BLAS and threadpoolctl (declared "
+                "dependencies of kbmap_torch): pip install scipy threadpoolctl"
+            )
         self.backend = backend
         lam = float(forgetting)
         if not (0.0 < lam <= 1.0):
@@ -473,9 +461,8 @@ class RecursiveLeastSquares:
         self._feat = _FeatureRow(model)
         dev = _CPU  # the state lives on the CPU in float64, whatever the model's device
         self._rank = min(_PENDING, n)
-        # [g; x] in one buffer: one mv over [P_b; U] (stored stacked, see reset) gives both
-        self._gx = torch.empty(n + self._rank, dtype=F64, device=dev)
-        self._g, self._x = self._gx[:n], self._gx[n:]
+        self._g = torch.empty(n, dtype=F64, device=dev)
+        self._x = torch.empty(self._rank, dtype=F64, device=dev)  # U w (square-root form)
         self._f = torch.empty(n, dtype=F64, device=dev)
         self._u = torch.empty(self._rank, n, dtype=F64, device=dev)  # replaced in reset
         self._v = torch.empty(0, n, dtype=F64, device=dev)  # square-root form only (reset)
@@ -512,25 +499,22 @@ class RecursiveLeastSquares:
         self._sqrt_form = be in ("potter", "reference-potter") or (
             be in ("auto", "reference") and self.forgetting < 1.0 and not math.isfinite(cap)
         )
-        # P_b (or S_b) and the pending rows U stored stacked, ``[P_b; U] (N + 32, N)``, so that
-        # ``[P_b; U] w`` (the step's one pass over P_b, plus U w) is a single mv call.
-        buf = torch.zeros(n + self._rank, n, dtype=F64, device=dev)
-        self._m, self._u = buf[:n], buf[n:]
-        self._mu = buf
-        # The covariance form reads only P_b's upper triangle with BLAS dsymv / dsyrk when
-        # SciPy's BLAS is there (half the memory traffic of torch.mv; `_blas`); then the lower
-        # triangle of `_m` is not kept, and every read of P mirrors the upper one.
-        self._symv = not self._sqrt_form and be != "torch" and _blas.available()
+        # P_b (or S_b) and the pending rows U
+        self._m = torch.zeros(n, n, dtype=F64, device=dev)
+        self._u = torch.zeros(self._rank, n, dtype=F64, device=dev)
+        # The covariance form reads only P_b's upper triangle with BLAS dsymv / dsyrk (half the
+        # memory traffic of torch.mv; `_blas`): the lower triangle of `_m` is not kept, and
+        # every read of P mirrors the upper one.
         self._mn, self._un, self._gn = self._m.numpy(), self._u.numpy(), self._g.numpy()
-        if self._symv:  # P_b w: `_blas.symv_upper` with P_b checked once, here
+        if not self._sqrt_form:  # P_b w: `_blas.symv_upper` with P_b checked once, here
             self._symv_pb, self._threads = _blas.symv_upper_fn(self._mn), _blas.blas_threads()
         self._netn, self._en = self._net_t.numpy(), self._e.numpy()
         self._wb: tuple[Tensor, int, np.ndarray] | None = None
         self._cache_write_back()
         # The compiled step (`_rls_kernel`) on views of these same buffers: the covariance form
-        # on the symmetric route only (the square-root form and the torch.mv route stay Python).
+        # only (the square-root form stays Python).
         self._kernel: Any = None
-        caps = _blas.capsules("dsymv", "dgemv") if self._symv else None
+        caps = _blas.capsules("dsymv", "dgemv") if not self._sqrt_form else None
         if caps is not None and _rls_kernel is not None and be in ("auto", "compiled"):
             self._wn = np.empty(n)  # the feature row (the kernel writes it, or it is copied in)
             basis = self._feat.basis_np if self._feat._all_revolute else None
@@ -556,7 +540,6 @@ class RecursiveLeastSquares:
         # P = σ (P_b - Uᵀ U), or S = σ (S_b - Uᵀ V), with r pending rows (see the steps)
         self._sigma = 1.0
         self._pending = 0
-        self._folds = 0
         self._trace = n / delta
         self.n_updates = 0
         # The trace recurrence is only needed when λ < 1 with a finite cap (with λ = 1 the trace
@@ -578,12 +561,10 @@ class RecursiveLeastSquares:
     def covariance(self) -> Tensor:
         """``P (N, N)``: the inverse of the (weighted, regularised) information matrix (a copy,
         exactly symmetric)."""
-        self._flush(symmetrize=True)
+        self._flush()
         if self._sqrt_form:
             return self._m @ self._m.T
-        if self._symv:
-            return _blas.mirror_upper(self._m)
-        return self._m.clone()
+        return _blas.mirror_upper(self._m)
 
     @property
     def sqrt_covariance(self) -> Tensor:
@@ -602,22 +583,18 @@ class RecursiveLeastSquares:
             )
         return s
 
-    def _flush(self, symmetrize: bool = False) -> None:
+    def _flush(self) -> None:
         """Fold the pending downdates in: ``P_b <- σ (P_b - Uᵀ U)`` or ``S_b <- σ (S_b - Uᵀ V)``;
-        then ``σ = 1``. ``symmetrize``: also store ``(P_b + P_bᵀ)/2``."""
+        then ``σ = 1``."""
         r = self._pending
         if r == 0 and self._sigma == 1.0:
-            if symmetrize and not (self._sqrt_form or self._symv):
-                _symmetrize_(self._m)
             return
         sig, p = self._sigma, self._m
         if r and self._sqrt_form:
             p.addmm_(self._u[:r].T, self._v[:r], beta=sig, alpha=-sig)
-        elif r and self._symv:
+        elif r:
             with self._threads:  # the upper triangle only: symmetric by construction
                 _blas.syrk_upper(self._mn, self._un[:r], -sig, sig)
-        elif r:
-            p.addmm_(self._u[:r].T, self._u[:r], beta=sig, alpha=-sig)
         else:
             p.mul_(sig)
         self._sigma, self._pending = 1.0, 0
@@ -626,12 +603,6 @@ class RecursiveLeastSquares:
             # cancels badly when one sample removes most of the trace (a wound-up direction
             # excited at last): measured 25% off after 3000 updates without this.
             self._trace = float(np.trace(self._mn))
-        if not (self._sqrt_form or self._symv):
-            self._folds += 1
-            if symmetrize or self._folds % _SYMMETRIZE_EVERY == 0:
-                # A GEMM may round (i, j) and (j, i) differently (blocked kernels); keep the
-                # stored P exactly symmetric (every few folds: the pass costs ~1/4 of a fold).
-                _symmetrize_(p)
 
     # ------------------------------------------------------------------ learning
     def update(self, theta: Tensor, target: Tensor) -> Tensor:
@@ -704,7 +675,7 @@ class RecursiveLeastSquares:
     def _row_numpy(self, tn: np.ndarray, pn: np.ndarray) -> None:
         """The covariance-form step in numpy (all-revolute layers)."""
         self._check_row(tn, pn)
-        self._step_cov(self._feat.row_np(tn), pn, None)
+        self._step_cov(self._feat.row_np(tn), pn)
         self._write_back_fast()
 
     def _row_general(self, tn: np.ndarray, pn: np.ndarray) -> None:
@@ -844,27 +815,19 @@ class RecursiveLeastSquares:
         if self._sqrt_form:
             self._step_sqrt(w, p)
         else:
-            self._step_cov(w.numpy(), p.numpy(), w)
+            self._step_cov(w.numpy(), p.numpy())
 
-    def _step_cov(self, wn: np.ndarray, pn: np.ndarray, w: Tensor | None) -> None:
-        """The covariance-form step on numpy views (``w``: the same row as a tensor, or None)."""
+    def _step_cov(self, wn: np.ndarray, pn: np.ndarray) -> None:
+        """The covariance-form step on numpy views."""
         r, sig = self._pending, self._sigma
         gn = self._gn
-        if self._symv:
-            # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then
-            # the pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
-            with self._threads:
-                self._symv_pb(wn, y=gn)
-                if r:
-                    u = self._un[:r]
-                    gn -= np.dot(np.dot(u, wn), u)
-        else:
-            n = self._m.shape[0]
-            w = torch.from_numpy(wn) if w is None else w
-            # [g; x] = [P_b; U] w: one pass over P_b (the cost floor of the step), U w with it
-            torch.mv(self._mu[: n + r], w, out=self._gx[: n + r])
+        # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then the
+        # pending rows, -Uᵀ (U w); BLAS threads held at torch's count (see `_blas`)
+        with self._threads:
+            self._symv_pb(wn, y=gn)
             if r:
-                self._g.addmv_(self._u[:r].T, self._x[:r], alpha=-1.0)  # honours set_num_threads
+                u = self._un[:r]
+                gn -= np.dot(np.dot(u, wn), u)
         gn *= sig  # g = P w
         alpha, scale = self._finish(wn, pn, gn, float(np.dot(wn, gn)))
         # P_new = scale (P - g gᵀ/α) = scale σ (P_b - Uᵀ U - u uᵀ), u = g / √(α σ) (α, σ > 0)
@@ -918,7 +881,7 @@ class RecursiveLeastSquares:
         """The literal step on the materialised ``P`` (or ``S``): reference for :meth:`_step`."""
         self._flush()
         m = self._m
-        if self._symv:
+        if not self._sqrt_form:
             m.copy_(_blas.mirror_upper(m))  # materialise P (its upper triangle is unchanged)
         if self._sqrt_form:
             f = m.T @ w

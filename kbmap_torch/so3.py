@@ -200,8 +200,8 @@ def polar_newton_schulz_np(m: np.ndarray, iterations: int = 3) -> np.ndarray:
 
 def polar_newton_schulz_one(m: Sequence[float], iterations: int = 3) -> list[float]:
     """:func:`polar_newton_schulz` of one row-major ``3 x 3`` matrix given as 9 Python floats
-    (float64 arithmetic; ~2 µs for two steps against ~7 µs of numpy calls: the IK's tracking
-    loop). ``X ← 1.5 X - 0.5 X (XᵀX)`` written out with ``S = XᵀX`` symmetric."""
+    (float64 arithmetic, for the IK's tracking loop, where numpy's per-call dispatch would
+    dominate). ``X ← 1.5 X - 0.5 X (XᵀX)`` written out with ``S = XᵀX`` symmetric."""
     a, b, c, d, e, f, g, h, i = m
     for _ in range(iterations):
         s00, s11, s22 = a * a + d * d + g * g, b * b + e * e + h * h, c * c + f * f + i * i
@@ -249,8 +249,8 @@ def log_fast_np(m: np.ndarray) -> np.ndarray:
 
 
 def _log_one(m: list[float]) -> list[float]:
-    """:func:`log_fast_np` of one row-major ``3 x 3`` matrix on Python floats (~3 µs against
-    ~18 µs of numpy calls): Shepperd's candidate rows of :func:`_shepperd_map` written out, the
+    """:func:`log_fast_np` of one row-major ``3 x 3`` matrix on Python floats (no numpy
+    dispatch per call): Shepperd's candidate rows of :func:`_shepperd_map` written out, the
     best-conditioned one (first largest diagonal, as ``argmax``), ``w >= 0``, the same scale."""
     if not all(map(math.isfinite, m)):  # the batched product spreads NaN to every entry
         return [math.nan] * 3

@@ -3,8 +3,9 @@
 
 Usage: python scripts/bench_online.py [--quick] [--threads 1 2] [--json PATH]
 
-Part 0 times the RLS single-sample update (covariance form, one read pass over P per sample, the
-compiled step when built) against the same step in numpy, the same form on torch.mv, the
+Part 0 times the RLS single-sample update (covariance form, one read pass over P's upper
+triangle per sample, the compiled step when built), the same call with ``(1, d)`` inputs (a
+batch of one) and per sample in batches of 16, against the same step in numpy, the
 square-root (Potter) form of the same recursion (two passes over S; the learner still runs it
 for λ < 1 without a covariance cap), and its literal step, interleaved sample by sample in this
 process, 1 thread, float64. Part 1 times single-sample updates of float64 position models (6R: 729 control points, 7R:
@@ -30,8 +31,8 @@ from kbmap_torch.online import RecursiveLeastSquares
 
 def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
     """Median ms of ``update(theta (d,), p (3,))``: the covariance form (upper triangle, BLAS
-    ``dsymv``; the compiled step, ``kbmap_torch/_ext/_rls_kernel.c``, when built) vs the same
-    step in numpy (the previous default) vs the same form on ``torch.mv`` over all of ``P`` vs
+    ``dsymv``; the compiled step, ``kbmap_torch/_ext/_rls_kernel.c``, when built), the same with
+    ``(1, d)`` / ``(1, 3)`` inputs and per sample in batches of 16, vs the same step in numpy vs
     the Potter square-root form vs the literal Potter step."""
     gen = torch.Generator().manual_seed(n_joints)
     theta = (
@@ -39,7 +40,7 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
     ) * 1.5
     target = torch.randn(warmup + n_updates, 3, generator=gen, dtype=torch.float64)
     backends = {"fast": "auto", "batch1": "auto", "batch16": "auto", "numpy": "numpy"}
-    backends |= {"torch_mv": "torch", "potter": "potter", "literal": "reference-potter"}
+    backends |= {"potter": "potter", "literal": "reference-potter"}
     learners = {
         name: RecursiveLeastSquares(KBMapLayer("R" * n_joints, 3, dtype=torch.float64), backend=b)
         for name, b in backends.items()
@@ -63,7 +64,7 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
             rls.update(t, p)
             if j >= warmup:
                 times[name].append(time.perf_counter() - t0)
-    others = ["batch1", "numpy", "torch_mv", "potter", "literal"]
+    others = ["batch1", "numpy", "potter", "literal"]
     if total % 16 == 0:  # then the batch learner saw every sample too
         others.append("batch16")
     diff = max(
@@ -75,14 +76,11 @@ def rls_versus_literal(n_joints: int, n_updates: int, warmup: int) -> dict:
         "n_updates": n_updates,
         "median_ms": statistics.median(times["fast"]) * 1e3,
         "mean_ms": statistics.fmean(times["fast"]) * 1e3,
-        "symmetric_kernel": bool(learners["fast"]._symv),
         "compiled_step": learners["fast"]._kernel is not None,
         "batch1_median_ms": statistics.median(times["batch1"]) * 1e3,
         "batch16_per_sample_median_ms": statistics.median(times["batch16"]) * 1e3,
         "numpy_median_ms": statistics.median(times["numpy"]) * 1e3,
         "numpy_mean_ms": statistics.fmean(times["numpy"]) * 1e3,
-        "torch_mv_median_ms": statistics.median(times["torch_mv"]) * 1e3,
-        "torch_mv_mean_ms": statistics.fmean(times["torch_mv"]) * 1e3,
         "potter_median_ms": statistics.median(times["potter"]) * 1e3,
         "literal_median_ms": statistics.median(times["literal"]) * 1e3,
         "max_net_difference": diff,
@@ -113,14 +111,13 @@ def _main(argv: list[str] | None = None) -> None:
     print(
         "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv), "
         "compiled step; the same call with (1, d) inputs and per sample in batches of 16; "
-        "vs the same step in numpy (previous default) vs the same form on "
-        "torch.mv over all of P vs Potter vs literal Potter step (1 thread, interleaved sample "
-        "by sample) =="
+        "vs the same step in numpy vs Potter vs literal Potter step (1 thread, interleaved "
+        "sample by sample) =="
     )
     print(
         f"{'d':>2} {'N':>5} {'n':>5} {'median ms':>10} {'mean ms':>8} {'(1,d) ms':>9} "
         f"{'16/call':>8} {'numpy ms':>9} "
-        f"{'mean':>7} {'vs np':>6} {'torch.mv ms':>11} {'mean':>7} {'vs mv':>6} "
+        f"{'mean':>7} {'vs np':>6} "
         f"{'Potter ms':>10} {'literal ms':>11} {'max |ΔG|':>9}"
     )
     torch.set_num_threads(1)
@@ -137,14 +134,10 @@ def _main(argv: list[str] | None = None) -> None:
             f"{r['mean_ms']:>8.3f} {r['batch1_median_ms']:>9.3f} "
             f"{r['batch16_per_sample_median_ms']:>8.3f} "
             f"{r['numpy_median_ms']:>9.3f} {r['numpy_mean_ms']:>7.3f} "
-            f"{r['numpy_median_ms'] / r['median_ms']:>6.2f} "
-            f"{r['torch_mv_median_ms']:>11.3f} {r['torch_mv_mean_ms']:>7.3f} "
-            f"{r['torch_mv_median_ms'] / r['median_ms']:>6.2f} {r['potter_median_ms']:>10.3f} "
+            f"{r['numpy_median_ms'] / r['median_ms']:>6.2f} {r['potter_median_ms']:>10.3f} "
             f"{r['literal_median_ms']:>11.3f} {r['max_net_difference']:>9.1e}"
         )
-        if not r["symmetric_kernel"]:
-            print("   (SciPy's BLAS / threadpoolctl unavailable: the first column is torch.mv too)")
-        elif not r["compiled_step"]:
+        if not r["compiled_step"]:
             print("   (the compiled step is not built: the first column is the numpy step too)")
     torch.set_num_threads(default_threads)
     print("== single-sample update time (float64 position model) ==")

@@ -101,7 +101,9 @@ def test_blas_threads_follows_torch_and_restores() -> None:
 
 
 @pytest.mark.parametrize(("forgetting", "cap"), [(1.0, None), (0.97, None), (0.999, 50.0)])
-def test_rls_symmetric_route_equals_the_torch_route(forgetting: float, cap: float | None) -> None:
+def test_rls_symmetric_route_equals_the_literal_step_on_the_full_matrix(
+    forgetting: float, cap: float | None
+) -> None:
     # 150 samples cross four folds (every 32); the single-sample and the batch path both run.
     kw = dict(forgetting=forgetting, prior_strength=1e-3, max_covariance_trace=cap)
     models = [KBMapLayer("RRRR", 3, dtype=F64) for _ in range(2)]
@@ -109,8 +111,9 @@ def test_rls_symmetric_route_equals_the_torch_route(forgetting: float, cap: floa
         models[0].control_net.copy_(0.3 * torch.randn(81, 3, generator=gen(4), dtype=F64))
     models[1].load_state_dict(models[0].state_dict())
     fast = RecursiveLeastSquares(models[0], **kw)
-    ref = RecursiveLeastSquares(models[1], **kw, backend="torch")
-    assert fast._symv and not ref._symv
+    # the literal step on the materialised (full, mirrored) P: torch's addr_ on all N² entries
+    ref = RecursiveLeastSquares(models[1], **kw, backend="reference")
+    assert not fast._sqrt_form and not ref._sqrt_form
     fast._m.numpy()[np.tril_indices(81, -1)] = np.nan  # the route never reads below
     theta = box(150, 4, 1.2, gen(5))
     target = torch.randn(150, 3, generator=gen(6), dtype=F64)

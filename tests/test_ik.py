@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import math
 
+import numerics
 import pytest
 import torch
 from learned import fast_and_general as _both
@@ -105,9 +106,13 @@ def test_chain_model_reproduces_pk_jacobian_and_finite_differences(arm6, outputs
     f, jac = cm.forward_and_jacobian(q)
     # value: the robot's own FK
     want = arm6.position(q) if outputs == "position" else arm6.pose_features(q)
-    torch.testing.assert_close(f, want, rtol=0, atol=1e-12)
+    # the same chain product (6 joints, a few 4 x 4 products each) in another order, on values
+    # of the arm's reach
+    reach = 1.0 + float(arm6.position(q).norm(dim=-1).max())
+    tol = numerics.roundoff(reach, ops=6 * 4 * 4)
+    torch.testing.assert_close(f, want, rtol=0, atol=tol)
     # position rows are pk's linear-velocity rows
-    torch.testing.assert_close(jac[:, :3], arm6.chain.jacobian(q)[:, :3], rtol=0, atol=1e-12)
+    torch.testing.assert_close(jac[:, :3], arm6.chain.jacobian(q)[:, :3], rtol=0, atol=tol)
     # all rows against central differences of forward (an independent reference)
     h = 1e-6
     fd = torch.stack(
@@ -117,7 +122,10 @@ def test_chain_model_reproduces_pk_jacobian_and_finite_differences(arm6, outputs
         ],
         dim=-1,
     )
-    torch.testing.assert_close(jac, fd, rtol=0, atol=1e-8)
+    # central differences: truncation h^2 |f'''| / 6 (the third derivative of a chain of unit
+    # rotations is bounded by the reach) plus rounding ~ u |f| / h
+    fd_tol = numerics.MARGIN * (h**2 * reach / 6 + numerics.unit_roundoff() * reach / h)
+    torch.testing.assert_close(jac, fd, rtol=0, atol=fd_tol)
     assert cm.n_joints == 6 and cm.out_features == (3 if outputs == "position" else 12)
     assert isinstance(cm, IKModel) and isinstance(KBMapLayer("RR", 3), IKModel)
     assert cm.jacobian(q[0]).shape == (cm.out_features, 6)  # leading batch dims
@@ -131,7 +139,11 @@ def test_pose_step_terms_omega_is_the_geometric_jacobian(arm6):
     rot_t = arm6.fk(_uniform(arm6, 7, 3))[:, :3, :3]
     y = torch.cat([f[:, :3] + 0.1, rot_t.reshape(-1, 9)], dim=-1)
     e, j_e, ep, er = pose_step_terms(f, jac, y, rot_t)
-    torch.testing.assert_close(j_e, arm6.chain.jacobian(q), rtol=0, atol=1e-10)
+    # omega from the rotation blocks' derivatives (3 x 3 products) vs pk's chain: round-off of
+    # a few 4 x 4 products per joint on values of the reach
+    reach = 1.0 + float(f[:, :3].norm(dim=-1).max())
+    tol = numerics.roundoff(reach, ops=6 * 4 * 4 + 27)
+    torch.testing.assert_close(j_e, arm6.chain.jacobian(q), rtol=0, atol=tol)
     torch.testing.assert_close(ep, torch.full((7,), 0.1 * math.sqrt(3), dtype=F64))
     torch.testing.assert_close(
         er, geodesic_angle(rot_t, f[:, 3:].reshape(-1, 3, 3)), atol=1e-9, rtol=0
