@@ -27,9 +27,9 @@ import warnings
 from typing import Any
 
 import torch
+from bench.timing import compare, format_table
 
 from kbmap_torch import KBMapLayer, UnderdeterminedFitWarning
-from kbmap_torch.benchmarks import compare, format_table
 from kbmap_torch.layer import _SMALL_BATCH as SMALL_BATCH
 from kbmap_torch.robots import Robot, load
 

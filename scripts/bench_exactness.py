@@ -17,9 +17,9 @@ import math
 import time
 
 import torch
+from bench.timing import format_table
 
 from kbmap_torch import KBMapLayer, TensorTrainKBMap
-from kbmap_torch.benchmarks import format_table
 from kbmap_torch.robots import Robot, available, load
 
 

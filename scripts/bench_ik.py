@@ -2,7 +2,7 @@
 """IK benchmark: DampedLeastSquaresIK on a learned KB-Map vs pytorch-kinematics PseudoInverseIK
 and the Robotics Toolbox's C++ ik_LM, batch and per-call latency (cold and tracking).
 
-Prints markdown tables; see :mod:`kbmap_torch.ik.benchmark` for the protocol. ik_LM needs the
+Prints markdown tables; see `scripts/bench/ik.py` for the protocol. ik_LM needs the
 ``bench`` extra (``pip install -e .[bench]``); without it its rows are skipped with a note.
 
     .venv/bin/python scripts/bench_ik.py            # panda + iiwa14, 1000 targets, 1 thread
@@ -19,8 +19,7 @@ import sys
 import tempfile
 
 import torch
-
-from kbmap_torch.ik.benchmark import (
+from bench.ik import (
     LatencyRow,
     format_latency_rows,
     format_rows,

@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import bench_exactness  # this folder: its table, as it prints it
-
-from kbmap_torch.benchmarks import format_table
-from kbmap_torch.ik.benchmark import BenchRow, LatencyRow, format_latency_rows, format_rows
+from bench.ik import BenchRow, LatencyRow, format_latency_rows, format_rows
+from bench.timing import format_table
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "docs" / "benchmarks"

@@ -12,11 +12,17 @@ A test that leaves torch's thread count changed fails too (summation order depen
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+# The benchmark harnesses (scripts/bench/) live outside the package and import it like a user;
+# the scripts find them next to themselves, the tests here.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 
 def pytest_configure(config: pytest.Config) -> None:

@@ -477,7 +477,7 @@ def test_bench_script_quick(capsys):
 
 
 def test_benchmark_quick_runs_and_reports(arm6):
-    from kbmap_torch.ik.benchmark import format_rows, run_benchmark
+    from bench.ik import format_rows, run_benchmark
 
     rows = run_benchmark(("paper_2r",), n_targets=20, repeats=1, dtypes=(F64,), with_rtb=False)
     assert {(r.targets, r.solver.split()[0]) for r in rows} == {
@@ -493,7 +493,7 @@ def test_benchmark_quick_runs_and_reports(arm6):
 
 
 def test_an_anchor_that_raises_counts_as_failed_and_the_run_goes_on(monkeypatch):
-    from kbmap_torch.ik import benchmark as bench
+    from bench import ik as bench
 
     def singular(*args, **kwargs):
         def solve():
@@ -740,7 +740,7 @@ def test_log_fast_matches_the_roma_log():
 
 
 def test_tracking_path_moves_at_most_1cm_and_2deg_per_step(arm6):
-    from kbmap_torch.ik.benchmark import tracking_path
+    from bench.ik import tracking_path
 
     q, poses = tracking_path(arm6, 60, seed=3)
     assert q.shape == (60, 6) and poses.shape == (60, 4, 4)
@@ -753,7 +753,7 @@ def test_tracking_path_moves_at_most_1cm_and_2deg_per_step(arm6):
 
 
 def test_latency_rows_quick(arm6):
-    from kbmap_torch.ik.benchmark import format_latency_rows, run_latency
+    from bench.ik import format_latency_rows, run_latency
 
     rows = run_latency(
         ("paper_2r",), latency_targets=4, tracking_steps=6, repeats=1, with_rtb=False

@@ -17,7 +17,7 @@ from reference import PAPER_6R, URDF_RRPR, box, dh_fk
 from kbmap_torch import KBMapDtypeError, KBMapLayer
 from kbmap_torch.robots import load, load_urdf
 from kbmap_torch.sampling import joint_noise, theta_in
-from kbmap_torch.tensor_train import TensorTrainKBMap, TTFitReport, benchmark_rows
+from kbmap_torch.tensor_train import TensorTrainKBMap, TTFitReport
 from kbmap_torch.tensor_train._fit import _LM, _Problem, _single_thread
 
 F64 = torch.float64
@@ -410,14 +410,6 @@ def test_noisy_joint_angles_do_not_blow_up_and_beat_the_dense_model() -> None:
     assert math.isfinite(report.train_rmse) and report.converged
     assert tt_in < de_in < nu
     assert tt_all < 1.5 * de_all
-
-
-def test_benchmark_rows_measures_throughput() -> None:
-    model = TensorTrainKBMap.from_robot(load("iiwa14"), "position", dtype=torch.float32)
-    th = (torch.rand(256, 7, generator=gen(40)) * 2 - 1) * 3
-    rows = benchmark_rows(model, th, repeats=3)
-    assert set(rows) == {"forward", "jacobian"}
-    assert all(v > 0 and math.isfinite(v) for v in rows.values())
 
 
 @pytest.mark.slow

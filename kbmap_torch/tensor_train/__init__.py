@@ -45,11 +45,9 @@ free, turns the fit into a calibration method (:func:`kbmap_torch.calibration.ca
 Everything runs in float64.
 
 Modules: :mod:`._model` (the module, conversions), :mod:`._geometry` (rigid chains as cores),
-:mod:`._kernels` (contractions), :mod:`._fit` (Levenberg-Marquardt, :class:`TTFitReport`),
-:mod:`._bench` (throughput rows).
+:mod:`._kernels` (contractions), :mod:`._fit` (Levenberg-Marquardt, :class:`TTFitReport`).
 """
 
-from ._bench import benchmark_rows as benchmark_rows
 from ._fit import TTFitReport as TTFitReport
 from ._geometry import ChainGeometry as ChainGeometry
 from ._geometry import chain_geometry as chain_geometry
@@ -61,6 +59,5 @@ __all__ = [
     "ChainGeometry",
     "TTFitReport",
     "TensorTrainKBMap",
-    "benchmark_rows",
     "chain_geometry",
 ]

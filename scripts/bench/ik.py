@@ -56,10 +56,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..layer import KBMapLayer
-from ._common import geodesic_angle
-from ._dls import DampedLeastSquaresIK
-from ._options import Batching
+from kbmap_torch import KBMapLayer
+from kbmap_torch.ik import Batching, DampedLeastSquaresIK, geodesic_angle
+from kbmap_torch.robots import load
 
 __all__ = [
     "BenchRow",
@@ -272,8 +271,6 @@ def run_benchmark(
 
     ``with_rtb``: add ``ik_LM`` rows when ``roboticstoolbox`` is installed (else a note goes to
     ``log``)."""
-    from ..robots import load
-
     rtb_ok = with_rtb and _rtb_available(log)
 
     rows: list[BenchRow] = []
@@ -488,8 +485,6 @@ def run_latency(
     """The cold and tracking latency rows of the module docstring (float32 model)."""
     import numpy as np
 
-    from ..robots import load
-
     rtb_ok = with_rtb and _rtb_available(log)
     rows: list[LatencyRow] = []
     for name in robots:
@@ -688,8 +683,6 @@ def _pk_solver(
     seed: int,
 ) -> Callable[[], Any]:
     import pytorch_kinematics as pk
-
-    from ..robots import load
 
     robot32 = load(name, dtype=torch.float32)
     limits = torch.stack([robot32.lower, robot32.upper], dim=1)
