@@ -8,6 +8,8 @@ One idea per module, lowest first:
   bearing tilt under the same load;
 * :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
   prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
+* :mod:`~kbmap_torch.calibration.checks`: plausibility checks before and after the fit (units,
+  degrees, joint order, copied rows, exceeded limits);
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
   validation data or by cross-validation) and its :class:`Calibration` result;
 * :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI).
@@ -15,6 +17,11 @@ One idea per module, lowest first:
 
 from __future__ import annotations
 
+from .checks import PlausibilityWarning as PlausibilityWarning
+from .checks import check_joint_origins as check_joint_origins
+from .checks import check_measurements as check_measurements
+from .checks import duplicate_groups as duplicate_groups
+from .checks import group_folds as group_folds
 from .compliance import CompliantModel as CompliantModel
 from .compliance import GravityLever as GravityLever
 from .data import evaluate_file as evaluate_file
@@ -49,10 +56,14 @@ __all__ = [
     "CompliantChain",
     "CompliantModel",
     "GravityLever",
+    "PlausibilityWarning",
     "calibrate",
     "chain_model",
     "chain_predict",
+    "check_joint_origins",
+    "check_measurements",
     "check_poses",
+    "duplicate_groups",
     "evaluate_file",
     "is_calibration_file",
     "plot_calibration_errors",
@@ -60,6 +71,7 @@ __all__ = [
     "fit_base_transform",
     "fit_chain",
     "fit_tool_offset",
+    "group_folds",
     "hand_eye",
     "invert_rigid",
     "make_rigid",

@@ -74,6 +74,7 @@ from .. import so3
 from .._batch import as_float_tensor
 from ..pose import features_to_pose
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, chain_geometry
+from .checks import check_joint_origins, check_measurements, duplicate_groups, group_folds
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import check_poses, hand_eye, make_rigid, register_points
 from .geometric import ChainFit, CompliantChain, _chain, chain_model, chain_predict, fit_chain
@@ -830,6 +831,7 @@ def calibrate(
     folds: int = 5,
     seed: int = 0,
     progress: bool = False,
+    checks: bool = True,
 ) -> Calibration:
     r"""Calibrate ``robot`` from measurements; choose the model on held-out data.
 
@@ -850,13 +852,17 @@ def calibrate(
         methods: ``"auto"`` (all of :data:`CANDIDATES`) or a subset of their names.
         folds: k of the cross-validation (≥ 2). seed: its fold assignment and subsamples.
         progress: show a progress bar (tqdm, the ``progress`` extra; else plain lines).
+        checks: refuse implausible data (:mod:`~.checks`: joint values in degrees, positions
+            in millimetres) with a ``ValueError`` naming the cause and the fix; ``False``
+            turns the refusals into warnings. Exceeded joint limits, copied rows and joint
+            origins far from the nominal ones are warnings either way.
 
     Returns:
         A :class:`Calibration`.
 
     Raises:
         ValueError: wrong shapes, NaN / inf rows, non-rigid poses (the row is named), unknown
-            options, or too few samples for every candidate.
+            options, too few samples for every candidate, or (``checks``) implausible data.
     """
     # Small dense problems: threads only add synchronisation cost, and one thread makes the
     # reductions (hence the result for a seed) bit-for-bit reproducible.
@@ -864,7 +870,7 @@ def calibrate(
     torch.set_num_threads(1)
     try:
         return _calibrate(
-            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress
+            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress, checks
         )
     finally:
         torch.set_num_threads(threads)
@@ -881,6 +887,7 @@ def _calibrate(
     folds: int,
     seed: int,
     progress: bool,
+    checks: bool = True,
 ) -> Calibration:
     t_start = time.perf_counter()
     # ---- options
@@ -948,6 +955,11 @@ def _calibrate(
     )
     reg = setup.geom(th, y, "none", 0.0, False, None)
     setup.base0, setup.tool0 = reg.base, reg.tool
+    plausibility = check_measurements(  # units, angles, limits, copies (refusals: ValueError)
+        geometry, th, y, form, reach=rot_length, registration=reg, validation=val,
+        lower=getattr(robot, "lower", None), upper=getattr(robot, "upper", None),
+        joint_names=getattr(robot, "joint_names", None), strict=checks,
+    )  # fmt: skip
     keep = torch.ones(m_all, dtype=torch.bool)
     rejected: dict[int, float] = {}
 
@@ -998,11 +1010,10 @@ def _calibrate(
         splits: list[tuple[Tensor, Tensor | None]] = [(torch.arange(m), None)]
         selected_on = "validation"
     else:
-        k = min(folds, m)
-        perm = torch.randperm(m, generator=gen)
+        held_rows = group_folds(duplicate_groups(th_t, y_t), folds, gen)  # copies: one fold
+        k = len(held_rows)
         splits = []
-        for fold in range(k):
-            held = perm[fold::k].sort().values
+        for held in held_rows:
             mask = torch.ones(m, dtype=torch.bool)
             mask[held] = False
             splits.append((mask.nonzero()[:, 0], held))
@@ -1238,6 +1249,10 @@ def _calibrate(
     else:
         src_fit = reg
     base_t, tool_t = src_fit.base, src_fit.tool
+    geo_fit = src_fit if src_fit.twists == "full" else fold_fits.get("geometric", [None])[0]
+    notes += plausibility + check_joint_origins(  # a swapped joint column: origins far off
+        geometry, geo_fit, th_t, reach=rot_length, joint_names=getattr(robot, "joint_names", None)
+    )
     if form_user == "point":
         tool_t = tool_t[0]
 
