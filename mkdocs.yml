@@ -78,6 +78,7 @@ nav:
   - How-to guides:
       - Learn a URDF arm: howto/learn-urdf-arm.md
       - Calibrate a real robot: howto/calibrate.md
+      - Calibrate from a tracker export: howto/tracker-export.md
       - Re-learn after a tool change: howto/tool-change.md
       - IK on a learned model: howto/ik.md
       - A KB-Map inside an nn.Module: howto/nn-module.md

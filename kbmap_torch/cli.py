@@ -347,16 +347,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         "joint_names": robot.joint_names,
         "joint_columns": args.joint_columns,
         "columns": args.columns,
+        "joint_types": robot.joint_codes,
+        "units": args.units,
+        "angles": args.angles,
+        "quaternion": args.quaternion,
+        "euler": args.euler,
+        "euler_units": args.euler_units,
+        "decimal_comma": args.decimal_comma,
     }
     theta, measured, cols = read_measurements(args.data, args.measure, **kw)
     validation = None
     if args.validation is not None:
         vt, vm, _ = read_measurements(args.validation, args.measure, **kw)
         validation = (vt, vm)
+    rot = (
+        f", orientation {args.quaternion or args.euler or 'matrix'}"
+        if args.measure == "pose"
+        else ""
+    )
     _say(
         args,
-        f"robot: {robot.name} ({robot.joint_codes}); {theta.shape[0]} samples from {args.data}",
+        f"robot: {robot.name} ({robot.joint_codes}); {theta.shape[0]} samples from {args.data} "
+        f"(positions read in {args.units}, joint angles in {args.angles}{rot}; converted to m, rad)",
     )
+    if args.no_progress:
+        what = "--validation" if validation is not None else f"{args.folds}-fold cross-validation"
+        _say(args, f"{_stamp()} fitting the candidates, choosing on {what} ...")
     cal = calibrate(
         robot,
         theta,
@@ -367,8 +383,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         seed=args.seed,
         methods="auto" if args.methods is None else [m.strip() for m in args.methods.split(",")],
         progress=not args.no_progress,
+        checks=not args.no_checks,
     )
-    cal.metadata.update({"robot_source": source, **cols})
+    lines = cols.pop("lines")
+    cal.metadata.update({"robot_source": source, "joint_types": robot.joint_codes, **cols})
+    if lines:
+        cal.metadata["data_lines"] = lines
     cal.save(args.output)
     if args.json:
         print(
@@ -388,6 +408,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         plot_calibration_errors(cal, args.plot)
         _say(args, f"wrote {args.plot}")
     return 0
+
+
+def _stamp() -> str:
+    """``HH:MM:SS`` local time, the prefix of the plain progress lines."""
+    return time.strftime("%H:%M:%S")
 
 
 def _eval_calibration(args: argparse.Namespace) -> int:
@@ -666,6 +691,40 @@ def _add_data_column_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_unit_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("units and formats of the data file (converted to metres, radians)")
+    g.add_argument(
+        "--units", choices=("m", "mm"), default="m", help="unit of the measured positions"
+    )
+    g.add_argument(
+        "--angles",
+        choices=("rad", "deg"),
+        default="rad",
+        help="unit of the revolute joint values (prismatic joints: metres)",
+    )
+    rot = g.add_mutually_exclusive_group()
+    rot.add_argument(
+        "--quaternion",
+        choices=("wxyz", "xyzw"),
+        help="pose orientation as a quaternion in this component order (columns x,y,z,qw,qx,"
+        "qy,qz / x,y,z,qx,qy,qz,qw, or name 7 with --columns)",
+    )
+    rot.add_argument(
+        "--euler",
+        metavar="CONV",
+        help="pose orientation as Euler angles: XYZ, ZYX, ZXZ, ... intrinsic (upper case, "
+        "about the rotated axes) or xyz, zyx, ... extrinsic (lower case, about the fixed "
+        "axes); name 6 columns x,y,z,A1,A2,A3 with --columns, angles in the convention's "
+        "order; needs --euler-units",
+    )
+    g.add_argument("--euler-units", choices=("deg", "rad"), help="unit of the Euler angles")
+    g.add_argument(
+        "--decimal-comma",
+        action="store_true",
+        help="the ';'- or tab-delimited file writes decimal commas (0,5)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``kbmap`` argument parser (subcommands robots, fit, eval, ik, demo)."""
     parser = argparse.ArgumentParser(
@@ -780,7 +839,15 @@ def build_parser() -> argparse.ArgumentParser:
             "or by k-fold cross-validation, print the candidates table and write the result.",
             "Measurement columns (--columns): point: x,y,z (default x,y,z or x1,y1,z1); points: "
             "x1,y1,z1,x2,... (default: every x<i>,y<i>,z<i> group); pose: the 12 columns "
-            "x,y,z,R00..R22 (default) or a prefix P of P_00..P_23 (rows 0-2 of the 4x4 pose).",
+            "x,y,z,R00..R22 (default) or a prefix P of P_00..P_23 (rows 0-2 of the 4x4 pose), "
+            "or with --quaternion / --euler the positions and the orientation's 4 / 3 columns.",
+            "Units: positions in metres (--units mm for millimetres), revolute joint values in "
+            "radians (--angles deg), prismatic joint values in metres; Euler angles as "
+            "--euler-units says. Implausible data are refused with the likely cause (joint "
+            "values beyond ±2π or far outside the limits: degrees; positions out of proportion "
+            "to the arm's reach: millimetres; --no-checks to go on); exceeded joint limits, "
+            "copied rows and fitted joint origins far from the nominal ones (a swapped joint "
+            "column) are warnings. Data rows are numbered from 0, file lines from 1.",
         ),
     )
     _add_robot_args(p, " (required)")
@@ -794,6 +861,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--joint-columns",
         metavar="A,B,...",
         help="joint columns in chain order (default: the robot's joint names, else q1..qd, ...)",
+    )
+    _add_unit_args(p)
+    p.add_argument(
+        "--no-checks",
+        action="store_true",
+        help="do not refuse implausible data (joint values that look like degrees, positions "
+        "that look like millimetres): warn instead",
     )
     p.add_argument(
         "--frame",

@@ -8,7 +8,9 @@ are ignored (the TIAGo mocap files shipped as package data in
 
 * CSV: a header line of column names, then one line per sample, comma separated. A header
   without a comma but with semicolons (or tabs) makes the file ``;``- (or tab-) delimited;
-  numbers always use a decimal point (``0.5``; a decimal comma is refused, naming the cell).
+  numbers use a decimal point (``0.5``; a decimal comma is refused, naming the cell), unless
+  ``decimal_comma=True`` (``--decimal-comma``) says the ``;``- or tab-delimited file writes
+  ``0,5``.
 * NPZ: one 1-D array per column, the array's name being the column name (``numpy.savez``);
   read with ``allow_pickle=False``.
 
@@ -23,6 +25,11 @@ Default columns (each overridable by passing the names):
 
 Every value used must parse as a finite number: a NaN, an empty cell, a text cell, a row with
 the wrong number of fields or a missing column is a ``ValueError`` naming the row and column.
+
+Row numbering, in every message: *data rows* count the samples from 0 (the first line after
+the header is data row 0; the index into ``theta``); *file lines* count the CSV file's lines
+from 1 (the header is line 1, blank lines count). A CSV message names both (``line 12 (data row
+10)``), an NPZ message the data row.
 """
 
 from __future__ import annotations
@@ -76,6 +83,7 @@ class DataTable:
         joint_columns: the ``d`` column names ``theta`` came from, in order.
         target_columns: the ``k`` column names ``target`` came from.
         path: the file.
+        lines: ``(m,)`` the file line (from 1) of each data row of a CSV file; empty for NPZ.
     """
 
     theta: Tensor
@@ -83,6 +91,7 @@ class DataTable:
     joint_columns: tuple[str, ...]
     target_columns: tuple[str, ...]
     path: str
+    lines: tuple[int, ...] = ()
 
     @property
     def n_samples(self) -> int:
@@ -124,8 +133,8 @@ def _delimiter(lines: list[str]) -> str:
     return ","
 
 
-def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int, str]:
-    """``(header, rows of strings, first data line number, delimiter)``; validates the field
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]], list[int], str]:
+    """``(header, rows of strings, file line of each row, delimiter)``; validates the field
     counts."""
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -136,13 +145,12 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int, str]:
     reader = csv.reader(lines, delimiter=sep)
     header: list[str] | None = None
     rows: list[list[str]] = []
-    first_line = 0
+    line_of: list[int] = []
     for lineno, row in enumerate(reader, start=1):
         if not row or all(not c.strip() for c in row):
             continue  # blank lines are not samples
         if header is None:
             header = [c.strip() for c in row]
-            first_line = lineno + 1
             if any(not c for c in header):
                 raise ValueError(f"{path}: line {lineno}: the header has an empty column name")
             dup = sorted({c for c in header if header.count(c) > 1})
@@ -162,9 +170,10 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]], int, str]:
                 f"{path}: line {lineno} has {len(row)} fields, the header has {len(header)}"
             )
         rows.append(row)
+        line_of.append(lineno)
     if header is None:
         raise ValueError(f"data file {str(path)!r} is empty (no header line)")
-    return header, rows, first_line, sep
+    return header, rows, line_of, sep
 
 
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
@@ -198,7 +207,9 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def _read_table(path: str | os.PathLike[str]) -> tuple[tuple[str, ...], int, _Columns]:
+def _read_table(
+    path: str | os.PathLike[str], decimal_comma: bool = False
+) -> tuple[tuple[str, ...], int, _Columns]:
     """``(column names, number of rows, column accessor)`` of a CSV or NPZ data file."""
     p = Path(os.fspath(path))
     suffix = _check_suffix(p)
@@ -207,8 +218,15 @@ def _read_table(path: str | os.PathLike[str]) -> tuple[tuple[str, ...], int, _Co
     if not p.is_file():
         raise ValueError(f"data path is not a file: {str(p)!r}")
     if suffix == ".csv":
-        header, rows, first, sep = _read_csv(p)
-        access = _Columns(p, header=header, rows=rows, first_line=first, delimiter=sep)
+        header, rows, lines, sep = _read_csv(p)
+        if decimal_comma and sep == ",":
+            raise ValueError(
+                f"{p}: decimal commas need a ';'- or tab-delimited file, this one is "
+                "comma-separated"
+            )
+        access = _Columns(
+            p, header=header, rows=rows, lines=lines, delimiter=sep, decimal_comma=decimal_comma
+        )
         return tuple(header), len(rows), access
     cols = _read_npz(p)
     n = next(iter(cols.values())).shape[0]
@@ -229,15 +247,17 @@ class _Columns:
         *,
         header: list[str] | None = None,
         rows: list[list[str]] | None = None,
-        first_line: int = 2,
+        lines: list[int] | None = None,
         arrays: dict[str, np.ndarray] | None = None,
         delimiter: str = ",",
+        decimal_comma: bool = False,
     ) -> None:
         self.path = path
         self.delimiter = delimiter
+        self.decimal_comma = decimal_comma
         self.header = header
         self.rows = rows
-        self.first_line = first_line
+        self.lines = lines or []
         self.arrays = arrays
 
     def get(self, name: str) -> np.ndarray:
@@ -249,8 +269,8 @@ class _Columns:
             bad = np.flatnonzero(~np.isfinite(out))
             if bad.size:
                 raise ValueError(
-                    f"{self.path}: column {name!r}, row {int(bad[0]) + 1}: {out[bad[0]]} is not a "
-                    f"finite number ({bad.size} such value(s) in the column)"
+                    f"{self.path}: column {name!r}, data row {int(bad[0])}: {out[bad[0]]} is not "
+                    f"a finite number ({bad.size} such value(s) in the column)"
                 )
             return out
         assert self.header is not None and self.rows is not None
@@ -258,17 +278,17 @@ class _Columns:
         out = np.empty(len(self.rows), dtype=np.float64)
         for i, row in enumerate(self.rows):
             cell = row[j].strip()
-            where = f"{self.path}: line {self.first_line + i}, column {name!r}"
+            where = f"{self.path}: line {self.lines[i]} (data row {i}), column {name!r}"
             try:
-                v = float(cell)
+                v = float(cell.replace(",", ".") if self.decimal_comma else cell)
             except ValueError:
                 shown = cell if cell else "(empty)"
                 hint = ""
                 if self.delimiter != "," and "," in cell:
                     sep = "tab" if self.delimiter == "\t" else repr(self.delimiter)
                     hint = (
-                        f" (the file is {sep}-delimited; decimal commas are not supported: "
-                        "write numbers with a decimal point)"
+                        f" (the file is {sep}-delimited; for decimal commas pass "
+                        "decimal_comma=True / --decimal-comma)"
                     )
                 raise ValueError(f"{where}: {shown!r} is not a number{hint}") from None
             if not math.isfinite(v):
@@ -361,6 +381,7 @@ def read_data(
     outputs: str | int = "position",
     n_joints: int | None = None,
     joint_names: Sequence[str] | None = None,
+    decimal_comma: bool = False,
 ) -> DataTable:
     """Read joint values and targets from a CSV or NPZ data file.
 
@@ -373,16 +394,18 @@ def read_data(
             ``target_columns`` required unless it is 3 or 12).
         n_joints: the expected number of joint columns (e.g. the model's), checked.
         joint_names: the robot's joint names, the first default for ``joint_columns``.
+        decimal_comma: the (``;``- or tab-delimited) CSV file writes decimal commas (``0,5``).
 
     Returns:
-        A :class:`DataTable` with ``theta (m, d)`` and ``target (m, k)`` in float64.
+        A :class:`DataTable` with ``theta (m, d)`` and ``target (m, k)`` in float64 (the
+        file's own units; the library's are rad / m) and the file line of each data row.
 
     Raises:
         FileNotFoundError: no such file.
         ValueError: unknown file type, malformed file, missing or repeated columns, a wrong
             number of joint or target columns, or a value that is not a finite number.
     """
-    columns, n_rows, access = _read_table(path)
+    columns, n_rows, access = _read_table(path, decimal_comma)
     where = str(access.path)
     if isinstance(outputs, str):
         if outputs not in ("position", "pose"):
@@ -435,6 +458,7 @@ def read_data(
         joint_columns=tuple(jcols),
         target_columns=tuple(tcols),
         path=where,
+        lines=tuple(access.lines),
     )
 
 

@@ -10,6 +10,9 @@ rotations in PyTorch:
   values, which is exactly the case of a rotation (``torch.linalg.svd``'s backward is NaN there).
 - :func:`exp` / :func:`log` are ``roma.rotvec_to_rotmat`` / ``roma.rotmat_to_rotvec``
   (through the unit quaternion: accurate near 0 and near π, smooth gradients at 0).
+- :func:`from_quaternion` / :func:`from_euler` (instrument outputs: quaternions in either
+  component order, Euler angles of any intrinsic or extrinsic convention) are
+  ``roma.unitquat_to_rotmat`` / ``roma.euler_to_rotmat``.
 
 :func:`polar_newton_schulz` is the cheap projection for matrices already close to a rotation
 (a learned model's rotation block), used in the IK's inner loop where an SVD per iteration
@@ -41,6 +44,9 @@ __all__ = [
     "skew",
     "vee",
     "angle_between",
+    "from_euler",
+    "from_quaternion",
+    "EULER_AXES",
     "polar_newton_schulz",
     "polar_newton_schulz_np",
     "log_fast_np",
@@ -117,6 +123,71 @@ def angle_between(r1: Tensor, r2: Tensor) -> Tensor:
     _check_matrix(r1, "r1")
     _check_matrix(r2, "r2")
     return torch.linalg.vector_norm(log(r1 @ r2.mT), dim=-1)
+
+
+EULER_AXES = "XYZxyz"
+"""Euler convention letters: upper case intrinsic (axes of the rotating frame), lower case
+extrinsic (fixed axes)."""
+
+
+def from_quaternion(q: Tensor, order: str = "wxyz") -> Tensor:
+    """Quaternions ``q (..., 4)`` -> rotation matrices ``(..., 3, 3)`` (``roma``).
+
+    Args:
+        q: quaternions, normalised here (an instrument's rounding leaves ``|q| ≠ 1``).
+        order: ``"wxyz"`` (scalar first, e.g. ROS' ``tf`` printouts differ: check) or
+            ``"xyzw"`` (scalar last, ``roma`` / SciPy's order).
+
+    Raises:
+        ValueError: an unknown ``order``, a shape not ``(..., 4)``, or a (near) zero quaternion.
+    """
+    if order not in ("wxyz", "xyzw"):
+        raise ValueError(f"quaternion order must be 'wxyz' or 'xyzw', got {order!r}")
+    if not isinstance(q, Tensor) or q.dim() < 1 or q.shape[-1] != 4:
+        raise ValueError(
+            f"quaternion: expected shape (..., 4), got {tuple(getattr(q, 'shape', ()))}"
+        )
+    n = torch.linalg.vector_norm(q, dim=-1)
+    if bool((n < 1e-6).any()):
+        raise ValueError("quaternion: a (near) zero quaternion is no rotation")
+    xyzw = roma.quat_wxyz_to_xyzw(q) if order == "wxyz" else q
+    return roma.unitquat_to_rotmat(xyzw / n[..., None])
+
+
+def from_euler(angles: Tensor, convention: str, *, degrees: bool) -> Tensor:
+    """Euler angles ``(..., 3)`` -> rotation matrices ``(..., 3, 3)`` (``roma``).
+
+    Args:
+        angles: the three angles, in the order of ``convention``'s axes.
+        convention: three axis letters, all upper case (intrinsic: ``"XYZ"`` is
+            ``R_x(a) R_y(b) R_z(c)``, each rotation about the already rotated frame's axis) or all
+            lower case (extrinsic: ``"xyz"`` is ``R_z(c) R_y(b) R_x(a)``, about the fixed axes).
+        degrees: the angles are in degrees (else radians); no default, say which.
+
+    Raises:
+        ValueError: a convention that is not three letters of one case from ``X, Y, Z`` with no
+            axis twice in a row, or a shape not ``(..., 3)``.
+    """
+    if (
+        not isinstance(convention, str)
+        or len(convention) != 3
+        or not (convention.isupper() or convention.islower())
+        or any(c not in EULER_AXES for c in convention)
+        or convention[0] == convention[1]
+        or convention[1] == convention[2]
+    ):
+        raise ValueError(
+            f"Euler convention {convention!r}: expected three axes, all upper case (intrinsic, "
+            "e.g. 'XYZ', 'ZYX', 'ZXZ') or all lower case (extrinsic, e.g. 'xyz'), no axis twice "
+            "in a row"
+        )
+    if not isinstance(angles, Tensor) or angles.dim() < 1 or angles.shape[-1] != 3:
+        raise ValueError(
+            f"Euler angles: expected shape (..., 3), got {tuple(getattr(angles, 'shape', ()))}"
+        )
+    return roma.euler_to_rotmat(
+        convention, angles, degrees=bool(degrees), dtype=angles.dtype, device=angles.device
+    )
 
 
 def polar_newton_schulz(m: Tensor, iterations: int = 3) -> Tensor:

@@ -418,7 +418,7 @@ def test_a_validation_outlier_is_named_and_does_not_steer_the_choice(tmp_path) -
     keep = [i for i in range(30) if i != 4]
     clean = calibrate(tr.robot, th, y, validation=(th_v[keep], y_v[keep]), **kw)
     assert cal.validation_rejected == (4,) and cal.rejected == ()
-    assert "rejected validation rows" in str(cal) and "4 (" in str(cal)
+    assert "rejected validation data rows" in str(cal) and "4 (" in str(cal)
     assert [c.position_rmse_mm for c in cal.candidates] == pytest.approx(
         [c.position_rmse_mm for c in clean.candidates], rel=1e-12
     )

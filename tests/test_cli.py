@@ -289,7 +289,7 @@ def bad_cases(tmp_path: Path, f: dict[str, Path]) -> dict[str, tuple[list[str], 
         "unknown_robot": (["fit", "--robot", "r2d2", "-o", out], "unknown robot 'r2d2'"),
         "nan_data": (
             ["fit", "--data", str(f["nan_csv"]), "--joint-types", "RR", "-o", out],
-            r"line 3, column 'q2': 'nan' is not a finite number",
+            r"line 3 \(data row 1\), column 'q2': 'nan' is not a finite number",
         ),
         "column_count": (
             ["fit", "--data", str(f["cols_csv"]), "--joint-types", "RR", "-o", out],

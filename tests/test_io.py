@@ -389,11 +389,19 @@ def _csv(tmp_path: Path, text: str) -> Path:
         (
             "q1,q2,x,y,z\n0,1,2,3,4\n0,nan,1,2,3\n",
             {},
-            r"line 3, column 'q2': 'nan' is not a finite",
+            r"line 3 \(data row 1\), column 'q2': 'nan' is not a finite",
         ),
-        ("q1,q2,x,y,z\n0,1,2,3,4\n0,inf,1,2,3\n", {}, r"line 3, column 'q2'"),
-        ("q1,q2,x,y,z\n0,1,2,3,4\n0,1,,2,3\n", {}, r"line 3, column 'x': '\(empty\)'"),
-        ("q1,q2,x,y,z\n0,1,2,3,abc\n", {}, r"line 2, column 'z': 'abc' is not a number"),
+        ("q1,q2,x,y,z\n0,1,2,3,4\n0,inf,1,2,3\n", {}, r"line 3 \(data row 1\), column 'q2'"),
+        (
+            "q1,q2,x,y,z\n0,1,2,3,4\n0,1,,2,3\n",
+            {},
+            r"line 3 \(data row 1\), column 'x': '\(empty\)'",
+        ),
+        (
+            "q1,q2,x,y,z\n0,1,2,3,abc\n",
+            {},
+            r"line 2 \(data row 0\), column 'z': 'abc' is not a number",
+        ),
         ("q1,q2,x,y,z\n0,1,2,3,4\n0,1,2,3\n", {}, "line 3 has 4 fields, the header has 5"),
         ("q1,q2,x,y,z\n0,1,2,3,4,5\n", {}, "line 2 has 6 fields"),
         ("q1,q2,x,y,z\n", {}, "no data rows"),
@@ -422,7 +430,7 @@ def test_malformed_npz_and_paths(tmp_path: Path) -> None:
         read_data(tmp_path / "b.npz")
     np.savez(tmp_path / "c.npz", q1=np.array([0.0, np.nan]), x=np.zeros(2), y=np.zeros(2),
              z=np.zeros(2))  # fmt: skip
-    with pytest.raises(ValueError, match="column 'q1', row 2"):
+    with pytest.raises(ValueError, match="column 'q1', data row 1"):
         read_data(tmp_path / "c.npz")
     np.savez(tmp_path / "d.npz", q1=np.array(["a", "b"]), x=np.zeros(2), y=np.zeros(2),
              z=np.zeros(2))  # fmt: skip

@@ -12,7 +12,17 @@ Measurement columns (``columns=``; defaults in brackets), joints as in
   z<i>`` group from 1];
 * ``"pose"``: twelve columns ``x, y, z, R00, ..., R22`` [those names], or one *prefix* ``P``
   naming the first three rows of the 4x4 matrix, ``P_ij`` or ``Pij`` (``i`` in 0..2, ``j`` in
-  0..3; e.g. ``cam_T`` for the shipped Franka file).
+  0..3; e.g. ``cam_T`` for the shipped Franka file); with ``quaternion="wxyz"`` / ``"xyzw"``
+  seven columns ``x, y, z`` and the quaternion in that order [``x, y, z, qw, qx, qy, qz`` /
+  ``x, y, z, qx, qy, qz, qw``]; with ``euler="XYZ"`` (any convention of
+  :func:`kbmap_torch.so3.from_euler`: upper case intrinsic, lower case extrinsic) six columns
+  ``x, y, z`` and the three angles in the convention's order (no default: name them).
+
+Units, as instruments write them (converted here to the library's metres and radians):
+``units="m"`` or ``"mm"`` for the measured positions, ``angles="rad"`` or ``"deg"`` for the
+revolute joint values (prismatic joints stay in metres), ``euler_units="deg"`` or ``"rad"``
+for Euler angles (no default: say which). ``decimal_comma=True`` reads ``0,5`` in a ``;``- or
+tab-delimited file.
 """
 
 from __future__ import annotations
@@ -28,7 +38,9 @@ from ..data_files import column_names, parse_columns, read_data
 from .pipeline import Calibration
 
 __all__ = [
+    "ANGLES",
     "MEASURES",
+    "UNITS",
     "is_calibration_file",
     "measurement_columns",
     "plot_calibration_errors",
@@ -37,21 +49,59 @@ __all__ = [
 
 MEASURES = ("point", "points", "pose")
 """The measurement forms of a data file: one point, a rigid marker set, or a pose."""
+UNITS = {"m": 1.0, "mm": 1e-3}
+"""Position units of a measurement file and their factor to metres."""
+ANGLES = ("rad", "deg")
+"""Angle units of joint values and Euler angles."""
 F64 = torch.float64
 
 
 def measurement_columns(
-    columns: Sequence[str], measure: str, spec: str | Sequence[str] | None = None
+    columns: Sequence[str],
+    measure: str,
+    spec: str | Sequence[str] | None = None,
+    *,
+    rotation: str = "matrix",
 ) -> tuple[str, ...]:
     """The file's measurement columns for ``measure`` (see the module docstring).
 
+    Args:
+        columns: the file's column names; measure: one of :data:`MEASURES`; spec: the
+            columns asked for (names or ``"a,b,c"``; a prefix for a pose matrix), or ``None``.
+        rotation: how a pose's orientation is written: ``"matrix"`` (12 columns),
+            ``"wxyz"`` / ``"xyzw"`` (a quaternion: 7 columns) or ``"euler"`` (6 columns).
+
     Raises:
-        ValueError: unknown ``measure``, or the columns cannot be found.
+        ValueError: unknown ``measure``, or the columns cannot be found (the message lists the
+            file's columns).
     """
     if measure not in MEASURES:
         raise ValueError(f"measure must be one of {MEASURES}, got {measure!r}")
     have = set(columns)
     names = parse_columns(spec)
+    shown = f"(file columns: {list(columns)[:30]})"
+    if measure == "pose" and rotation != "matrix":
+        want = {"wxyz": 7, "xyzw": 7, "euler": 6}.get(rotation)
+        if want is None:
+            raise ValueError(f"rotation must be matrix, wxyz, xyzw or euler, got {rotation!r}")
+        if names is None and rotation != "euler":
+            names = ("x", "y", "z") + tuple(f"q{c}" for c in rotation)
+            if not set(names) <= have:
+                raise ValueError(
+                    f"pose with a {rotation} quaternion: the file has no columns "
+                    f"{', '.join(names)}; name the 7 columns (x, y, z, then the quaternion in "
+                    f"{rotation} order) with --columns {shown}"
+                )
+        if names is None or len(names) != want:
+            what = "the three Euler angles in the convention's order" if rotation == "euler" else (
+                f"the quaternion in {rotation} order"
+            )  # fmt: skip
+            got = "none" if names is None else str(len(names))
+            raise ValueError(
+                f"pose with {'Euler angles' if rotation == 'euler' else 'a quaternion'}: name "
+                f"the {want} columns with --columns: x, y, z, then {what} (got {got}) {shown}"
+            )
+        return tuple(names)
     if measure == "pose":
         prefix = names[0] if names is not None and len(names) == 1 else None
         if names is None:
@@ -60,7 +110,8 @@ def measurement_columns(
             if not set(names) <= have:
                 raise ValueError(
                     "pose: the file has no x, y, z, R00..R22 columns; name the 12 columns or a "
-                    f"prefix P of P_00..P_23 with --columns (file columns: {list(columns)[:30]})"
+                    f"prefix P of P_00..P_23 with --columns, or give the orientation as a "
+                    f"quaternion (--quaternion) or Euler angles (--euler) {shown}"
                 )
         if prefix is not None:
             for sep in ("_", ""):
@@ -71,7 +122,8 @@ def measurement_columns(
                         block[i * 4 + j] for i in range(3) for j in range(3)
                     )
             raise ValueError(
-                f"pose: no columns {prefix}_00..{prefix}_23 (or {prefix}00..{prefix}23) in the file"
+                f"pose: no columns {prefix}_00..{prefix}_23 (or {prefix}00..{prefix}23) in the "
+                f"file {shown}"
             )
         if len(names) != 12:
             raise ValueError(
@@ -88,15 +140,25 @@ def measurement_columns(
         for cand in (("x", "y", "z"), ("x1", "y1", "z1")):
             if set(cand) <= have:
                 return cand
-        raise ValueError("point: no x, y, z or x1, y1, z1 columns; name them with --columns")
+        raise ValueError(
+            f"point: no x, y, z or x1, y1, z1 columns; name them with --columns {shown}"
+        )
     out: list[str] = []
     i = 1
     while {f"x{i}", f"y{i}", f"z{i}"} <= have:
         out += [f"x{i}", f"y{i}", f"z{i}"]
         i += 1
     if not out:
-        raise ValueError("points: no x1, y1, z1, x2, ... columns; name them with --columns")
+        raise ValueError(
+            f"points: no x1, y1, z1, x2, ... columns; name them with --columns {shown}"
+        )
     return tuple(out)
+
+
+def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+    return str(value)
 
 
 def read_measurements(
@@ -107,14 +169,71 @@ def read_measurements(
     joint_names: Sequence[str] | None = None,
     joint_columns: str | Sequence[str] | None = None,
     columns: str | Sequence[str] | None = None,
+    joint_types: str | Sequence[str] | None = None,
+    units: str = "m",
+    angles: str = "rad",
+    quaternion: str | None = None,
+    euler: str | None = None,
+    euler_units: str | None = None,
+    decimal_comma: bool = False,
 ) -> tuple[Tensor, Tensor, dict[str, Any]]:
-    """Joint values and measurements of a data file, in :func:`calibrate`'s forms.
+    """Joint values and measurements of a data file, in :func:`calibrate`'s forms and units.
+
+    Args:
+        path: a CSV or NPZ file (:mod:`kbmap_torch.data_files`).
+        measure: ``"point"``, ``"points"`` or ``"pose"``.
+        n_joints: the robot's joint count; joint_names: its joint names (default columns).
+        joint_columns: the joint columns in chain order; columns: the measurement columns (see
+            the module docstring).
+        joint_types: ``"RRPRRR"`` or names: which joints ``angles`` converts (default: all
+            revolute).
+        units: the positions' unit in the file, ``"m"`` or ``"mm"``.
+        angles: the revolute joint values' unit in the file, ``"rad"`` or ``"deg"``.
+        quaternion: ``"wxyz"`` or ``"xyzw"``: a pose's orientation is a quaternion in that
+            component order (normalised here).
+        euler: an Euler convention (``"XYZ"`` intrinsic, ``"xyz"`` extrinsic, ...): a pose's
+            orientation is three Euler angles; euler_units: ``"deg"`` or ``"rad"`` (required
+            with ``euler``).
+        decimal_comma: the ``;``- or tab-delimited file writes ``0,5``.
 
     Returns:
-        ``theta (m, d)``, ``measured`` ``(m, 3)``, ``(m, n, 3)`` or ``(m, 4, 4)`` (float64), and
-        ``{"joint_columns", "columns"}`` (the names used, to read the next file the same way).
+        ``theta (m, d)`` (rad, m), ``measured`` ``(m, 3)``, ``(m, n, 3)`` or ``(m, 4, 4)``
+        (metres; float64), and ``{"joint_columns", "columns", "read", "lines"}``: the names
+        used and the reading options (to read the next file the same way), and the file line
+        of each data row (CSV; empty for NPZ).
+
+    Raises:
+        ValueError: unknown options, an orientation option without ``measure="pose"``, both
+            ``quaternion`` and ``euler``, or anything :func:`~kbmap_torch.data_files.read_data`
+            refuses.
     """
-    cols = measurement_columns(column_names(path), measure, columns)
+    from .. import so3
+    from .._joints import parse_joint_types
+
+    _choice(units, tuple(UNITS), "units")
+    _choice(angles, ANGLES, "angles")
+    if quaternion is not None and euler is not None:
+        raise ValueError("give the orientation as a quaternion or as Euler angles, not both")
+    if (quaternion is not None or euler is not None) and measure != "pose":
+        raise ValueError(f"quaternion / euler describe a pose's orientation, not a {measure!r}")
+    rotation = "matrix"
+    if quaternion is not None:
+        rotation = _choice(quaternion, ("wxyz", "xyzw"), "quaternion")
+    if euler is not None:
+        if euler_units is None:
+            raise ValueError(
+                "Euler angles: say whether they are in degrees or radians (euler_units='deg' "
+                "or 'rad'; kbmap calibrate --euler-units deg|rad)"
+            )
+        _choice(euler_units, ANGLES, "euler_units")
+        so3.from_euler(torch.zeros(3, dtype=F64), euler, degrees=False)  # checks the convention
+        rotation = "euler"
+    elif euler_units is not None:
+        raise ValueError("euler_units applies to Euler angles: give euler= as well")
+    types = parse_joint_types(joint_types) if joint_types is not None else ("revolute",) * n_joints
+    if len(types) != n_joints:
+        raise ValueError(f"joint_types: {len(types)} joints, expected {n_joints}")
+    cols = measurement_columns(column_names(path), measure, columns, rotation=rotation)
     table = read_data(
         path,
         joint_columns=joint_columns,
@@ -122,19 +241,48 @@ def read_measurements(
         outputs=len(cols),
         n_joints=n_joints,
         joint_names=joint_names,
+        decimal_comma=decimal_comma,
     )
+    theta = table.theta.clone()
+    if angles == "deg":
+        rev = torch.tensor([t != "prismatic" for t in types])
+        theta[:, rev] = torch.deg2rad(theta[:, rev])
     t = table.target
     m = t.shape[0]
+    scale = UNITS[units]
     if measure == "point":
-        meas = t
+        meas = t * scale
     elif measure == "points":
-        meas = t.reshape(m, -1, 3)
+        meas = t.reshape(m, -1, 3) * scale
     else:
         meas = torch.zeros(m, 4, 4, dtype=F64)
-        meas[:, :3, 3] = t[:, :3]
-        meas[:, :3, :3] = t[:, 3:].reshape(m, 3, 3)
+        meas[:, :3, 3] = t[:, :3] * scale
+        if rotation == "matrix":
+            meas[:, :3, :3] = t[:, 3:].reshape(m, 3, 3)
+        elif rotation == "euler":
+            assert euler is not None
+            meas[:, :3, :3] = so3.from_euler(t[:, 3:], euler, degrees=euler_units == "deg")
+        else:
+            try:
+                meas[:, :3, :3] = so3.from_quaternion(t[:, 3:], rotation)
+            except ValueError as exc:
+                raise ValueError(f"{table.path}: {exc}") from None
         meas[:, 3, 3] = 1.0
-    return table.theta, meas, {"joint_columns": list(table.joint_columns), "columns": list(cols)}
+    read = {
+        "units": units,
+        "angles": angles,
+        "quaternion": quaternion,
+        "euler": euler,
+        "euler_units": euler_units,
+        "decimal_comma": bool(decimal_comma),
+    }
+    info = {
+        "joint_columns": list(table.joint_columns),
+        "columns": list(cols),
+        "read": read,
+        "lines": list(table.lines),
+    }
+    return theta, meas, info
 
 
 def is_calibration_file(path: str | os.PathLike[str]) -> bool:
@@ -153,8 +301,8 @@ def evaluate_file(
     joint_columns: str | Sequence[str] | None = None,
     columns: str | Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """:meth:`Calibration.errors` on a data file read like the training file (its columns
-    by default, from ``cal.metadata``)."""
+    """:meth:`Calibration.errors` on a data file read like the training file (its columns,
+    units, angle and orientation formats by default, from ``cal.metadata``)."""
     meta = cal.metadata
     th, meas, _ = read_measurements(
         path,
@@ -162,6 +310,8 @@ def evaluate_file(
         n_joints=cal.n_joints,
         joint_columns=joint_columns if joint_columns is not None else meta.get("joint_columns"),
         columns=columns if columns is not None else meta.get("columns"),
+        joint_types=meta.get("joint_types"),
+        **dict(meta.get("read") or {}),
     )
     return cal.errors(th, meas)
 

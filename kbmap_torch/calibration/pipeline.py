@@ -362,17 +362,20 @@ class Calibration:
             + ")",
             self.table(),
         ]
+        file_lines = self.metadata.get("data_lines") or []  # the CLI: the file line per row
         if self.rejected:
             lines.append(
-                "rejected rows (outliers): "
+                "rejected training data rows (outliers; rows from 0"
+                + (", file lines from 1" if file_lines else "")
+                + "): "
                 + ", ".join(
-                    f"{i} ({e:.1f} mm)"
+                    f"{i} ({f'line {file_lines[i]}, ' if i < len(file_lines) else ''}{e:.1f} mm)"
                     for i, e in zip(self.rejected, self.rejected_errors_mm, strict=True)
                 )
             )
         if self.validation_rejected:
             lines.append(
-                "rejected validation rows (outliers): "
+                "rejected validation data rows (outliers; rows from 0): "
                 + ", ".join(
                     f"{i} ({e:.1f} mm)"
                     for i, e in zip(
