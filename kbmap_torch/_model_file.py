@@ -15,7 +15,7 @@ import os
 import stat
 import tempfile
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,9 +31,11 @@ __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
     "KINDS",
+    "Builder",
     "LoadedFile",
     "read_model_file",
     "write_model_file",
+    "write_state_file",
 ]
 
 FORMAT = "kbmap_torch.model"
@@ -46,6 +48,10 @@ _DTYPES["float64"] = torch.float64
 _MAX_DEPTH = 16
 # The model classes a file may hold (the caller passes the classes it can build).
 KINDS = ("KBMapLayer", "TensorTrainKBMap")
+#: Rebuilds a model of a *state kind* (a class of a higher layer, e.g. a calibrated model,
+#: registered with :func:`kbmap_torch.io.register_model_class`) from the file's ``"state"``
+#: (plain data and tensors) in a dtype (``None``: the stored one).
+Builder = Callable[[Any, "torch.dtype | None"], nn.Module]
 
 
 # --------------------------------------------------------------------------------- helpers
@@ -144,6 +150,40 @@ def write_model_file(
         "library_version": __version__,
         "metadata": _plain(dict(metadata or {}), "metadata"),
     }
+    _write_payload(payload, path)
+
+
+def write_state_file(
+    model: nn.Module,
+    path: str | os.PathLike[str],
+    *,
+    state: dict[str, Any],
+    metadata: Mapping[str, Any] | None = None,
+) -> None:
+    """Write a model of a *state kind* (its class name is the ``kind``): ``state`` (plain data
+    and tensors, from the class's registered writer) under ``"state"``, no config, no
+    parameters; atomically, like :func:`write_model_file`."""
+    for name, t in model.state_dict().items():
+        if isinstance(t, Tensor) and t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"save_model: {name!r} holds NaN/inf values")
+    dtype = getattr(model, "dtype", torch.float64)
+    payload: dict[str, Any] = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": type(model).__name__,
+        "config": {},
+        "dtype": _dtype_name(dtype),
+        "parameters": {},
+        "state": state,
+        "outputs": _outputs_of(model),
+        "library_version": __version__,
+        "metadata": _plain(dict(metadata or {}), "metadata"),
+    }
+    _write_payload(payload, path)
+
+
+def _write_payload(payload: dict[str, Any], path: str | os.PathLike[str]) -> None:
+    """``torch.save`` to a temporary name in the directory, then rename (see save_model)."""
     dest = Path(os.fspath(path))
     if dest.is_dir():
         raise ValueError(f"save_model: {str(dest)!r} is a directory; give a file name")
@@ -292,8 +332,18 @@ def _rebuild(
     where: str,
     dtype: torch.dtype | None,
     kinds: Mapping[str, type[nn.Module]],
+    builders: Mapping[str, Builder] | None = None,
 ) -> nn.Module:
     kind = payload["kind"]
+    if builders and kind in builders:
+        if dtype is not None and (
+            not isinstance(dtype, torch.dtype) or not dtype.is_floating_point
+        ):
+            raise ValueError(f"dtype must be a floating torch dtype, got {dtype!r}")
+        try:
+            return builders[kind](payload["state"], dtype)
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+            raise ValueError(f"{where}: the stored {kind} is invalid: {_short(exc)}") from exc
     if kind not in KINDS:
         raise ValueError(f"{where}: unknown model kind {kind!r}; expected one of {sorted(KINDS)}")
     if kind not in kinds:
@@ -367,14 +417,16 @@ def read_model_file(
     kinds: Mapping[str, type[nn.Module]],
     dtype: torch.dtype | None = None,
     joint_types: str | Sequence[str] | None = None,
+    builders: Mapping[str, Builder] | None = None,
 ) -> LoadedFile:
     """Read and check a model file; the body of :func:`kbmap_torch.io.load_model_file`.
 
     ``kinds`` maps the ``kind`` names the caller can build to their classes; a valid file of
-    another known kind is refused with a ``ValueError`` naming it.
+    another known kind is refused with a ``ValueError`` naming it. ``builders`` rebuild the
+    state kinds (:data:`Builder`).
     """
     payload, where = _read_payload(path)
-    model = _rebuild(payload, where, dtype, kinds)
+    model = _rebuild(payload, where, dtype, kinds, builders)
     if joint_types is not None:
         want = "".join("P" if t == "prismatic" else "R" for t in parse_joint_types(joint_types))
         have = str(model.joint_codes)

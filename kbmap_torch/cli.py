@@ -339,7 +339,12 @@ def _same_file(a: Path, b: Path) -> bool:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``kbmap calibrate``: fit and choose a calibrated model from measurements in a file."""
-    from .calibration import calibrate, plot_calibration_errors, read_measurements
+    from .calibration import (
+        calibrate,
+        calibration_report,
+        plot_calibration_errors,
+        read_measurements,
+    )
 
     robot, source = load_robot(args.urdf, args.robot, args.end_link, args.root_link)
     kw = {
@@ -386,26 +391,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         checks=not args.no_checks,
     )
     lines = cols.pop("lines")
-    cal.metadata.update({"robot_source": source, "joint_types": robot.joint_codes, **cols})
+    cal.metadata.update({**robot_metadata(robot, source), **cols})
     if lines:
         cal.metadata["data_lines"] = lines
     cal.save(args.output)
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "method": cal.method,
-                    "candidates": [c.to_dict() for c in cal.candidates],
-                    "rejected": list(cal.rejected),
-                },
-                indent=2,
-            )
-        )
+        print(json.dumps(calibration_report(cal), indent=2))
     else:
         print(cal)
     _say(args, f"wrote {args.output}")
     if args.plot:
-        plot_calibration_errors(cal, args.plot)
+        plot_calibration_errors(cal, args.plot, theta, measured)
         _say(args, f"wrote {args.plot}")
     return 0
 
@@ -440,9 +436,17 @@ def _eval_calibration(args: argparse.Namespace) -> int:
 
 
 def _load(args: argparse.Namespace) -> ModelFile:
-    from .io import load_model_file
+    """The model of a model file or of a calibration file (its chosen model, in the
+    measurement frame; metadata from the calibration, marked ``"calibration"``)."""
+    from .calibration import Calibration, is_calibration_file
+    from .io import ModelFile, load_model_file
 
-    return load_model_file(args.model)
+    if not is_calibration_file(args.model):
+        return load_model_file(args.model)
+    cal = Calibration.load(args.model)
+    outputs = {"point": "position", "pose": "pose"}.get(cal.form, "custom")
+    meta = {**cal.metadata, "calibration": cal.method}
+    return ModelFile(model=cal.model, outputs=outputs, metadata=meta, path=str(args.model))
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -517,6 +521,12 @@ def cmd_ik(args: argparse.Namespace) -> int:
     mf = _load(args)
     model = mf.model
     d = model.n_joints
+    calibrated = "calibration" in mf.metadata
+    if mf.outputs == "custom":
+        raise ValueError(
+            f"{args.model}: the model predicts {model.out_features} values (a marker set); "
+            "kbmap ik solves for one point or a pose"
+        )
     vals = args.target
     if len(vals) % 3:
         raise ValueError(f"--target takes X Y Z triples (metres), got {len(vals)} numbers")
@@ -540,7 +550,7 @@ def cmd_ik(args: argparse.Namespace) -> int:
         else:
             lower, upper = default_joint_limits(model)
             limits_src = "default (revolute ±180°, prismatic: the model's range)"
-        if not args.no_verify:
+        if not args.no_verify and not calibrated:  # a calibration is in the measurement frame
             try:  # verification is a bonus: a robot that cannot be found again is skipped
                 robot = robot_from_metadata(mf.metadata)
             except (ValueError, OSError):
@@ -583,7 +593,11 @@ def cmd_ik(args: argparse.Namespace) -> int:
             )
         )
         return 0
-    print(f"model: {args.model} ({model.joint_codes}, {mf.outputs}); joint limits: {limits_src}")
+    where = f"calibration {mf.metadata.get('calibration')!r}, targets in the measurement frame; "
+    print(
+        f"model: {args.model} ({model.joint_codes}, {mf.outputs}; {where if calibrated else ''}"
+        f"joint limits: {limits_src})"
+    )
     head = f"  {'#':>3}  {'target x y z (m)':<26}  {'conv':<4}  {'model mm':>9}"
     if true_err is not None:
         head += f"  {'true mm':>9}"
@@ -932,7 +946,12 @@ def build_parser() -> argparse.ArgumentParser:
             "on the true chain ('true mm')."
         ),
     )
-    p.add_argument("--model", required=True, metavar="model.pt", help="model file")
+    p.add_argument(
+        "--model",
+        required=True,
+        metavar="model.pt",
+        help="model or calibration file (targets in its measurement frame)",
+    )
     p.add_argument(
         "--target",
         type=float,
@@ -940,7 +959,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="extend",
         required=True,
         metavar="X Y Z",
-        help="target position(s) in metres: X Y Z [X Y Z ...]",
+        help="target position(s) in metres: X Y Z [X Y Z ...] (a calibration: in its measurement frame)",
     )
     p.add_argument("--limits-from-robot", metavar="NAME", help="joint limits of a shipped arm")
     p.add_argument(

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,7 +36,7 @@ from torch import nn
 
 from ._model_file import FORMAT as FORMAT
 from ._model_file import FORMAT_VERSION as FORMAT_VERSION
-from ._model_file import _short, read_model_file, write_model_file
+from ._model_file import Builder, _short, read_model_file, write_model_file, write_state_file
 from .layer import KBMapLayer
 from .tensor_train import TensorTrainKBMap
 
@@ -47,6 +47,7 @@ __all__ = [
     "joint_limits_from_metadata",
     "load_model",
     "load_model_file",
+    "register_model_class",
     "save_model",
 ]
 
@@ -55,6 +56,29 @@ _KINDS: dict[str, type[nn.Module]] = {
     "KBMapLayer": KBMapLayer,
     "TensorTrainKBMap": TensorTrainKBMap,
 }
+# Model classes of higher layers (the calibrated models), registered by their package:
+# class name -> (class, writer of its plain state, builder from that state).
+_STATE_KINDS: dict[str, tuple[type[nn.Module], Callable[[nn.Module], dict[str, Any]], Builder]] = {}
+
+
+def register_model_class(
+    cls: type[nn.Module],
+    to_state: Callable[[nn.Module], dict[str, Any]],
+    from_state: Builder,
+) -> None:
+    """Let :func:`save_model` / :func:`load_model_file` write and read ``cls``.
+
+    For model classes that are not a control net or a tensor train (the calibrated models of
+    :mod:`kbmap_torch.calibration`, registered when it is imported, which ``import
+    kbmap_torch`` does): the file holds ``to_state(model)`` (plain data and tensors, read back
+    with ``weights_only=True``) and ``from_state(state, dtype)`` rebuilds the model.
+
+    Args:
+        cls: the class (its ``__name__`` is the file's ``kind``).
+        to_state: ``model -> dict`` of plain types and tensors.
+        from_state: ``(state, dtype or None) -> model``.
+    """
+    _STATE_KINDS[cls.__name__] = (cls, to_state, from_state)
 
 
 # --------------------------------------------------------------------------------- saving
@@ -64,7 +88,8 @@ def save_model(
     *,
     metadata: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write ``model`` (a :class:`~kbmap_torch.KBMapLayer` or ``TensorTrainKBMap``) to ``path``.
+    """Write ``model`` (a :class:`~kbmap_torch.KBMapLayer`, ``TensorTrainKBMap`` or a
+    calibrated model, e.g. ``Calibration.model``) to ``path``.
 
     The file holds the parameters (the control net) in the model's dtype, the layout
     (``model.get_config()``), the output layout (``"position"``/``"pose"``/``"custom"``), the
@@ -85,6 +110,10 @@ def save_model(
         ValueError: ``model`` is not a supported kind, has non-finite parameters, or
             ``metadata`` holds anything but plain types.
     """
+    entry = _STATE_KINDS.get(type(model).__name__)
+    if entry is not None and type(model) is entry[0]:
+        write_state_file(model, path, state=entry[1](model), metadata=metadata)
+        return
     write_model_file(model, path, kinds=_KINDS, metadata=metadata)
 
 
@@ -94,7 +123,8 @@ class ModelFile:
     """A loaded model file.
 
     Attributes:
-        model: the rebuilt module (``KBMapLayer`` or ``TensorTrainKBMap``), on the CPU.
+        model: the rebuilt module (``KBMapLayer``, ``TensorTrainKBMap`` or a registered
+            calibrated model), on the CPU.
         outputs: ``"position"``, ``"pose"`` or ``"custom"``.
         metadata: the plain-typed metadata saved with it (empty dict if none).
         library_version: the ``kbmap_torch`` version that wrote the file.
@@ -102,7 +132,7 @@ class ModelFile:
         path: where it was read from.
     """
 
-    model: KBMapLayer | TensorTrainKBMap
+    model: Any  # KBMapLayer | TensorTrainKBMap | a registered calibrated model
     outputs: str
     metadata: dict[str, Any] = field(default_factory=dict)
     library_version: str = ""
@@ -134,9 +164,12 @@ def load_model_file(
             missing keys, a newer format, an invalid layout, parameters of the wrong name,
             shape or dtype, NaN/inf, or a layout other than ``joint_types``.
     """
-    loaded = read_model_file(path, kinds=_KINDS, dtype=dtype, joint_types=joint_types)
+    builders = {k: v[2] for k, v in _STATE_KINDS.items()}
+    loaded = read_model_file(
+        path, kinds=_KINDS, dtype=dtype, joint_types=joint_types, builders=builders
+    )
     return ModelFile(
-        model=loaded.model,  # type: ignore[arg-type]
+        model=loaded.model,
         outputs=loaded.outputs,
         metadata=loaded.metadata,
         library_version=loaded.library_version,

@@ -663,8 +663,9 @@ def test_progress_reaches_its_total_when_a_ridge_sweep_stops_early(
     th = tr.theta(60)
     y = tr.measure(th, "point", 2e-3)  # noisy: the geometric ridge sweep stops early
     calibrate(tr.robot, th, y, methods=("registration", "geometric"), folds=2, progress=True)
-    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("calibrate:")]
-    counts = [tuple(map(int, re.match(r"calibrate: (\d+)/(\d+)", ln).groups())) for ln in lines]
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "] calibrate:" in ln]
+    assert all(re.match(r"^\[\d\d:\d\d:\d\d\] calibrate: ", ln) for ln in lines)  # timestamped
+    counts = [tuple(map(int, re.search(r"calibrate: (\d+)/(\d+)", ln).groups())) for ln in lines]
     assert any("stopped" in ln for ln in lines)  # the early stop happened and was counted
     assert counts[-1][0] == counts[-1][1]  # the last line is the total
     assert all(a <= b for (a, _), (b, _) in zip(counts, counts[1:], strict=False))

@@ -17,6 +17,10 @@ One idea per module, lowest first:
 
 from __future__ import annotations
 
+from typing import Any
+
+import torch
+
 from .checks import PlausibilityWarning as PlausibilityWarning
 from .checks import check_joint_origins as check_joint_origins
 from .checks import check_measurements as check_measurements
@@ -24,6 +28,7 @@ from .checks import duplicate_groups as duplicate_groups
 from .checks import group_folds as group_folds
 from .compliance import CompliantModel as CompliantModel
 from .compliance import GravityLever as GravityLever
+from .data import calibration_report as calibration_report
 from .data import evaluate_file as evaluate_file
 from .data import is_calibration_file as is_calibration_file
 from .data import plot_calibration_errors as plot_calibration_errors
@@ -58,6 +63,7 @@ __all__ = [
     "GravityLever",
     "PlausibilityWarning",
     "calibrate",
+    "calibration_report",
     "chain_model",
     "chain_predict",
     "check_joint_origins",
@@ -80,3 +86,19 @@ __all__ = [
     "with_base_transform",
     "with_tool_offset",
 ]
+
+
+def _register_model_files() -> None:
+    """``save_model`` / ``load_model_file`` write and read the calibrated model classes."""
+    from ..io import register_model_class
+    from .pipeline import _model_from_state, _model_state
+
+    def build(state: dict[str, Any], dtype: torch.dtype | None) -> torch.nn.Module:
+        model = _model_from_state(state)
+        return model if dtype is None else model.to(dtype=dtype)
+
+    for cls in (CompliantModel, CompliantChain):
+        register_model_class(cls, _model_state, build)
+
+
+_register_model_files()

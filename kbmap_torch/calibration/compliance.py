@@ -185,6 +185,16 @@ class CompliantModel(nn.Module):
         return tuple(self.model.joint_types)
 
     @property
+    def joint_codes(self) -> str:
+        """``"RRP..."``: one letter per joint (R revolute, P prismatic)."""
+        return "".join("P" if t == "prismatic" else "R" for t in self.joint_types)
+
+    @property
+    def prismatic_limits(self) -> tuple[tuple[float, float], ...]:
+        """``(lo, hi)`` of each prismatic joint (m), as the wrapped model's."""
+        return tuple(tuple(p) for p in self.model.prismatic_limits)  # type: ignore[misc]
+
+    @property
     def dtype(self) -> torch.dtype:
         return self.model.dtype  # type: ignore[no-any-return]
 

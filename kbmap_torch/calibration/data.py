@@ -41,6 +41,7 @@ __all__ = [
     "ANGLES",
     "MEASURES",
     "UNITS",
+    "calibration_report",
     "is_calibration_file",
     "measurement_columns",
     "plot_calibration_errors",
@@ -285,6 +286,57 @@ def read_measurements(
     return theta, meas, info
 
 
+def calibration_report(cal: Calibration) -> dict[str, Any]:
+    """Plain data for a JSON report (``kbmap calibrate --json``).
+
+    Returns:
+        ``{"method", "form", "n_samples", "n_joints", "selected_on", "rot_length_m",
+        "chosen": {"n_parameters", "hyper", "position_rmse_mm", "position_max_mm",
+        "rotation_mean_deg", "score"}, "base_transform": (4, 4) nested lists (measurement
+        frame <- robot base; m), "tool": (3,) / (n, 3) points or (4, 4) transform in the end
+        link's frame (m), "candidates": the per-candidate table (:meth:`CalibrationCandidate.
+        to_dict`), "rejected" / "validation_rejected": ``[{"row", "line", "error_mm"}]`` (data
+        rows from 0; file lines from 1 where known, else ``None``), "notes"}``.
+    """
+    lines = cal.metadata.get("data_lines") or []
+    chosen = next(c for c in cal.candidates if c.name == cal.method)
+
+    def rows(idx: Sequence[int], err: Sequence[float], with_lines: bool) -> list[dict[str, Any]]:
+        return [
+            {
+                "row": int(i),
+                "line": int(lines[i]) if with_lines and i < len(lines) else None,
+                "error_mm": float(e),
+            }
+            for i, e in zip(idx, err, strict=True)
+        ]
+
+    return {
+        "method": cal.method,
+        "form": cal.form,
+        "n_samples": cal.n_samples,
+        "n_joints": cal.n_joints,
+        "selected_on": cal.selected_on,
+        "rot_length_m": cal.rot_length,
+        "chosen": {
+            "n_parameters": chosen.n_parameters,
+            "hyper": dict(chosen.hyper),
+            "position_rmse_mm": chosen.position_rmse_mm,
+            "position_max_mm": chosen.position_max_mm,
+            "rotation_mean_deg": chosen.rotation_mean_deg,
+            "score": chosen.score,
+        },
+        "base_transform": cal.base_transform.detach().to(F64).cpu().tolist(),
+        "tool": cal.tool.detach().to(F64).cpu().tolist(),
+        "candidates": [c.to_dict() for c in cal.candidates],
+        "rejected": rows(cal.rejected, cal.rejected_errors_mm, True),
+        "validation_rejected": rows(
+            cal.validation_rejected, cal.validation_rejected_errors_mm, False
+        ),
+        "notes": list(cal.notes),
+    }
+
+
 def is_calibration_file(path: str | os.PathLike[str]) -> bool:
     """Whether ``path`` was written by :meth:`Calibration.save` (loaded with weights_only)."""
     try:
@@ -316,8 +368,30 @@ def evaluate_file(
     return cal.errors(th, meas)
 
 
-def plot_calibration_errors(cal: Calibration, path: str | os.PathLike[str]) -> None:
-    """Per-sample held-out position errors before (registration) and after (chosen model).
+def _held_out_rows(cal: Calibration) -> list[int]:
+    """The data rows (training rows for CV, validation rows with a validation set) of the
+    candidates' per-sample held-out errors, which leave the rejected rows out."""
+    if cal.selected_on == "validation":
+        n_val = len(next((c.errors_mm for c in cal.candidates if c.errors_mm), ()))
+        gone = set(cal.validation_rejected)
+        return [i for i in range(n_val + len(gone)) if i not in gone][:n_val]
+    gone = set(cal.rejected)
+    return [i for i in range(cal.n_samples) if i not in gone]
+
+
+def plot_calibration_errors(
+    cal: Calibration,
+    path: str | os.PathLike[str],
+    theta: Tensor | None = None,
+    measured: Tensor | None = None,
+) -> None:
+    """The error figure of ``kbmap calibrate --plot``.
+
+    Top: per-sample held-out position errors (mm) before (registration) and after (the chosen
+    model), by data row (from 0; the validation rows with a validation set), the rejected rows
+    (outliers) marked at their registration error. With the training data (``theta (m, d)``,
+    ``measured`` as in :func:`calibrate`) and poses, below: the chosen model's rotation error
+    (deg) on every training row (fitted, not held out), the rejected rows marked.
 
     Raises:
         ImportError: matplotlib (the ``plot`` extra) is not installed.
@@ -327,15 +401,28 @@ def plot_calibration_errors(cal: Calibration, path: str | os.PathLike[str]) -> N
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    rot = cal.form == "pose" and theta is not None and measured is not None
+    fig, axes = plt.subplots(2 if rot else 1, 1, figsize=(7, 6.5 if rot else 4), squeeze=False)
+    ax = axes[0, 0]
     by = {c.name: c for c in cal.candidates if not c.skipped}
+    rows = _held_out_rows(cal)
     for name, style in (("registration", "o"), (cal.method, "s")):
         if name in by and by[name].errors_mm:
             c = by[name]
-            ax.plot(c.errors_mm, style, ms=3, label=f"{name} (RMSE {c.position_rmse_mm:.2f} mm)")
+            x = rows if len(rows) == len(c.errors_mm) else list(range(len(c.errors_mm)))
+            label = f"{name} (RMSE {c.position_rmse_mm:.2f} mm)"
+            ax.plot(x, c.errors_mm, style, ms=3, label=label)
+    on_val = cal.selected_on == "validation"
+    gone, gone_mm = (
+        (cal.validation_rejected, cal.validation_rejected_errors_mm)
+        if on_val
+        else (cal.rejected, cal.rejected_errors_mm)
+    )
+    if gone:
+        ax.plot(gone, gone_mm, "x", color="red", ms=7, label=f"rejected rows ({len(gone)})")
     ax.set(
         title=f"held-out position error per sample ({cal.selected_on})",
-        xlabel="sample",
+        xlabel="validation data row" if on_val else "data row",
         ylabel="mm",
     )
     if ax.lines:
@@ -343,6 +430,16 @@ def plot_calibration_errors(cal: Calibration, path: str | os.PathLike[str]) -> N
     else:  # no candidate kept per-sample held-out errors: say so instead of an empty legend
         ax.text(0.5, 0.5, "no per-sample held-out errors in this calibration", ha="center",
                 va="center", transform=ax.transAxes)  # fmt: skip
+    if rot:
+        assert theta is not None and measured is not None
+        e = cal.errors(theta, measured)["rotation_deg"]
+        ax2 = axes[1, 0]
+        ax2.plot(range(len(e)), e.tolist(), "s", ms=3, label=f"{cal.method} (fitted rows)")
+        if cal.rejected:
+            ax2.plot(cal.rejected, e[list(cal.rejected)].tolist(), "x", color="red", ms=7,
+                     label=f"rejected rows ({len(cal.rejected)})")  # fmt: skip
+        ax2.set(title="rotation error per training sample", xlabel="data row", ylabel="deg")
+        ax2.legend()
     fig.tight_layout()
     fig.savefig(str(path), dpi=120)
     plt.close(fig)

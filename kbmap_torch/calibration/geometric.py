@@ -620,6 +620,16 @@ class CompliantChain(nn.Module):
         return self.joint_types_
 
     @property
+    def joint_codes(self) -> str:
+        """``"RRP..."``: one letter per joint (R revolute, P prismatic)."""
+        return "".join("P" if t == "prismatic" else "R" for t in self.joint_types_)
+
+    @property
+    def prismatic_limits(self) -> tuple[tuple[float, float], ...]:
+        """``(lo, hi)`` of each prismatic joint (m), the nominal chain's."""
+        return tuple((float(a), float(b)) for a, b in self.lever.prismatic_limits)
+
+    @property
     def out_features(self) -> int:
         return 12 if self.form == "pose" else 3 * int(self.tool.shape[0])
 
