@@ -909,7 +909,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Errors (mm; degrees for pose models) of a saved model against a robot's "
             "true FK, inside its training region (interpolation) and outside it (extrapolation: "
             "Θ_out(δ) for in:δ, else the whole joint space with revolute joints in ±180°), or on "
-            "a data file. The robot defaults to the one named in the model file."
+            "a data file. The robot defaults to the one named in the model file. Data files "
+            "hold joint values in radians (prismatic: metres) and targets in metres; a "
+            "calibration file's data are read in the units and formats it was calibrated "
+            "with (--units, --angles, --euler, ... of kbmap calibrate)."
         ),
     )
     p.add_argument("--model", required=True, metavar="model.pt", help="model or calibration file")

@@ -156,6 +156,14 @@ def test_degrees_inside_two_pi_but_far_outside_the_limits_are_refused() -> None:
         check_joint_values(th, ("revolute", "revolute"), lo, hi)
 
 
+def test_multi_turn_limits_wider_than_two_pi_are_respected() -> None:
+    lo, hi = torch.tensor([-4 * math.pi], dtype=F64), torch.tensor([4 * math.pi], dtype=F64)
+    th = torch.tensor([[-11.0], [0.0], [12.0]], dtype=F64)  # two turns each way: radians
+    assert check_joint_values(th, ("revolute",), lo, hi) == []
+    with pytest.raises(ValueError, match="look like degrees"):
+        check_joint_values(th * 10, ("revolute",), lo, hi)
+
+
 def test_prismatic_millimetres_are_refused() -> None:
     lo, hi = torch.tensor([0.0], dtype=F64), torch.tensor([0.35], dtype=F64)
     th = torch.tensor([[15.0], [350.0], [120.0]], dtype=F64)

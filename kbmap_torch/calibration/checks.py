@@ -7,9 +7,10 @@ checks once, after the registration of its first stage, and once more on the cho
 fit. Every threshold is relative to the robot (its reach, its joint limits) or to the data's own
 scale, never a figure of one data set:
 
-* **joint values** (:func:`check_joint_values`): a revolute value beyond ``±2π`` (by more than
-  5 %), or one outside the URDF limits by more than their range while the same values read as
-  degrees would fit, is refused ("joint values look like degrees"); a prismatic value outside its
+* **joint values** (:func:`check_joint_values`): a revolute value beyond ``±2π`` (or beyond
+  limits wider than that) by more than 5 %, or one outside the URDF limits by more than their
+  range while the same values read as degrees would fit, is refused ("joint values look like
+  degrees"); a prismatic value outside its
   limits by more than ten ranges that would fit read as millimetres is refused likewise. A value
   outside the limits by more than ``LIMIT_MARGIN`` of the range is a warning (e.g. the default
   ``±π`` of :func:`~kbmap_torch.robots.dh_urdf` for a joint that turns further).
@@ -157,7 +158,8 @@ def check_joint_values(
                 or (float(mn[k]) * math.pi / 180 >= float(lo[k]) - LIMIT_MARGIN * rng)
                 and (float(mx[k]) * math.pi / 180 <= float(hi[k]) + LIMIT_MARGIN * rng)
             )
-            if float(big[k]) > _TWO_PI_SLACK * 2 * math.pi or (finite and excess > rng and in_deg):
+            turn = max(2 * math.pi, float(-lo[k]), float(hi[k])) if finite else 2 * math.pi
+            if float(big[k]) > _TWO_PI_SLACK * turn or (finite and excess > rng and in_deg):
                 degree_like.append(span)
                 continue
         elif finite and excess > 10 * rng:
