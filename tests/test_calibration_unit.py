@@ -127,7 +127,10 @@ def test_read_measurements_builds_each_form_from_the_columns(tmp_path) -> None:
     assert used == {
         "joint_columns": ["q1", "q2"],
         "columns": list(measurement_columns(header, "pose", "T")),
-    }
+        "read": {"units": "m", "angles": "rad", "quaternion": None, "euler": None,
+                 "euler_units": None, "decimal_comma": False},
+        "lines": [2, 3, 4, 5],  # the header is line 1
+    }  # fmt: skip
 
     theta, meas, used = read_measurements(path, "points", n_joints=2)
     assert meas.shape == (m, 2, 3) and torch.equal(meas, pts.reshape(m, 2, 3))
@@ -272,7 +275,11 @@ def test_progress_plain_lines_count_steps_and_skips(capsys, monkeypatch) -> None
     p.step("c")
     p.close()
     assert p.n == 4
+    import re
+
     err = capsys.readouterr().err
+    assert len(re.findall(r"^\[\d\d:\d\d:\d\d\] ", err, flags=re.M)) == 3  # timestamped
+    err = re.sub(r"^\[\d\d:\d\d:\d\d\] ", "", err, flags=re.M)
     assert err == "calibrate: 1/5 a\ncalibrate: 3/5 b\ncalibrate: 4/5 c\n"
     q = _Progress(False, 3)
     q.step("x")
@@ -420,7 +427,7 @@ def test_plot_calibration_errors_draws_registration_and_the_chosen_model(tmp_pat
     assert [tuple(ln.get_ydata()) for ln in lines] == [(1.0, 2.0, 3.0), (0.5, 0.25, 0.125)]
     assert [ln.get_marker() for ln in lines] == ["o", "s"]
     assert ax.get_title() == "held-out position error per sample (validation)"
-    assert (ax.get_xlabel(), ax.get_ylabel()) == ("sample", "mm")
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("validation data row", "mm")
     assert [t.get_text() for t in ax.get_legend().get_texts()] == [ln.get_label() for ln in lines]
     # a skipped or error-less chosen candidate is left out
     saved.clear()
@@ -493,3 +500,45 @@ def test_start_frames_pose_without_a_base_solves_the_tool_exactly() -> None:
     yb, tool = _start_frames(a, base @ a @ x, "pose", True, None)
     torch.testing.assert_close(yb, base, rtol=0, atol=1e-9)
     torch.testing.assert_close(tool, x, rtol=0, atol=1e-9)
+
+
+def test_plot_marks_rejected_rows_at_their_data_rows_and_shows_rotation_errors(tmp_path) -> None:
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+
+    from kbmap_torch.calibration import Calibration, CalibrationCandidate
+    from kbmap_torch.calibration.data import plot_calibration_errors
+
+    robot = _chain3()
+    th = torch.rand(6, 3, generator=torch.Generator().manual_seed(9), dtype=F64)
+    poses = robot.fk(th).to(F64)
+    turn = torch.tensor([[1.0, 0, 0], [0, 0.6, -0.8], [0, 0.8, 0.6]], dtype=F64)  # 53.13 deg
+    poses[4, :3, :3] = poses[4, :3, :3] @ turn
+    errs = (1.0, 2.0, 3.0, 4.0, 5.0)  # CV errors of the kept rows 0, 1, 3, 4, 5
+    cand = CalibrationCandidate("tt", 1, 3.3, 5.0, 0.0, 3.3, 0.0, errors_mm=errs)
+    cal = Calibration(
+        model=TensorTrainKBMap.from_robot(robot, "pose", dtype=F64), method="tt",
+        candidates=[cand], base_transform=torch.eye(4, dtype=F64), tool=torch.eye(4, dtype=F64),
+        form="pose", n_points=0, n_joints=3, rejected=[2], rejected_errors_mm=[40.0],
+        selected_on="2-fold CV", n_samples=6,
+    )  # fmt: skip
+    saved = []
+    real = matplotlib.figure.Figure.savefig
+
+    def spy(self, *args, **kwargs):
+        saved.append(self)
+        return real(self, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(matplotlib.figure.Figure, "savefig", spy)
+        plot_calibration_errors(cal, tmp_path / "e.png", th, poses)
+    top, bottom = saved[0].axes
+    chosen, gone = top.get_lines()
+    assert tuple(chosen.get_xdata()) == (0, 1, 3, 4, 5)  # data rows, the rejected one skipped
+    assert (tuple(gone.get_xdata()), tuple(gone.get_ydata())) == ((2,), (40.0,))
+    assert gone.get_label() == "rejected rows (1)"
+    rot, rot_gone = bottom.get_lines()
+    y = torch.tensor(rot.get_ydata(), dtype=F64)
+    assert bottom.get_ylabel() == "deg" and int(y.argmax()) == 4
+    assert abs(float(y[4]) - math.degrees(math.atan2(0.8, 0.6))) < 1e-6  # the model is exact
+    assert tuple(rot_gone.get_xdata()) == (2,)
