@@ -27,6 +27,7 @@ from kbmap_torch.robots import dh_urdf, load, load_urdf
 from kbmap_torch.tensor_train import chain_geometry
 
 F64 = torch.float64
+EPS_M = torch.finfo(F64).eps  # metres of round-off at the arm's ~1 m scale
 QUICK = ("registration", "geometric")
 
 
@@ -247,3 +248,37 @@ def test_dh_default_limits_exceeded_by_the_data_warn() -> None:
     assert len(lim) == 1 and "joint1 in [-5.38" in lim[0] and "±π" in lim[0]
     _, ok = run(robot, th[5:], y[5:], methods=("registration",), frame="base")
     assert ok == []
+
+
+def test_joint_origin_effect_of_a_pure_shift_is_its_length() -> None:
+    """A translation ``v`` of one joint origin moves every distal point by ``|v|`` exactly."""
+    from dataclasses import replace
+
+    from kbmap_torch.calibration.checks import joint_origin_effects
+    from kbmap_torch.calibration.geometric import fit_chain
+
+    arm = Arm("ur5", seed=9)
+    th = arm.theta(20)
+    fit = fit_chain(arm.geom, th, arm.measure(th, "point")[:, None], "points", twists="none",
+                    base0=torch.eye(4, dtype=F64), tool0=torch.zeros(1, 3, dtype=F64),
+                    fit_base=True)  # fmt: skip
+    origins = arm.geom.origins.clone()
+    origins[2] = origins[2] @ make_rigid(torch.eye(3, dtype=F64), torch.tensor([0.0, 0.03, 0.04], dtype=F64))  # fmt: skip
+    eff = joint_origin_effects(arm.geom, replace(fit, origins=origins), th)
+    assert abs(float(eff[2]) - 0.05) < 1e3 * EPS_M
+    assert float(eff[[0, 1, 3, 4, 5]].abs().max()) < 1e3 * EPS_M
+
+
+def test_validation_rows_copying_training_rows_are_reported() -> None:
+    from kbmap_torch.calibration import check_measurements
+
+    arm = Arm("ur5", seed=10)
+    th = arm.theta(30)
+    y = arm.measure(th, "point")[:, None]
+    with pytest.warns(PlausibilityWarning, match="validation: 5 rows copy training rows"):
+        check_measurements(arm.geom, th, y, "points", reach=0.6, validation=(th[:5], y[:5]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PlausibilityWarning)
+        vt = arm.theta(5)
+        check_measurements(arm.geom, th, y, "points", reach=0.6,
+                           validation=(vt, arm.measure(vt, "point")[:, None]))  # fmt: skip
