@@ -339,7 +339,12 @@ def _same_file(a: Path, b: Path) -> bool:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """``kbmap calibrate``: fit and choose a calibrated model from measurements in a file."""
-    from .calibration import calibrate, plot_calibration_errors, read_measurements
+    from .calibration import (
+        calibrate,
+        calibration_report,
+        plot_calibration_errors,
+        read_measurements,
+    )
 
     robot, source = load_robot(args.urdf, args.robot, args.end_link, args.root_link)
     kw = {
@@ -347,16 +352,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         "joint_names": robot.joint_names,
         "joint_columns": args.joint_columns,
         "columns": args.columns,
+        "joint_types": robot.joint_codes,
+        "units": args.units,
+        "angles": args.angles,
+        "quaternion": args.quaternion,
+        "euler": args.euler,
+        "euler_units": args.euler_units,
+        "decimal_comma": args.decimal_comma,
     }
     theta, measured, cols = read_measurements(args.data, args.measure, **kw)
     validation = None
     if args.validation is not None:
         vt, vm, _ = read_measurements(args.validation, args.measure, **kw)
         validation = (vt, vm)
+    rot = (
+        f", orientation {args.quaternion or args.euler or 'matrix'}"
+        if args.measure == "pose"
+        else ""
+    )
     _say(
         args,
-        f"robot: {robot.name} ({robot.joint_codes}); {theta.shape[0]} samples from {args.data}",
+        f"robot: {robot.name} ({robot.joint_codes}); {theta.shape[0]} samples from {args.data} "
+        f"(positions read in {args.units}, joint angles in {args.angles}{rot}; converted to m, rad)",
     )
+    if args.no_progress:
+        what = "--validation" if validation is not None else f"{args.folds}-fold cross-validation"
+        _say(args, f"{_stamp()} fitting the candidates, choosing on {what} ...")
     cal = calibrate(
         robot,
         theta,
@@ -367,27 +388,27 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         seed=args.seed,
         methods="auto" if args.methods is None else [m.strip() for m in args.methods.split(",")],
         progress=not args.no_progress,
+        checks=not args.no_checks,
     )
-    cal.metadata.update({"robot_source": source, **cols})
+    lines = cols.pop("lines")
+    cal.metadata.update({**robot_metadata(robot, source), **cols})
+    if lines:
+        cal.metadata["data_lines"] = lines
     cal.save(args.output)
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "method": cal.method,
-                    "candidates": [c.to_dict() for c in cal.candidates],
-                    "rejected": list(cal.rejected),
-                },
-                indent=2,
-            )
-        )
+        print(json.dumps(calibration_report(cal), indent=2))
     else:
         print(cal)
     _say(args, f"wrote {args.output}")
     if args.plot:
-        plot_calibration_errors(cal, args.plot)
+        plot_calibration_errors(cal, args.plot, theta, measured)
         _say(args, f"wrote {args.plot}")
     return 0
+
+
+def _stamp() -> str:
+    """``HH:MM:SS`` local time, the prefix of the plain progress lines."""
+    return time.strftime("%H:%M:%S")
 
 
 def _eval_calibration(args: argparse.Namespace) -> int:
@@ -415,9 +436,17 @@ def _eval_calibration(args: argparse.Namespace) -> int:
 
 
 def _load(args: argparse.Namespace) -> ModelFile:
-    from .io import load_model_file
+    """The model of a model file or of a calibration file (its chosen model, in the
+    measurement frame; metadata from the calibration, marked ``"calibration"``)."""
+    from .calibration import Calibration, is_calibration_file
+    from .io import ModelFile, load_model_file
 
-    return load_model_file(args.model)
+    if not is_calibration_file(args.model):
+        return load_model_file(args.model)
+    cal = Calibration.load(args.model)
+    outputs = {"point": "position", "pose": "pose"}.get(cal.form, "custom")
+    meta = {**cal.metadata, "calibration": cal.method}
+    return ModelFile(model=cal.model, outputs=outputs, metadata=meta, path=str(args.model))
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -492,6 +521,12 @@ def cmd_ik(args: argparse.Namespace) -> int:
     mf = _load(args)
     model = mf.model
     d = model.n_joints
+    calibrated = "calibration" in mf.metadata
+    if mf.outputs == "custom":
+        raise ValueError(
+            f"{args.model}: the model predicts {model.out_features} values (a marker set); "
+            "kbmap ik solves for one point or a pose"
+        )
     vals = args.target
     if len(vals) % 3:
         raise ValueError(f"--target takes X Y Z triples (metres), got {len(vals)} numbers")
@@ -515,7 +550,7 @@ def cmd_ik(args: argparse.Namespace) -> int:
         else:
             lower, upper = default_joint_limits(model)
             limits_src = "default (revolute ±180°, prismatic: the model's range)"
-        if not args.no_verify:
+        if not args.no_verify and not calibrated:  # a calibration is in the measurement frame
             try:  # verification is a bonus: a robot that cannot be found again is skipped
                 robot = robot_from_metadata(mf.metadata)
             except (ValueError, OSError):
@@ -558,7 +593,11 @@ def cmd_ik(args: argparse.Namespace) -> int:
             )
         )
         return 0
-    print(f"model: {args.model} ({model.joint_codes}, {mf.outputs}); joint limits: {limits_src}")
+    where = f"calibration {mf.metadata.get('calibration')!r}, targets in the measurement frame; "
+    print(
+        f"model: {args.model} ({model.joint_codes}, {mf.outputs}; {where if calibrated else ''}"
+        f"joint limits: {limits_src})"
+    )
     head = f"  {'#':>3}  {'target x y z (m)':<26}  {'conv':<4}  {'model mm':>9}"
     if true_err is not None:
         head += f"  {'true mm':>9}"
@@ -663,6 +702,40 @@ def _add_data_column_args(p: argparse.ArgumentParser) -> None:
         "--target-columns",
         metavar="X,Y,Z",
         help="target columns of --data (default: x,y,z or x1,y1,z1; with --pose x,y,z,R00,...,R22)",
+    )
+
+
+def _add_unit_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("units and formats of the data file (converted to metres, radians)")
+    g.add_argument(
+        "--units", choices=("m", "mm"), default="m", help="unit of the measured positions"
+    )
+    g.add_argument(
+        "--angles",
+        choices=("rad", "deg"),
+        default="rad",
+        help="unit of the revolute joint values (prismatic joints: metres)",
+    )
+    rot = g.add_mutually_exclusive_group()
+    rot.add_argument(
+        "--quaternion",
+        choices=("wxyz", "xyzw"),
+        help="pose orientation as a quaternion in this component order (columns x,y,z,qw,qx,"
+        "qy,qz / x,y,z,qx,qy,qz,qw, or name 7 with --columns)",
+    )
+    rot.add_argument(
+        "--euler",
+        metavar="CONV",
+        help="pose orientation as Euler angles: XYZ, ZYX, ZXZ, ... intrinsic (upper case, "
+        "about the rotated axes) or xyz, zyx, ... extrinsic (lower case, about the fixed "
+        "axes); name 6 columns x,y,z,A1,A2,A3 with --columns, angles in the convention's "
+        "order; needs --euler-units",
+    )
+    g.add_argument("--euler-units", choices=("deg", "rad"), help="unit of the Euler angles")
+    g.add_argument(
+        "--decimal-comma",
+        action="store_true",
+        help="the ';'- or tab-delimited file writes decimal commas (0,5)",
     )
 
 
@@ -780,7 +853,15 @@ def build_parser() -> argparse.ArgumentParser:
             "or by k-fold cross-validation, print the candidates table and write the result.",
             "Measurement columns (--columns): point: x,y,z (default x,y,z or x1,y1,z1); points: "
             "x1,y1,z1,x2,... (default: every x<i>,y<i>,z<i> group); pose: the 12 columns "
-            "x,y,z,R00..R22 (default) or a prefix P of P_00..P_23 (rows 0-2 of the 4x4 pose).",
+            "x,y,z,R00..R22 (default) or a prefix P of P_00..P_23 (rows 0-2 of the 4x4 pose), "
+            "or with --quaternion / --euler the positions and the orientation's 4 / 3 columns.",
+            "Units: positions in metres (--units mm for millimetres), revolute joint values in "
+            "radians (--angles deg), prismatic joint values in metres; Euler angles as "
+            "--euler-units says. Implausible data are refused with the likely cause (joint "
+            "values beyond ±2π or far outside the limits: degrees; positions out of proportion "
+            "to the arm's reach: millimetres; --no-checks to go on); exceeded joint limits, "
+            "copied rows and fitted joint origins far from the nominal ones (a swapped joint "
+            "column) are warnings. Data rows are numbered from 0, file lines from 1.",
         ),
     )
     _add_robot_args(p, " (required)")
@@ -794,6 +875,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--joint-columns",
         metavar="A,B,...",
         help="joint columns in chain order (default: the robot's joint names, else q1..qd, ...)",
+    )
+    _add_unit_args(p)
+    p.add_argument(
+        "--no-checks",
+        action="store_true",
+        help="do not refuse implausible data (joint values that look like degrees, positions "
+        "that look like millimetres): warn instead",
     )
     p.add_argument(
         "--frame",
@@ -821,7 +909,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Errors (mm; degrees for pose models) of a saved model against a robot's "
             "true FK, inside its training region (interpolation) and outside it (extrapolation: "
             "Θ_out(δ) for in:δ, else the whole joint space with revolute joints in ±180°), or on "
-            "a data file. The robot defaults to the one named in the model file."
+            "a data file. The robot defaults to the one named in the model file. Data files "
+            "hold joint values in radians (prismatic: metres) and targets in metres; a "
+            "calibration file's data are read in the units and formats it was calibrated "
+            "with (--units, --angles, --euler, ... of kbmap calibrate)."
         ),
     )
     p.add_argument("--model", required=True, metavar="model.pt", help="model or calibration file")
@@ -858,7 +949,12 @@ def build_parser() -> argparse.ArgumentParser:
             "on the true chain ('true mm')."
         ),
     )
-    p.add_argument("--model", required=True, metavar="model.pt", help="model file")
+    p.add_argument(
+        "--model",
+        required=True,
+        metavar="model.pt",
+        help="model or calibration file (targets in its measurement frame)",
+    )
     p.add_argument(
         "--target",
         type=float,
@@ -866,7 +962,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="extend",
         required=True,
         metavar="X Y Z",
-        help="target position(s) in metres: X Y Z [X Y Z ...]",
+        help="target position(s) in metres: X Y Z [X Y Z ...] (a calibration: in its measurement frame)",
     )
     p.add_argument("--limits-from-robot", metavar="NAME", help="joint limits of a shipped arm")
     p.add_argument(

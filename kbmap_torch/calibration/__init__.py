@@ -8,6 +8,8 @@ One idea per module, lowest first:
   bearing tilt under the same load;
 * :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
   prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
+* :mod:`~kbmap_torch.calibration.checks`: plausibility checks before and after the fit (units,
+  degrees, joint order, copied rows, exceeded limits);
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
   validation data or by cross-validation) and its :class:`Calibration` result;
 * :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI).
@@ -15,8 +17,18 @@ One idea per module, lowest first:
 
 from __future__ import annotations
 
+from typing import Any
+
+import torch
+
+from .checks import PlausibilityWarning as PlausibilityWarning
+from .checks import check_joint_origins as check_joint_origins
+from .checks import check_measurements as check_measurements
+from .checks import duplicate_groups as duplicate_groups
+from .checks import group_folds as group_folds
 from .compliance import CompliantModel as CompliantModel
 from .compliance import GravityLever as GravityLever
+from .data import calibration_report as calibration_report
 from .data import evaluate_file as evaluate_file
 from .data import is_calibration_file as is_calibration_file
 from .data import plot_calibration_errors as plot_calibration_errors
@@ -49,10 +61,15 @@ __all__ = [
     "CompliantChain",
     "CompliantModel",
     "GravityLever",
+    "PlausibilityWarning",
     "calibrate",
+    "calibration_report",
     "chain_model",
     "chain_predict",
+    "check_joint_origins",
+    "check_measurements",
     "check_poses",
+    "duplicate_groups",
     "evaluate_file",
     "is_calibration_file",
     "plot_calibration_errors",
@@ -60,6 +77,7 @@ __all__ = [
     "fit_base_transform",
     "fit_chain",
     "fit_tool_offset",
+    "group_folds",
     "hand_eye",
     "invert_rigid",
     "make_rigid",
@@ -68,3 +86,19 @@ __all__ = [
     "with_base_transform",
     "with_tool_offset",
 ]
+
+
+def _register_model_files() -> None:
+    """``save_model`` / ``load_model_file`` write and read the calibrated model classes."""
+    from ..io import register_model_class
+    from .pipeline import _model_from_state, _model_state
+
+    def build(state: dict[str, Any], dtype: torch.dtype | None) -> torch.nn.Module:
+        model = _model_from_state(state)
+        return model if dtype is None else model.to(dtype=dtype)
+
+    for cls in (CompliantModel, CompliantChain):
+        register_model_class(cls, _model_state, build)
+
+
+_register_model_files()

@@ -74,6 +74,7 @@ from .. import so3
 from .._batch import as_float_tensor
 from ..pose import features_to_pose
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, chain_geometry
+from .checks import check_joint_origins, check_measurements, duplicate_groups, group_folds
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import check_poses, hand_eye, make_rigid, register_points
 from .geometric import ChainFit, CompliantChain, _chain, chain_model, chain_predict, fit_chain
@@ -109,6 +110,7 @@ TT_FINAL_ROWS = 1200
 _OUTLIER_FACTOR = 6.0
 _OUTLIER_FLOOR_M = 1e-3
 _SCREEN_RIDGE = 1e-4  # the geometric model of the second outlier screen
+_PLAIN_EVERY_S = 10.0  # plain progress lines (not a terminal): at least this often
 _FORMAT = "kbmap_torch.calibration/1"
 _this = sys.modules[__name__]  # grids read at call time (benchmarks may widen them)
 
@@ -361,17 +363,20 @@ class Calibration:
             + ")",
             self.table(),
         ]
+        file_lines = self.metadata.get("data_lines") or []  # the CLI: the file line per row
         if self.rejected:
             lines.append(
-                "rejected rows (outliers): "
+                "rejected training data rows (outliers; rows from 0"
+                + (", file lines from 1" if file_lines else "")
+                + "): "
                 + ", ".join(
-                    f"{i} ({e:.1f} mm)"
+                    f"{i} ({f'line {file_lines[i]}, ' if i < len(file_lines) else ''}{e:.1f} mm)"
                     for i, e in zip(self.rejected, self.rejected_errors_mm, strict=True)
                 )
             )
         if self.validation_rejected:
             lines.append(
-                "rejected validation rows (outliers): "
+                "rejected validation data rows (outliers; rows from 0): "
                 + ", ".join(
                     f"{i} ({e:.1f} mm)"
                     for i, e in zip(
@@ -750,12 +755,19 @@ def _fit_tt(
 
 # ============================================================================== the driver
 class _Progress:
+    """A tqdm bar on a terminal; else (a log file, a pipe, no tqdm) plain timestamped lines
+    ``[HH:MM:SS] calibrate: k/total what``: one per candidate, a skipped sweep, every
+    ``_PLAIN_EVERY_S`` seconds within a candidate, and the last."""
+
     def __init__(self, enabled: bool, total: int) -> None:
         self.bar: Any = None
         self.enabled = enabled
         self.n = 0
         self.total = total
-        if enabled:
+        self.last_t = -math.inf
+        self.last_what = ""
+        self.shown = -1
+        if enabled and sys.stderr.isatty():
             try:
                 from tqdm.auto import tqdm
 
@@ -763,13 +775,21 @@ class _Progress:
             except ImportError:  # the optional `progress` extra; fall back to plain lines
                 self.bar = None
 
+    def _line(self, what: str, force: bool = False) -> None:
+        now = time.monotonic()
+        head = what.split(" λ=")[0]
+        if force or head != self.last_what or now - self.last_t >= _PLAIN_EVERY_S:
+            stamp = time.strftime("%H:%M:%S")
+            print(f"[{stamp}] calibrate: {self.n}/{self.total} {what}", file=sys.stderr, flush=True)
+            self.last_t, self.last_what, self.shown = now, head, self.n
+
     def step(self, what: str) -> None:
         self.n += 1
         if self.bar is not None:
             self.bar.set_postfix_str(what, refresh=False)
             self.bar.update(1)
         elif self.enabled:
-            print(f"calibrate: {self.n}/{self.total} {what}", file=sys.stderr, flush=True)
+            self._line(what, force=self.n >= self.total)
 
     def skip(self, k: int, what: str) -> None:
         """Counts ``k`` planned fits that will not run (a ridge sweep stopped early, a
@@ -781,11 +801,13 @@ class _Progress:
             self.bar.set_postfix_str(what, refresh=False)
             self.bar.update(k)
         elif self.enabled:
-            print(f"calibrate: {self.n}/{self.total} {what}", file=sys.stderr, flush=True)
+            self._line(what, force=True)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+        elif self.enabled and self.shown != self.n:
+            self._line("done", force=True)
 
 
 def _model_predict(model: nn.Module, th: Tensor, setup: _Setup, n: int) -> Tensor:
@@ -830,6 +852,7 @@ def calibrate(
     folds: int = 5,
     seed: int = 0,
     progress: bool = False,
+    checks: bool = True,
 ) -> Calibration:
     r"""Calibrate ``robot`` from measurements; choose the model on held-out data.
 
@@ -850,13 +873,17 @@ def calibrate(
         methods: ``"auto"`` (all of :data:`CANDIDATES`) or a subset of their names.
         folds: k of the cross-validation (≥ 2). seed: its fold assignment and subsamples.
         progress: show a progress bar (tqdm, the ``progress`` extra; else plain lines).
+        checks: refuse implausible data (:mod:`~.checks`: joint values in degrees, positions
+            in millimetres) with a ``ValueError`` naming the cause and the fix; ``False``
+            turns the refusals into warnings. Exceeded joint limits, copied rows and joint
+            origins far from the nominal ones are warnings either way.
 
     Returns:
         A :class:`Calibration`.
 
     Raises:
         ValueError: wrong shapes, NaN / inf rows, non-rigid poses (the row is named), unknown
-            options, or too few samples for every candidate.
+            options, too few samples for every candidate, or (``checks``) implausible data.
     """
     # Small dense problems: threads only add synchronisation cost, and one thread makes the
     # reductions (hence the result for a seed) bit-for-bit reproducible.
@@ -864,7 +891,7 @@ def calibrate(
     torch.set_num_threads(1)
     try:
         return _calibrate(
-            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress
+            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress, checks
         )
     finally:
         torch.set_num_threads(threads)
@@ -881,6 +908,7 @@ def _calibrate(
     folds: int,
     seed: int,
     progress: bool,
+    checks: bool = True,
 ) -> Calibration:
     t_start = time.perf_counter()
     # ---- options
@@ -948,6 +976,11 @@ def _calibrate(
     )
     reg = setup.geom(th, y, "none", 0.0, False, None)
     setup.base0, setup.tool0 = reg.base, reg.tool
+    plausibility = check_measurements(  # units, angles, limits, copies (refusals: ValueError)
+        geometry, th, y, form, reach=rot_length, registration=reg, validation=val,
+        lower=getattr(robot, "lower", None), upper=getattr(robot, "upper", None),
+        joint_names=getattr(robot, "joint_names", None), strict=checks,
+    )  # fmt: skip
     keep = torch.ones(m_all, dtype=torch.bool)
     rejected: dict[int, float] = {}
 
@@ -998,11 +1031,10 @@ def _calibrate(
         splits: list[tuple[Tensor, Tensor | None]] = [(torch.arange(m), None)]
         selected_on = "validation"
     else:
-        k = min(folds, m)
-        perm = torch.randperm(m, generator=gen)
+        held_rows = group_folds(duplicate_groups(th_t, y_t), folds, gen)  # copies: one fold
+        k = len(held_rows)
         splits = []
-        for fold in range(k):
-            held = perm[fold::k].sort().values
+        for held in held_rows:
             mask = torch.ones(m, dtype=torch.bool)
             mask[held] = False
             splits.append((mask.nonzero()[:, 0], held))
@@ -1238,6 +1270,10 @@ def _calibrate(
     else:
         src_fit = reg
     base_t, tool_t = src_fit.base, src_fit.tool
+    geo_fit = src_fit if src_fit.twists == "full" else fold_fits.get("geometric", [None])[0]
+    notes += plausibility + check_joint_origins(  # a swapped joint column: origins far off
+        geometry, geo_fit, th_t, reach=rot_length, joint_names=getattr(robot, "joint_names", None)
+    )
     if form_user == "point":
         tool_t = tool_t[0]
 
