@@ -268,12 +268,14 @@ def joint_noise(
     sigma = math.radians(_check_sigma(sigma_deg, "sigma_deg"))
     if t.dim() == 0:
         raise ValueError("theta: expected shape (..., d), got a scalar")
-    eps = torch.randn(t.shape, generator=generator, dtype=t.dtype, device=_device(generator))
-    eps = eps.to(t.device) * sigma
-    if mask is not None:
+    m = None
+    if mask is not None:  # checked before drawing: bad input leaves the generator as it was
         m = torch.as_tensor(mask, dtype=torch.bool, device=t.device)
         if m.shape != (t.shape[-1],):
             raise ValueError(f"mask: expected shape ({t.shape[-1]},), got {tuple(m.shape)}")
+    eps = torch.randn(t.shape, generator=generator, dtype=t.dtype, device=_device(generator))
+    eps = eps.to(t.device) * sigma
+    if m is not None:
         eps = eps * m.to(t.dtype)
     return t + eps
 

@@ -228,11 +228,11 @@ def test_joint_noise_statistics_and_mask() -> None:
     assert joint_noise(theta[:4].float(), 1.0, gen(3)).dtype == torch.float32
     assert joint_noise(torch.zeros(2, 5, 3, dtype=F64), 1.0, gen(4)).shape == (2, 5, 3)
     with pytest.raises(ValueError, match="sigma_deg"):
-        joint_noise(theta, -1.0)
+        joint_noise(theta, -1.0, gen(6))
     with pytest.raises(ValueError, match="mask"):
-        joint_noise(theta, 1.0, mask=[True])
+        joint_noise(theta, 1.0, gen(7), mask=[True])
     with pytest.raises(ValueError, match="NaN"):
-        joint_noise(torch.full((2, 2), float("nan"), dtype=F64), 1.0)
+        joint_noise(torch.full((2, 2), float("nan"), dtype=F64), 1.0, gen(8))
 
 
 @pytest.mark.parametrize("k", [3, 12])
