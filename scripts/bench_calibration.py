@@ -78,7 +78,7 @@ def speed(m: int = 3000) -> dict[str, Any]:
 
 
 def tiago(methods: Any) -> dict[str, Any] | None:
-    from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
+    from paper.tiago import format_tiago_table, run_tiago_protocol
 
     try:
         runs = {m: run_tiago_protocol(measure=m, methods=methods) for m in ("bl", "points")}

@@ -23,9 +23,9 @@ import statistics
 import time
 
 import torch
+from paper.tool_adaptation import format_table, tool_adaptation, update_timings
 
 from kbmap_torch import KBMapLayer
-from kbmap_torch.experiments.tool_adaptation import format_table, tool_adaptation, update_timings
 from kbmap_torch.online import RecursiveLeastSquares
 
 

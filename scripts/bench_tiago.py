@@ -1,6 +1,6 @@
 """TIAGo mocap calibration on real measurements: this project's models beside upstream's.
 
-Runs the data's frozen held-out protocol (:func:`kbmap_torch.experiments.tiago.run_tiago_protocol`):
+Runs the data's frozen held-out protocol (:func:`paper.tiago.run_tiago_protocol`):
 fit on the training session only, choose hyper-parameters on the validation session only,
 report once on the two confirmation sessions. Prints the table and optionally writes JSON
 (keys ``validation_rmse_mm``, ``confirmation_rmse_mm``, ``new_postures_confirmation_rmse_mm``,
@@ -16,8 +16,7 @@ import json
 import sys
 
 import torch
-
-from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
+from paper.tiago import format_tiago_table, run_tiago_protocol
 
 QUICK_METHODS = ("registration", "joint offsets")
 

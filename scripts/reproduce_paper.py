@@ -5,7 +5,7 @@ Usage: python scripts/reproduce_paper.py [--quick] [--out DIR] [--only NAME,...]
                                          [--threads N] [--no-progress]
 
 The full run (default) regenerates docs/results; --quick runs every experiment at small sizes
-(well under 2 minutes) for a smoke test. All logic lives in kbmap_torch.experiments.paper.
+(well under 2 minutes) for a smoke test. All logic lives in paper.paper.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import shlex
 import sys
 from collections.abc import Sequence
 
-from kbmap_torch.experiments.paper import EXPERIMENTS, PaperConfig, run_all
+from paper.paper import EXPERIMENTS, PaperConfig, run_all
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -639,7 +639,7 @@ def test_cli_calibrate_and_eval_on_the_shipped_csvs(tmp_path, capsys) -> None:
     assert "R00" in capsys.readouterr().err
     # TIAGo mocap files: 4-marker body, choose on the validation session
     try:
-        from kbmap_torch.experiments.tiago import END_LINK, ROOT_LINK, find_tiago_urdf
+        from kbmap_torch.datasets.tiago_mocap import END_LINK, ROOT_LINK, find_tiago_urdf
 
         urdf = str(find_tiago_urdf())
     except FileNotFoundError:

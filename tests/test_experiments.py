@@ -11,10 +11,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-
-from kbmap_torch.experiments import fig_6r, fig_torus
-from kbmap_torch.experiments.fig_common import error_stats, fmt_mm, limit_threads
-from kbmap_torch.experiments.paper import EXPERIMENTS, PaperConfig, RunSummary, run_all
+from paper import fig_6r, fig_torus
+from paper.fig_common import error_stats, fmt_mm, limit_threads
+from paper.paper import EXPERIMENTS, PaperConfig, RunSummary, run_all
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -144,7 +143,7 @@ def test_run_all_tiny_writes_results_and_csvs(tiny_run: tuple[Path, RunSummary])
 
 def test_plots_are_written_small(tiny_run: tuple[Path, RunSummary], tmp_path: Path) -> None:
     """One 3-D and one 2-D figure here; all eleven in the slow --quick test."""
-    from kbmap_torch.experiments.fig_plots import PLOTTERS, plot_fig01, plot_fig11
+    from paper.fig_plots import PLOTTERS, plot_fig01, plot_fig11
 
     _, summary = tiny_run
     assert sum(len(v) for v in PLOTTERS.values()) == 11

@@ -13,16 +13,16 @@ from pathlib import Path
 import numerics
 import pytest
 import torch
-from reference import PAPER_2R, box, dh_fk
-
-from kbmap_torch import KBMapDtypeError, KBMapLayer
-from kbmap_torch import online as online_mod
-from kbmap_torch.experiments.tool_adaptation import (
+from paper.tool_adaptation import (
     exact_model_on_grid,
     format_table,
     tool_adaptation,
     update_timings,
 )
+from reference import PAPER_2R, box, dh_fk
+
+from kbmap_torch import KBMapDtypeError, KBMapLayer
+from kbmap_torch import online as online_mod
 from kbmap_torch.online import RecursiveLeastSquares, _FeatureRow, minibatch_nlms, nlms_update
 
 F64 = torch.float64

@@ -11,9 +11,8 @@ import math
 
 import pytest
 import torch
+from paper.psom import PSOM, PSOMCompletion, lagrange_basis
 from reference import PAPER_2R, dh_fk
-
-from kbmap_torch.baselines import PSOM, PSOMCompletion, lagrange_basis
 
 F64 = torch.float64
 
@@ -113,7 +112,7 @@ def test_forward_matches_dense_features_and_jacobian_matches_autograd(
 
 
 def test_chunked_evaluation_matches_unchunked(monkeypatch: pytest.MonkeyPatch) -> None:
-    import kbmap_torch.baselines.psom as mod
+    import paper.psom as mod
 
     knots = [torch.linspace(-1, 1, 3, dtype=F64)] * 3
     psom = PSOM(knots, torch.randn(3, 3, 3, 2, generator=_gen(6), dtype=F64))

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _tiago_robot():
-    from kbmap_torch.experiments.tiago import load_tiago_robot
+    from kbmap_torch.datasets.tiago_mocap import load_tiago_robot
 
     try:
         return load_tiago_robot()
@@ -156,7 +156,7 @@ def test_protocol_and_script_quick(tmp_path: Path) -> None:
 
 
 def test_validation_only_mode_does_not_load_confirmation(monkeypatch: pytest.MonkeyPatch) -> None:
-    from kbmap_torch.experiments import tiago as tx
+    from paper import tiago as tx
 
     _tiago_robot()
     loaded: list[str] = []

@@ -27,17 +27,29 @@ import io
 import re
 from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor
 
 __all__ = [
+    "END_LINK",
     "JOINT_NAMES",
     "PROTOCOL_SHA256",
+    "ROOT_LINK",
     "TiagoMocapSession",
+    "find_tiago_urdf",
     "load_tiago_mocap",
+    "load_tiago_robot",
     "tiago_mocap_sessions",
 ]
+
+URDF_RELPATH = "example-robot-data/robots/tiago_description/robots/tiago_no_hand.urdf"
+ROOT_LINK = "base_footprint"
+"""The root link of the measured chain ``base_footprint -> arm_7_link`` (torso prismatic + 7 revolute)."""
+END_LINK = "arm_7_link"
+"""The end link of the measured chain (the marker plate is fixed to it)."""
 
 #: The 8 joints in the URDF chain order ``base_footprint -> arm_7_link`` (torso prismatic, m;
 #: arm revolute, rad): the column order of :attr:`TiagoMocapSession.theta`.
@@ -223,3 +235,42 @@ def load_tiago_mocap(session: str) -> TiagoMocapSession:
         t_start=cols["t_start_robot"],
         t_end=cols["t_end_robot"],
     )
+
+
+# ------------------------------------------------------------------------------ robot
+def find_tiago_urdf() -> Path:
+    """Locate ``tiago_no_hand.urdf`` of the installed ``example-robot-data`` distribution.
+
+    Looks through the distribution's recorded files (``importlib.metadata``), then under
+    ``sys.prefix``. Raises ``FileNotFoundError`` naming the extra to install otherwise.
+    """
+    import importlib.metadata as md
+    import sys
+
+    try:
+        dist = md.distribution("example-robot-data")
+    except md.PackageNotFoundError:
+        dist = None
+    if dist is not None:
+        for f in dist.files or ():
+            if str(f).replace("\\", "/").endswith(URDF_RELPATH):
+                path = Path(str(dist.locate_file(f)))
+                if path.is_file():
+                    return path
+    for base in {Path(sys.prefix), Path(sys.base_prefix)}:
+        for path in base.glob("lib/python*/site-packages/cmeel.prefix/share/" + URDF_RELPATH):
+            if path.is_file():
+                return path
+        path = base / "share" / URDF_RELPATH
+        if path.is_file():
+            return path
+    raise FileNotFoundError(
+        "TIAGo URDF not found: install example-robot-data (pip install 'kbmap_torch[robots]')"
+    )
+
+
+def load_tiago_robot(dtype: torch.dtype = torch.float64) -> Any:
+    """The nominal TIAGo chain ``base_footprint -> arm_7_link`` as a :class:`~kbmap_torch.robots.Robot`."""
+    from ...robots import load_urdf
+
+    return load_urdf(find_tiago_urdf(), END_LINK, ROOT_LINK, dtype=dtype)

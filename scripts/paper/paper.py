@@ -208,7 +208,7 @@ def run_all(
         plots: draw PNG figures (needs matplotlib).
         show_progress: progress bars (tqdm if installed, else one line per step).
         threads: ``torch.set_num_threads`` during the run (default 1, see
-            :func:`~kbmap_torch.experiments.fig_common.limit_threads`); ``None`` leaves it.
+            :func:`~paper.fig_common.limit_threads`); ``None`` leaves it.
         command: the command line to print at the top of ``results.md``.
 
     Returns:

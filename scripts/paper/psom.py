@@ -42,8 +42,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
-from ..fit import FitReport, solve_least_squares
+from kbmap_torch._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
+from kbmap_torch.fit import FitReport, solve_least_squares
 
 __all__ = ["PSOM", "PSOMCompletion", "lagrange_basis"]
 

@@ -20,10 +20,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..baselines.psom import PSOM
-from ..layer import KBMapLayer
-from ..online import nlms_update
-from ..sampling import theta_in, theta_out
+from kbmap_torch.layer import KBMapLayer
+from kbmap_torch.online import nlms_update
+from kbmap_torch.sampling import theta_in, theta_out
+
 from .fig_common import (
     ExperimentResult,
     Row,
@@ -34,6 +34,7 @@ from .fig_common import (
     quiet_fits,
 )
 from .fig_torus import log_checkpoints
+from .psom import PSOM
 
 __all__ = [
     "arm_robot",
@@ -52,7 +53,7 @@ N_JOINTS = 6
 
 def arm_robot() -> Any:
     """The paper's generic 6R arm (``paper_6r``)."""
-    from ..robots import load
+    from kbmap_torch.robots import load
 
     return load("paper_6r")
 
@@ -556,7 +557,7 @@ def tool_adaptation_fig14(
 ) -> ExperimentResult:
     """Fig. 14: tool adaptation (``a_6`` 200 -> 400 mm), NLMS / mini-batch (27) / RLS.
 
-    Runs :func:`kbmap_torch.experiments.tool_adaptation.tool_adaptation` (written alongside)
+    Runs :func:`paper.tool_adaptation.tool_adaptation` (written alongside)
     and summarises it. Returns ``"fig14_tool"``; if that module is missing, a result whose
     single row says so.
     """

@@ -35,27 +35,27 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from ..calibration import Calibration, calibrate
-from ..datasets.tiago_mocap import TiagoMocapSession, load_tiago_mocap, tiago_mocap_sessions
+from kbmap_torch.calibration import Calibration, calibrate
+from kbmap_torch.datasets.tiago_mocap import (
+    TiagoMocapSession,
+    load_tiago_mocap,
+    load_tiago_robot,
+    tiago_mocap_sessions,
+)
 
 __all__ = [
     "UPSTREAM_BASELINES",
     "TiagoProtocolResult",
-    "find_tiago_urdf",
     "format_tiago_table",
-    "load_tiago_robot",
     "run_tiago_protocol",
 ]
 
 F64 = torch.float64
-URDF_RELPATH = "example-robot-data/robots/tiago_description/robots/tiago_no_hand.urdf"
-ROOT_LINK, END_LINK = "base_footprint", "arm_7_link"
 
 UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
     "registration only (9)": {
@@ -79,45 +79,6 @@ UPSTREAM_BASELINES: dict[str, dict[str, Any]] = {
 }
 """Upstream's published norm RMSE of BL (mm), fitted on training only (SOURCE.md; upstream
 protocol doc section 4, macOS figures). Quoted, not computed here."""
-
-
-# ------------------------------------------------------------------------------ robot
-def find_tiago_urdf() -> Path:
-    """Locate ``tiago_no_hand.urdf`` of the installed ``example-robot-data`` distribution.
-
-    Looks through the distribution's recorded files (``importlib.metadata``), then under
-    ``sys.prefix``. Raises ``FileNotFoundError`` naming the extra to install otherwise.
-    """
-    import importlib.metadata as md
-    import sys
-
-    try:
-        dist = md.distribution("example-robot-data")
-    except md.PackageNotFoundError:
-        dist = None
-    if dist is not None:
-        for f in dist.files or ():
-            if str(f).replace("\\", "/").endswith(URDF_RELPATH):
-                path = Path(str(dist.locate_file(f)))
-                if path.is_file():
-                    return path
-    for base in {Path(sys.prefix), Path(sys.base_prefix)}:
-        for path in base.glob("lib/python*/site-packages/cmeel.prefix/share/" + URDF_RELPATH):
-            if path.is_file():
-                return path
-        path = base / "share" / URDF_RELPATH
-        if path.is_file():
-            return path
-    raise FileNotFoundError(
-        "TIAGo URDF not found: install example-robot-data (pip install 'kbmap_torch[robots]')"
-    )
-
-
-def load_tiago_robot(dtype: torch.dtype = F64) -> Any:
-    """The nominal TIAGo chain ``base_footprint -> arm_7_link`` as a :class:`~kbmap_torch.robots.Robot`."""
-    from ..robots import load_urdf
-
-    return load_urdf(find_tiago_urdf(), END_LINK, ROOT_LINK, dtype=dtype)
 
 
 # ------------------------------------------------------------------------------ evaluation

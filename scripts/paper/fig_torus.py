@@ -22,11 +22,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..baselines.psom import PSOM
-from ..layer import KBMapLayer
-from ..online import nlms_update
-from ..sampling import theta_out
+from kbmap_torch.layer import KBMapLayer
+from kbmap_torch.online import nlms_update
+from kbmap_torch.sampling import theta_out
+
 from .fig_common import ExperimentResult, Row, error_stats, errors_mm, fmt_mm, quiet_fits
+from .psom import PSOM
 
 __all__ = [
     "circle_knots",
@@ -44,7 +45,7 @@ DEG = math.pi / 180.0
 
 def torus_robot(a2: float = 0.05) -> Any:
     """The paper's 2R mechanism (``paper_2r``), or the same with another minor radius ``a2`` (m)."""
-    from ..robots import dh_urdf, load, load_urdf
+    from kbmap_torch.robots import dh_urdf, load, load_urdf
 
     if a2 == 0.05:
         return load("paper_2r")

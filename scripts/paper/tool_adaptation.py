@@ -35,9 +35,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..calibration import fit_tool_offset, with_tool_offset
-from ..layer import KBMapLayer
-from ..online import RecursiveLeastSquares, minibatch_nlms, nlms_update
+from kbmap_torch.calibration import fit_tool_offset, with_tool_offset
+from kbmap_torch.layer import KBMapLayer
+from kbmap_torch.online import RecursiveLeastSquares, minibatch_nlms, nlms_update
 
 __all__ = ["METHODS", "exact_model_on_grid", "format_table", "tool_adaptation", "update_timings"]
 
@@ -186,8 +186,8 @@ def tool_adaptation(
     The mini-batch learner after ``n`` samples is the initial model trained on the first ``n``
     samples in blocks (the last block possibly partial); NLMS and RLS run incrementally.
     """
-    from .. import sampling
-    from ..robots import load
+    from kbmap_torch import sampling
+    from kbmap_torch.robots import load
 
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
@@ -348,7 +348,7 @@ def update_timings(
         ``threads``, ``n_updates``, ``median_ms``, ``mean_ms`` (the folds of the pending RLS
         downdates, one sample in 32, are in the mean, not the median), ``p90_ms``, ``max_ms``.
     """
-    from ..sampling import theta_in
+    from kbmap_torch.sampling import theta_in
 
     bad = [m for m in methods if m not in ("rls", "nlms")]
     if bad or not methods:

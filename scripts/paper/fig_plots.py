@@ -1,6 +1,6 @@
 """Figures for the paper experiments (matplotlib, an optional extra, imported lazily; Agg backend).
 
-Each ``plot_*`` function takes the :class:`~kbmap_torch.experiments.fig_common.ExperimentResult`
+Each ``plot_*`` function takes the :class:`~paper.fig_common.ExperimentResult`
 of one experiment and a file path, writes one PNG and returns the path. Lengths are drawn in
 millimetres.
 """
@@ -236,7 +236,7 @@ def plot_fig07(res: ExperimentResult, path: str | Path) -> Path:
 
 def plot_fig09(res: ExperimentResult, path: str | Path) -> Path:
     """Fig. 9: snapshots of the net unfolding from zero, and the error against samples."""
-    from ..layer import KBMapLayer
+    from kbmap_torch.layer import KBMapLayer
 
     plt = _plt()
     snaps: dict[int, Tensor] = res.data["snapshots"]

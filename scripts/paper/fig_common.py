@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 import torch
 from torch import Tensor
 
-from ..fit import UnderdeterminedFitWarning
+from kbmap_torch.fit import UnderdeterminedFitWarning
 
 __all__ = [
     "ExperimentResult",
