@@ -96,7 +96,7 @@ def test_the_shipped_franka_set_triggers_nothing() -> None:
 
 
 def _tiago():
-    from kbmap_torch.experiments.tiago import load_tiago_robot
+    from kbmap_torch.datasets.tiago_mocap import load_tiago_robot
 
     try:
         return load_tiago_robot()
