@@ -110,7 +110,9 @@ def _main(argv: list[str] | None = None) -> None:
         print("load average (1/5/15 min): " + ", ".join(f"{x:.1f}" for x in os.getloadavg()))
     print(
         "== RLS single-sample update: covariance form on P's upper triangle (BLAS dsymv), "
-        "compiled step; the same call with (1, d) inputs and per sample in batches of 16; "
+        "compiled step; the same call with (1, d) inputs and per sample in batches of 16 "
+        "('16/call': a call's time / 16, so it includes the fold every 32 samples: compare it "
+        "with the mean); "
         "vs the same step in numpy vs Potter vs literal Potter step (1 thread, interleaved "
         "sample by sample) =="
     )

@@ -138,7 +138,7 @@ def online() -> str:
             "median ms",
             "mean ms",
             "(1, d) ms",
-            "per sample, batches of 16 ms",
+            "per sample in batches of 16, folds included ms",
             "numpy step ms",
             "speed-up",
             "literal Potter ms",
