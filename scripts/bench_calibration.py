@@ -77,6 +77,131 @@ def speed(m: int = 3000) -> dict[str, Any]:
     return {"m": m, "wall_s": wall, "cpu_s": cpu, "chosen": cal.method}
 
 
+def _held_out(cal: Calibration, th: torch.Tensor, y: torch.Tensor) -> dict[str, dict[str, float]]:
+    """Every refitted candidate's position RMSE (mm) and mean rotation error (deg) on new rows."""
+    out = {}
+    for name, model in cal.models.items():
+        one = Calibration(
+            model=model,
+            method=name,
+            candidates=cal.candidates,
+            base_transform=cal.base_transform,
+            tool=cal.tool,
+            form=cal.form,
+            n_points=cal.n_points,
+            n_joints=cal.n_joints,
+        )
+        e = one.errors(th, y)
+        out[name] = {"rmse_mm": e["position_rmse_mm"], "rot_deg": e["rotation_mean_deg"]}
+    return out
+
+
+def _bound_figures(cal: Calibration, th: torch.Tensor, y: torch.Tensor) -> dict[str, float]:
+    """Coverage (share of rows with error <= bound at 0.95) and sharpness (median bound /
+    RMS error) of the chosen model's error bound on new rows."""
+    err = cal.errors(th, y)
+    pred = cal.predict(th).double()
+    if cal.form == "pose":
+        e = (pred[:, :3, 3] - y[:, :3, 3]).norm(dim=-1)
+    elif cal.form == "points":
+        e = (pred - y).norm(dim=-1).max(-1).values
+    else:
+        e = (pred - y).norm(dim=-1)
+    b = cal.error_bound(th, 0.95).double()
+    rms = float(e.pow(2).mean().sqrt())
+    return {
+        "coverage": float((e <= b).double().mean()),
+        "median_bound_mm": float(b.median()) * 1e3,
+        "rms_mm": rms * 1e3,
+        "sharpness": float(b.median()) / rms,
+        "n": int(e.numel()),
+        "chosen_rmse_mm": err["position_rmse_mm"],
+    }
+
+
+def region_split(
+    label: str, robot: Any, th: torch.Tensor, y: torch.Tensor, train: torch.Tensor, methods: Any
+) -> dict[str, Any]:
+    """``calibrate`` on the rows ``train`` (bool mask), every candidate refitted, scored on the
+    other rows (never seen by the calibration)."""
+    t0 = time.perf_counter()
+    cal = calibrate(robot, th[train], y[train], methods=methods, refit="all")
+    held = _held_out(cal, th[~train], y[~train])
+    fitted = [c for c in cal.candidates if not c.skipped]
+    best = min(held, key=lambda n: held[n]["rmse_mm"])
+    geo = held.get("geometric", {}).get("rmse_mm", math.nan)
+    ch = held[cal.method]["rmse_mm"]
+    print(f"\n=== region split: {label} ({int(train.sum())} train / {int((~train).sum())} test rows)")
+    print(
+        f"  {'candidate':30s} {'params':>6s} {'randCV':>8s} {'regionCV':>8s} {'held mm':>8s}"
+        + (f" {'held deg':>8s}" if cal.form == "pose" else "")
+    )
+    for c in fitted:
+        h = held[c.name]
+        mark = "*" if c.name == cal.method else " "
+        print(
+            f"{mark} {c.name:30s} {c.n_parameters:6d} {c.score:8.3f} {c.region_score:8.3f} "
+            f"{h['rmse_mm']:8.3f}" + (f" {h['rot_deg']:8.4f}" if cal.form == "pose" else "")
+        )
+    lowest_random = min(fitted, key=lambda c: c.score).name
+    bound = _bound_figures(cal, th[~train], y[~train])
+    print(
+        f"  chosen {cal.method!r}: held-out {ch:.3f} mm; best {best!r} {held[best]['rmse_mm']:.3f} mm "
+        f"(chosen / best = {ch / held[best]['rmse_mm']:.3f}); geometric {geo:.3f} mm; "
+        f"the old rule (lowest random-row CV) would choose {lowest_random!r}: "
+        f"{held[lowest_random]['rmse_mm']:.3f} mm"
+    )
+    print(
+        f"  error bound (0.95): coverage {bound['coverage']:.3f} of {bound['n']} rows, median bound "
+        f"{bound['median_bound_mm']:.2f} mm = {bound['sharpness']:.2f} x RMS error "
+        f"{bound['rms_mm']:.2f} mm (position of the {cal.form} origin / worst point)"
+    )
+    return {
+        "label": label,
+        "chosen": cal.method,
+        "lowest_random_cv": lowest_random,
+        "best_held_out": best,
+        "held_out": held,
+        "candidates": [c.to_dict() for c in cal.candidates],
+        "bound": bound,
+        "time_s": time.perf_counter() - t0,
+    }
+
+
+def region_splits(methods: Any, quick: bool) -> list[dict[str, Any]]:
+    """Franka: train on joint 1 (then joint 4) below its median, test on the rest; a random
+    half as the control. TIAGo (BL point): training session -> validation session and back
+    (the confirmation sessions are not read)."""
+    data = load_franka_fr3()
+    panda = load("panda")
+    th, y = data.theta.double(), data.camera_poses.double()
+    out = []
+    for j in (0,) if quick else (0, 3):
+        train = th[:, j] < th[:, j].median()
+        out.append(region_split(f"Franka, joint {j + 1} below median", panda, th, y, train, methods))
+    if quick:
+        return out
+    g = torch.Generator().manual_seed(0)
+    train = torch.zeros(th.shape[0], dtype=torch.bool)
+    train[torch.randperm(th.shape[0], generator=g)[: th.shape[0] // 2]] = True
+    out.append(region_split("Franka, random half (control)", panda, th, y, train, methods))
+    try:
+        from kbmap_torch.datasets import load_tiago_mocap
+        from kbmap_torch.experiments.tiago import load_tiago_robot
+
+        robot = load_tiago_robot()
+    except FileNotFoundError as exc:
+        print(f"TIAGo region splits: skipped ({exc})")
+        return out
+    a, b = load_tiago_mocap("training"), load_tiago_mocap("validation")
+    th2 = torch.cat([a.theta, b.theta]).double()
+    y2 = torch.cat([a.bl, b.bl]).double()
+    first = torch.arange(th2.shape[0]) < a.theta.shape[0]
+    out.append(region_split("TIAGo BL, training -> validation session", robot, th2, y2, first, methods))
+    out.append(region_split("TIAGo BL, validation -> training session", robot, th2, y2, ~first, methods))
+    return out
+
+
 def tiago(methods: Any) -> dict[str, Any] | None:
     from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
 

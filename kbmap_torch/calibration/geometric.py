@@ -44,7 +44,15 @@ from ..tensor_train import ChainGeometry, TensorTrainKBMap
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import make_rigid
 
-__all__ = ["ChainFit", "CompliantChain", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
+__all__ = [
+    "ChainFit",
+    "CompliantChain",
+    "Identification",
+    "TWISTS",
+    "chain_model",
+    "chain_predict",
+    "fit_chain",
+]
 
 F64 = torch.float64
 TWISTS = ("none", "offsets", "full")
@@ -71,6 +79,9 @@ class ChainFit:
         ridge: λ; n_parameters: free numbers; objective: the final objective.
         x: the solver's parameter vector (a warm start for the next λ).
         tilt: ``(d,)`` bearing-tilt compliances ``e`` (rad per metre of moment) or ``None``.
+        identification: the :class:`Identification` of the penalised parameters when the fit
+            kept the undetermined directions at the prior (``fit_chain(identify=True)``),
+            else ``None``.
     """
 
     form: str
@@ -87,6 +98,32 @@ class ChainFit:
     objective: float
     x: Tensor
     tilt: Tensor | None = None
+    identification: Identification | None = None
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Which combinations of the penalised parameters the data determine (see :func:`fit_chain`).
+
+    Attributes:
+        n_directions: penalised parameters (twists, prismatic scales, compliances, tilts).
+        n_determined: directions estimated from the data; the other ``n_directions -
+            n_determined`` stay at the prior (0: the nominal value).
+        noise_m: the estimated noise ``σ̂`` (m) of one residual component.
+        threshold: ``κ = sqrt(2 ln n_directions)``: a direction is determined when the data's
+            projection on it exceeds ``κ σ̂``.
+        singular_values: ``(n_directions,)`` of the identification Jacobian (frames projected
+            out), descending (m per unit parameter, over all residual components).
+        worst: the least-determined combinations, weakest first, each a text such as
+            ``"0.71 joint 6 origin z - 0.70 joint 7 origin z"`` (largest components).
+    """
+
+    n_directions: int
+    n_determined: int
+    noise_m: float
+    threshold: float
+    singular_values: Tensor
+    worst: tuple[str, ...]
 
 
 class _Problem:
@@ -464,6 +501,93 @@ def _levenberg_marquardt(
     return x, cost
 
 
+_COMPONENTS = ("rot x", "rot y", "rot z", "x", "y", "z")
+
+
+def _parameter_names(prob: _Problem) -> list[str]:
+    """A readable name per entry of the parameter vector (1-based joints, as in a URDF list)."""
+    d = prob.g.n_joints
+    names: list[str] = []
+    if prob.twists == "full":
+        names += [f"joint {k + 1} origin {c}" for k in range(d) for c in _COMPONENTS]
+    elif prob.twists == "offsets":
+        names += [f"joint {k + 1} offset" for k in range(d)]
+    names += [f"joint {k + 1} prismatic scale" for k in prob.pri][: prob.sizes[1]]
+    names += [f"joint {k + 1} compliance" for k in range(prob.sizes[2])]
+    names += [f"base {c}" for c in _COMPONENTS][: prob.sizes[3]]
+    if prob.form == "pose":
+        names += [f"tool {c}" for c in _COMPONENTS]
+    else:
+        names += [f"marker {i + 1} {c}" for i in range(prob.tool0.shape[0]) for c in "xyz"]
+    names += [f"joint {k + 1} tilt" for k in range(prob.sizes[5])]
+    return names
+
+
+def _combination(v: Tensor, names: list[str], top: int = 3) -> str:
+    """``v (P,)`` unit vector -> ``"0.71 joint 6 origin z - 0.70 tool z"`` (largest entries)."""
+    idx = v.abs().argsort(descending=True)[:top].tolist()
+    sign = 1.0 if float(v[idx[0]]) >= 0 else -1.0
+    parts = [f"{sign * float(v[i]):+.2f} {names[i]}" for i in idx if abs(float(v[i])) >= 0.1]
+    return " ".join(parts).lstrip("+").replace(" +", " + ").replace(" -", " - ")
+
+
+def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Identification]:
+    r"""The directions of the penalised parameters that the data determine, at the fit ``x``.
+
+    Whitened residuals ``r`` and Jacobian ``J`` (the per-sample weights folded in); the frame
+    columns are projected out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``); the noise
+    ``σ̂² = ||r(x)||² / (N - P)``. Direction ``v_i`` is determined when the data's projection
+    on it at the prior (penalised parameters 0, frames as fitted), ``|u_iᵀ r_0⊥|``, exceeds
+    ``κ σ̂`` with ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction carrying
+    noise only passes it with probability ``→ 0``), else it stays at the prior.
+
+    Returns:
+        ``basis (P, r)``: orthonormal columns spanning the frames and the determined
+        directions; and the :class:`Identification`.
+    """
+    n_pen = int(prob.pen_idx.numel())
+    r, jac = prob.residual_and_jacobian(x)
+    assert jac is not None
+    n_body = r.numel() - n_pen
+    m = prob.th.shape[0]
+    c = math.sqrt(m * (prob.y.shape[1] if prob.form == "points" else 1))
+    r_u, j_u = r[:n_body] * c, jac[:n_body] * c
+    free = torch.ones(prob.n, dtype=torch.bool)
+    free[prob.pen_idx] = False
+    q_f = torch.linalg.qr(j_u[:, free]).Q if bool(free.any()) else j_u[:, :0]
+    j_p = j_u[:, prob.pen_idx]
+    j_p = j_p - q_f @ (q_f.T @ j_p)
+    u, sv, vh = torch.linalg.svd(j_p, full_matrices=False)
+    x0 = x.clone()
+    x0[prob.pen_idx] = 0.0
+    r0 = prob.residual(x0)[:n_body] * c
+    z = u.T @ (r0 - q_f @ (q_f.T @ r0))
+    noise = float(r_u.pow(2).sum() / max(n_body - prob.n, 1)) ** 0.5
+    kappa = math.sqrt(2.0 * math.log(max(n_pen, 2)))
+    tiny = float(sv.max()) * sv.numel() * torch.finfo(F64).eps if sv.numel() else 0.0
+    keep = (z.abs() > kappa * noise) & (sv > tiny)
+    names = _parameter_names(prob)
+    pen_names = [names[i] for i in prob.pen_idx.tolist()]
+    order = sv.argsort().tolist()  # weakest first
+    worst = tuple(_combination(vh[i], pen_names) for i in order[:n_worst])
+    basis = torch.zeros(prob.n, int(free.sum()) + int(keep.sum()), dtype=F64)
+    basis[free.nonzero()[:, 0], torch.arange(int(free.sum()))] = 1.0
+    basis[prob.pen_idx, int(free.sum()) :] = vh[keep].T
+    ident = Identification(n_pen, int(keep.sum()), noise, kappa, sv, worst)
+    return basis, ident
+
+
+def _fit_in_subspace(prob: _Problem, x: Tensor, basis: Tensor, iterations: int) -> Tensor:
+    """Levenberg-Marquardt over ``x = basis · y`` (the other directions held at 0)."""
+
+    def fun(y: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        r, jac = prob.residual_and_jacobian(basis @ y, jacobian)
+        return r, None if jac is None else jac @ basis
+
+    y, _ = _levenberg_marquardt(fun, basis.T @ x, iterations=iterations)
+    return basis @ y
+
+
 def fit_chain(
     geometry: ChainGeometry,
     theta: Tensor,
@@ -481,6 +605,7 @@ def fit_chain(
     x0: Tensor | None = None,
     iterations: int = 50,
     tilt: bool = False,
+    identify: bool = False,
 ) -> ChainFit:
     """Fit a geometric model of the chain to measurements (see the module docstring).
 
@@ -502,6 +627,10 @@ def fit_chain(
         iterations: Levenberg-Marquardt iterations.
         tilt: also fit one bearing-tilt compliance per joint (needs ``lever``; see
             :mod:`~kbmap_torch.calibration.compliance`), ridge λ like the compliances.
+        identify: keep the combinations of the penalised parameters that the data do not
+            determine at the prior (0: nominal; see :func:`_identify`: a truncated SVD of the
+            identification Jacobian, threshold from the estimated noise) and refit in the
+            determined ones; the result's ``identification`` reports them.
     """
     if twists not in TWISTS:
         raise ValueError(f"twists must be one of {TWISTS}, got {twists!r}")
@@ -528,6 +657,13 @@ def fit_chain(
     if start.shape != (prob.n,):
         raise ValueError(f"x0: expected shape ({prob.n},), got {tuple(start.shape)}")
     x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
+    ident: Identification | None = None
+    if identify and prob.pen_idx.numel():
+        basis, ident = _identify(prob, x)
+        if ident.n_determined < ident.n_directions:
+            x = _fit_in_subspace(prob, x, basis, iterations)
+            r = prob.residual(x)
+            cost = float(r @ r)
     with torch.no_grad():
         origins, sc, tw, comp, base, tool = prob.unpack(x)
     return ChainFit(
@@ -545,6 +681,7 @@ def fit_chain(
         objective=cost,
         x=x.detach(),
         tilt=None if (e := prob.tilt_of(x)) is None else e.detach().clone(),
+        identification=ident,
     )
 
 

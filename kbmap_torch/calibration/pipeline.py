@@ -76,7 +76,17 @@ from ..pose import features_to_pose
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, chain_geometry
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import check_poses, hand_eye, make_rigid, register_points
-from .geometric import ChainFit, CompliantChain, _chain, chain_model, chain_predict, fit_chain
+from .geometric import (
+    ChainFit,
+    CompliantChain,
+    Identification,
+    _chain,
+    chain_model,
+    chain_predict,
+    fit_chain,
+)
+from .selection import joint_scale, nearest_distance, one_standard_error, region_folds
+from .uncertainty import ErrorBound
 
 __all__ = [
     "CANDIDATES",
@@ -131,6 +141,13 @@ class CalibrationCandidate:
         errors_mm: per-sample held-out position errors (mm; RMS over the points), in
             validation-row order, or for cross-validation in training-row order (rejected
             training and validation rows left out).
+        region_rmse_mm, region_rotation_mean_deg, region_score: the same figures in region
+            cross-validation (folds of nearby configurations held out together,
+            :func:`~kbmap_torch.calibration.selection.region_folds`): what the choice and the
+            ridge λ are made on; NaN with a validation set (then ``score`` is chosen on).
+
+    With cross-validation the ``position_*``, ``rotation_mean_deg``, ``score`` and
+    ``errors_mm`` figures are the random-row CV at the λ chosen on the region folds.
     """
 
     name: str
@@ -143,10 +160,18 @@ class CalibrationCandidate:
     hyper: dict[str, Any] = field(default_factory=dict)
     note: str = ""
     errors_mm: tuple[float, ...] = ()
+    region_rmse_mm: float = math.nan
+    region_rotation_mean_deg: float = math.nan
+    region_score: float = math.nan
 
     @property
     def skipped(self) -> bool:
         return bool(self.note)
+
+    @property
+    def selection_score(self) -> float:
+        """The score the choice is made on: ``region_score`` (CV) or ``score`` (validation)."""
+        return self.score if math.isnan(self.region_score) else self.region_score
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -160,6 +185,9 @@ class CalibrationCandidate:
             "hyper": dict(self.hyper),
             "note": self.note,
             "errors_mm": list(self.errors_mm),
+            "region_rmse_mm": self.region_rmse_mm,
+            "region_rotation_mean_deg": self.region_rotation_mean_deg,
+            "region_score": self.region_score,
         }
 
 
@@ -189,9 +217,15 @@ class Calibration:
         validation_rejected: validation row indices rejected by the same rule (their error
             under the registration fitted on the kept training rows); validation_rejected_errors_mm:
             those errors. Candidates are scored on the other validation rows.
-        selected_on: ``"validation"`` or ``"k-fold CV"``.
+        selected_on: ``"validation"`` or ``"k-fold region CV"``.
         rot_length: ``ℓ`` (m) of the pose score.
-        notes: remarks (skipped candidates, caps).
+        notes: remarks (skipped candidates, caps, why the choice).
+        bound: the :class:`~kbmap_torch.calibration.uncertainty.ErrorBound` behind
+            :meth:`error_bound` (``None`` for files written before it existed).
+        identification: the :class:`~kbmap_torch.calibration.geometric.Identification` of
+            the chosen model's geometric fit (its own, or its TT prior's; ``None`` when that
+            has no penalised parameters): how many parameter combinations the data determined,
+            and the worst-determined ones.
     """
 
     def __init__(
@@ -214,8 +248,12 @@ class Calibration:
         notes: Sequence[str] = (),
         n_samples: int = 0,
         metadata: dict[str, Any] | None = None,
+        bound: ErrorBound | None = None,
+        identification: Identification | None = None,
     ) -> None:
         self.model = model
+        self.bound = bound
+        self.identification = identification
         self.method = method
         self.candidates = tuple(candidates)
         self.base_transform = base_transform
@@ -256,6 +294,33 @@ class Calibration:
         """
         return measurement_errors(self, theta, measured)
 
+    def error_bound(self, theta: Any, level: float = 0.95) -> Tensor:
+        """A bound (m) on the position error of each prediction (the measured point, the frame
+        origin, the worst marker), calibrated on held-out residuals.
+
+        It grows with the distance of ``theta`` from the measured configurations, as the
+        held-out region-fold (or validation) errors grew with theirs; see
+        :mod:`~kbmap_torch.calibration.uncertainty`. ``inf`` when too few rows were held out
+        for ``level`` (``⌈(n + 1) level⌉ > n``).
+
+        Args:
+            theta: ``(m, d)`` joint values (rad, m).
+            level: the share of predictions the bound is meant to hold for, in ``(0, 1)``.
+
+        Returns:
+            ``(m,)`` metres, in the calibration's dtype.
+
+        Raises:
+            ValueError: wrong shape or level, or no bound (a file from an older version).
+        """
+        if self.bound is None:
+            raise ValueError("this calibration has no error bound (written by an older version)")
+        th = _as_model_input(theta, self.n_joints)
+        if th.dim() != 2:
+            raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
+        _check_rows(th, "theta")
+        return self.bound(th.to(F64).cpu(), level).to(dtype=self.dtype)
+
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict[str, Any]:
         """Plain-data state (tensors, numbers, strings) for :meth:`save`."""
@@ -278,6 +343,8 @@ class Calibration:
             "n_samples": self.n_samples,
             "metadata": dict(self.metadata),
             "model": _model_state(self.model),
+            "bound": None if self.bound is None else self.bound.state(),
+            "identification": _identification_state(self.identification),
         }
 
     def save(self, path: str | Path) -> None:
@@ -323,16 +390,22 @@ class Calibration:
             notes=st["notes"],
             n_samples=st["n_samples"],
             metadata=st.get("metadata", {}),
+            bound=None if st.get("bound") is None else ErrorBound.from_state(st["bound"]),
+            identification=_identification_from_state(st.get("identification")),
         )
 
     # ------------------------------------------------------------------ report
     def table(self) -> str:
-        """The candidates table (one line each, the chosen one marked ``*``)."""
+        """The candidates table (one line each, the chosen one marked ``*``): with
+        cross-validation the random-row figures, then ``region`` (position RMSE, mm) and
+        ``r.score`` in region CV, on which the choice is made."""
         pose = self.form == "pose"
+        region = self.selected_on.endswith("region CV")
         nw = max([24] + [len(c.name) for c in self.candidates])
         head = f"  {'candidate':{nw}s} {'params':>6s} {'rmse mm':>8s} {'max mm':>8s}"
         head += f" {'rot deg':>8s}" if pose else ""
-        head += f" {'score':>7s} {'time s':>7s}  hyper-parameters / note"
+        head += f" {'score':>7s} {'region':>7s} {'r.score':>7s}" if region else f" {'score':>7s}"
+        head += f" {'time s':>7s}  hyper-parameters / note"
         lines = [head]
         for c in self.candidates:
             mark = "*" if c.name == self.method else " "
@@ -344,7 +417,9 @@ class Calibration:
             )
             row = f"{mark} {c.name:{nw}s} {c.n_parameters:6d} {c.position_rmse_mm:8.3f} {c.position_max_mm:8.3f}"
             row += f" {c.rotation_mean_deg:8.4f}" if pose else ""
-            row += f" {c.score:7.3f} {c.seconds:7.2f}  {hyp}"
+            row += f" {c.score:7.3f}"
+            row += f" {c.region_rmse_mm:7.3f} {c.region_score:7.3f}" if region else ""
+            row += f" {c.seconds:7.2f}  {hyp}"
             lines.append(row)
         return "\n".join(lines)
 
@@ -352,7 +427,7 @@ class Calibration:
         what = {"point": "1 point", "points": f"{self.n_points} points", "pose": "poses"}[self.form]
         lines = [
             f"Calibration: {self.n_samples} samples of {what}, {self.n_joints} joints; "
-            f"chosen: {self.method!r} (lowest {self.selected_on} score"
+            f"chosen: {self.method!r} ({self.selected_on} score, one-SE rule"
             + (
                 f"; score = sqrt(rmse² + (ℓ·rot)²), ℓ = {self.rot_length:.3f} m"
                 if self.form == "pose"
@@ -379,6 +454,14 @@ class Calibration:
                     )
                 )
             )
+        idn = self.identification
+        if idn is not None:
+            lines.append(
+                f"identification: {idn.n_determined} of {idn.n_directions} parameter "
+                f"combinations determined (noise {idn.noise_m * 1e3:.3f} mm, threshold "
+                f"{idn.threshold:.2f} σ), the others kept at nominal; least determined: "
+                + "; ".join(idn.worst)
+            )
         lines.extend(self.notes)
         return "\n".join(lines)
 
@@ -390,6 +473,32 @@ class Calibration:
 
 
 # ============================================================================== model state
+def _identification_state(ident: Identification | None) -> dict[str, Any] | None:
+    if ident is None:
+        return None
+    return {
+        "n_directions": ident.n_directions,
+        "n_determined": ident.n_determined,
+        "noise_m": ident.noise_m,
+        "threshold": ident.threshold,
+        "singular_values": ident.singular_values.cpu(),
+        "worst": list(ident.worst),
+    }
+
+
+def _identification_from_state(st: dict[str, Any] | None) -> Identification | None:
+    if st is None:
+        return None
+    return Identification(
+        int(st["n_directions"]),
+        int(st["n_determined"]),
+        float(st["noise_m"]),
+        float(st["threshold"]),
+        st["singular_values"],
+        tuple(st["worst"]),
+    )
+
+
 def _lever_state(lv: Any) -> dict[str, Any]:
     """A :class:`GravityLever`'s layout and tensors as plain data (model files)."""
     return {
@@ -616,6 +725,7 @@ class _Setup:
             rot_length=self.rot_length,
             x0=x0,
             iterations=60 if x0 is None else 30,
+            identify=twists == "full",
         )
 
 
@@ -797,18 +907,27 @@ def _model_predict(model: nn.Module, th: Tensor, setup: _Setup, n: int) -> Tenso
 
 
 def _candidate(
-    name: str, n_par: int, sc: tuple[Any, ...], seconds: float, hyper: dict[str, Any]
+    name: str,
+    n_par: int,
+    sc: _Score,
+    region: _Score | None,
+    seconds: float,
+    hyper: dict[str, Any],
 ) -> CalibrationCandidate:
+    nan = math.nan
     return CalibrationCandidate(
         name=name,
         n_parameters=n_par,
-        position_rmse_mm=sc[0],
-        position_max_mm=sc[1],
-        rotation_mean_deg=sc[2],
-        score=sc[3],
+        position_rmse_mm=sc.rmse_mm,
+        position_max_mm=sc.max_mm,
+        rotation_mean_deg=sc.rot_deg,
+        score=sc.score_mm,
         seconds=seconds,
         hyper=hyper,
-        errors_mm=sc[4],
+        errors_mm=sc.per_mm,
+        region_rmse_mm=nan if region is None else region.rmse_mm,
+        region_rotation_mean_deg=nan if region is None else region.rot_deg,
+        region_score=nan if region is None else region.score_mm,
     )
 
 
@@ -830,6 +949,7 @@ def calibrate(
     folds: int = 5,
     seed: int = 0,
     progress: bool = False,
+    refit: str = "chosen",
 ) -> Calibration:
     r"""Calibrate ``robot`` from measurements; choose the model on held-out data.
 
@@ -850,6 +970,9 @@ def calibrate(
         methods: ``"auto"`` (all of :data:`CANDIDATES`) or a subset of their names.
         folds: k of the cross-validation (≥ 2). seed: its fold assignment and subsamples.
         progress: show a progress bar (tqdm, the ``progress`` extra; else plain lines).
+        refit: ``"chosen"`` (with cross-validation only the chosen candidate is refitted on
+            all rows) or ``"all"`` (every fitted candidate is, into
+            :attr:`Calibration.models`: to compare them on new data).
 
     Returns:
         A :class:`Calibration`.
@@ -864,7 +987,7 @@ def calibrate(
     torch.set_num_threads(1)
     try:
         return _calibrate(
-            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress
+            robot, theta, measured, validation, frame, tool, methods, folds, seed, progress, refit
         )
     finally:
         torch.set_num_threads(threads)
@@ -881,8 +1004,11 @@ def _calibrate(
     folds: int,
     seed: int,
     progress: bool,
+    refit: str = "chosen",
 ) -> Calibration:
     t_start = time.perf_counter()
+    if refit not in ("chosen", "all"):
+        raise ValueError(f"refit must be 'chosen' or 'all', got {refit!r}")
     # ---- options
     if frame not in ("unknown", "base"):
         raise ValueError(f"frame must be 'unknown' or 'base', got {frame!r}")
@@ -989,254 +1115,27 @@ def _calibrate(
                 val_rejected[int(i)] = float(verr[i]) * 1000.0
             val = (val[0][~vbad], val[1][~vbad])
     tr_idx = keep.nonzero()[:, 0]
-    th_t, y_t = th[tr_idx], y[tr_idx]
-    m = th_t.shape[0]
-    gen = torch.Generator().manual_seed(seed)
-
-    # ---- evaluation splits: (fit rows, score rows) pairs; indices into th_t
-    if val is not None:
-        splits: list[tuple[Tensor, Tensor | None]] = [(torch.arange(m), None)]
-        selected_on = "validation"
-    else:
-        k = min(folds, m)
-        perm = torch.randperm(m, generator=gen)
-        splits = []
-        for fold in range(k):
-            held = perm[fold::k].sort().values
-            mask = torch.ones(m, dtype=torch.bool)
-            mask[held] = False
-            splits.append((mask.nonzero()[:, 0], held))
-        selected_on = f"{k}-fold CV"
-    min_fit_rows = min(int(s[0].numel()) for s in splits)
-    per_row = setup.out_rows(y_t)
-    n_frames = (6 if fit_base else 0) + (6 if form == "pose" else 3 * n_pts)
-    pri_count = sum(t == "prismatic" for t in geometry.joint_types)
-    n_params = {
-        "registration": n_frames,
-        "joint offsets": n_frames + d,
-        "geometric": n_frames + 6 * d + pri_count,
-        "geometric + compliance": n_frames + 7 * d + pri_count,
-        "geometric + compliance + tilt": n_frames + 8 * d + pri_count,
-    }
-    notes: list[str] = []
-
-    plan = [w for w in CANDIDATES if w in wanted]
-    n_fits = len(splits) * (
-        sum(1 for w in plan if w in ("registration", "joint offsets"))
-        + len(GEOMETRIC_RIDGES) * sum(1 for w in plan if w.startswith("geometric"))
-        + len(TT_RIDGES) * sum(1 for w in plan if w.startswith("TT"))
-    ) + (0 if val is not None else 1)
-    bar = _Progress(progress, n_fits)
-
-    def evaluate(preds: list[Tensor]) -> tuple[float, float, float, float, tuple[float, ...]]:
-        """Pooled held-out errors over the splits (validation: one 'split'):
-        rmse mm, max mm, rotation mean deg, score mm, per-sample errors mm."""
-        if val is not None:
-            pe, rot = _errors_raw(preds[0], val[1], form)
-        else:
-            pe = torch.zeros(m, dtype=F64)
-            rot = torch.zeros(m, dtype=F64) if form == "pose" else None
-            for p, s in zip(preds, splits, strict=True):
-                q = _errors_raw(p, y_t[s[1]], form)
-                pe[s[1]] = q[0]
-                if rot is not None and q[1] is not None:
-                    rot[s[1]] = q[1]
-        rmse = float(pe.mean().sqrt())
-        per = tuple((pe.sqrt() * 1e3).tolist())
-        if rot is None:
-            return rmse * 1e3, max(per), math.nan, rmse * 1e3, per
-        sc = math.sqrt(rmse**2 + rot_length**2 * float(rot.pow(2).mean()))
-        return rmse * 1e3, max(per), float(torch.rad2deg(rot).mean()), sc * 1e3, per
-
-    def held_theta(s: tuple[Tensor, Tensor | None]) -> Tensor:
-        return val[0] if val is not None else th_t[s[1]]
-
-    results: dict[str, CalibrationCandidate] = {}
-    fold_models: dict[str, list[nn.Module]] = {}
-    fold_fits: dict[str, list[ChainFit]] = {}
-    choices: dict[str, dict[str, Any]] = {}
-
-    def skip(name: str, n_par: int, why: str) -> None:
-        results[name] = CalibrationCandidate(
-            name, n_par, math.nan, math.nan, math.nan, math.inf, 0.0, {}, why
-        )
-        notes.append(f"{name}: skipped ({why})")
-
-    # ---- geometric families
-    geo_specs: dict[str, tuple[str, bool | str, tuple[float, ...]]] = {
-        "registration": ("none", False, (0.0,)),
-        "joint offsets": ("offsets", False, (0.0,)),
-        "geometric": ("full", False, _this.GEOMETRIC_RIDGES),
-        "geometric + compliance": ("full", True, _this.GEOMETRIC_RIDGES),
-        "geometric + compliance + tilt": ("full", "tilt", _this.GEOMETRIC_RIDGES),
-    }
-    for name, (twists, comp, ridges) in geo_specs.items():
-        if name not in plan:
-            continue
-        need = n_params[name] if twists != "full" else n_frames
-        if min_fit_rows * per_row < need:
-            skip(
-                name, n_params[name], f"{min_fit_rows} rows x {per_row} values < {need} parameters"
-            )
-            bar.skip(len(ridges) * len(splits), f"{name}: skipped")
-            continue
-        t0 = time.perf_counter()
-        best: tuple[float, Any, float, list[ChainFit]] | None = None
-        worse = 0
-        per_split_x: list[Tensor | None] = [None] * len(splits)
-        for lam in ridges:  # large to small, warm-started
-            fits: list[ChainFit] = []
-            preds: list[Tensor] = []
-            for i, s in enumerate(splits):
-                rows = s[0]
-                if val is None:
-                    gi = torch.Generator().manual_seed(seed + i)
-                    rows = _subsample(s[0], GEOMETRIC_SELECT_ROWS, gi)
-                f = setup.geom(th_t[rows], y_t[rows], twists, lam, comp, per_split_x[i])
-                per_split_x[i] = f.x
-                fits.append(f)
-                preds.append(chain_predict(geometry, f, held_theta(s)))
-                bar.step(f"{name} λ={lam:.0e}")
-            sc = evaluate(preds)
-            if best is None or sc[3] < best[0]:
-                best, worse = (sc[3], sc, lam, fits), 0
-            else:
-                worse += 1
-                if worse >= RIDGE_PATIENCE:
-                    left = len(ridges) - 1 - ridges.index(lam)
-                    bar.skip(left * len(splits), f"{name}: ridge sweep stopped")
-                    break
-        assert best is not None
-        _, sc, lam, fits = best
-        fold_fits[name] = fits
-        fold_models[name] = [chain_model(geometry, f) for f in fits]
-        hyper = {"ridge": lam} if len(ridges) > 1 else {}
-        choices[name] = {"twists": twists, "compliance": comp, "ridge": lam}
-        results[name] = _candidate(name, n_params[name], sc, time.perf_counter() - t0, hyper)
-
-    # ---- tensor-train families
-    tt_base: dict[str, str] = {}
-    if "TT, nominal prior" in plan:
-        if "registration" not in fold_models:
-            fits = [setup.geom(th_t[s[0]], y_t[s[0]], "none", 0.0, False, None) for s in splits]
-            fold_models["registration"] = [chain_model(geometry, f) for f in fits]
-        tt_base["TT, nominal prior"] = "registration"
-    if "TT residual" in plan:
-        geo = [
-            n
-            for n in ("geometric", "geometric + compliance")
-            if n in results and not results[n].skipped
-        ]
-        if geo:
-            tt_base["TT residual"] = min(geo, key=lambda n: results[n].score)
-        else:
-            skip("TT residual", 0, "needs a fitted geometric candidate")
-            bar.skip(len(_this.TT_RIDGES) * len(splits), "TT residual: skipped")
-    for name, base_name in tt_base.items():
-        probe = fold_models[base_name][0]
-        tt0 = probe.model if isinstance(probe, CompliantModel) else probe
-        assert isinstance(tt0, TensorTrainKBMap)
-        n_par = tt0.num_parameters + (d if isinstance(probe, CompliantModel) else 0)
-        if min_fit_rows * per_row < n_frames + 1:
-            skip(name, n_par, f"{min_fit_rows} rows x {per_row} values")
-            bar.skip(len(_this.TT_RIDGES) * len(splits), f"{name}: skipped")
-            continue
-        t0 = time.perf_counter()
-        best_t: tuple[float, Any, float] | None = None
-        worse = 0
-        starts: list[nn.Module | None] = [None] * len(splits)
-        for lam in _this.TT_RIDGES:  # large to small, warm-started
-            preds = []
-            for i, s in enumerate(splits):
-                rows = _subsample(s[0], TT_SELECT_ROWS, torch.Generator().manual_seed(seed + i))
-                mdl = _fit_tt(
-                    fold_models[base_name][i],
-                    th_t[rows],
-                    y_t[rows],
-                    setup,
-                    lam,
-                    starts[i],
-                    TT_SELECT_ITERATIONS,
-                )
-                starts[i] = mdl
-                preds.append(_model_predict(mdl, held_theta(s), setup, n_pts))
-                bar.step(f"{name} λ={lam:.0e}")
-            sc = evaluate(preds)
-            if best_t is None or sc[3] < best_t[0]:
-                best_t, worse = (sc[3], sc, lam), 0
-                if val is not None:
-                    fold_models[name] = [starts[0]]  # type: ignore[list-item]
-            else:
-                worse += 1
-                if worse >= RIDGE_PATIENCE:
-                    left = len(_this.TT_RIDGES) - 1 - _this.TT_RIDGES.index(lam)
-                    bar.skip(left * len(splits), f"{name}: ridge sweep stopped")
-                    break
-        assert best_t is not None
-        _, sc, lam = best_t
-        choices[name] = {"prior": base_name, "ridge": lam}
-        results[name] = _candidate(
-            name, n_par, sc, time.perf_counter() - t0, {"ridge": lam, "prior": base_name}
-        )
-        if val is None:
-            fold_models.pop(name, None)
-    if any(m_ > TT_SELECT_ROWS for m_ in (int(s[0].numel()) for s in splits)) and tt_base:
-        notes.append(
-            f"TT candidates were chosen on fits to at most {TT_SELECT_ROWS} rows per split "
-            f"(final fit: at most {TT_FINAL_ROWS})"
-        )
-    if val is None and any(int(s[0].numel()) > GEOMETRIC_SELECT_ROWS for s in splits):
-        notes.append(
-            f"geometric candidates were cross-validated on fits to at most "
-            f"{GEOMETRIC_SELECT_ROWS} rows per split (final fit: all rows)"
-        )
-
-    fitted = [c for c in results.values() if not c.skipped and math.isfinite(c.score)]
-    if not fitted:
-        bar.close()
-        raise ValueError(
-            "no candidate could be fitted: " + "; ".join(notes) if notes else "no candidate fitted"
-        )
-    chosen = min(fitted, key=lambda c: c.score)
-    # ---- final models
-    models: dict[str, nn.Module] = {}
-    if val is not None:
-        models = {
-            n: fold_models[n][0] for n in results if n in fold_models and not results[n].skipped
-        }
-        final = models[chosen.name]
-    else:
-        ch = choices[chosen.name]
-        if chosen.name in geo_specs:
-            fin = setup.geom(
-                th_t, y_t, ch["twists"], ch["ridge"], ch["compliance"], fold_fits[chosen.name][0].x
-            )
-            final = chain_model(geometry, fin)
-        else:
-            bn = ch["prior"]
-            if bn in geo_specs and bn in choices:
-                cb = choices[bn]
-                fin = setup.geom(
-                    th_t, y_t, cb["twists"], cb["ridge"], cb["compliance"], fold_fits[bn][0].x
-                )
-            else:
-                fin = setup.geom(th_t, y_t, "none", 0.0, False, None)
-            rows = _subsample(torch.arange(m), TT_FINAL_ROWS, torch.Generator().manual_seed(seed))
-            final = _fit_tt(
-                chain_model(geometry, fin), th_t[rows], y_t[rows], setup, ch["ridge"], None, 200
-            )
-        bar.step("final fit")
-        models = {chosen.name: final}
-    bar.close()
-
-    # frames of the chosen model (its own for geometric ones, its prior's for TT ones)
-    frame_src = chosen.name if chosen.name in geo_specs else choices[chosen.name]["prior"]
-    if val is None:
-        src_fit = fin  # the final refit (of the chosen model or of its prior)
-    elif frame_src in fold_fits:
-        src_fit = fold_fits[frame_src][0]
-    else:
-        src_fit = reg
+    run = _Run(
+        setup=setup,
+        th=th[tr_idx],
+        y=y[tr_idx],
+        val=val,
+        n_pts=n_pts,
+        seed=seed,
+        bar=_Progress(False, 0),
+        **_evaluation_splits(th[tr_idx], val, folds, seed),
+    )
+    cands = [c for c in _candidate_specs(setup, n_pts) if c.name in wanted]
+    run.bar = _Progress(progress, _planned_fits(cands, run, refit))
+    for spec in cands:
+        _fit_candidate(run, spec)
+    chosen, choice_note = _choose(run)
+    final, src_fit = _final_model(run, chosen.name, reg)
+    models = {chosen.name: final} if run.cv else dict(run.val_models)
+    if refit == "all" and run.cv:
+        models.update({n: _final_model(run, n, reg)[0] for n in run.scores if n != chosen.name})
+    _cap_notes(run)
+    run.bar.close()
     base_t, tool_t = src_fit.base, src_fit.tool
     if form_user == "point":
         tool_t = tool_t[0]
@@ -1247,7 +1146,7 @@ def _calibrate(
     cal = Calibration(
         model=to_out(final),
         method=chosen.name,
-        candidates=[results[n] for n in CANDIDATES if n in results],
+        candidates=[run.results[n] for n in CANDIDATES if n in run.results],
         base_transform=base_t.to(dtype=out_dtype, device=out_device),
         tool=tool_t.to(dtype=out_dtype, device=out_device),
         form=form_user,
@@ -1257,10 +1156,412 @@ def _calibrate(
         rejected_errors_mm=[rejected[i] for i in sorted(rejected)],
         validation_rejected=sorted(val_rejected),
         validation_rejected_errors_mm=[val_rejected[i] for i in sorted(val_rejected)],
-        selected_on=selected_on,
+        selected_on=run.selected_on,
         rot_length=rot_length,
-        notes=notes + [f"time: {time.perf_counter() - t_start:.1f} s"],
+        notes=run.notes + [choice_note, f"time: {time.perf_counter() - t_start:.1f} s"],
         n_samples=m_all,
+        bound=_error_bound(run, chosen.name),
+        identification=src_fit.identification,
     )
-    cal.models = {n: (final if n == chosen.name else to_out(mm)) for n, mm in models.items()}
+    cal.models = {n: (cal.model if n == chosen.name else to_out(mm)) for n, mm in models.items()}
     return cal
+
+
+# ============================================================================== choosing
+_Split = tuple[Tensor, Tensor | None]  # (fit rows, held-out rows or None: the validation set)
+
+
+@dataclass(frozen=True)
+class _Score:
+    """Pooled held-out errors of one candidate over a set of splits."""
+
+    rmse_mm: float
+    max_mm: float
+    rot_deg: float
+    score_mm: float
+    per_mm: tuple[float, ...]  # per row: position error (RMS over the points), mm
+    sq: Tensor  # (n,) per row: squared score, m²
+    worst: Tensor  # (n,) per row: position error of the worst point (the origin for poses), m
+
+
+@dataclass
+class _Run:
+    """What the candidates share while they are fitted and chosen (float64, CPU)."""
+
+    setup: _Setup
+    th: Tensor  # (m, d) kept training rows
+    y: Tensor
+    val: tuple[Tensor, Tensor] | None
+    n_pts: int
+    seed: int
+    bar: _Progress
+    select: list[_Split]  # region folds (CV) or the validation 'split': λ and the choice
+    random: list[_Split]  # random-row folds (CV; reported beside); [] with validation
+    selected_on: str
+    clusters: Tensor  # (n,) fold of each scored row (each validation row its own)
+    results: dict[str, CalibrationCandidate] = field(default_factory=dict)
+    scores: dict[str, _Score] = field(default_factory=dict)  # on `select`
+    random_scores: dict[str, _Score] = field(default_factory=dict)  # on `random`
+    fold_fits: dict[str, list[ChainFit]] = field(default_factory=dict)  # on `select`
+    random_fits: dict[str, list[ChainFit]] = field(default_factory=dict)
+    hyper: dict[str, dict[str, Any]] = field(default_factory=dict)
+    val_models: dict[str, nn.Module] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def cv(self) -> bool:
+        return self.val is None
+
+    def held_theta(self, s: _Split) -> Tensor:
+        return self.val[0] if self.val is not None else self.th[s[1]]
+
+    def score(self, preds: list[Tensor], splits: list[_Split]) -> _Score:
+        """Pooled held-out errors (validation: one 'split')."""
+        form = self.setup.form
+        if self.val is not None:
+            pe, rot, worst = _row_errors(preds[0], self.val[1], form)
+        else:
+            n = self.th.shape[0]
+            pe, worst = torch.zeros(n, dtype=F64), torch.zeros(n, dtype=F64)
+            rot = torch.zeros(n, dtype=F64) if form == "pose" else None
+            for p, s in zip(preds, splits, strict=True):
+                q = _row_errors(p, self.y[s[1]], form)
+                pe[s[1]], worst[s[1]] = q[0], q[2]
+                if rot is not None and q[1] is not None:
+                    rot[s[1]] = q[1]
+        rmse = float(pe.mean().sqrt())
+        per = tuple((pe.sqrt() * 1e3).tolist())
+        sq = pe if rot is None else pe + (self.setup.rot_length * rot) ** 2
+        rot_deg = math.nan if rot is None else float(torch.rad2deg(rot).mean())
+        sc = float(sq.mean().sqrt())
+        return _Score(rmse * 1e3, max(per), rot_deg, sc * 1e3, per, sq, worst)
+
+
+def _row_errors(pred: Tensor, y: Tensor, form: str) -> tuple[Tensor, Tensor | None, Tensor]:
+    """:func:`_errors_raw` and the worst point's position error (m) per row."""
+    pe, rot = _errors_raw(pred, y, form)
+    worst = pe.sqrt() if form == "pose" else (pred - y).norm(dim=-1).max(-1).values
+    return pe, rot, worst
+
+
+def _evaluation_splits(
+    th: Tensor, val: tuple[Tensor, Tensor] | None, folds: int, seed: int
+) -> dict[str, Any]:
+    """The splits of :class:`_Run`: region folds (k-means, :func:`.selection.region_folds`)
+    to choose on and random-row folds to report beside; or the validation set."""
+    m = th.shape[0]
+    if val is not None:
+        n_val = val[0].shape[0]
+        return {
+            "select": [(torch.arange(m), None)],
+            "random": [],
+            "selected_on": "validation",
+            "clusters": torch.arange(n_val),
+        }
+    k = min(folds, m)
+    perm = torch.randperm(m, generator=torch.Generator().manual_seed(seed))
+    random: list[_Split] = []
+    for fold in range(k):
+        held = perm[fold::k].sort().values
+        mask = torch.ones(m, dtype=torch.bool)
+        mask[held] = False
+        random.append((mask.nonzero()[:, 0], held))
+    select: list[_Split] = []
+    clusters = torch.zeros(m, dtype=torch.long)
+    for j, held in enumerate(region_folds(th, k, seed)):
+        mask = torch.ones(m, dtype=torch.bool)
+        mask[held] = False
+        select.append((mask.nonzero()[:, 0], held))
+        clusters[held] = j
+    return {
+        "select": select,
+        "random": random,
+        "selected_on": f"{len(select)}-fold region CV",
+        "clusters": clusters,
+    }
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """One candidate: name, parameter count and how it is fitted."""
+
+    name: str
+    n_parameters: int
+    ridges: tuple[float, ...]
+    twists: str = "none"  # geometric family: the fit_chain set-up
+    compliance: bool | str = False
+    prior: str = ""  # TT family: "registration" or "best geometric"
+
+    @property
+    def tt(self) -> bool:
+        return bool(self.prior)
+
+
+def _candidate_specs(setup: _Setup, n_pts: int) -> list[_Spec]:
+    """The candidates of :data:`CANDIDATES`, in order (their parameter counts)."""
+    d = setup.d
+    n_frames = (6 if setup.fit_base else 0) + (6 if setup.form == "pose" else 3 * n_pts)
+    pri = sum(t == "prismatic" for t in setup.geometry.joint_types)
+    g = _this.GEOMETRIC_RIDGES
+    return [
+        _Spec("registration", n_frames, (0.0,)),
+        _Spec("joint offsets", n_frames + d, (0.0,), "offsets"),
+        _Spec("geometric", n_frames + 6 * d + pri, g, "full"),
+        _Spec("geometric + compliance", n_frames + 7 * d + pri, g, "full", True),
+        _Spec("geometric + compliance + tilt", n_frames + 8 * d + pri, g, "full", "tilt"),
+        _Spec("TT, nominal prior", 0, _this.TT_RIDGES, prior="registration"),
+        _Spec("TT residual", 0, _this.TT_RIDGES, prior="best geometric"),
+    ]
+
+
+def _planned_fits(cands: list[_Spec], run: _Run, refit: str) -> int:
+    per = len(run.select) * sum(len(c.ridges) for c in cands)
+    finals = (len(cands) if refit == "all" else 1) if run.cv else 0
+    return per + len(run.random) * len(cands) + finals
+
+
+def _skip(run: _Run, spec: _Spec, n_par: int, why: str) -> None:
+    run.results[spec.name] = CalibrationCandidate(
+        spec.name, n_par, math.nan, math.nan, math.nan, math.inf, 0.0, {}, why
+    )
+    run.notes.append(f"{spec.name}: skipped ({why})")
+    run.bar.skip(len(spec.ridges) * len(run.select) + len(run.random), f"{spec.name}: skipped")
+
+
+def _ridge_path(
+    run: _Run, spec: _Spec, fit_one: Any, splits: list[_Split]
+) -> tuple[float, _Score, list[Any]]:
+    """Walk ``spec.ridges`` from large to small (each split warm-started from its previous
+    fit), stopping after ``RIDGE_PATIENCE`` values without improvement; the best λ, its score
+    on ``splits`` and its per-split fits. ``fit_one(i, split, λ, previous) -> (fit, pred)``."""
+    best: tuple[float, _Score, list[Any]] | None = None
+    worse = 0
+    prev: list[Any] = [None] * len(splits)
+    for j, lam in enumerate(spec.ridges):
+        preds = []
+        for i, s in enumerate(splits):
+            prev[i], p = fit_one(i, s, lam, prev[i])
+            preds.append(p)
+            run.bar.step(f"{spec.name} λ={lam:.0e}")
+        sc = run.score(preds, splits)
+        if best is None or sc.score_mm < best[1].score_mm:
+            best, worse = (lam, sc, list(prev)), 0
+            continue
+        worse += 1
+        if worse >= RIDGE_PATIENCE:
+            left = len(spec.ridges) - 1 - j
+            run.bar.skip(left * len(splits), f"{spec.name}: ridge sweep stopped")
+            break
+    assert best is not None
+    return best
+
+
+def _one_pass(
+    run: _Run, spec: _Spec, fit_one: Any, lam: float, starts: list[Any]
+) -> tuple[_Score, list[Any]]:
+    """The random-row folds at the chosen λ (warm-started from the region folds' fits)."""
+    fits, preds = [], []
+    for i, s in enumerate(run.random):
+        f, p = fit_one(i, s, lam, starts[i % len(starts)])
+        fits.append(f)
+        preds.append(p)
+        run.bar.step(f"{spec.name} random-row CV")
+    return run.score(preds, run.random), fits
+
+
+def _geometric_fitter(run: _Run, spec: _Spec) -> Any:
+    g = run.setup.geometry
+
+    def fit_one(i: int, s: _Split, lam: float, prev: ChainFit | None) -> tuple[ChainFit, Tensor]:
+        rows = s[0]
+        if run.cv:
+            rows = _subsample(
+                rows, GEOMETRIC_SELECT_ROWS, torch.Generator().manual_seed(run.seed + i)
+            )
+        x0 = None if prev is None else prev.x
+        f = run.setup.geom(run.th[rows], run.y[rows], spec.twists, lam, spec.compliance, x0)
+        return f, chain_predict(g, f, run.held_theta(s))
+
+    return fit_one
+
+
+def _tt_prior(run: _Run, spec: _Spec) -> str | None:
+    """The candidate whose fold models a TT candidate starts from (``None``: none fitted)."""
+    if spec.prior == "registration":
+        return "registration"
+    geo = [n for n in ("geometric", "geometric + compliance") if n in run.scores]
+    return min(geo, key=lambda n: run.scores[n].score_mm) if geo else None
+
+
+def _prior_fits(run: _Run, name: str, splits: list[_Split], random: bool) -> list[ChainFit]:
+    store = run.random_fits if random else run.fold_fits
+    if name not in store:  # the registration, when it is not a candidate itself
+        store[name] = [
+            run.setup.geom(run.th[s[0]], run.y[s[0]], "none", 0.0, False, None) for s in splits
+        ]
+    return store[name]
+
+
+def _tt_fitter(run: _Run, base: list[ChainFit]) -> Any:
+    g = run.setup.geometry
+    priors = [chain_model(g, f) for f in base]
+
+    def fit_one(i: int, s: _Split, lam: float, prev: nn.Module | None) -> tuple[nn.Module, Tensor]:
+        rows = _subsample(s[0], TT_SELECT_ROWS, torch.Generator().manual_seed(run.seed + i))
+        mdl = _fit_tt(
+            priors[i], run.th[rows], run.y[rows], run.setup, lam, prev, TT_SELECT_ITERATIONS
+        )
+        return mdl, _model_predict(mdl, run.held_theta(s), run.setup, run.n_pts)
+
+    return fit_one
+
+
+def _fit_candidate(run: _Run, spec: _Spec) -> None:
+    """Fit and score one candidate on the selection splits (λ path) and the random folds."""
+    per_row = run.setup.out_rows(run.y)
+    min_fit_rows = min(int(s[0].numel()) for s in run.select + run.random)
+    n_frames = _candidate_specs(run.setup, run.n_pts)[0].n_parameters
+    n_par, prior = spec.n_parameters, None
+    if spec.tt:
+        prior = _tt_prior(run, spec)
+        if prior is None:
+            return _skip(run, spec, 0, "needs a fitted geometric candidate")
+        probe = chain_model(run.setup.geometry, _prior_fits(run, prior, run.select, False)[0])
+        tt0 = probe.model if isinstance(probe, CompliantModel) else probe
+        assert isinstance(tt0, TensorTrainKBMap)
+        n_par = tt0.num_parameters + (run.setup.d if isinstance(probe, CompliantModel) else 0)
+    need = n_par if spec.twists in ("none", "offsets") and not spec.tt else n_frames + int(spec.tt)
+    if min_fit_rows * per_row < need:
+        return _skip(
+            run, spec, n_par, f"{min_fit_rows} rows x {per_row} values < {need} parameters"
+        )
+    t0 = time.perf_counter()
+    if prior is None:
+        fitter, rfitter = _geometric_fitter(run, spec), _geometric_fitter(run, spec)
+    else:
+        fitter = _tt_fitter(run, _prior_fits(run, prior, run.select, False))
+        rfitter = _tt_fitter(run, _prior_fits(run, prior, run.random, True)) if run.cv else None
+    lam, sel, fits = _ridge_path(run, spec, fitter, run.select)
+    rand = sel
+    if run.cv:
+        rand, rfits = _one_pass(run, spec, rfitter, lam, fits)
+        run.random_scores[spec.name] = rand
+        if not spec.tt:
+            run.random_fits[spec.name] = rfits
+    if not spec.tt:
+        run.fold_fits[spec.name] = fits
+    if not run.cv:
+        run.val_models[spec.name] = fits[0] if spec.tt else chain_model(run.setup.geometry, fits[0])
+    hyper: dict[str, Any] = {"ridge": lam} if len(spec.ridges) > 1 else {}
+    if prior is not None:
+        hyper["prior"] = prior
+    run.hyper[spec.name] = hyper
+    run.scores[spec.name] = sel
+    run.results[spec.name] = _candidate(
+        spec.name, n_par, rand, sel if run.cv else None, time.perf_counter() - t0, hyper
+    )
+    return None
+
+
+def _choose(run: _Run) -> tuple[CalibrationCandidate, str]:
+    """The one-standard-error choice (:func:`.selection.one_standard_error`) on the
+    selection splits; a text saying what was chosen and why."""
+    fitted = [run.results[n] for n in CANDIDATES if n in run.scores]
+    if not fitted:
+        run.bar.close()
+        why = "; ".join(run.notes) if run.notes else "no candidate fitted"
+        raise ValueError(f"no candidate could be fitted: {why}")
+    ch = one_standard_error(
+        [run.scores[c.name].sq for c in fitted], [c.n_parameters for c in fitted], run.clusters
+    )
+    chosen, best = fitted[ch.chosen], fitted[ch.best]
+    sel = {c.name: run.scores[c.name].score_mm for c in fitted}
+    if ch.chosen == ch.best:
+        note = f"choice: {chosen.name!r}, the lowest {run.selected_on} score ({sel[chosen.name]:.3f} mm)"
+    else:
+        note = (
+            f"choice: {chosen.name!r} ({chosen.n_parameters} parameters, {run.selected_on} score "
+            f"{sel[chosen.name]:.3f} mm) is within one standard error of the lowest, "
+            f"{best.name!r} ({best.n_parameters} parameters, {sel[best.name]:.3f} mm): "
+            f"mean squared score difference {float(ch.differences[ch.chosen]) * 1e6:.3g} mm² "
+            f"≤ SE {float(ch.standard_errors[ch.chosen]) * 1e6:.3g} mm² (fewer parameters win)"
+        )
+    return chosen, note
+
+
+def _final_model(run: _Run, name: str, reg: ChainFit) -> tuple[nn.Module, ChainFit]:
+    """Candidate ``name`` refitted on all training rows (CV) or its validation fit; and the
+    geometric fit its frames come from (its own, or its TT prior's)."""
+    specs = {s.name: s for s in _candidate_specs(run.setup, run.n_pts)}
+    spec = specs[name]
+    h = run.hyper[name]
+    src = name if not spec.tt else h["prior"]
+    if not run.cv:
+        fits = run.fold_fits.get(src)
+        return run.val_models[name], (fits[0] if fits else reg)
+    if src in run.hyper:
+        s = specs[src]
+        fin = run.setup.geom(
+            run.th,
+            run.y,
+            s.twists,
+            run.hyper[src].get("ridge", 0.0),
+            s.compliance,
+            run.fold_fits[src][0].x,
+        )
+    else:
+        fin = run.setup.geom(run.th, run.y, "none", 0.0, False, None)
+    if spec.tt:
+        m = run.th.shape[0]
+        rows = _subsample(torch.arange(m), TT_FINAL_ROWS, torch.Generator().manual_seed(run.seed))
+        final = _fit_tt(
+            chain_model(run.setup.geometry, fin),
+            run.th[rows],
+            run.y[rows],
+            run.setup,
+            h["ridge"],
+            None,
+            200,
+        )
+    else:
+        final = chain_model(run.setup.geometry, fin)
+    run.bar.step(f"final fit: {name}")
+    return final, fin
+
+
+def _cap_notes(run: _Run) -> None:
+    """Notes on the row caps of the cross-validated fits."""
+    specs = {s.name: s for s in _candidate_specs(run.setup, run.n_pts)}
+    if (
+        run.cv
+        and any(int(s[0].numel()) > TT_SELECT_ROWS for s in run.select)
+        and any(specs[n].tt for n in run.scores)
+    ):
+        run.notes.append(
+            f"TT candidates were chosen on fits to at most {TT_SELECT_ROWS} rows per split "
+            f"(final fit: at most {TT_FINAL_ROWS})"
+        )
+    if run.cv and any(int(s[0].numel()) > GEOMETRIC_SELECT_ROWS for s in run.select):
+        run.notes.append(
+            f"geometric candidates were cross-validated on fits to at most "
+            f"{GEOMETRIC_SELECT_ROWS} rows per split (final fit: all rows)"
+        )
+
+
+def _error_bound(run: _Run, name: str) -> ErrorBound:
+    """The chosen candidate's bound from its held-out worst-point errors and their distances
+    to the rows each was fitted on: the region and the random-row folds (CV: extrapolation
+    and interpolation), or the validation rows."""
+    scale = joint_scale(run.th)
+    if run.val is not None:
+        dist = nearest_distance(run.val[0], run.th, scale)
+        return ErrorBound.fit(run.scores[name].worst, dist, run.th, scale)
+    errs, dists = [], []
+    for splits, sc in ((run.select, run.scores[name]), (run.random, run.random_scores[name])):
+        dist = torch.zeros(run.th.shape[0], dtype=F64)
+        for s in splits:
+            assert s[1] is not None
+            dist[s[1]] = nearest_distance(run.th[s[1]], run.th[s[0]], scale)
+        errs.append(sc.worst)
+        dists.append(dist)
+    return ErrorBound.fit(torch.cat(errs), torch.cat(dists), run.th, scale)
