@@ -411,6 +411,53 @@ def _eval_calibration(args: argparse.Namespace) -> int:
         print(
             f"{args.data}: {out['n']} samples, position RMSE {out['position_rmse_mm']:.3f} mm (max {out['position_max_mm']:.3f}){rot}"
         )
+        print(_bound_coverage_line(res))
+    return 0
+
+
+def _bound_coverage_line(res: dict[str, Any]) -> str:
+    """The error bound's coverage on new measurements (from :meth:`Calibration.errors`)."""
+    cov = res.get("bound_coverage", math.nan)
+    if not math.isfinite(cov):
+        return "error bound: not available in this calibration file"
+    med = float(res["bound_mm"].median())
+    return (
+        f"error bound (level {res['bound_level']:.2f}): holds for {cov:.1%} of the samples "
+        f"(median bound {med:.3f} mm)"
+    )
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    """``kbmap plan``: which candidate configurations to measure (I-optimal, greedy)."""
+    import csv
+
+    from .calibration import Calibration, plan_poses
+    from .data_files import read_joints
+
+    if not str(args.output).lower().endswith(".csv"):
+        raise ValueError(f"--output: expected a .csv file, got {args.output!r}")
+    robot, _ = load_robot(args.urdf, args.robot, args.end_link, args.root_link)
+    theta, cols = read_joints(
+        args.candidates,
+        n_joints=robot.n_joints,
+        joint_names=robot.joint_names,
+        joint_columns=args.joint_columns,
+    )
+    cal = Calibration.load(args.calibration) if args.calibration else None
+    measure = args.measure if args.measure is not None else (cal.form if cal else "pose")
+    rows = plan_poses(robot, theta, args.k, measure=measure, seed=args.seed, calibration=cal)
+    with open(args.output, "w", newline="", encoding="utf-8") as fh:
+        out = csv.writer(fh)
+        out.writerow(["row", *cols])  # the candidate row (0-based) and its joint values
+        for r in rows.tolist():
+            out.writerow([r, *(repr(float(v)) for v in theta[r].tolist())])
+    if args.json:
+        print(json.dumps({"rows": rows.tolist(), "measure": measure}, indent=2))
+    else:
+        print(
+            f"{len(rows)} of {theta.shape[0]} candidates to measure ({measure}): rows {rows.tolist()}"
+        )
+    _say(args, f"wrote {args.output}")
     return 0
 
 
@@ -845,6 +892,38 @@ def build_parser() -> argparse.ArgumentParser:
     )
     common(p)
     p.set_defaults(func=cmd_eval)
+
+    # ---- plan
+    p = sub.add_parser(
+        "plan",
+        help="choose which candidate configurations to measure for a calibration",
+        formatter_class=_Formatter,
+        description=_wrap(
+            "Greedy I-optimal choice of k rows of --candidates (reachable configurations, "
+            "also the region of interest): the measurements that most lower the mean "
+            "prediction variance of the geometric calibration model over the candidates. "
+            "With --calibration, the next measurements after the ones it was fitted on. "
+            "Writes the chosen rows (0-based) and their joint values as CSV."
+        ),
+    )
+    _add_robot_args(p, " (required)")
+    p.add_argument("--candidates", required=True, metavar="FILE", help="CSV/NPZ of configurations")
+    p.add_argument(
+        "--joint-columns",
+        metavar="A,B,...",
+        help="joint columns of --candidates (default: the robot's joint names, else q1..qd)",
+    )
+    p.add_argument("-k", type=_positive_int, required=True, metavar="N", help="rows to choose")
+    p.add_argument(
+        "--measure",
+        choices=("point", "points", "pose"),
+        default=None,
+        help="what will be measured (default: the calibration's form, else pose)",
+    )
+    p.add_argument("--calibration", metavar="cal.pt", help="continue from this calibration")
+    p.add_argument("-o", "--output", required=True, metavar="rows.csv", help="output CSV")
+    common(p)
+    p.set_defaults(func=cmd_plan)
 
     # ---- ik
     p = sub.add_parser(

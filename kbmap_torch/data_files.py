@@ -51,6 +51,7 @@ __all__ = [
     "default_target_columns",
     "parse_columns",
     "read_data",
+    "read_joints",
     "write_data",
 ]
 
@@ -436,6 +437,40 @@ def read_data(
         target_columns=tuple(tcols),
         path=where,
     )
+
+
+def read_joints(
+    path: str | os.PathLike[str],
+    *,
+    n_joints: int,
+    joint_names: Sequence[str] | None = None,
+    joint_columns: str | Sequence[str] | None = None,
+) -> tuple[Tensor, tuple[str, ...]]:
+    """Only the joint values ``(m, d)`` (float64) of a CSV or NPZ file, and the columns used
+    (chosen as in :func:`read_data`; e.g. candidate configurations to plan measurements on).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: as :func:`read_data`, for the joint columns.
+    """
+    columns, n_rows, access = _read_table(path)
+    where = str(access.path)
+    jcols = parse_columns(joint_columns)
+    if jcols is None:
+        jcols = default_joint_columns(columns, n_joints, joint_names)
+    missing = [c for c in jcols if c not in columns]
+    if missing:
+        raise ValueError(
+            f"{where}: joint column(s) {missing} not found; the file has columns {_show(columns)}"
+        )
+    if len(jcols) != n_joints:
+        raise ValueError(
+            f"{where}: {len(jcols)} joint columns, but the robot has {n_joints} joints"
+        )
+    if n_rows == 0:
+        raise ValueError(f"{where}: the file has a header but no data rows")
+    theta = np.stack([access.get(c) for c in jcols], axis=1)
+    return torch.from_numpy(theta), tuple(jcols)
 
 
 # --------------------------------------------------------------------------------- writing

@@ -7,10 +7,18 @@
   session)`` with the BL point (``(m, 3)``) and with the 4-marker body (``(m, 4, 3)``); the
   measurement form with the lower *validation* BL RMSE is the result; both are reported on the
   two confirmation sessions, beside upstream's quoted figures.
+* Region splits (train on one region, test on the rest: Franka joint 1 / joint 4 below
+  their median, a random half as control; TIAGo training <-> validation session): random-row
+  vs region CV per candidate, the choice and every candidate's held-out error, the error
+  bound's coverage and sharpness on the held-out rows.
+* Franka: deviation of the calibrated models from the nominal one, on the measured
+  configurations vs uniform in the joint limits, before / after region CV and identification.
+* Planning: I-optimal (:func:`plan_poses`) vs D-optimal vs random subsets of a synthetic pool,
+  each calibrated by ``calibrate()``, scored on disjoint rows.
 * A figure of the per-sample errors before (registration: nominal kinematics + fitted frames)
   and after calibration (the chosen model): Franka held-out CV errors, TIAGo confirmation errors.
 
-    python scripts/bench_calibration.py [--json PATH] [--plot PNG] [--quick]
+    python scripts/bench_calibration.py [--json PATH] [--plot PNG] [--quick] [--no-tiago-protocol]
 """
 
 from __future__ import annotations
@@ -131,7 +139,9 @@ def region_split(
     best = min(held, key=lambda n: held[n]["rmse_mm"])
     geo = held.get("geometric", {}).get("rmse_mm", math.nan)
     ch = held[cal.method]["rmse_mm"]
-    print(f"\n=== region split: {label} ({int(train.sum())} train / {int((~train).sum())} test rows)")
+    print(
+        f"\n=== region split: {label} ({int(train.sum())} train / {int((~train).sum())} test rows)"
+    )
     print(
         f"  {'candidate':30s} {'params':>6s} {'randCV':>8s} {'regionCV':>8s} {'held mm':>8s}"
         + (f" {'held deg':>8s}" if cal.form == "pose" else "")
@@ -178,7 +188,9 @@ def region_splits(methods: Any, quick: bool) -> list[dict[str, Any]]:
     out = []
     for j in (0,) if quick else (0, 3):
         train = th[:, j] < th[:, j].median()
-        out.append(region_split(f"Franka, joint {j + 1} below median", panda, th, y, train, methods))
+        out.append(
+            region_split(f"Franka, joint {j + 1} below median", panda, th, y, train, methods)
+        )
     if quick:
         return out
     g = torch.Generator().manual_seed(0)
@@ -197,9 +209,200 @@ def region_splits(methods: Any, quick: bool) -> list[dict[str, Any]]:
     th2 = torch.cat([a.theta, b.theta]).double()
     y2 = torch.cat([a.bl, b.bl]).double()
     first = torch.arange(th2.shape[0]) < a.theta.shape[0]
-    out.append(region_split("TIAGo BL, training -> validation session", robot, th2, y2, first, methods))
-    out.append(region_split("TIAGo BL, validation -> training session", robot, th2, y2, ~first, methods))
+    out.append(
+        region_split("TIAGo BL, training -> validation session", robot, th2, y2, first, methods)
+    )
+    out.append(
+        region_split("TIAGo BL, validation -> training session", robot, th2, y2, ~first, methods)
+    )
     return out
+
+
+#: λ that random-row CV chose on the full Franka set before region CV (the previous
+#: docs/benchmarks/bench_calibration.txt): the "before" models of the deviation table.
+BEFORE_RIDGES = {
+    "geometric": 1e-3,
+    "geometric + compliance": 3.16e-5,
+    "geometric + compliance + tilt": 1e-7,
+}
+GEOMETRIC_FAMILY = tuple(BEFORE_RIDGES)
+
+
+def _positions(model: Any, th: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return model(th.to(torch.float64))[..., :3].double()
+
+
+def deviation(quick: bool) -> dict[str, Any]:
+    """Franka: how far each calibrated model moves the predicted camera position from the
+    nominal kinematics (the registration), on the measured configurations and over uniform
+    configurations in the joint limits; before (λ of random-row CV, every direction free)
+    and after (λ of region CV, undetermined directions kept at nominal)."""
+    from kbmap_torch.calibration import chain_model, fit_chain
+    from kbmap_torch.calibration.compliance import GravityLever
+    from kbmap_torch.calibration.pipeline import _nominal_a, _reach, _start_frames
+    from kbmap_torch.tensor_train import chain_geometry
+
+    data = load_franka_fr3()
+    robot = load("panda")
+    th, y = data.theta.double(), data.camera_poses.double()
+    names = GEOMETRIC_FAMILY[:1] if quick else GEOMETRIC_FAMILY
+    cal = calibrate(robot, th, y, methods=("registration",) + names, refit="all")
+    lo, hi = (t.double() for t in robot.limits)
+    g = torch.Generator().manual_seed(1)
+    uni = lo + (hi - lo) * torch.rand(
+        500 if quick else 2000, th.shape[1], generator=g, dtype=torch.float64
+    )
+    geom = chain_geometry(robot)
+    a = _nominal_a(geom, th)
+    b0, t0 = _start_frames(a, y, "pose", True, None)
+    rl = _reach(a, t0, "pose")
+    reg = fit_chain(geom, th, y, "pose", base0=b0, tool0=t0, twists="none", rot_length=rl)
+    lever = GravityLever(geom, reg.tool[:3, 3])
+    kw = {"base0": reg.base, "tool0": reg.tool, "rot_length": rl, "iterations": 60}
+
+    def dev(model: Any, ref: Any, q: torch.Tensor) -> torch.Tensor:
+        return (_positions(model, q) - _positions(ref, q)).norm(dim=-1) * 1e3
+
+    print(
+        "\n=== Franka: predicted camera position minus the nominal model's (registration), mm: "
+        "on the 114 measured configurations vs uniform in the joint limits"
+    )
+    print(
+        f"  {'model':30s} {'':6s} {'ridge':>8s} {'meas med':>8s} {'meas max':>8s} {'unif med':>8s} {'unif p95':>8s} {'unif max':>8s}"
+    )
+    rows = []
+    by = {c.name: c for c in cal.candidates}
+    for name in names:
+        comp = {"geometric": False, "geometric + compliance": True}.get(name, "tilt")
+        before = fit_chain(geom, th, y, "pose", twists="full", lever=lever if comp else None,
+                           tilt=comp == "tilt", ridge=BEFORE_RIDGES[name], **kw)  # fmt: skip
+        for when, model, ref, lam in (
+            ("before", chain_model(geom, before), chain_model(geom, reg), BEFORE_RIDGES[name]),
+            ("after", cal.models[name], cal.models["registration"], by[name].hyper["ridge"]),
+        ):
+            dm, du = dev(model, ref, th), dev(model, ref, uni)
+            row = {
+                "model": name,
+                "when": when,
+                "ridge": lam,
+                "measured_median_mm": float(dm.median()),
+                "measured_max_mm": float(dm.max()),
+                "uniform_median_mm": float(du.median()),
+                "uniform_p95_mm": float(du.quantile(0.95)),
+                "uniform_max_mm": float(du.max()),
+            }
+            rows.append(row)
+            print(
+                f"  {name:30s} {when:6s} {lam:8.2g} {row['measured_median_mm']:8.2f} "
+                f"{row['measured_max_mm']:8.2f} {row['uniform_median_mm']:8.2f} "
+                f"{row['uniform_p95_mm']:8.2f} {row['uniform_max_mm']:8.2f}"
+            )
+    if cal.identification is not None:
+        idn = cal.identification
+        print(
+            f"  chosen {cal.method!r}: {idn.n_determined} of {idn.n_directions} directions "
+            f"determined; least determined: {'; '.join(idn.worst)}"
+        )
+    return {"rows": rows, "chosen": cal.method}
+
+
+PLAN_METHODS = ("joint offsets", "geometric")
+
+
+def _synthetic_panda(m: int, gen: torch.Generator) -> tuple[Any, Any]:
+    """``(theta (m, 7), truth)``: uniform configurations of the shipped Panda URDF and a
+    function giving their camera-like poses on a perturbed copy (1 mm / 1 mrad per joint
+    origin, unknown measurement frame and tool)."""
+    from kbmap_torch import so3
+    from kbmap_torch.calibration import make_rigid
+    from kbmap_torch.tensor_train import chain_geometry
+
+    robot = load("panda")
+    geom = chain_geometry(robot)
+    d = geom.n_joints
+    tw = 1e-3 * torch.randn(d, 6, generator=gen, dtype=torch.float64)
+    origins = geom.origins @ make_rigid(so3.exp(tw[:, :3]), tw[:, 3:])
+    lo, hi = (t.double() for t in robot.limits)
+    th = lo + (hi - lo) * torch.rand(m, d, generator=gen, dtype=torch.float64)
+    y_frame = make_rigid(
+        so3.exp(torch.tensor([0.2, -0.4, 0.3]).double()), torch.tensor([0.8, 0.1, -0.2]).double()
+    )
+    tool = make_rigid(
+        so3.exp(torch.tensor([0.0, 1.2, 0.0]).double()), torch.tensor([0.03, 0.0, 0.08]).double()
+    )
+
+    def truth(q: torch.Tensor, noise: bool, g: torch.Generator) -> torch.Tensor:
+        t = torch.eye(4, dtype=torch.float64).expand(q.shape[0], 4, 4)
+        zero = torch.zeros(q.shape[0], 3, dtype=torch.float64)
+        for k in range(d):
+            t = t @ origins[k] @ make_rigid(so3.exp(geom.axes[k].double() * q[:, k : k + 1]), zero)
+        out = y_frame @ t @ geom.end @ tool
+        if noise:  # 0.1 mm / 0.1 mrad
+            e = 1e-4 * torch.randn(q.shape[0], 6, generator=g, dtype=torch.float64)
+            out = out @ make_rigid(so3.exp(e[:, :3]), e[:, 3:])
+        return out
+
+    return robot, (th, truth)
+
+
+def planning(quick: bool) -> dict[str, Any]:
+    """Planned (I-optimal) vs D-optimal vs random subsets of a candidate pool, each calibrated
+    by ``calibrate()`` and scored on disjoint uniform configurations (position RMSE, mm)."""
+    from kbmap_torch.calibration import plan_poses
+
+    gen = torch.Generator().manual_seed(7)
+    n_pool, n_test = (300, 200) if quick else (2000, 500)
+    robot, (th, truth) = _synthetic_panda(n_pool + n_test, gen)
+    pool, test = th[:n_pool], th[n_pool:]
+    meas = truth(pool, True, gen)
+    test_y = truth(test, True, gen)
+    methods = QUICK_METHODS if quick else PLAN_METHODS
+    ks = (12,) if quick else (12, 20, 30)
+    n_random = 2 if quick else 10
+
+    def score(idx: torch.Tensor) -> float:
+        cal = calibrate(robot, pool[idx], meas[idx], methods=methods)
+        return float(cal.errors(test, test_y)["position_rmse_mm"])
+
+    print(
+        f"\n=== planning: synthetic Panda (1 mm / 1 mrad origin errors, 0.1 mm / 0.1 mrad noise), "
+        f"pool {n_pool}, test {n_test} disjoint rows, calibrate(methods={list(methods)}); "
+        f"position RMSE on the test rows, mm"
+    )
+    print(
+        f"  {'k':>3s} {'I-opt':>7s} {'D-opt':>7s} {'random med (min-max)':>22s} {'random 1.5k med':>16s}"
+    )
+    rows = []
+    for k in ks:
+        t0 = time.perf_counter()
+        i_opt = score(plan_poses(robot, pool, k, measure="pose"))
+        t_plan = time.perf_counter() - t0
+        d_opt = score(plan_poses(robot, pool, k, measure="pose", criterion="D"))
+        rnd, rnd15 = [], []
+        for r in range(n_random):
+            g = torch.Generator().manual_seed(100 + r)
+            perm = torch.randperm(n_pool, generator=g)
+            rnd.append(score(perm[:k]))
+            rnd15.append(score(perm[: round(1.5 * k)]))
+        med = float(torch.tensor(rnd).quantile(0.5))
+        med15 = float(torch.tensor(rnd15).quantile(0.5))
+        print(
+            f"  {k:3d} {i_opt:7.3f} {d_opt:7.3f} {med:9.3f} ({min(rnd):.3f}-{max(rnd):.3f}) {med15:16.3f}"
+        )
+        rows.append(
+            {
+                "k": k,
+                "i_optimal_mm": i_opt,
+                "d_optimal_mm": d_opt,
+                "random_mm": rnd,
+                "random_median_mm": med,
+                "random_1_5k_mm": rnd15,
+                "random_1_5k_median_mm": med15,
+                "plan_and_calibrate_s": t_plan,
+            }
+        )
+    return {"pool": n_pool, "test": n_test, "methods": list(methods), "rows": rows}
 
 
 def tiago(methods: Any) -> dict[str, Any] | None:
@@ -229,6 +432,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--quick", action="store_true", help=f"only the candidates {QUICK_METHODS} (seconds)"
     )
+    parser.add_argument(
+        "--no-tiago-protocol",
+        action="store_true",
+        help="skip the TIAGo protocol (it reports on the confirmation sessions)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     methods: Any = QUICK_METHODS if args.quick else "auto"
@@ -252,7 +460,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "quick": args.quick,
         }
     }
-    ti = tiago(methods)
+    out["region_splits"] = region_splits(methods, args.quick)
+    out["deviation"] = deviation(args.quick)
+    out["planning"] = planning(args.quick)
+    ti = None if args.no_tiago_protocol else tiago(methods)
     if ti is not None:
         best = ti["runs"][ti["best"]]
         conf = best.rows["chosen (ours)"]["confirmation"]

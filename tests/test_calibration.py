@@ -434,7 +434,7 @@ def test_same_seed_same_result_and_cross_validation() -> None:
     kw: dict = {"methods": ("registration", "joint offsets"), "folds": 4}
     a, b = calibrate(tr.robot, th, y, seed=3, **kw), calibrate(tr.robot, th, y, seed=3, **kw)
     c = calibrate(tr.robot, th, y, seed=4, **kw)
-    assert a.selected_on == "4-fold CV" and a.method == "joint offsets"
+    assert a.selected_on == "4-fold region CV" and a.method == "joint offsets"
     # the same up to round-off (CPU reductions may depend on memory alignment)
     assert [x.position_rmse_mm for x in a.candidates] == pytest.approx(
         [x.position_rmse_mm for x in b.candidates], rel=1e-9
@@ -661,7 +661,7 @@ def test_progress_reaches_its_total_when_a_ridge_sweep_stops_early(
     monkeypatch.setitem(sys.modules, "tqdm.auto", None)  # the plain-lines fallback
     tr = Truth(5)
     th = tr.theta(60)
-    y = tr.measure(th, "point", 2e-3)  # noisy: the geometric ridge sweep stops early
+    y = tr.measure(th, "point", 5e-3)  # noisy: the geometric ridge sweep stops early
     calibrate(tr.robot, th, y, methods=("registration", "geometric"), folds=2, progress=True)
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("calibrate:")]
     counts = [tuple(map(int, re.match(r"calibrate: (\d+)/(\d+)", ln).groups())) for ln in lines]

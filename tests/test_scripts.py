@@ -44,7 +44,9 @@ def test_bench_exactness_quick(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_bench_calibration_quick(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    res = load_script("bench_calibration").main(["--quick", "--json", str(tmp_path / "c.json")])
+    # the TIAGo protocol (reported on its confirmation sessions) is covered by test_tiago.py
+    argv = ["--quick", "--no-tiago-protocol", "--json", str(tmp_path / "c.json")]
+    res = load_script("bench_calibration").main(argv)
     out = capsys.readouterr().out
     assert "Franka FR3" in out and "registration" in out
     names = [c["name"] for c in res["franka"]["candidates"]]
@@ -52,3 +54,10 @@ def test_bench_calibration_quick(capsys: pytest.CaptureFixture[str], tmp_path: P
     reg, off = res["franka"]["candidates"]
     assert off["position_rmse_mm"] < reg["position_rmse_mm"]
     assert (tmp_path / "c.json").exists()
+    # what the benchmark measured is printed: region splits, bound, deviation, planning
+    for text in ("region split", "error bound (0.95): coverage", "uniform", "=== planning"):
+        assert text in out, text
+    split = res["region_splits"][0]
+    assert 0.0 <= split["bound"]["coverage"] <= 1.0 and split["chosen"] in split["held_out"]
+    row = res["planning"]["rows"][0]
+    assert row["k"] == 12 and math.isfinite(row["i_optimal_mm"])

@@ -10,6 +10,11 @@ One idea per module, lowest first:
   prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
   validation data or by cross-validation) and its :class:`Calibration` result;
+* :mod:`~kbmap_torch.calibration.selection`: region folds (blocks of nearby configurations)
+  and the one-standard-error choice;
+* :mod:`~kbmap_torch.calibration.uncertainty`: the error bound per query, calibrated on
+  held-out residuals;
+* :mod:`~kbmap_torch.calibration.planning`: :func:`plan_poses`, which poses to measure;
 * :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI).
 """
 
@@ -32,6 +37,7 @@ from .frames import with_base_transform as with_base_transform
 from .frames import with_tool_offset as with_tool_offset
 from .geometric import ChainFit as ChainFit
 from .geometric import CompliantChain as CompliantChain
+from .geometric import Identification as Identification
 from .geometric import chain_model as chain_model
 from .geometric import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
@@ -40,6 +46,14 @@ from .pipeline import Calibration as Calibration
 from .pipeline import CalibrationCandidate as CalibrationCandidate
 from .pipeline import calibrate as calibrate
 from .pipeline import measurement_errors as measurement_errors
+from .planning import identification_jacobian as identification_jacobian
+from .planning import plan_poses as plan_poses
+from .selection import OneSEChoice as OneSEChoice
+from .selection import joint_scale as joint_scale
+from .selection import nearest_distance as nearest_distance
+from .selection import one_standard_error as one_standard_error
+from .selection import region_folds as region_folds
+from .uncertainty import ErrorBound as ErrorBound
 
 __all__ = [
     "CANDIDATES",
@@ -48,7 +62,10 @@ __all__ = [
     "ChainFit",
     "CompliantChain",
     "CompliantModel",
+    "ErrorBound",
     "GravityLever",
+    "Identification",
+    "OneSEChoice",
     "calibrate",
     "chain_model",
     "chain_predict",
@@ -61,9 +78,15 @@ __all__ = [
     "fit_chain",
     "fit_tool_offset",
     "hand_eye",
+    "identification_jacobian",
     "invert_rigid",
+    "joint_scale",
     "make_rigid",
     "measurement_errors",
+    "nearest_distance",
+    "one_standard_error",
+    "plan_poses",
+    "region_folds",
     "register_points",
     "with_base_transform",
     "with_tool_offset",

@@ -109,11 +109,12 @@ class Identification:
         n_directions: penalised parameters (twists, prismatic scales, compliances, tilts).
         n_determined: directions estimated from the data; the other ``n_directions -
             n_determined`` stay at the prior (0: the nominal value).
-        noise_m: the estimated noise ``σ̂`` (m) of one residual component.
-        threshold: ``κ = sqrt(2 ln n_directions)``: a direction is determined when the data's
-            projection on it exceeds ``κ σ̂``.
-        singular_values: ``(n_directions,)`` of the identification Jacobian (frames projected
-            out), descending (m per unit parameter, over all residual components).
+        noise_m: the estimated noise ``σ̂`` (m) of one position component (the rotation
+            components of poses are whitened by their own).
+        threshold: ``κ = sqrt(2 ln n_directions)``: a direction is determined when the
+            whitened data's projection on it exceeds ``κ``.
+        singular_values: ``(n_directions,)`` of the whitened identification Jacobian (frames
+            projected out), descending (per unit parameter: rad or m).
         worst: the least-determined combinations, weakest first, each a text such as
             ``"0.71 joint 6 origin z - 0.70 joint 7 origin z"`` (largest components).
     """
@@ -534,12 +535,13 @@ def _combination(v: Tensor, names: list[str], top: int = 3) -> str:
 def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Identification]:
     r"""The directions of the penalised parameters that the data determine, at the fit ``x``.
 
-    Whitened residuals ``r`` and Jacobian ``J`` (the per-sample weights folded in); the frame
-    columns are projected out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``); the noise
-    ``σ̂² = ||r(x)||² / (N - P)``. Direction ``v_i`` is determined when the data's projection
-    on it at the prior (penalised parameters 0, frames as fitted), ``|u_iᵀ r_0⊥|``, exceeds
-    ``κ σ̂`` with ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction carrying
-    noise only passes it with probability ``→ 0``), else it stays at the prior.
+    Residuals ``r`` and Jacobian ``J`` whitened by the noise estimated from the residuals at
+    ``x`` (:func:`_whitening`: unit variance per component); the frame columns are projected
+    out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``). Direction ``v_i`` is determined when
+    the data's projection on it at the prior (penalised parameters 0, frames as fitted),
+    ``|u_iᵀ r_0⊥|``, exceeds ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction
+    that carries noise only passes it with probability ``2 (1 - Φ(κ)) → 0``), else it stays
+    at the prior: a truncated SVD whose cut follows the noise, not a fixed condition number.
 
     Returns:
         ``basis (P, r)``: orthonormal columns spanning the frames and the determined
@@ -549,9 +551,8 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
     r, jac = prob.residual_and_jacobian(x)
     assert jac is not None
     n_body = r.numel() - n_pen
-    m = prob.th.shape[0]
-    c = math.sqrt(m * (prob.y.shape[1] if prob.form == "points" else 1))
-    r_u, j_u = r[:n_body] * c, jac[:n_body] * c
+    w, noise = _whitening(prob, r[:n_body], n_body)
+    j_u = jac[:n_body] * w[:, None]
     free = torch.ones(prob.n, dtype=torch.bool)
     free[prob.pen_idx] = False
     q_f = torch.linalg.qr(j_u[:, free]).Q if bool(free.any()) else j_u[:, :0]
@@ -560,12 +561,11 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
     u, sv, vh = torch.linalg.svd(j_p, full_matrices=False)
     x0 = x.clone()
     x0[prob.pen_idx] = 0.0
-    r0 = prob.residual(x0)[:n_body] * c
+    r0 = prob.residual(x0)[:n_body] * w
     z = u.T @ (r0 - q_f @ (q_f.T @ r0))
-    noise = float(r_u.pow(2).sum() / max(n_body - prob.n, 1)) ** 0.5
     kappa = math.sqrt(2.0 * math.log(max(n_pen, 2)))
     tiny = float(sv.max()) * sv.numel() * torch.finfo(F64).eps if sv.numel() else 0.0
-    keep = (z.abs() > kappa * noise) & (sv > tiny)
+    keep = (z.abs() > kappa) & (sv > tiny)
     names = _parameter_names(prob)
     pen_names = [names[i] for i in prob.pen_idx.tolist()]
     order = sv.argsort().tolist()  # weakest first
@@ -575,6 +575,31 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
     basis[prob.pen_idx, int(free.sum()) :] = vh[keep].T
     ident = Identification(n_pen, int(keep.sum()), noise, kappa, sv, worst)
     return basis, ident
+
+
+def _whitening(prob: _Problem, body: Tensor, n_body: int) -> tuple[Tensor, float]:
+    """Per residual component ``1 / σ̂_g`` (``(n_body,)``) and the position ``σ̂`` (m).
+
+    Groups ``g``: the position components, and for poses the (``ℓ / √2``-weighted) rotation
+    components, each with its own noise ``σ̂_g² = Σ_g r² / (N_g (1 - P / N))`` (the degrees
+    of freedom shared in proportion), so that whitened components have unit variance.
+    """
+    m = prob.th.shape[0]
+    n_rows = prob.y.shape[1] if prob.form == "points" else 1
+    r_u = body * math.sqrt(m * n_rows)  # the per-sample weights' normalisation undone
+    q = n_body // (3 * m)
+    col = torch.arange(n_body) % q
+    position = col == 3 if prob.form == "pose" else torch.ones(n_body, dtype=torch.bool)
+    share = max(1.0 - prob.n / n_body, 1.0 / n_body)
+    w = torch.empty(n_body, dtype=F64)
+    noise = 0.0
+    for g in (position, ~position):
+        if not bool(g.any()):
+            continue
+        sigma = max(float(r_u[g].pow(2).sum() / (int(g.sum()) * share)) ** 0.5, 1e-300)
+        w[g] = math.sqrt(m * n_rows) / sigma
+        noise = sigma if g is position else noise
+    return w, noise
 
 
 def _fit_in_subspace(prob: _Problem, x: Tensor, basis: Tensor, iterations: int) -> Tensor:

@@ -120,6 +120,8 @@ _OUTLIER_FACTOR = 6.0
 _OUTLIER_FLOOR_M = 1e-3
 _SCREEN_RIDGE = 1e-4  # the geometric model of the second outlier screen
 _FORMAT = "kbmap_torch.calibration/1"
+BOUND_LEVEL = 0.95
+"""The level of the error bound :meth:`Calibration.errors` reports the coverage of."""
 _this = sys.modules[__name__]  # grids read at call time (benchmarks may widen them)
 
 
@@ -290,7 +292,9 @@ class Calibration:
         Returns:
             ``{"n", "position_rmse_mm", "position_max_mm", "position_mm" (m,) per-sample
             (RMS over the points), "rotation_mean_deg", "rotation_max_deg", "rotation_deg"
-            (m,) (NaN unless poses)}``.
+            (m,) (NaN unless poses), "bound_level"`` (:data:`BOUND_LEVEL`), ``"bound_mm"
+            (m,)`` (:meth:`error_bound` at that level), ``"bound_coverage"`` (the share of
+            samples whose worst-point position error is within it; NaN without a bound)}``.
         """
         return measurement_errors(self, theta, measured)
 
@@ -669,8 +673,12 @@ def measurement_errors(cal: Calibration, theta: Any, measured: Any) -> dict[str,
     pred = cal.predict(th).to(F64).cpu()
     if cal.form == "point":
         pred = pred[:, None]
-    pe, rot = _errors_raw(pred, y, "pose" if cal.form == "pose" else "points")
+    pe, rot, worst = _row_errors(pred, y, "pose" if cal.form == "pose" else "points")
     pos_mm = pe.sqrt() * 1000.0
+    bound = torch.full_like(pos_mm, math.nan)
+    if cal.bound is not None:
+        bound = cal.bound(th, BOUND_LEVEL) * 1000.0
+    cover = float((worst * 1000.0 <= bound).to(F64).mean()) if cal.bound is not None else math.nan
     rot_deg = torch.full_like(pos_mm, math.nan) if rot is None else torch.rad2deg(rot)
     return {
         "n": int(th.shape[0]),
@@ -680,6 +688,9 @@ def measurement_errors(cal: Calibration, theta: Any, measured: Any) -> dict[str,
         "rotation_mean_deg": float(rot_deg.mean()) if rot is not None else math.nan,
         "rotation_max_deg": float(rot_deg.max()) if rot is not None else math.nan,
         "rotation_deg": rot_deg,
+        "bound_level": BOUND_LEVEL,
+        "bound_mm": bound,
+        "bound_coverage": cover,
     }
 
 

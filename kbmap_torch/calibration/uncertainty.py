@@ -12,6 +12,9 @@ with the distance from the measured configurations, the way those residuals grew
    :func:`~kbmap_torch.calibration.selection.nearest_distance`);
 2. the error scale ``s(δ)² = a + b δ²`` (``a, b ≥ 0``) by least squares of ``e_j²`` on
    ``[1, δ_j²]`` (the mean squared error as it grows with the distance);
+   With cross-validation the caller passes the residuals of both the region and the
+   random-row folds: the first at extrapolation distances, the second at interpolation ones,
+   so both ends of ``s(δ)`` are measured (each training row appears once in each);
 3. the bound at level ``L``: ``q_L · s(δ(θ))``, where ``q_L`` is the ``⌈(n + 1) L⌉``-th
    smallest of the ratios ``e_j / s(δ_j)`` (the split-conformal quantile: for a query
    exchangeable with the held-out rows the bound holds with probability ``≥ L``; ``inf`` when
@@ -94,6 +97,7 @@ class ErrorBound:
         return q * (self.a + self.b * d2).sqrt()
 
     def state(self) -> dict[str, Any]:
+        """Plain data (tensors, floats) for :meth:`from_state` (calibration files)."""
         return {
             "reference": self.reference.cpu(),
             "scale": self.scale.cpu(),
@@ -104,6 +108,7 @@ class ErrorBound:
 
     @classmethod
     def from_state(cls, st: dict[str, Any]) -> ErrorBound:
+        """The inverse of :meth:`state`."""
         return cls(st["reference"], st["scale"], float(st["a"]), float(st["b"]), st["ratios"])
 
 
