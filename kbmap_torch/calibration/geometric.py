@@ -533,36 +533,38 @@ def _combination(v: Tensor, names: list[str], top: int = 3) -> str:
 
 
 def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Identification]:
-    r"""The directions of the penalised parameters that the data determine, at the fit ``x``.
+    r"""The directions of the penalised parameters that the data determine, linearised at the
+    prior: ``x`` with its penalised entries set to 0 (nominal), its frames kept.
 
-    Residuals ``r`` and Jacobian ``J`` whitened by the noise estimated from the residuals at
-    ``x`` (:func:`_whitening`: unit variance per component); the frame columns are projected
-    out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``). Direction ``v_i`` is determined when
-    the data's projection on it at the prior (penalised parameters 0, frames as fitted),
-    ``|u_iᵀ r_0⊥|``, exceeds ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction
-    that carries noise only passes it with probability ``2 (1 - Φ(κ)) → 0``), else it stays
-    at the prior: a truncated SVD whose cut follows the noise, not a fixed condition number.
+    There ``r_0`` and ``J`` are whitened by the noise of the linearised full fit,
+    ``r_lin = (I - P_J) r_0`` (:func:`_whitening`: unit variance per component group); the
+    frame columns are projected out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``).
+    Direction ``v_i`` is determined when the data's projection on it, ``|u_iᵀ r_0⊥|``, exceeds
+    ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction that carries noise only
+    passes it with probability ``2 (1 - Φ(κ)) → 0``), else it stays at the prior: a truncated
+    SVD whose cut follows the noise, not a fixed condition number. It does not depend on λ.
 
     Returns:
         ``basis (P, r)``: orthonormal columns spanning the frames and the determined
         directions; and the :class:`Identification`.
     """
     n_pen = int(prob.pen_idx.numel())
-    r, jac = prob.residual_and_jacobian(x)
+    x0 = x.clone()
+    x0[prob.pen_idx] = 0.0
+    r, jac = prob.residual_and_jacobian(x0)
     assert jac is not None
     n_body = r.numel() - n_pen
-    w, noise = _whitening(prob, r[:n_body], n_body)
-    j_u = jac[:n_body] * w[:, None]
+    r0, j0 = r[:n_body], jac[:n_body]
+    q_all = torch.linalg.qr(j0).Q
+    w, noise = _whitening(prob, r0 - q_all @ (q_all.T @ r0), n_body)
+    j_u, r_u = j0 * w[:, None], r0 * w
     free = torch.ones(prob.n, dtype=torch.bool)
     free[prob.pen_idx] = False
     q_f = torch.linalg.qr(j_u[:, free]).Q if bool(free.any()) else j_u[:, :0]
     j_p = j_u[:, prob.pen_idx]
     j_p = j_p - q_f @ (q_f.T @ j_p)
     u, sv, vh = torch.linalg.svd(j_p, full_matrices=False)
-    x0 = x.clone()
-    x0[prob.pen_idx] = 0.0
-    r0 = prob.residual(x0)[:n_body] * w
-    z = u.T @ (r0 - q_f @ (q_f.T @ r0))
+    z = u.T @ (r_u - q_f @ (q_f.T @ r_u))
     kappa = math.sqrt(2.0 * math.log(max(n_pen, 2)))
     tiny = float(sv.max()) * sv.numel() * torch.finfo(F64).eps if sv.numel() else 0.0
     keep = (z.abs() > kappa) & (sv > tiny)
@@ -578,7 +580,8 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
 
 
 def _whitening(prob: _Problem, body: Tensor, n_body: int) -> tuple[Tensor, float]:
-    """Per residual component ``1 / σ̂_g`` (``(n_body,)``) and the position ``σ̂`` (m).
+    """Per residual component ``1 / σ̂_g`` (``(n_body,)``) and the position ``σ̂`` (m), from
+    the residuals ``body`` of a fit of all ``P`` parameters.
 
     Groups ``g``: the position components, and for poses the (``ℓ / √2``-weighted) rotation
     components, each with its own noise ``σ̂_g² = Σ_g r² / (N_g (1 - P / N))`` (the degrees
@@ -654,8 +657,9 @@ def fit_chain(
             :mod:`~kbmap_torch.calibration.compliance`), ridge λ like the compliances.
         identify: keep the combinations of the penalised parameters that the data do not
             determine at the prior (0: nominal; see :func:`_identify`: a truncated SVD of the
-            identification Jacobian, threshold from the estimated noise) and refit in the
-            determined ones; the result's ``identification`` reports them.
+            identification Jacobian at the prior, threshold from the estimated noise) and fit
+            only the determined ones (and the frames); the result's ``identification``
+            reports them. One more Jacobian, an SVD, then the fit in the subspace.
     """
     if twists not in TWISTS:
         raise ValueError(f"twists must be one of {TWISTS}, got {twists!r}")
@@ -681,14 +685,14 @@ def fit_chain(
     start = torch.zeros(prob.n, dtype=F64) if x0 is None else x0.to(F64).clone()
     if start.shape != (prob.n,):
         raise ValueError(f"x0: expected shape ({prob.n},), got {tuple(start.shape)}")
-    x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
     ident: Identification | None = None
     if identify and prob.pen_idx.numel():
-        basis, ident = _identify(prob, x)
-        if ident.n_determined < ident.n_directions:
-            x = _fit_in_subspace(prob, x, basis, iterations)
-            r = prob.residual(x)
-            cost = float(r @ r)
+        basis, ident = _identify(prob, start)
+        x = _fit_in_subspace(prob, start, basis, iterations)
+        r = prob.residual(x)
+        cost = float(r @ r)
+    else:
+        x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
     with torch.no_grad():
         origins, sc, tw, comp, base, tool = prob.unpack(x)
     return ChainFit(
