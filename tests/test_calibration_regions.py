@@ -340,3 +340,22 @@ def test_cli_plan_writes_the_chosen_rows(tmp_path, capsys) -> None:
         == 1
     )
     capsys.readouterr()
+
+
+def test_evaluation_splits_hold_out_each_row_once_per_kind() -> None:
+    from kbmap_torch.calibration.pipeline import _evaluation_splits
+
+    th = torch.randn(30, 4, generator=gen(14), dtype=F64)
+    sp = _evaluation_splits(th, None, 5, 0)
+    for kind in ("select", "random"):
+        held = torch.cat([s[1] for s in sp[kind]]).sort().values
+        assert torch.equal(held, torch.arange(30)), kind
+        for fit, out in sp[kind]:  # fit rows are the complement of the held-out ones
+            assert torch.equal(torch.cat([fit, out]).sort().values, torch.arange(30))
+    for j, (_, out) in enumerate(sp["select"]):
+        assert bool((sp["clusters"][out] == j).all())
+    assert sp["selected_on"] == f"{len(sp['select'])}-fold region CV"
+    val = (th[:7], torch.zeros(7, 1, 3, dtype=F64))
+    sv = _evaluation_splits(th, val, 5, 0)
+    assert sv["random"] == [] and sv["selected_on"] == "validation"
+    assert torch.equal(sv["clusters"], torch.arange(7)) and sv["select"][0][1] is None

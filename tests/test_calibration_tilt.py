@@ -223,9 +223,12 @@ def test_calibrate_chooses_the_tilt_model_and_recovers_held_out_poses(tmp_path) 
     assert scores[methods[1]] < 0.5 * scores[methods[0]]
     err = cal.errors(th_test, tr.measure(th_test))
     assert err["position_rmse_mm"] < 0.2 and err["rotation_mean_deg"] < 0.01
-    # same seed, same result; save / load round trip
+    # same seed, same result up to round-off (BLAS kernels may depend on memory alignment):
+    # two Levenberg-Marquardt runs that differ in round-off stop within the step tolerance
+    # 1e-12 (1 + |x|) of each other (|x| < 1 here), which moves a prediction by at most the
+    # reach (< 2 m) times that: 4e-12 m, rounded up to 1e-11
     again = calibrate(tr.robot, th, y, **kw)
-    assert torch.allclose(again.predict(th_test), cal.predict(th_test), rtol=0, atol=1e-12)
+    assert torch.allclose(again.predict(th_test), cal.predict(th_test), rtol=0, atol=1e-11)
     path = tmp_path / "tilt.pt"
     cal.save(path)
     back = Calibration.load(path)

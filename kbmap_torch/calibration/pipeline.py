@@ -273,8 +273,8 @@ class Calibration:
         self.n_samples = int(n_samples)
         #: Plain data the caller attaches (the CLI: robot source, data columns); saved.
         self.metadata: dict[str, Any] = dict(metadata or {})
-        #: Every fitted candidate's model (with a validation set; with cross-validation
-        #: only the chosen one is refitted on all rows). Not saved.
+        #: Every fitted candidate's model (with a validation set, or ``calibrate(refit="all")``;
+        #: else with cross-validation only the chosen one is refitted on all rows). Not saved.
         self.models: dict[str, nn.Module] = {}
 
     # ------------------------------------------------------------------ prediction
