@@ -168,6 +168,11 @@ def test_error_bound_quantile_rank_growth_and_state() -> None:
     assert float(b(far)[0]) > float(b(near)[0])  # grows away from the measured configurations
     again = ErrorBound.from_state(b.state())
     torch.testing.assert_close(again(far), b(far), rtol=0, atol=0)
+    # the floor: no held-out row sits at distance 0; a measured configuration's new
+    # measurement is at least as wrong as the model is on its own training rows
+    hi = ErrorBound.fit(err, dist, ref, joint_scale(ref), floor=1e-4)
+    assert hi.a == 1e-4 and hi.b >= 0.0
+    assert float(hi(ref[:1])[0]) == pytest.approx(hi.quantile(0.95) * 1e-2, rel=1e-14)
     with pytest.raises(ValueError, match="level"):
         b.quantile(1.0)
     with pytest.raises(ValueError, match="equal shapes"):

@@ -1171,7 +1171,7 @@ def _calibrate(
         rot_length=rot_length,
         notes=run.notes + [choice_note, f"time: {time.perf_counter() - t_start:.1f} s"],
         n_samples=m_all,
-        bound=_error_bound(run, chosen.name),
+        bound=_error_bound(run, chosen.name, final),
         identification=src_fit.identification,
     )
     cal.models = {n: (cal.model if n == chosen.name else to_out(mm)) for n, mm in models.items()}
@@ -1559,14 +1559,17 @@ def _cap_notes(run: _Run) -> None:
         )
 
 
-def _error_bound(run: _Run, name: str) -> ErrorBound:
+def _error_bound(run: _Run, name: str, final: nn.Module) -> ErrorBound:
     """The chosen candidate's bound from its held-out worst-point errors and their distances
     to the rows each was fitted on: the region and the random-row folds (CV: extrapolation
-    and interpolation), or the validation rows."""
+    and interpolation), or the validation rows; floored by the final model's mean squared
+    worst-point error on the training rows."""
     scale = joint_scale(run.th)
+    fitted = _model_predict(final, run.th, run.setup, run.n_pts)
+    floor = float(_row_errors(fitted, run.y, run.setup.form)[2].pow(2).mean())
     if run.val is not None:
         dist = nearest_distance(run.val[0], run.th, scale)
-        return ErrorBound.fit(run.scores[name].worst, dist, run.th, scale)
+        return ErrorBound.fit(run.scores[name].worst, dist, run.th, scale, floor)
     errs, dists = [], []
     for splits, sc in ((run.select, run.scores[name]), (run.random, run.random_scores[name])):
         dist = torch.zeros(run.th.shape[0], dtype=F64)
@@ -1575,4 +1578,4 @@ def _error_bound(run: _Run, name: str) -> ErrorBound:
             dist[s[1]] = nearest_distance(run.th[s[1]], run.th[s[0]], scale)
         errs.append(sc.worst)
         dists.append(dist)
-    return ErrorBound.fit(torch.cat(errs), torch.cat(dists), run.th, scale)
+    return ErrorBound.fit(torch.cat(errs), torch.cat(dists), run.th, scale, floor)

@@ -10,8 +10,9 @@ with the distance from the measured configurations, the way those residuals grew
    origin, or the worst marker) and its distance ``δ_j`` to the nearest configuration its
    model was fitted on (normalised joint space,
    :func:`~kbmap_torch.calibration.selection.nearest_distance`);
-2. the error scale ``s(δ)² = a + b δ²`` (``a, b ≥ 0``) by least squares of ``e_j²`` on
-   ``[1, δ_j²]`` (the mean squared error as it grows with the distance);
+2. the error scale ``s(δ)² = a + b δ²`` (``b ≥ 0``, ``a`` at least the model's mean squared
+   error on its own training rows) by least squares of ``e_j²`` on ``[1, δ_j²]`` (the mean
+   squared error as it grows with the distance);
    With cross-validation the caller passes the residuals of both the region and the
    random-row folds: the first at extrapolation distances, the second at interpolation ones,
    so both ends of ``s(δ)`` are measured (each training row appears once in each);
@@ -60,8 +61,18 @@ class ErrorBound:
     ratios: Tensor
 
     @classmethod
-    def fit(cls, errors: Tensor, distances: Tensor, reference: Tensor, scale: Tensor) -> ErrorBound:
-        """From held-out ``errors (n,)`` (m) at ``distances (n,)`` to their fitting rows."""
+    def fit(
+        cls,
+        errors: Tensor,
+        distances: Tensor,
+        reference: Tensor,
+        scale: Tensor,
+        floor: float = 0.0,
+    ) -> ErrorBound:
+        """From held-out ``errors (n,)`` (m) at ``distances (n,)`` to their fitting rows;
+        ``floor`` (m²): the least ``a`` (the model's mean squared error on the rows it was
+        fitted on: no held-out row sits at distance 0, where a new measurement of a measured
+        configuration does)."""
         e2 = errors.to(F64).pow(2)
         d2 = distances.to(F64).pow(2)
         if e2.shape != d2.shape or e2.dim() != 1 or e2.numel() < 1:
@@ -69,7 +80,7 @@ class ErrorBound:
                 f"errors, distances: expected equal shapes (n,), got {tuple(errors.shape)}, "
                 f"{tuple(distances.shape)}"
             )
-        a, b = _nonnegative_line(d2, e2)
+        a, b = _nonnegative_line(d2, e2, max(float(floor), 0.0))
         s = (a + b * d2).sqrt()
         ratios = torch.where(s > 0, errors.to(F64).abs() / s.clamp_min(1e-300), 0.0)
         return cls(reference.to(F64).clone(), scale.to(F64).clone(), a, b, ratios.sort().values)
@@ -112,16 +123,16 @@ class ErrorBound:
         return cls(st["reference"], st["scale"], float(st["a"]), float(st["b"]), st["ratios"])
 
 
-def _nonnegative_line(x: Tensor, y: Tensor) -> tuple[float, float]:
-    """``min Σ (a + b x - y)²`` over ``a, b ≥ 0`` (the 2-variable NNLS in closed form)."""
+def _nonnegative_line(x: Tensor, y: Tensor, a_min: float = 0.0) -> tuple[float, float]:
+    """``min Σ (a + b x - y)²`` over ``a ≥ a_min, b ≥ 0`` (2 variables, in closed form)."""
     xm, ym = float(x.mean()), float(y.mean())
     vx = float((x - xm).pow(2).sum())
     b = float(((x - xm) * (y - ym)).sum()) / vx if vx > 0 else 0.0
     a = ym - b * xm
-    if b >= 0 and a >= 0:
+    if b >= 0 and a >= a_min:
         return a, b
-    cands = [(max(ym, 0.0), 0.0)]  # b = 0
+    cands = [(max(ym, a_min), 0.0)]  # b = 0
     sxx = float(x.pow(2).sum())
-    if sxx > 0:
-        cands.append((0.0, max(float((x * y).sum()) / sxx, 0.0)))  # a = 0
+    if sxx > 0:  # a = a_min
+        cands.append((a_min, max(float((x * (y - a_min)).sum()) / sxx, 0.0)))
     return min(cands, key=lambda ab: float((ab[0] + ab[1] * x - y).pow(2).sum()))
