@@ -364,3 +364,26 @@ def test_evaluation_splits_hold_out_each_row_once_per_kind() -> None:
     sv = _evaluation_splits(th, val, 5, 0)
     assert sv["random"] == [] and sv["selected_on"] == "validation"
     assert torch.equal(sv["clusters"], torch.arange(7)) and sv["select"][0][1] is None
+
+
+def test_cli_eval_prints_the_bound_coverage(tmp_path, capsys) -> None:
+    from pathlib import Path
+
+    from kbmap_torch.calibration import read_measurements
+    from kbmap_torch.cli import main
+    from kbmap_torch.robots import load
+
+    fr3 = Path(__file__).resolve().parents[1] / "kbmap_torch" / "datasets" / "franka_fr3"
+    csv = str(fr3 / "calib_data.csv")
+    th, meas, cols = read_measurements(csv, "pose", n_joints=7, columns="cam_T")
+    cal = calibrate(load("panda"), th[:60], meas[:60], methods=("registration",), folds=2)
+    cal.metadata.update(cols)
+    cal.save(tmp_path / "cal.pt")
+    assert main(["eval", "--model", str(tmp_path / "cal.pt"), "--data", csv]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    cov = cal.errors(th, meas)["bound_coverage"]
+    assert line.startswith("error bound (level 0.95): holds for") and f"{cov:.1%}" in line
+    cal.bound = None
+    cal.save(tmp_path / "old.pt")
+    assert main(["eval", "--model", str(tmp_path / "old.pt"), "--data", csv]) == 0
+    assert "not available" in capsys.readouterr().out
