@@ -438,7 +438,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="skip the TIAGo protocol (it reports on the confirmation sessions)",
     )
     args = parser.parse_args(argv)
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _run(args)
+    finally:  # tests call main() in-process: leave the thread count as it was
+        torch.set_num_threads(threads)
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
     methods: Any = QUICK_METHODS if args.quick else "auto"
 
     cal_f, t_f = franka(methods)
