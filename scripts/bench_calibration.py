@@ -405,6 +405,64 @@ def planning(quick: bool) -> dict[str, Any]:
     return {"pool": n_pool, "test": n_test, "methods": list(methods), "rows": rows}
 
 
+def planning_franka(quick: bool) -> dict[str, Any]:
+    """The same on real data: subsets of a random half of the Franka poses (the pool, also
+    the region of interest), each calibrated by ``calibrate()``, scored on the other half."""
+    from kbmap_torch.calibration import plan_poses
+
+    data = load_franka_fr3()
+    robot = load("panda")
+    th, y = data.theta.double(), data.camera_poses.double()
+    perm = torch.randperm(th.shape[0], generator=torch.Generator().manual_seed(3))
+    pool, test = perm[: th.shape[0] // 2], perm[th.shape[0] // 2 :]
+    methods = QUICK_METHODS if quick else PLAN_METHODS
+    ks = (12,) if quick else (12, 20, 30)
+    n_random = 2 if quick else 10
+
+    def score(idx: torch.Tensor) -> float:
+        cal = calibrate(robot, th[pool[idx]], y[pool[idx]], methods=methods)
+        return float(cal.errors(th[test], y[test])["position_rmse_mm"])
+
+    print(
+        f"\n=== planning on the Franka data: pool = {pool.numel()} measured poses, test = the "
+        f"other {test.numel()}; calibrate(methods={list(methods)}); position RMSE, mm"
+    )
+    print(
+        f"  {'k':>3s} {'I-opt':>7s} {'D-opt':>7s} {'random med (min-max)':>22s} {'random 1.5k med':>16s}"
+    )
+    rows = []
+    for k in ks:
+        i_opt = score(plan_poses(robot, th[pool], k, measure="pose"))
+        d_opt = score(plan_poses(robot, th[pool], k, measure="pose", criterion="D"))
+        rnd, rnd15 = [], []
+        for r in range(n_random):
+            p = torch.randperm(pool.numel(), generator=torch.Generator().manual_seed(100 + r))
+            rnd.append(score(p[:k]))
+            rnd15.append(score(p[: round(1.5 * k)]))
+        med = float(torch.tensor(rnd).quantile(0.5))
+        med15 = float(torch.tensor(rnd15).quantile(0.5))
+        print(
+            f"  {k:3d} {i_opt:7.3f} {d_opt:7.3f} {med:9.3f} ({min(rnd):.3f}-{max(rnd):.3f}) {med15:16.3f}"
+        )
+        rows.append(
+            {
+                "k": k,
+                "i_optimal_mm": i_opt,
+                "d_optimal_mm": d_opt,
+                "random_mm": rnd,
+                "random_median_mm": med,
+                "random_1_5k_mm": rnd15,
+                "random_1_5k_median_mm": med15,
+            }
+        )
+    return {
+        "pool": int(pool.numel()),
+        "test": int(test.numel()),
+        "methods": list(methods),
+        "rows": rows,
+    }
+
+
 def tiago(methods: Any) -> dict[str, Any] | None:
     from kbmap_torch.experiments.tiago import format_tiago_table, run_tiago_protocol
 
@@ -471,6 +529,8 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     out["region_splits"] = region_splits(methods, args.quick)
     out["deviation"] = deviation(args.quick)
     out["planning"] = planning(args.quick)
+    if not args.quick:
+        out["planning_franka"] = planning_franka(args.quick)
     ti = None if args.no_tiago_protocol else tiago(methods)
     if ti is not None:
         best = ti["runs"][ti["best"]]
