@@ -555,19 +555,18 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
     assert jac is not None
     n_body = r.numel() - n_pen
     r0, j0 = r[:n_body], jac[:n_body]
-    q_all = torch.linalg.qr(j0).Q
-    w, noise = _whitening(prob, r0 - q_all @ (q_all.T @ r0), n_body)
+    q_all = _range(j0)
+    w, noise = _whitening(prob, r0 - q_all @ (q_all.T @ r0), n_body, q_all.shape[1])
     j_u, r_u = j0 * w[:, None], r0 * w
     free = torch.ones(prob.n, dtype=torch.bool)
     free[prob.pen_idx] = False
-    q_f = torch.linalg.qr(j_u[:, free]).Q if bool(free.any()) else j_u[:, :0]
+    q_f = _range(j_u[:, free])
     j_p = j_u[:, prob.pen_idx]
     j_p = j_p - q_f @ (q_f.T @ j_p)
     u, sv, vh = torch.linalg.svd(j_p, full_matrices=False)
     z = u.T @ (r_u - q_f @ (q_f.T @ r_u))
     kappa = math.sqrt(2.0 * math.log(max(n_pen, 2)))
-    tiny = float(sv.max()) * sv.numel() * torch.finfo(F64).eps if sv.numel() else 0.0
-    keep = (z.abs() > kappa) & (sv > tiny)
+    keep = (z.abs() > kappa) & (sv > _rank_cut(sv, j_p.shape))
     names = _parameter_names(prob)
     pen_names = [names[i] for i in prob.pen_idx.tolist()]
     order = sv.argsort().tolist()  # weakest first
@@ -579,12 +578,27 @@ def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Iden
     return basis, ident
 
 
-def _whitening(prob: _Problem, body: Tensor, n_body: int) -> tuple[Tensor, float]:
+def _rank_cut(sv: Tensor, shape: torch.Size) -> float:
+    """The numerical-rank cut ``max(shape) · ε · s_max`` (LAPACK's, numpy's matrix_rank):
+    singular values below it are round-off of exact zeros (confounded parameters)."""
+    return float(sv.max()) * max(shape) * torch.finfo(F64).eps if sv.numel() else 0.0
+
+
+def _range(a: Tensor) -> Tensor:
+    """An orthonormal basis ``(n, rank)`` of the column space of ``a (n, p)`` (SVD; not QR,
+    whose extra columns for a rank-deficient ``a`` are round-off and vary run to run)."""
+    if a.shape[1] == 0:
+        return a
+    u, sv, _ = torch.linalg.svd(a, full_matrices=False)
+    return u[:, sv > _rank_cut(sv, a.shape)]
+
+
+def _whitening(prob: _Problem, body: Tensor, n_body: int, rank: int) -> tuple[Tensor, float]:
     """Per residual component ``1 / σ̂_g`` (``(n_body,)``) and the position ``σ̂`` (m), from
-    the residuals ``body`` of a fit of all ``P`` parameters.
+    the residuals ``body`` of a fit of all parameters (``rank`` of them identifiable).
 
     Groups ``g``: the position components, and for poses the (``ℓ / √2``-weighted) rotation
-    components, each with its own noise ``σ̂_g² = Σ_g r² / (N_g (1 - P / N))`` (the degrees
+    components, each with its own noise ``σ̂_g² = Σ_g r² / (N_g (1 - rank / N))`` (the degrees
     of freedom shared in proportion), so that whitened components have unit variance.
     """
     m = prob.th.shape[0]
@@ -593,7 +607,7 @@ def _whitening(prob: _Problem, body: Tensor, n_body: int) -> tuple[Tensor, float
     q = n_body // (3 * m)
     col = torch.arange(n_body) % q
     position = col == 3 if prob.form == "pose" else torch.ones(n_body, dtype=torch.bool)
-    share = max(1.0 - prob.n / n_body, 1.0 / n_body)
+    share = max(1.0 - rank / n_body, 1.0 / n_body)
     w = torch.empty(n_body, dtype=F64)
     noise = 0.0
     for g in (position, ~position):
