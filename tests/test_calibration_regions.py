@@ -26,6 +26,7 @@ from kbmap_torch.calibration import (
     region_folds,
 )
 from kbmap_torch.calibration.pipeline import _nominal_a, _start_frames
+from kbmap_torch.tensor_train import chain_geometry
 
 F64 = torch.float64
 
@@ -387,3 +388,27 @@ def test_cli_eval_prints_the_bound_coverage(tmp_path, capsys) -> None:
     cal.save(tmp_path / "old.pt")
     assert main(["eval", "--model", str(tmp_path / "old.pt"), "--data", csv]) == 0
     assert "not available" in capsys.readouterr().out
+
+
+def test_identification_does_not_move_with_round_off_of_the_input() -> None:
+    """The determined directions of the Franka set (joint 1 below its median: a Jacobian with
+    20 exactly confounded directions) are the same after a 1e-15 rad change of the joint
+    values: the ranges are taken by SVD with the numerical-rank cut, not by a QR whose extra
+    columns are round-off (which moved the noise estimate, hence the cut, run to run)."""
+    from kbmap_torch.calibration.pipeline import _reach
+
+    robot, th, y, tr = _franka_split(0)
+    th, y = th[tr], y[tr]
+    geom = chain_geometry(robot)
+    a = _nominal_a(geom, th)
+    b0, t0 = _start_frames(a, y, "pose", True, None)
+    rl = _reach(a, t0, "pose")
+    reg = fit_chain(geom, th, y, "pose", base0=b0, tool0=t0, twists="none", rot_length=rl)
+    kw = {"base0": reg.base, "tool0": reg.tool, "rot_length": rl, "ridge": 1e-3, "iterations": 1}
+    counts = []
+    for k in range(3):
+        noise = 1e-15 * torch.randn(th.shape, generator=gen(20 + k), dtype=F64)
+        fit = fit_chain(geom, th + (noise if k else 0.0), y, "pose", identify=True, **kw)
+        assert fit.identification is not None
+        counts.append(fit.identification.n_determined)
+    assert counts[1:] == counts[:1] * 2
