@@ -405,9 +405,12 @@ def planning(quick: bool) -> dict[str, Any]:
     return {"pool": n_pool, "test": n_test, "methods": list(methods), "rows": rows}
 
 
-def planning_franka(quick: bool) -> dict[str, Any]:
+def planning_franka(
+    quick: bool, ks: tuple[int, ...] | None = None, n_random: int | None = None
+) -> dict[str, Any]:
     """The same on real data: subsets of a random half of the Franka poses (the pool, also
-    the region of interest), each calibrated by ``calibrate()``, scored on the other half."""
+    the region of interest), each calibrated by ``calibrate()``, scored on the other half
+    (``ks``, ``n_random``: override the subset sizes and the number of random subsets)."""
     from kbmap_torch.calibration import plan_poses
 
     data = load_franka_fr3()
@@ -416,8 +419,8 @@ def planning_franka(quick: bool) -> dict[str, Any]:
     perm = torch.randperm(th.shape[0], generator=torch.Generator().manual_seed(3))
     pool, test = perm[: th.shape[0] // 2], perm[th.shape[0] // 2 :]
     methods = QUICK_METHODS if quick else PLAN_METHODS
-    ks = (12,) if quick else (12, 20, 30)
-    n_random = 2 if quick else 10
+    ks = ks or ((12,) if quick else (12, 20, 30))
+    n_random = n_random or (2 if quick else 10)
 
     def score(idx: torch.Tensor) -> float:
         cal = calibrate(robot, th[pool[idx]], y[pool[idx]], methods=methods)
