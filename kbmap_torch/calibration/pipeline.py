@@ -37,15 +37,25 @@ Steps (all in float64 on the CPU; the result is copied to the robot's dtype and 
      λ chosen.
 
    Every λ is chosen inside, from a fixed half-decade grid walked from large to small
-   (warm-started; stopped after ``RIDGE_PATIENCE`` values without improvement), on the data given: the ``validation`` set if
-   there is one, else k-fold cross-validation of the training rows (folds from ``seed``; the
-   λ of each candidate is the one with the lowest CV error, and that CV error is reported).
-4. **Choice**: the candidate with the lowest score: the position RMSE (mm, over all points)
+   (warm-started; stopped after ``RIDGE_PATIENCE`` values without improvement), on the data
+   given: the ``validation`` set if there is one, else *region* cross-validation of the
+   training rows (:func:`~.selection.region_folds`: k-means clusters of the configurations
+   in normalised joint space, seeded by ``seed``, each held out whole, so a candidate is
+   scored where it extrapolates); random-row k-fold CV at that λ is reported beside it.
+   The geometric candidates keep the parameter combinations the data do not determine at
+   nominal (``fit_chain(identify=True)``, :class:`~.geometric.Identification`).
+4. **Choice**: the one-standard-error rule (:func:`~.selection.one_standard_error`): of the
+   candidates whose held-out mean squared score exceeds the lowest by at most one standard
+   error of the paired difference (clustered by region fold; per row on a validation set),
+   the one with the fewest parameters. The score: the position RMSE (mm, over all points)
    for points; for poses ``sqrt(rmse_p² + (ℓ · rms_φ)²)`` with ``φ`` the rotation error (rad)
    and ``ℓ`` the arm's reach (the RMS distance of the nominal tool positions from the base
    origin): a rotation error counts like the position error it makes at the arm's reach. The
    same ``ℓ`` weighs rotations in every fit. With cross-validation the chosen candidate is
-   refitted on all training rows.
+   refitted on all training rows (every candidate with ``refit="all"``).
+5. **Error bound** (:meth:`Calibration.error_bound`, :mod:`~.uncertainty`): from the chosen
+   candidate's held-out residuals (region and random folds, or validation) and their
+   distances to the configurations they were not fitted on.
 
 Cost (one thread: small dense problems gain nothing from more, and one thread makes a seed's
 result bit-for-bit reproducible): geometric fits are O(m · P · d) per Levenberg-Marquardt iteration (``P ≤ 8 d + 12``);
