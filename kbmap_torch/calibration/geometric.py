@@ -44,7 +44,15 @@ from ..tensor_train import ChainGeometry, TensorTrainKBMap
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import make_rigid
 
-__all__ = ["ChainFit", "CompliantChain", "TWISTS", "chain_model", "chain_predict", "fit_chain"]
+__all__ = [
+    "ChainFit",
+    "CompliantChain",
+    "Identification",
+    "TWISTS",
+    "chain_model",
+    "chain_predict",
+    "fit_chain",
+]
 
 F64 = torch.float64
 TWISTS = ("none", "offsets", "full")
@@ -71,6 +79,9 @@ class ChainFit:
         ridge: λ; n_parameters: free numbers; objective: the final objective.
         x: the solver's parameter vector (a warm start for the next λ).
         tilt: ``(d,)`` bearing-tilt compliances ``e`` (rad per metre of moment) or ``None``.
+        identification: the :class:`Identification` of the penalised parameters when the fit
+            kept the undetermined directions at the prior (``fit_chain(identify=True)``),
+            else ``None``.
     """
 
     form: str
@@ -87,6 +98,33 @@ class ChainFit:
     objective: float
     x: Tensor
     tilt: Tensor | None = None
+    identification: Identification | None = None
+
+
+@dataclass(frozen=True)
+class Identification:
+    """Which combinations of the penalised parameters the data determine (see :func:`fit_chain`).
+
+    Attributes:
+        n_directions: penalised parameters (twists, prismatic scales, compliances, tilts).
+        n_determined: directions estimated from the data; the other ``n_directions -
+            n_determined`` stay at the prior (0: the nominal value).
+        noise_m: the estimated noise ``σ̂`` (m) of one position component (the rotation
+            components of poses are whitened by their own).
+        threshold: ``κ = sqrt(2 ln n_directions)``: a direction is determined when the
+            whitened data's projection on it exceeds ``κ``.
+        singular_values: ``(n_directions,)`` of the whitened identification Jacobian (frames
+            projected out), descending (per unit parameter: rad or m).
+        worst: the least-determined combinations, weakest first, each a text such as
+            ``"0.71 joint 6 origin z - 0.70 joint 7 origin z"`` (largest components).
+    """
+
+    n_directions: int
+    n_determined: int
+    noise_m: float
+    threshold: float
+    singular_values: Tensor
+    worst: tuple[str, ...]
 
 
 class _Problem:
@@ -464,6 +502,134 @@ def _levenberg_marquardt(
     return x, cost
 
 
+_COMPONENTS = ("rot x", "rot y", "rot z", "x", "y", "z")
+
+
+def _parameter_names(prob: _Problem) -> list[str]:
+    """A readable name per entry of the parameter vector (1-based joints, as in a URDF list)."""
+    d = prob.g.n_joints
+    names: list[str] = []
+    if prob.twists == "full":
+        names += [f"joint {k + 1} origin {c}" for k in range(d) for c in _COMPONENTS]
+    elif prob.twists == "offsets":
+        names += [f"joint {k + 1} offset" for k in range(d)]
+    names += [f"joint {k + 1} prismatic scale" for k in prob.pri][: prob.sizes[1]]
+    names += [f"joint {k + 1} compliance" for k in range(prob.sizes[2])]
+    names += [f"base {c}" for c in _COMPONENTS][: prob.sizes[3]]
+    if prob.form == "pose":
+        names += [f"tool {c}" for c in _COMPONENTS]
+    else:
+        names += [f"marker {i + 1} {c}" for i in range(prob.tool0.shape[0]) for c in "xyz"]
+    names += [f"joint {k + 1} tilt" for k in range(prob.sizes[5])]
+    return names
+
+
+def _combination(v: Tensor, names: list[str], top: int = 3) -> str:
+    """``v (P,)`` unit vector -> ``"0.71 joint 6 origin z - 0.70 tool z"`` (largest entries)."""
+    idx = v.abs().argsort(descending=True)[:top].tolist()
+    sign = 1.0 if float(v[idx[0]]) >= 0 else -1.0
+    parts = [f"{sign * float(v[i]):+.2f} {names[i]}" for i in idx if abs(float(v[i])) >= 0.1]
+    return " ".join(parts).lstrip("+").replace(" +", " + ").replace(" -", " - ")
+
+
+def _identify(prob: _Problem, x: Tensor, n_worst: int = 3) -> tuple[Tensor, Identification]:
+    r"""The directions of the penalised parameters that the data determine, linearised at the
+    prior: ``x`` with its penalised entries set to 0 (nominal), its frames kept.
+
+    There ``r_0`` and ``J`` are whitened by the noise of the linearised full fit,
+    ``r_lin = (I - P_J) r_0`` (:func:`_whitening`: unit variance per component group); the
+    frame columns are projected out of the penalised ones (``J_p⊥``, SVD ``U S Vᵀ``).
+    Direction ``v_i`` is determined when the data's projection on it, ``|u_iᵀ r_0⊥|``, exceeds
+    ``κ = sqrt(2 ln P_pen)`` (the universal threshold: a direction that carries noise only
+    passes it with probability ``2 (1 - Φ(κ)) → 0``), else it stays at the prior: a truncated
+    SVD whose cut follows the noise, not a fixed condition number. It does not depend on λ.
+
+    Returns:
+        ``basis (P, r)``: orthonormal columns spanning the frames and the determined
+        directions; and the :class:`Identification`.
+    """
+    n_pen = int(prob.pen_idx.numel())
+    x0 = x.clone()
+    x0[prob.pen_idx] = 0.0
+    r, jac = prob.residual_and_jacobian(x0)
+    assert jac is not None
+    n_body = r.numel() - n_pen
+    r0, j0 = r[:n_body], jac[:n_body]
+    q_all = _range(j0)
+    w, noise = _whitening(prob, r0 - q_all @ (q_all.T @ r0), n_body, q_all.shape[1])
+    j_u, r_u = j0 * w[:, None], r0 * w
+    free = torch.ones(prob.n, dtype=torch.bool)
+    free[prob.pen_idx] = False
+    q_f = _range(j_u[:, free])
+    j_p = j_u[:, prob.pen_idx]
+    j_p = j_p - q_f @ (q_f.T @ j_p)
+    u, sv, vh = torch.linalg.svd(j_p, full_matrices=False)
+    z = u.T @ (r_u - q_f @ (q_f.T @ r_u))
+    kappa = math.sqrt(2.0 * math.log(max(n_pen, 2)))
+    keep = (z.abs() > kappa) & (sv > _rank_cut(sv, j_p.shape))
+    names = _parameter_names(prob)
+    pen_names = [names[i] for i in prob.pen_idx.tolist()]
+    order = sv.argsort().tolist()  # weakest first
+    worst = tuple(_combination(vh[i], pen_names) for i in order[:n_worst])
+    basis = torch.zeros(prob.n, int(free.sum()) + int(keep.sum()), dtype=F64)
+    basis[free.nonzero()[:, 0], torch.arange(int(free.sum()))] = 1.0
+    basis[prob.pen_idx, int(free.sum()) :] = vh[keep].T
+    ident = Identification(n_pen, int(keep.sum()), noise, kappa, sv, worst)
+    return basis, ident
+
+
+def _rank_cut(sv: Tensor, shape: torch.Size) -> float:
+    """The numerical-rank cut ``max(shape) · ε · s_max`` (LAPACK's, numpy's matrix_rank):
+    singular values below it are round-off of exact zeros (confounded parameters)."""
+    return float(sv.max()) * max(shape) * torch.finfo(F64).eps if sv.numel() else 0.0
+
+
+def _range(a: Tensor) -> Tensor:
+    """An orthonormal basis ``(n, rank)`` of the column space of ``a (n, p)`` (SVD; not QR,
+    whose extra columns for a rank-deficient ``a`` are round-off and vary run to run)."""
+    if a.shape[1] == 0:
+        return a
+    u, sv, _ = torch.linalg.svd(a, full_matrices=False)
+    return u[:, sv > _rank_cut(sv, a.shape)]
+
+
+def _whitening(prob: _Problem, body: Tensor, n_body: int, rank: int) -> tuple[Tensor, float]:
+    """Per residual component ``1 / σ̂_g`` (``(n_body,)``) and the position ``σ̂`` (m), from
+    the residuals ``body`` of a fit of all parameters (``rank`` of them identifiable).
+
+    Groups ``g``: the position components, and for poses the (``ℓ / √2``-weighted) rotation
+    components, each with its own noise ``σ̂_g² = Σ_g r² / (N_g (1 - rank / N))`` (the degrees
+    of freedom shared in proportion), so that whitened components have unit variance.
+    """
+    m = prob.th.shape[0]
+    n_rows = prob.y.shape[1] if prob.form == "points" else 1
+    r_u = body * math.sqrt(m * n_rows)  # the per-sample weights' normalisation undone
+    q = n_body // (3 * m)
+    col = torch.arange(n_body) % q
+    position = col == 3 if prob.form == "pose" else torch.ones(n_body, dtype=torch.bool)
+    share = max(1.0 - rank / n_body, 1.0 / n_body)
+    w = torch.empty(n_body, dtype=F64)
+    noise = 0.0
+    for g in (position, ~position):
+        if not bool(g.any()):
+            continue
+        sigma = max(float(r_u[g].pow(2).sum() / (int(g.sum()) * share)) ** 0.5, 1e-300)
+        w[g] = math.sqrt(m * n_rows) / sigma
+        noise = sigma if g is position else noise
+    return w, noise
+
+
+def _fit_in_subspace(prob: _Problem, x: Tensor, basis: Tensor, iterations: int) -> Tensor:
+    """Levenberg-Marquardt over ``x = basis · y`` (the other directions held at 0)."""
+
+    def fun(y: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        r, jac = prob.residual_and_jacobian(basis @ y, jacobian)
+        return r, None if jac is None else jac @ basis
+
+    y, _ = _levenberg_marquardt(fun, basis.T @ x, iterations=iterations)
+    return basis @ y
+
+
 def fit_chain(
     geometry: ChainGeometry,
     theta: Tensor,
@@ -481,6 +647,7 @@ def fit_chain(
     x0: Tensor | None = None,
     iterations: int = 50,
     tilt: bool = False,
+    identify: bool = False,
 ) -> ChainFit:
     """Fit a geometric model of the chain to measurements (see the module docstring).
 
@@ -502,6 +669,11 @@ def fit_chain(
         iterations: Levenberg-Marquardt iterations.
         tilt: also fit one bearing-tilt compliance per joint (needs ``lever``; see
             :mod:`~kbmap_torch.calibration.compliance`), ridge λ like the compliances.
+        identify: keep the combinations of the penalised parameters that the data do not
+            determine at the prior (0: nominal; see :func:`_identify`: a truncated SVD of the
+            identification Jacobian at the prior, threshold from the estimated noise) and fit
+            only the determined ones (and the frames); the result's ``identification``
+            reports them. One more Jacobian, an SVD, then the fit in the subspace.
     """
     if twists not in TWISTS:
         raise ValueError(f"twists must be one of {TWISTS}, got {twists!r}")
@@ -527,7 +699,14 @@ def fit_chain(
     start = torch.zeros(prob.n, dtype=F64) if x0 is None else x0.to(F64).clone()
     if start.shape != (prob.n,):
         raise ValueError(f"x0: expected shape ({prob.n},), got {tuple(start.shape)}")
-    x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
+    ident: Identification | None = None
+    if identify and prob.pen_idx.numel():
+        basis, ident = _identify(prob, start)
+        x = _fit_in_subspace(prob, start, basis, iterations)
+        r = prob.residual(x)
+        cost = float(r @ r)
+    else:
+        x, cost = _levenberg_marquardt(prob.residual_and_jacobian, start, iterations=iterations)
     with torch.no_grad():
         origins, sc, tw, comp, base, tool = prob.unpack(x)
     return ChainFit(
@@ -545,6 +724,7 @@ def fit_chain(
         objective=cost,
         x=x.detach(),
         tilt=None if (e := prob.tilt_of(x)) is None else e.detach().clone(),
+        identification=ident,
     )
 
 
