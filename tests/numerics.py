@@ -54,3 +54,64 @@ def lstsq(
     """Forward-error bound of a backward-stable zero-residual least-squares fit on outputs of
     size ``scale``: ``margin · κ · u · scale``."""
     return margin * float(condition_number) * unit_roundoff(dtype) * float(scale)
+
+
+def _rows(a: torch.Tensor, n: int) -> torch.Tensor:
+    return a.detach().reshape(-1, n).to(F64)
+
+
+def fit_error(
+    condition_number: float,
+    features: torch.Tensor,
+    coefficients: torch.Tensor,
+    dtype: torch.dtype = F64,
+    margin: float = MARGIN,
+) -> float:
+    """Bound on ``|w(q)·ĉ - f(q)|`` for a zero-residual fit ``ĉ`` of a function ``f`` the model
+    represents exactly, evaluated at points ``q`` with feature rows ``features (..., N)``.
+
+    The solve's forward error per output column is ``‖δc_j‖ ≤ κ u ‖c_j‖`` (:func:`lstsq`; it
+    covers the rounding of the training targets and features too, as backward errors), and
+    Cauchy–Schwarz carries it to a point: ``|w(q)·δc_j| ≤ ‖w(q)‖ ‖δc_j‖``. So the bound is
+    ``margin · κ · u · max_q ‖w(q)‖ · max_j ‖c_j‖``: far outside the training region the
+    features grow and amplify the coefficient error by ``‖w(q)‖``, which this accounts for.
+    ``coefficients (N, outputs)`` is the fitted control net; ``dtype`` the solve's.
+    """
+    n = features.shape[-1]
+    w_norm = float(_rows(features, n).norm(dim=-1).max())
+    c_norm = float(coefficients.detach().reshape(n, -1).to(F64).norm(dim=0).max())
+    return lstsq(condition_number, w_norm * c_norm, dtype, margin)
+
+
+def contraction(
+    features: torch.Tensor,
+    coefficients: torch.Tensor,
+    dtype: torch.dtype = F64,
+    margin: float = MARGIN,
+) -> float:
+    """Bound on ``|a - b|`` for two evaluations of ``features @ coefficients`` (``(..., N)`` by
+    ``(N, outputs)``) that sum the ``N`` products in another order or factorisation (a fast path
+    against the dense reference): :func:`roundoff` with ``ops = N`` on the scale
+    ``max |features| @ |coefficients|``, the size of the terms summed (Higham §3.1)."""
+    n = features.shape[-1]
+    scale = float(
+        (_rows(features, n).abs() @ coefficients.detach().reshape(n, -1).to(F64).abs()).max()
+    )
+    return roundoff(scale, n, dtype, margin)
+
+
+def lstsq_residual(
+    condition_number: float,
+    solution_norm: float,
+    residual_norm: float,
+    matrix_norm: float,
+    dtype: torch.dtype = F64,
+    margin: float = MARGIN,
+) -> float:
+    """Forward-error bound of a backward-stable least-squares solve with a real residual
+    ``r = b - A x``: ``‖δx‖ ≤ margin · κ u (‖x‖ + κ ‖r‖ / ‖A‖)`` (Higham §20.1, Theorem 20.1:
+    the residual term scales with κ²). With ``residual_norm = 0`` it is :func:`lstsq` on
+    ``scale = ‖x‖``."""
+    kappa = float(condition_number)
+    scale = float(solution_norm) + kappa * float(residual_norm) / float(matrix_norm)
+    return lstsq(kappa, scale, dtype, margin)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numerics
 import pytest
 import torch
 from hypothesis import given, settings
@@ -24,6 +25,33 @@ def whole_range(n: int, d: int, seed: int = 1) -> torch.Tensor:
     return box(n, d, math.pi, gen(seed))
 
 
+# Bounds (tests/numerics.py): a fit of a chain the layer represents exactly is off by its
+# solve's forward error κ·u·‖c‖ carried to a point by ‖w(q)‖ (numerics.fit_error, which
+# accounts for extrapolation: w grows outside the training box); two evaluations of the same
+# contraction differ by the rounding of its N-term sums (numerics.contraction).
+def fit_bound(layer: KBMapLayer, report, test: torch.Tensor, norm3: bool = False) -> float:
+    """numerics.fit_error at ``test``; × √3 for the Euclidean norm of a 3-vector error."""
+    b = numerics.fit_error(report.condition_number, layer.features(test), layer.control_net)
+    return math.sqrt(3.0) * b if norm3 else b
+
+
+def dfeatures(layer: KBMapLayer, theta: torch.Tensor) -> torch.Tensor:
+    """``(n, d, N)``: ∂w/∂θ_k, the feature rows of the Jacobian's column k."""
+    flat = theta.reshape(-1, theta.shape[-1]).detach()
+    return torch.func.vmap(torch.func.jacfwd(layer.features))(flat).movedim(-1, -2)
+
+
+def value_tol(layer: KBMapLayer, theta: torch.Tensor) -> float:
+    """Two orderings of ``features(theta) @ control_net``."""
+    flat = theta.reshape(-1, theta.shape[-1]).detach()
+    return numerics.contraction(layer.features(flat), layer.control_net, layer.dtype)
+
+
+def jac_tol(layer: KBMapLayer, theta: torch.Tensor) -> float:
+    """Two orderings of the Jacobian's contraction ``∂w/∂θ @ control_net``."""
+    return numerics.contraction(dfeatures(layer, theta), layer.control_net, layer.dtype)
+
+
 # ----------------------------------------------------------------------------- exactness
 @pytest.mark.parametrize("basis", ["spline", "bezier"])
 @pytest.mark.parametrize("alpha", [0.3, math.pi / 4, math.pi / 3, 1.4])
@@ -31,20 +59,20 @@ def test_one_joint_circle_from_three_samples_in_30_degrees(basis: str, alpha: fl
     a, d, tw = 0.3, 0.1, 0.7
     theta = torch.tensor([[0.0], [math.radians(15)], [math.radians(30)]], dtype=F64)
     layer = KBMapLayer("R", 12, basis=basis, alpha=alpha, dtype=F64)
-    layer.fit_exact(theta, pose12(dh_fk(theta, [a], [d], [tw])))
+    rep = layer.fit_exact(theta, pose12(dh_fk(theta, [a], [d], [tw])))
     test = torch.linspace(-math.pi, math.pi, 721, dtype=F64)[:, None]
     err = (layer(test) - pose12(dh_fk(test, [a], [d], [tw]))).abs().max()
-    assert err <= 1e-9
+    assert err <= fit_bound(layer, rep, test)
 
 
 def test_paper_2r_torus_from_nine_samples_in_0_160_degrees() -> None:
     grid = torch.linspace(0, math.radians(160), 3, dtype=F64)
     theta = torch.cartesian_prod(grid, grid)
     layer = KBMapLayer("RR", 3, dtype=F64)
-    layer.fit_exact(theta, dh_fk(theta, **PAPER_2R)[..., :3, 3])
+    rep = layer.fit_exact(theta, dh_fk(theta, **PAPER_2R)[..., :3, 3])
     test = whole_range(5000, 2)
     err = (layer(test) - dh_fk(test, **PAPER_2R)[..., :3, 3]).norm(dim=-1).max()
-    assert err <= 1e-9
+    assert err <= fit_bound(layer, rep, test, norm3=True)
 
 
 @pytest.mark.parametrize("outputs", [3, 12])
@@ -57,8 +85,8 @@ def test_paper_6r_from_2x729_samples_in_theta_in_45(outputs: int) -> None:
     assert report.rank == 729 and not report.underdetermined
     for test in (outside_box(3000, d, delta, gen(2)), whole_range(3000, d)):
         err = layer(test) - pose12(dh_fk(test, **PAPER_6R))[:, :outputs]
-        assert err[:, :3].norm(dim=-1).max() <= 1e-5
-        assert err.abs().max() <= 1e-5
+        assert err[:, :3].norm(dim=-1).max() <= fit_bound(layer, report, test, norm3=True)
+        assert err.abs().max() <= fit_bound(layer, report, test)
 
 
 @pytest.mark.parametrize("form", ["affine", "quadratic"])
@@ -88,7 +116,7 @@ def test_mixed_prismatic_revolute_chain_is_exact_from_minimum_samples(form: str)
     test = sample(3000, 1)
     test[:, [1, 3]] *= 2.0  # prismatic extrapolation beyond the range as well
     err = (layer(test) - pose12(dh_fk(test, a, dd, alpha, types))).abs().max()
-    assert err <= 1e-8
+    assert err <= fit_bound(layer, rep, test)
 
 
 def test_matches_pytorch_kinematics_chain_from_urdf() -> None:
@@ -99,11 +127,11 @@ def test_matches_pytorch_kinematics_chain_from_urdf() -> None:
     theta = torch.rand(int(1.5 * layer.num_control_points), 4, generator=g, dtype=F64)
     theta[:, [0, 1, 3]] = (theta[:, [0, 1, 3]] - 0.5) * 1.5
     theta[:, 2] *= 0.2
-    layer.fit_exact(theta, pose12(chain.forward_kinematics(theta).get_matrix()))
+    rep = layer.fit_exact(theta, pose12(chain.forward_kinematics(theta).get_matrix()))
     test = whole_range(2000, 4, seed=5)
     test[:, 2] = test[:, 2] / math.pi * 0.3
     truth = pose12(chain.forward_kinematics(test).get_matrix())
-    assert (layer(test) - truth).abs().max() <= 1e-8
+    assert (layer(test) - truth).abs().max() <= fit_bound(layer, rep, test)
 
 
 @settings(max_examples=15, deadline=None)
@@ -123,10 +151,10 @@ def test_random_dh_chains_are_recovered_exactly(types: str, seed: int) -> None:
     theta[:, [k for k, t in enumerate(types) if t == "P"]] = (
         theta[:, [k for k, t in enumerate(types) if t == "P"]].abs() / math.radians(60) * 0.5
     )
-    layer.fit_exact(theta, pose12(dh_fk(theta, a, dd, alpha, types)))
+    rep = layer.fit_exact(theta, pose12(dh_fk(theta, a, dd, alpha, types)))
     test = whole_range(500, n, seed=seed % 1000)
     err = (layer(test) - pose12(dh_fk(test, a, dd, alpha, types))).abs().max()
-    assert err <= 1e-7
+    assert err <= fit_bound(layer, rep, test)
 
 
 # ----------------------------------------------------------------------------- fast vs reference
@@ -137,7 +165,8 @@ def test_forward_equals_dense_features(types: str, out: int) -> None:
     with torch.no_grad():
         layer.control_net.normal_(generator=gen(0))
     theta = whole_range(64, len(types))
-    assert torch.allclose(layer(theta), layer.features(theta) @ layer.control_net, atol=1e-12)
+    want = layer.features(theta) @ layer.control_net
+    assert torch.allclose(layer(theta), want, rtol=0, atol=value_tol(layer, theta))
 
 
 @pytest.mark.parametrize("types", ["R", "RRR", "RPRRP", "RRRRRRR"])
@@ -150,7 +179,7 @@ def test_jacobian_matches_jacrev_and_finite_differences(types: str, basis: str) 
     jac = layer.jacobian(theta)
     assert jac.shape == (16, 12, len(types))
     ref = torch.func.vmap(torch.func.jacrev(layer))(theta)
-    assert torch.allclose(jac, ref, atol=1e-12)
+    assert torch.allclose(jac, ref, rtol=0, atol=jac_tol(layer, theta))
     h = 1e-6
     eye = torch.eye(len(types), dtype=F64)
     fd = torch.stack(
@@ -194,16 +223,17 @@ def test_fast_paths_equal_the_literal_contraction(types: str, prismatic: str, ba
         theta = box(n, len(types), 4.0, gen(n))
         v_ref, j_ref = layer._contract_reference(theta, True)
         v_dense = layer.features(theta) @ layer.control_net
-        assert torch.allclose(v_ref, v_dense, rtol=0, atol=1e-12)
+        vtol, jtol = value_tol(layer, theta), jac_tol(layer, theta)
+        assert torch.allclose(v_ref, v_dense, rtol=0, atol=vtol)
         v, j = layer._contract_small(theta, True)
         v_only, none = layer._contract_small(theta, False)
         assert none is None
-        for got, want in ((v, v_ref), (v_only, v_ref), (j, j_ref)):
-            assert torch.allclose(got, want, rtol=0, atol=1e-12)
+        for got, want, tol in ((v, v_ref, vtol), (v_only, v_ref, vtol), (j, j_ref, jtol)):
+            assert torch.allclose(got, want, rtol=0, atol=tol)
         if layer._eval_constants(F64, theta.device).blocks is not None:
             vb, jb = layer._contract_blocks(theta)
-            assert torch.allclose(vb, v_ref, rtol=0, atol=1e-12)
-            assert torch.allclose(jb, j_ref, rtol=0, atol=1e-12)
+            assert torch.allclose(vb, v_ref, rtol=0, atol=vtol)
+            assert torch.allclose(jb, j_ref, rtol=0, atol=jtol)
 
 
 def test_large_batches_take_the_block_path_and_agree(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -220,10 +250,11 @@ def test_large_batches_take_the_block_path_and_agree(monkeypatch: pytest.MonkeyP
     )
     big = layer.forward_and_jacobian(theta)
     assert called  # the dispatch really used the block path
-    for a, b in zip(small, big, strict=True):
-        assert torch.allclose(a, b, rtol=0, atol=1e-12)
+    vtol, jtol = value_tol(layer, theta), jac_tol(layer, theta)
+    for a, b, tol in zip(small, big, (vtol, jtol), strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=tol)
     ref = torch.func.vmap(torch.func.jacrev(layer))(theta)
-    assert torch.allclose(big[1], ref, rtol=0, atol=1e-12)
+    assert torch.allclose(big[1], ref, rtol=0, atol=jtol)
 
 
 @pytest.mark.parametrize(("types", "prismatic", "basis"), LAYOUTS[:4])
@@ -238,11 +269,12 @@ def test_fast_jacobian_matches_jacrev_for_any_batch_shape(
     assert value.shape == shape + (5,) and jac.shape == shape + (5, d)
     flat = theta.reshape(-1, d)
     ref = torch.func.vmap(torch.func.jacrev(layer))(flat).reshape(shape + (5, d))
-    assert torch.allclose(jac, ref, rtol=0, atol=1e-12)
-    assert torch.allclose(layer.jacobian(theta), ref, rtol=0, atol=1e-12)
+    vtol, jtol = value_tol(layer, theta), jac_tol(layer, theta)
+    assert torch.allclose(jac, ref, rtol=0, atol=jtol)
+    assert torch.allclose(layer.jacobian(theta), ref, rtol=0, atol=jtol)
     ref_v = (layer.features(flat) @ layer.control_net).reshape(shape + (5,))
-    assert torch.allclose(value, ref_v, rtol=0, atol=1e-12)
-    assert torch.allclose(layer(theta), ref_v, rtol=0, atol=1e-12)
+    assert torch.allclose(value, ref_v, rtol=0, atol=vtol)
+    assert torch.allclose(layer(theta), ref_v, rtol=0, atol=vtol)
 
 
 def test_fast_input_path_still_refuses_bad_values() -> None:
@@ -280,15 +312,26 @@ def test_stable_and_continuous_at_plus_minus_pi_and_wraps(basis: str) -> None:
     layer = KBMapLayer("R" * d, 3, basis=basis, alpha=math.pi / 4, dtype=F64)
     theta = box(100, d, math.radians(50), gen(0))
     arm = {k: v[:d] for k, v in PAPER_6R.items()}
-    layer.fit_exact(theta, dh_fk(theta, **arm)[..., :3, 3])
+    rep = layer.fit_exact(theta, dh_fk(theta, **arm)[..., :3, 3])
     # rows: each joint at exactly ±π and a hair either side of it
-    q = torch.tensor([[math.pi] * d, [-math.pi] * d, [math.pi - 1e-9] * d, [-math.pi + 1e-9] * d])
-    out = layer(q.double())
+    hair = 1e-9
+    q = torch.tensor(  # float64: float32(π) is 8.7e-8 off π, which the slope would carry
+        [[math.pi] * d, [-math.pi] * d, [math.pi - hair] * d, [-math.pi + hair] * d], dtype=F64
+    )
+    out = layer(q)
     assert torch.isfinite(out).all()
-    assert (out - out[0]).abs().max() < 1e-7  # ±π are the same pose, reached continuously
-    assert (out - dh_fk(q.double(), **arm)[..., :3, 3]).abs().max() < 1e-6  # extrapolated exactly
+    # extrapolated exactly (beyond the ±50° training box)
+    fit = fit_bound(layer, rep, q)
+    assert (out - dh_fk(q, **arm)[..., :3, 3]).abs().max() <= fit
+    # ±π are the same pose, reached continuously: rows differ by |J|·hair per joint (first
+    # order) plus the fit's error at each of the two rows (the arm itself is 2π-periodic)
+    slope = float(layer.jacobian(q).detach().abs().sum(-1).max())
+    assert (out - out[0]).abs().max() <= slope * hair + 2 * fit
     qs = whole_range(50, d)
-    assert torch.allclose(layer(qs + 2 * math.pi), layer(qs), atol=1e-10)
+    # θ + 2π is rounded by u·3π per joint, which the slope carries to the output
+    shift = float(layer.jacobian(qs).detach().abs().sum(-1).max()) * numerics.roundoff(3 * math.pi)
+    tol = value_tol(layer, qs) + shift
+    assert torch.allclose(layer(qs + 2 * math.pi), layer(qs), rtol=0, atol=tol)
     assert torch.isfinite(layer.jacobian(q)).all()
 
 
@@ -299,12 +342,20 @@ def test_float32_module_evaluates_float64_fit() -> None:
     layer32 = KBMapLayer("R" * d, 3, dtype=torch.float32)
     assert layer32.dtype == torch.float32
     rep = layer32.fit_exact(theta, target)  # float64 theta into a float32 module
-    assert rep.train_max_error < 1e-9  # the solve itself ran in float64
+    # the solve itself ran in float64: its residual is the float64 fit error, far below float32's
+    # (a float32 solve would be off by 5e8 times more)
+    feats64 = KBMapLayer("R" * d, 3, dtype=F64).features(theta)
+    fit64 = math.sqrt(3.0) * numerics.fit_error(rep.condition_number, feats64, layer32.control_net)
+    assert rep.train_max_error <= fit64
     test = box(2000, d, math.radians(90), gen(1))
     out = layer32(test)  # float64 input cast to float32
     assert out.dtype == torch.float32
     err = (out.double() - dh_fk(test, **PAPER_6R)[..., :3, 3]).norm(dim=-1).max()
-    assert err <= 1e-5
+    # float32 evaluation of the float64 fit: the contraction's rounding (which includes storing
+    # the net in float32) plus the input cast (u32·π per joint, through the slope)
+    slope = float(layer32.jacobian(test.float()).detach().abs().sum(-1).max())
+    tol = value_tol(layer32, test.float()) + slope * numerics.roundoff(math.pi, 1, torch.float32)
+    assert err <= math.sqrt(3.0) * tol + fit64
     # a float32 module moved to float64 re-derives its constants exactly
     layer64 = layer32.to(F64)
     assert layer64.basis_matrix.dtype == F64
@@ -361,7 +412,7 @@ def test_torch_compile_matches_eager() -> None:
         layer.control_net.normal_(generator=gen(0))
     theta = whole_range(32, 4).float()
     compiled = torch.compile(layer, backend="eager" if not _has_cc() else "inductor")
-    assert torch.allclose(compiled(theta), layer(theta), atol=1e-5)
+    assert torch.allclose(compiled(theta), layer(theta), rtol=0, atol=value_tol(layer, theta))
 
 
 def _has_cc() -> bool:
@@ -382,12 +433,15 @@ def test_prior_and_underdetermined_fit_warns_and_stays_closest_to_prior() -> Non
     with pytest.warns(UnderdeterminedFitWarning, match="underdetermined"):
         rep = layer.fit_exact(few, truth(few).detach(), prior=prior)
     assert rep.underdetermined and rep.rank == 10
-    assert rep.train_max_error < 1e-10  # interpolates the 10 samples
+    # interpolates the 10 samples (to the float64 solve's error at them)
+    assert rep.train_max_error <= fit_bound(layer, rep, few, norm3=True)
     # minimum-norm correction: the change from the prior lies in the row space of W
     w = layer.features(few)
     delta = layer.control_net.detach() - prior
     proj = w.mT @ torch.linalg.lstsq(w.mT, delta).solution
-    assert torch.allclose(proj, delta, atol=1e-10)
+    # both solves are backward stable on W (condition rep.condition_number) with scale ‖delta‖
+    tol = 2 * numerics.lstsq(rep.condition_number, float(delta.norm()))
+    assert torch.allclose(proj, delta, rtol=0, atol=tol)
     # prior given as a layer is equivalent
     layer2 = KBMapLayer("RRR", 3, dtype=F64)
     prior_layer = KBMapLayer("RRR", 3, dtype=F64)
@@ -415,7 +469,11 @@ def test_ridge_solution_matches_augmented_lstsq_reference() -> None:
     a = torch.cat([w, math.sqrt(lam) * torch.eye(9, dtype=F64)])
     b = torch.cat([target * weights.sqrt()[:, None], math.sqrt(lam) * prior])
     ref = torch.linalg.lstsq(a, b).solution
-    assert torch.allclose(layer.control_net, ref, atol=1e-10)
+    # two backward-stable solves of the same ridge problem (it has a residual: noise, ridge)
+    kappa = float(torch.linalg.cond(a))
+    res = float((a @ ref - b).norm())
+    tol = 2 * numerics.lstsq_residual(kappa, float(ref.norm()), res, float(torch.linalg.norm(a, 2)))
+    assert torch.allclose(layer.control_net, ref, rtol=0, atol=tol)
 
 
 def test_auto_ridge_on_noisy_data_beats_plain_lstsq() -> None:
@@ -495,7 +553,15 @@ def test_gelsy_driver_matches_gelsd_reference() -> None:
     a, b = KBMapLayer("RRRR", 3, dtype=F64), KBMapLayer("RRRR", 3, dtype=F64)
     ra = a.fit_exact(theta, target)
     rb = b.fit_exact(theta, target, driver="gelsy")
-    assert torch.allclose(a.control_net, b.control_net, atol=1e-9)
+    # two backward-stable solvers of one system with a real residual (random targets)
+    w = a.features(theta)
+    tol = 2 * numerics.lstsq_residual(
+        ra.condition_number,
+        float(a.control_net.detach().norm()),
+        float((w @ a.control_net.detach() - target).norm()),
+        float(torch.linalg.norm(w, 2)),
+    )
+    assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=tol)
     assert ra.rank == rb.rank == 81 and math.isfinite(ra.condition_number)
     assert math.isnan(rb.condition_number)  # not computed by the QR driver: said, not faked
     with pytest.raises(ValueError, match="driver"):
@@ -519,20 +585,22 @@ def test_gcv_and_loo_scores_match_brute_force() -> None:
     z = u.mT @ r
     rss_perp = (r**2).sum() - (z**2).sum()
     lams = torch.tensor([0.0, 1e-4, 1e-2, 1.0], dtype=F64)
+    # the references solve normal equations (WᵀW + λ), condition ≤ κ(W)²: relative error κ² u
+    rel = numerics.lstsq(float(s[0] / s[-1]) ** 2, 1.0)
     gcv = _gcv_scores(s**2, (z**2).sum(1), rss_perp, 40, lams)
     loo = _loo_scores(u, s**2, z, r, lams)
     for k, lam in enumerate(lams.tolist()):
         hat = w @ torch.linalg.pinv(w.mT @ w + lam * torch.eye(9, dtype=F64)) @ w.mT
         res = r - hat @ r
         ref_gcv = 40 * (res**2).sum() / (40 - torch.trace(hat)) ** 2
-        assert torch.allclose(gcv[k], ref_gcv, rtol=1e-9)
+        assert torch.allclose(gcv[k], ref_gcv, rtol=rel, atol=0)
         errs = []
         for j in range(40):  # refit without sample j
             keep = torch.arange(40) != j
             a = w[keep].mT @ w[keep] + lam * torch.eye(9, dtype=F64)
             g = torch.linalg.lstsq(a, w[keep].mT @ r[keep]).solution
             errs.append(((w[j] @ g - r[j]) ** 2).sum())
-        assert torch.allclose(loo[k], torch.stack(errs).mean(), rtol=1e-7)
+        assert torch.allclose(loo[k], torch.stack(errs).mean(), rtol=rel, atol=0)
 
 
 def test_auto_ridge_keeps_noise_free_fits_exact() -> None:
@@ -546,8 +614,9 @@ def test_auto_ridge_keeps_noise_free_fits_exact() -> None:
     for ridge in ("auto", "loo"):
         layer = KBMapLayer("R" * d, 3, dtype=F64)
         rep = layer.fit_exact(theta, target, ridge=ridge)
-        assert rep.ridge <= 1e-20
-        assert float((layer(test).detach() - truth).norm(dim=-1).max()) <= 1e-6
+        assert rep.ridge <= 1e-20  # λ = 0 (or the grid's negligible bottom) was chosen
+        err = float((layer(test).detach() - truth).norm(dim=-1).max())
+        assert err <= fit_bound(layer, rep, test, norm3=True)
     with pytest.warns(UserWarning, match="no residual degrees of freedom"):
         KBMapLayer("R" * d, 3, dtype=F64).fit_exact(theta[:729], target[:729], ridge="auto")
 
@@ -572,7 +641,15 @@ def test_zero_weight_samples_change_nothing() -> None:
             ridge=ridge,
             sample_weight=weights,
         )
-        assert torch.allclose(a.control_net, b.control_net, atol=1e-9), ridge
+        # one system (zero-weight rows are dropped) solved twice: two solves' forward errors
+        w = a.features(theta)
+        tol = 2 * numerics.lstsq_residual(
+            ra.condition_number,
+            float(a.control_net.detach().norm()),
+            float((w @ a.control_net.detach() - target).norm()),
+            float(torch.linalg.norm(w, 2)),
+        )
+        assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=tol), ridge
         assert ra.ridge == pytest.approx(rb.ridge) and rb.n_samples == 60
         assert rb.train_rmse == pytest.approx(ra.train_rmse)
 
@@ -582,7 +659,8 @@ def test_condition_number_matches_torch_linalg_cond() -> None:
     layer = KBMapLayer("RRRR", 3, dtype=F64)
     rep = layer.fit_exact(theta, torch.randn(200, 3, generator=gen(1), dtype=F64))
     ref = float(torch.linalg.cond(layer.features(theta)))
-    assert rep.condition_number == pytest.approx(ref, rel=1e-8)
+    # two SVDs: each singular value is off by u·s_max, i.e. s_min (and κ) relatively by κ·u
+    assert rep.condition_number == pytest.approx(ref, rel=2 * numerics.lstsq(ref, 1.0), abs=0)
 
 
 def test_fit_input_validation() -> None:
