@@ -14,6 +14,7 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
+import numerics
 import pytest
 import torch
 from torch import Tensor
@@ -187,6 +188,18 @@ def si_rows(name: str) -> list[tuple[str, float, float, float, float]]:
     return [(jt, a * MM, d * MM, al * DEG, off * DEG) for jt, a, d, al, off in PUBLISHED[name][1]]
 
 
+def chain_tol(n_links: int, scale: float) -> float:
+    """Two evaluations of a product of ``n_links`` 4x4 transforms (another order, another
+    factorisation): each product adds 4-term sums, ``4 n`` sequential roundings, on entries of
+    size ``scale`` (rotation entries ≤ 1; positions ≤ the summed link lengths)."""
+    return numerics.roundoff(max(scale, 1.0), ops=4 * n_links)
+
+
+def link_sum(rows: list[tuple[str, float, float, float, float]]) -> float:
+    """Σ |a| + |d| of SI DH rows: a bound on every position term of the chain's product."""
+    return sum(abs(a) + abs(d) for _, a, d, _, _ in rows)
+
+
 def in_limits(robot: Robot, n: int, gen: torch.Generator) -> Tensor:
     u = torch.rand(n, robot.n_joints, generator=gen, dtype=F64)
     return robot.lower + (robot.upper - robot.lower) * u
@@ -212,11 +225,13 @@ def test_shipped_chain_equals_closed_form_dh(name: str, robots: dict[str, Robot]
     assert robot.joint_codes == codes
     assert robot.joint_types == tuple("prismatic" if c == "P" else "revolute" for c in codes)
     assert robot.joint_names == tuple(f"joint{k + 1}" for k, r in enumerate(rows) if r[0] != "F")
+    # parsed from the URDF's decimal text (and unit-converted): a couple of roundings
+    lim_tol = numerics.roundoff(max(abs(v) for lim in limits for v in lim), ops=2)
     torch.testing.assert_close(
-        robot.lower, torch.tensor([lo for lo, _ in limits], dtype=F64), rtol=0, atol=1e-12
+        robot.lower, torch.tensor([lo for lo, _ in limits], dtype=F64), rtol=0, atol=lim_tol
     )
     torch.testing.assert_close(
-        robot.upper, torch.tensor([hi for _, hi in limits], dtype=F64), rtol=0, atol=1e-12
+        robot.upper, torch.tensor([hi for _, hi in limits], dtype=F64), rtol=0, atol=lim_tol
     )
 
     gen = torch.Generator().manual_seed(1)
@@ -226,8 +241,9 @@ def test_shipped_chain_equals_closed_form_dh(name: str, robots: dict[str, Robot]
     pos_err = (got[:, :3, 3] - want[:, :3, 3]).abs().max().item()
     rot_err = (got[:, :3, :3] - want[:, :3, :3]).abs().max().item()
     # The brief asks for 1e-7; the float64 chain rebuild makes it exact to round-off.
-    assert pos_err < 1e-12, pos_err
-    assert rot_err < 1e-12, rot_err
+    n_links = len(si_rows(name))
+    assert pos_err <= chain_tol(n_links, link_sum(si_rows(name))), pos_err
+    assert rot_err <= chain_tol(n_links, 1.0), rot_err
 
 
 def test_published_zero_poses(robots: dict[str, Robot]) -> None:
@@ -315,8 +331,11 @@ def test_kbmap_learns_shipped_arm_exactly(name: str, robots: dict[str, Robot]) -
     test = torch.cat([test, in_limits(robot, 500, gen)])
     with torch.no_grad():
         err = (layer(test) - robot.pose_features(test)).abs()
-    assert err[:, :3].max().item() <= 1e-6, err[:, :3].max().item()
-    assert err[:, 3:].max().item() <= 1e-6, err[:, 3:].max().item()
+    # a zero-residual fit's forward error, κ·u·‖c‖, carried to each test point by ‖w(q)‖
+    # (the whole circle is far outside the limits for some arms: w grows there)
+    bound = numerics.fit_error(report.condition_number, layer.features(test), layer.control_net)
+    assert err[:, :3].max().item() <= bound, (err[:, :3].max().item(), bound)
+    assert err[:, 3:].max().item() <= bound, (err[:, 3:].max().item(), bound)
 
 
 def test_from_robot_reads_prismatic_limits(robots: dict[str, Robot]) -> None:
@@ -372,7 +391,7 @@ def test_dh_urdf_matches_closed_form_on_random_tables(convention: str) -> None:
         assert robot.n_joints == n_mov
         q = in_limits(robot, 50, gen)
         err = (robot.fk(q) - dh_closed_form(convention, rows, q)).abs().max().item()
-        assert err < 1e-12, (rows, err)
+        assert err <= chain_tol(len(rows), link_sum(rows)), (rows, err)
 
 
 def test_dh_urdf_layout_and_precision() -> None:
@@ -530,7 +549,8 @@ def test_cleanup_cases_parse(text: str) -> None:
     assert robot.joint_names == ("j1", "j2", "j3")
     assert robot.joint_types == ("revolute", "continuous", "prismatic")
     q = torch.tensor([[0.3, -1.2, 0.1], [-1.0, 2.5, 0.2]], dtype=F64)
-    torch.testing.assert_close(robot.fk(q), tiny_fk_reference(q), rtol=0, atol=1e-14)
+    # TINY: 8 elementary transforms, lengths 0.1 + 0.3 + 0.2 + q3 <= 1
+    torch.testing.assert_close(robot.fk(q), tiny_fk_reference(q), rtol=0, atol=chain_tol(8, 1.0))
 
 
 def test_input_forms(tmp_path: Path) -> None:
@@ -546,7 +566,8 @@ def test_input_forms(tmp_path: Path) -> None:
         "\ufeff\n  " + tiny(),
         bytearray(path.read_bytes()),
     ):
-        torch.testing.assert_close(load_urdf(src, "tip").fk(q), want, rtol=0, atol=1e-14)
+        tol = chain_tol(8, 1.0)  # TINY: 8 elementary transforms, lengths sum <= 1
+        torch.testing.assert_close(load_urdf(src, "tip").fk(q), want, rtol=0, atol=tol)
     latin = (
         '<?xml version="1.0" encoding="latin-1"?>\n' + tiny().replace("tiny", "t\xefny")
     ).encode("latin-1")
@@ -579,7 +600,10 @@ def test_root_link_inside_the_chain(robots: dict[str, Robot]) -> None:
     gen = torch.Generator().manual_seed(5)
     q = in_limits(robots["iiwa14"], 20, gen)
     want = torch.linalg.inv(upper_arm.fk(q[:, :3])) @ robots["iiwa14"].fk(q)
-    torch.testing.assert_close(sub.fk(q[:, 3:]), want, rtol=0, atol=1e-12)
+    # two chain products (8 transforms each at most) and an inverse of a rigid transform (an LU
+    # solve, condition about (1 + reach)² < 10, counted as 10x); positions below 1.306 m
+    tol = 10 * chain_tol(2 * 8 + 1, 1.306)
+    torch.testing.assert_close(sub.fk(q[:, 3:]), want, rtol=0, atol=tol)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -775,6 +799,10 @@ def test_jacobian_matches_finite_differences(name: str, robots: dict[str, Robot]
     jac = robot.jacobian(q)
     assert jac.shape == (4, 6, robot.n_joints) and jac.dtype == F64
     h = 1e-6
+    # central difference: truncation h²/6 · |d³f/dq³| plus rounding u·|f|/h; for a rigid chain
+    # |d³p/dq³| ≤ the lever arm ≤ the reach and |d³R/dq³| ≤ 1, so with S = max(reach, 1):
+    scale = max(float(robot.fk(q)[:, :3, 3].norm(dim=-1).max()), 1.0)
+    fd_tol = numerics.MARGIN * (h**2 / 6 + numerics.unit_roundoff() / h) * scale
     for k in range(robot.n_joints):
         dq = torch.zeros_like(q)
         dq[:, k] = h
@@ -783,8 +811,8 @@ def test_jacobian_matches_finite_differences(name: str, robots: dict[str, Robot]
         omega = _skew_to_vec(
             (tp[:, :3, :3] - tm[:, :3, :3]) / (2 * h) @ robot.fk(q)[:, :3, :3].transpose(1, 2)
         )
-        torch.testing.assert_close(jac[:, :3, k], v, rtol=0, atol=1e-8)
-        torch.testing.assert_close(jac[:, 3:, k], omega, rtol=0, atol=1e-8)
+        torch.testing.assert_close(jac[:, :3, k], v, rtol=0, atol=fd_tol)
+        torch.testing.assert_close(jac[:, 3:, k], omega, rtol=0, atol=fd_tol)
 
 
 def test_robot_input_validation_and_casting(robots: dict[str, Robot]) -> None:
@@ -821,4 +849,7 @@ def test_fk_is_differentiable(robots: dict[str, Robot]) -> None:
     q = torch.full((2, 6), 0.4, dtype=F64, requires_grad=True)
     robot.position(q).sum().backward()
     assert q.grad is not None
-    torch.testing.assert_close(q.grad, robot.jacobian(q.detach())[:, :3].sum(1), rtol=0, atol=1e-12)
+    # autograd through fk against the analytic Jacobian: two evaluations of the chain's
+    # derivative (7 links, lengths 6 x 0.2 m), summed over the 3 position rows
+    tol = 3 * chain_tol(7, 1.2)
+    torch.testing.assert_close(q.grad, robot.jacobian(q.detach())[:, :3].sum(1), rtol=0, atol=tol)
