@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_6R, URDF_RRPR, box, dh_fk
@@ -44,6 +45,18 @@ def in_limits(robot, n: int, seed: int = 0) -> torch.Tensor:
     return robot.lower + (robot.upper - robot.lower) * u
 
 
+def tt_tol(model: TensorTrainKBMap, dtype: torch.dtype = F64) -> float:
+    """Two evaluations of a train's product (another order or factorisation, or a chain's
+    product): Higham's product bound ``γ · |L| Π_k |C_k| |R|`` with ``|C_k| ≤ Σ_j |G_k[j]|``
+    (|cos|, |sin| ≤ 1; prismatic features within the limits, ≤ 1), 8 roundings per joint
+    (a 4-term product sum and the 3-term feature mix), on the largest entry of that product."""
+    m = model.left.detach().to(F64).abs()
+    for core in model.cores:
+        m = m @ core.detach().to(F64).abs().sum(0)
+    scale = float((m @ model.right.detach().to(F64).abs()).max())
+    return numerics.roundoff(max(scale, 1.0), ops=8 * (len(model.cores) + 1), dtype=dtype)
+
+
 def random_tt(
     joint_types: str, out: int = 3, layout: str = "auto", seed: int = 0
 ) -> TensorTrainKBMap:
@@ -69,7 +82,8 @@ def test_from_robot_equals_the_pk_chain_over_the_whole_range(name: str, outputs:
     ref = robot.position(th) if outputs == "position" else robot.pose_features(th)
     n_boundary = 3 * 4 + (4 if outputs == "position" else 16)  # left (3, 4), right (4, q)
     assert model.num_parameters == n_boundary + sum(16 * n for n in model.sizes)
-    assert (model(th) - ref).abs().max() < 1e-9
+    # the train and pk's chain: two evaluations of one product of rigid transforms
+    assert (model(th) - ref).abs().max() <= 2 * tt_tol(model)
 
 
 def test_from_robot_accepts_a_pk_serial_chain_with_a_prismatic_joint() -> None:
@@ -85,13 +99,15 @@ def test_from_robot_accepts_a_pk_serial_chain_with_a_prismatic_joint() -> None:
     th[:, 2] = torch.rand(500, generator=g, dtype=F64) * 0.4 - 0.1  # beyond the limits too
     ref = chain.forward_kinematics(th).get_matrix()
     out = model(th)
-    assert (out[:, :3] - ref[:, :3, 3]).abs().max() < 1e-12
-    assert (out[:, 3:] - ref[:, :3, :3].reshape(-1, 9)).abs().max() < 1e-12
+    # (prismatic joint up to 0.3 beyond its limits: its feature stays ≤ 2, hence 2x)
+    tol = 2 * tt_tol(model)
+    assert (out[:, :3] - ref[:, :3, 3]).abs().max() <= tol
+    assert (out[:, 3:] - ref[:, :3, :3].reshape(-1, 9)).abs().max() <= tol
     # via a Robot (origins rebuilt in float64, so ~1e-7 from the float32-origin pk chain):
     # compared against that Robot's own chain
     robot = load_urdf(URDF_RRPR, "tool")
     model = TensorTrainKBMap.from_robot(robot, "pose", dtype=F64)
-    assert (model(th) - robot.pose_features(th)).abs().max() < 1e-12
+    assert (model(th) - robot.pose_features(th)).abs().max() <= 2 * tt_tol(model)
 
 
 def test_from_robot_tool_points_and_position_against_closed_form_dh() -> None:
@@ -104,9 +120,17 @@ def test_from_robot_tool_points_and_position_against_closed_form_dh() -> None:
     t = dh_fk(th, **PAPER_6R)
     pts = t[:, None, :3, :3] @ tool[None, :, :, None]
     pts = pts[..., 0] + t[:, None, :3, 3]  # (B, 2, 3)
-    assert (model(th) - pts.reshape(-1, 6)).abs().max() < 1e-7  # pk parses origins in float32
+    # pk parses the URDF's origins and twists in float32: each link offset is off by u32·|o|
+    # and each twist by u32·|α|, which the lever arm (≤ the reach) carries to the point; the
+    # first-order sum over the links (tool point included), with the stated margin
+    u32 = numerics.unit_roundoff(torch.float32)
+    lengths = sum(map(abs, PAPER_6R["a"])) + sum(map(abs, PAPER_6R["d"]))
+    reach = lengths + float(tool.norm(dim=-1).max())
+    twists = sum(map(abs, PAPER_6R["alpha"]))
+    tol = numerics.MARGIN * u32 * (reach + twists * reach)
+    assert (model(th) - pts.reshape(-1, 6)).abs().max() <= tol
     single = TensorTrainKBMap.from_robot(robot, "position", tool=tool[0], dtype=F64)
-    assert (single(th) - pts[:, 0]).abs().max() < 1e-7
+    assert (single(th) - pts[:, 0]).abs().max() <= tol
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -123,9 +147,10 @@ def test_jacobian_matches_jacrev(out: int, layout: str, batch: tuple[int, ...]) 
     assert jac.shape == batch + (out, 5)
     flat = th.reshape(-1, 5)
     ref = torch.func.vmap(torch.func.jacrev(lambda t: model(t)))(flat)
-    assert (jac.reshape(-1, out, 5) - ref).abs().max() < 1e-12
+    # (the derivative features |sin|, |cos| ≤ 1 too: the same product bound; angles to ±3)
+    assert (jac.reshape(-1, out, 5) - ref).abs().max() <= tt_tol(model)
     assert (model.jacobian(th) - jac).abs().max() == 0
-    assert (model(th) - value).abs().max() < 1e-13
+    assert (model(th) - value).abs().max() <= tt_tol(model)
 
 
 @pytest.mark.parametrize("basis", ["spline", "bezier"])
@@ -144,7 +169,8 @@ def test_to_dense_is_exact_for_arbitrary_cores(
     )
     # against the dense reference path (features @ control net), not dense.forward alone
     ref = dense.features(th) @ dense.control_net
-    assert (model(th) - ref).abs().max() < 1e-11
+    tol = tt_tol(model) + numerics.contraction(dense.features(th), dense.control_net)
+    assert (model(th) - ref).abs().max() <= tol
 
 
 def test_from_dense_round_trip_and_truncation() -> None:
@@ -181,7 +207,11 @@ def test_dtype_casting_and_module_plumbing() -> None:
     m32 = TensorTrainKBMap.from_robot(robot, "position", dtype=torch.float32)
     th = whole_range(robot, 200)
     assert m32(th).dtype == torch.float32
-    assert (m32(th).double() - m64(th)).abs().max() < 1e-5
+    # float32 evaluation (the train's product bound in float32) plus the input cast (u32·π per
+    # joint through the slope)
+    slope = float(m64.jacobian(th).detach().abs().sum(-1).max())
+    tol = tt_tol(m64, torch.float32) + slope * numerics.roundoff(math.pi, 1, torch.float32)
+    assert (m32(th).double() - m64(th)).abs().max() <= tol
     back = m32.double()
     assert back.prismatic_center.dtype == F64
     assert back.prismatic_center.item() == (0.3048 + 1.27) / 2  # re-derived, not float32-rounded
@@ -246,9 +276,19 @@ def test_parameter_jacobian_of_the_solver_matches_autograd() -> None:
     problem = _Problem(model, th, model(th).detach() + 0.1, None, None, 0.0)
     x = torch.randn(problem.n_params, generator=gen(14), dtype=F64)
     e, jac = problem.residual_and_jacobian(x)
-    assert (e - problem.residual(x)).abs().max() < 1e-12
+    # residual and its parameter Jacobian: two evaluations of the train's product at the
+    # parameters x (random normal, so the product bound on a train holding x)
+    probe = random_tt("RPRR", 12, "points", seed=11)
+    left, cores, right = problem.unpack(x)
+    with torch.no_grad():
+        probe.left.copy_(left)
+        for c, v in zip(probe.cores, cores, strict=True):
+            c.copy_(v)
+        probe.right.copy_(right)
+    tol = tt_tol(probe)
+    assert (e - problem.residual(x)).abs().max() <= tol
     ref = torch.func.jacrev(problem.residual)(x)
-    assert (jac - ref).abs().max() < 1e-11
+    assert (jac - ref).abs().max() <= tol
 
 
 @pytest.mark.parametrize(("name", "m"), [("iiwa14", 120), ("panda", 120), ("stanford", 100)])
@@ -305,7 +345,9 @@ def test_report_is_honest_when_the_budget_runs_out() -> None:
     assert report.train_rmse > 1e-6
     # the written parameters are the reported fit
     res = model(th) - robot.position(th)
-    assert abs(float(res.pow(2).mean().sqrt().detach()) - report.train_rmse) < 1e-12
+    # the same RMSE computed twice: an m·3-term sum of squares, relative γ_{3m}
+    rmse = float(res.pow(2).mean().sqrt().detach())
+    assert abs(rmse - report.train_rmse) <= numerics.roundoff(rmse, ops=3 * 120)
 
 
 def test_warm_start_and_sample_weights() -> None:
