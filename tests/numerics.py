@@ -115,3 +115,14 @@ def lstsq_residual(
     kappa = float(condition_number)
     scale = float(solution_norm) + kappa * float(residual_norm) / float(matrix_norm)
     return lstsq(kappa, scale, dtype, margin)
+
+
+def layer_contraction(layer, theta: torch.Tensor) -> tuple[float, float]:  # noqa: ANN001
+    """:func:`contraction` bounds of a ``KBMapLayer``'s value and Jacobian at ``theta``:
+    ``features(θ) @ control_net`` and ``∂features/∂θ_k @ control_net`` (the feature rows of the
+    Jacobian's column k, by forward-mode autodiff). For fast paths against the reference."""
+    flat = theta.reshape(-1, theta.shape[-1]).detach()
+    net = layer.control_net
+    value = contraction(layer.features(flat), net, layer.dtype)
+    dfeat = torch.func.vmap(torch.func.jacfwd(layer.features))(flat).movedim(-1, -2)
+    return value, contraction(dfeat, net, layer.dtype)

@@ -14,6 +14,7 @@ position (3) and pose (12) outputs, d = 2 ... 8.
 
 from __future__ import annotations
 
+import numerics
 import pytest
 import torch
 from reference import box, dh_fk, pose12
@@ -64,13 +65,13 @@ def test_chunked_block_path_equals_the_literal_contraction(
     layer = _layer(types, out, prismatic, basis)
     theta = _inputs(types, 23, seed=len(types))
     v_ref, j_ref = layer._contract_reference(theta, True)
-    assert torch.allclose(v_ref, layer.features(theta) @ layer.control_net, rtol=0, atol=1e-9)
-    scale = float(j_ref.detach().abs().max())
+    vtol, jtol = numerics.layer_contraction(layer, theta)  # two orderings of the N-term sums
+    assert torch.allclose(v_ref, layer.features(theta) @ layer.control_net, rtol=0, atol=vtol)
     for chunk in (None, 1, 5, 23, 64):  # one chunk, ragged last chunk, chunk = B, > B
         v, j = layer._contract_blocks(theta, chunk=chunk)
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
-        assert torch.allclose(v, v_ref, rtol=0, atol=1e-12 * max(1.0, scale))
-        assert torch.allclose(j, j_ref, rtol=0, atol=1e-12 * max(1.0, scale))
+        assert torch.allclose(v, v_ref, rtol=0, atol=vtol)
+        assert torch.allclose(j, j_ref, rtol=0, atol=jtol)
 
 
 @pytest.mark.parametrize("types", ["RR", "RPR", "RRRPR", "RRRRRR", "RRRRPRR"])
@@ -79,9 +80,9 @@ def test_few_kernel_path_equals_the_literal_contraction_outside_the_range(types:
     theta = _inputs(types, 17, seed=3)
     v_ref, j_ref = layer._contract_reference(theta, True)
     v, j = layer._contract_small(theta, True)
-    scale = max(1.0, float(j_ref.detach().abs().max()))
-    assert torch.allclose(v, v_ref, rtol=0, atol=1e-12 * scale)
-    assert torch.allclose(j, j_ref, rtol=0, atol=1e-12 * scale)
+    vtol, jtol = numerics.layer_contraction(layer, theta)  # two orderings of the N-term sums
+    assert torch.allclose(v, v_ref, rtol=0, atol=vtol)
+    assert torch.allclose(j, j_ref, rtol=0, atol=jtol)
 
 
 def test_dispatch_uses_each_path_at_its_batch_size(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -89,7 +90,8 @@ def test_dispatch_uses_each_path_at_its_batch_size(monkeypatch: pytest.MonkeyPat
     theta = _inputs("RRPRRRR", 40, seed=11)
     ref_v, ref_j = layer._contract_reference(theta, True)
     jac_rev = torch.func.vmap(torch.func.jacrev(layer))(theta)
-    assert torch.allclose(ref_j, jac_rev, rtol=0, atol=1e-9)
+    vtol, jtol = numerics.layer_contraction(layer, theta)  # two orderings of the N-term sums
+    assert torch.allclose(ref_j, jac_rev, rtol=0, atol=jtol)
     calls: list[str] = []
     for name in ("_contract_blocks", "_contract_small", "_contract_reference"):
         orig = getattr(layer_mod.KBMapLayer, name)
@@ -110,11 +112,14 @@ def test_dispatch_uses_each_path_at_its_batch_size(monkeypatch: pytest.MonkeyPat
     calls.clear()
     small_v, small_j = layer.forward_and_jacobian(theta[:16])
     assert calls == ["_contract_small"]
-    for got, want in ((value, ref_v), (forward, ref_v), (jac, ref_j), (jac, jac_rev)):
-        assert torch.allclose(
-            got, want, rtol=0, atol=1e-12 * max(1.0, float(want.detach().abs().max()))
-        )
-    assert torch.allclose(small_j, ref_j[:16], rtol=0, atol=1e-9)
+    for got, want, tol in (
+        (value, ref_v, vtol),
+        (forward, ref_v, vtol),
+        (jac, ref_j, jtol),
+        (jac, jac_rev, jtol),
+    ):
+        assert torch.allclose(got, want, rtol=0, atol=tol)
+    assert torch.allclose(small_j, ref_j[:16], rtol=0, atol=jtol)
 
 
 def test_gradients_flow_through_the_chunked_block_path() -> None:
@@ -134,7 +139,12 @@ def test_gradients_flow_through_the_chunked_block_path() -> None:
         ((v * wv).sum() + (j * wj).sum()).backward()
         assert layer.control_net.grad is not None
         grads.append(layer.control_net.grad.clone())
-    assert torch.allclose(grads[0], grads[1], rtol=0, atol=1e-10)
+    # dG = Σ_b w(θ_b) ⊗ wv_b + Σ_b,k ∂w/∂θ_k ⊗ wj_bk: two orderings of 11·(1 + 7) terms each
+    feats = layer.features(theta).detach()
+    dfeats = torch.func.vmap(torch.func.jacfwd(layer.features))(theta).detach()  # (11, N, 7)
+    scale = feats.abs().mT @ wv.abs() + torch.einsum("bnk,bok->no", dfeats.abs(), wj.abs())
+    tol = numerics.roundoff(float(scale.max()), ops=11 * 8)
+    assert torch.allclose(grads[0], grads[1], rtol=0, atol=tol)
 
 
 # ----------------------------------------------------------------------------- low-rank path
@@ -199,16 +209,18 @@ def test_low_rank_path_equals_the_literal_contraction(
         v_ref, j_ref = layer._contract_reference(theta, True)
     factors = _factors(layer)
     assert factors[0].shape[0] == 3
-    scale = max(1.0, float(j_ref.abs().max()), float(v_ref.abs().max()))
+    # the factors come from an SVD of the net (backward stable: a perturbation of u·|C|, carried
+    # like the contraction's own rounding), hence 2x the two orderings' bound
+    vtol, jtol = (2 * t for t in numerics.layer_contraction(layer, theta))
     for chunk, sub in ((None, 256), (1, 256), (6, 4), (29, 4), (29, 7), (64, 256)):
         monkeypatch.setattr(layer_mod, "_LOWRANK_SUB", sub)  # ragged sub-chunks of T = s^T V
         v, j = layer._contract_lowrank(theta, factors, chunk=chunk)
         assert j is not None
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
-        assert torch.allclose(v, v_ref, rtol=0, atol=1e-12 * scale)
-        assert torch.allclose(j, j_ref, rtol=0, atol=1e-12 * scale)
+        assert torch.allclose(v, v_ref, rtol=0, atol=vtol)
+        assert torch.allclose(j, j_ref, rtol=0, atol=jtol)
         v_only, none = layer._contract_lowrank(theta, factors, chunk=chunk, with_jacobian=False)
-        assert none is None and torch.allclose(v_only, v_ref, rtol=0, atol=1e-12 * scale)
+        assert none is None and torch.allclose(v_only, v_ref, rtol=0, atol=vtol)
 
 
 def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
@@ -248,13 +260,28 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
         v_ref, j_ref = model64._contract_reference(theta, True)
     v_true = _chain_pose(theta)
     j_true = torch.func.vmap(torch.func.jacrev(_chain_pose))(theta)
-    assert torch.allclose(v_ref, v_true, rtol=0, atol=1e-9)
-    assert torch.allclose(j_ref, j_true, rtol=0, atol=1e-8)
+    # the float64 fit's forward error at the test points (gelsy reports no κ: computed here)
+    kappa = float(torch.linalg.cond(model64.features(theta_fit)))
+    net = model64.control_net
+    assert torch.allclose(
+        v_ref, v_true, rtol=0, atol=numerics.fit_error(kappa, model64.features(theta), net)
+    )
+    dfeats = torch.func.vmap(torch.func.jacfwd(model64.features))(theta).movedim(-1, -2)
+    assert torch.allclose(j_ref, j_true, rtol=0, atol=numerics.fit_error(kappa, dfeats, net))
+    # float32 rounding of the dense path: the contraction's bound in float32
+    f32_tols = (
+        numerics.contraction(model64.features(theta), net, torch.float32),
+        numerics.contraction(dfeats, net, torch.float32),
+    )
     # Exactness does not drop: within 2x of the dense float32 path's own rounding error.
-    for got, dense, ref in ((v32, vb32, v_ref), (f32, vb32, v_ref), (j32, jb32, j_ref)):
+    for got, dense, ref, f32_tol in (
+        (v32, vb32, v_ref, f32_tols[0]),
+        (f32, vb32, v_ref, f32_tols[0]),
+        (j32, jb32, j_ref, f32_tols[1]),
+    ):
         err = float((got.double() - ref).abs().max())
         dense_err = float((dense.double() - ref).abs().max())
-        assert 0 < dense_err < 1e-5
+        assert 0 < dense_err <= f32_tol
         assert err <= 2 * dense_err
     # With an autograd graph to record (the net requires grad), the dense path runs.
     calls.clear()
@@ -274,9 +301,14 @@ def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> N
         assert factors is not None and factors[0].shape[0] == 2
         v, j = model32.forward_and_jacobian(theta)
         v_ref, j_ref = low._contract_reference(theta.double(), True)
-        scale = float(j_ref.abs().max())
-        assert float((v.double() - v_ref).abs().max()) < 1e-5 * scale
-        assert float((j.double() - j_ref).abs().max()) < 1e-5 * scale
+        # float32 against float64: the contraction's float32 bound (the float64 side is 5e8x
+        # more accurate; the inputs are float32 on both sides)
+        th64 = theta.double()
+        dfeats = torch.func.vmap(torch.func.jacfwd(low.features))(th64).movedim(-1, -2)
+        vtol = numerics.contraction(low.features(th64), low.control_net, torch.float32)
+        jtol = numerics.contraction(dfeats, low.control_net, torch.float32)
+        assert float((v.double() - v_ref).abs().max()) <= vtol
+        assert float((j.double() - j_ref).abs().max()) <= jtol
         model32.control_net.normal_(generator=gen(3))  # full rank again
         assert model32._lowrank_factors() is None
         v2, j2 = model32.forward_and_jacobian(theta)
