@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk
@@ -46,6 +47,18 @@ def _design(layer: KBMapLayer, theta, target, weights, prior):
     r = target - w @ prior
     sq = weights.sqrt()[:, None]
     return w * sq, r * sq
+
+
+def _solve_tol(w: torch.Tensor, r: torch.Tensor, g: torch.Tensor, lam: float = 0.0) -> float:
+    """Two backward-stable solves of ``min ||W G - R||² + λ||G||²`` agree to twice the forward
+    error ``κ u (||G|| + κ ||res|| / ||W||)`` (numerics.lstsq_residual); with λ > 0 the
+    reference solves the normal equations, condition ``(s_max² + λ) / (s_min² + λ)``. Singular
+    values at the default cut-off count as zero (their directions are not solved)."""
+    s = torch.linalg.svdvals(w)
+    s = s[s > torch.finfo(F64).eps * max(w.shape) * s[0]]
+    kappa = float((s[0] ** 2 + lam) / (s[-1] ** 2 + lam)) if lam > 0 else float(s[0] / s[-1])
+    res = float((w @ g - r).norm())
+    return 2 * numerics.lstsq_residual(kappa, float(g.norm()), res, float(s[0]))
 
 
 def _fit_g(w: torch.Tensor, r: torch.Tensor, lam: float) -> torch.Tensor:
@@ -117,13 +130,19 @@ def test_chosen_ridge_is_the_brute_force_minimum(mode: str, weighted: bool) -> N
     assert min(abs(math.log10(lam) - math.log10(f)) for f in fine) < 1e-9, "not a refinement point"
     assert score(w, r, lam) <= min(score(w, r, f) for f in fine) * (1 + 1e-9)
     # and the written control net is the ridge solution at that λ (explicit solve)
-    ref = prior + _fit_g(w, r, lam)
-    assert torch.allclose(layer.control_net.detach(), ref, atol=1e-9)
+    delta = _fit_g(w, r, lam)
+    ref = prior + delta
+    assert torch.allclose(
+        layer.control_net.detach(), ref, rtol=0, atol=_solve_tol(w, r, delta, lam)
+    )
     # the report's effective degrees of freedom is tr H at that λ
     hat_tr = torch.trace(
         w @ torch.linalg.solve(w.mT @ w + lam * torch.eye(9, dtype=F64), w.mT)
     ).item()
-    assert math.isclose(rep.effective_dof, hat_tr, rel_tol=1e-9)
+    # tr H from the SVD against a normal-equations solve: relative κ(WᵀW + λ) u
+    s = torch.linalg.svdvals(w)
+    kappa_ne = float((s[0] ** 2 + lam) / (s[-1] ** 2 + lam))
+    assert math.isclose(rep.effective_dof, hat_tr, rel_tol=numerics.lstsq(kappa_ne, 1.0))
 
 
 @pytest.mark.parametrize("mode", ["auto", "loo"])
@@ -140,7 +159,9 @@ def test_noise_free_data_choose_lambda_zero_and_stay_exact(mode: str) -> None:
     assert rep.ridge <= 1e-12 * _grid(w)[-1]
     test = box(200, 2, math.pi, gen(6))
     err = (layer(test).detach() - dh_fk(test, **PAPER_2R)[..., :3, 3]).norm(dim=-1).max()
-    assert float(err) <= 1e-10
+    # a zero-residual fit's forward error carried to the test points (√3: a 3-vector's norm)
+    bound = numerics.fit_error(rep.condition_number, layer.features(test), layer.control_net)
+    assert float(err) <= math.sqrt(3.0) * bound
 
 
 def test_column_weights_and_wrong_weights() -> None:
@@ -153,7 +174,9 @@ def test_column_weights_and_wrong_weights() -> None:
     w32 = weights.float()
     a.fit_exact(theta, target, ridge=1e-3, sample_weight=w32)
     b.fit_exact(theta, target, ridge=1e-3, sample_weight=w32.double())
-    assert torch.allclose(a.control_net, b.control_net, rtol=1e-13, atol=1e-15)
+    wd, rd = _design(b, theta, target, w32.double(), torch.zeros(9, 3, dtype=F64))
+    tol = _solve_tol(wd, rd, b.control_net.detach(), 1e-3)  # one system solved twice
+    assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=tol)
     layer = KBMapLayer("RR", 3, dtype=F64)
     for bad in (weights[:-1], weights[:, None].expand(-1, 2), weights[None, :]):
         with pytest.raises(ValueError, match=r"^sample_weight: expected shape \(40,\)"):
@@ -229,7 +252,7 @@ def test_solve_least_squares_defaults_and_dtypes() -> None:
     w = torch.randn(30, 6, generator=gen(0), dtype=F64)
     t = torch.randn(30, 2, generator=gen(1), dtype=F64)
     g, rep = solve_least_squares(w, t)  # ridge=0, gelsd
-    assert torch.allclose(g, torch.linalg.pinv(w) @ t, atol=1e-12)
+    assert torch.allclose(g, torch.linalg.pinv(w) @ t, rtol=0, atol=_solve_tol(w, t, g))
     assert rep.ridge == 0.0 and rep.ridge_mode == "fixed" and rep.rank == 6
     assert math.isfinite(rep.condition_number)  # gelsd computes it; gelsy would not
     _, rep_fixed = solve_least_squares(w, t, ridge=0.1)
@@ -238,16 +261,20 @@ def test_solve_least_squares_defaults_and_dtypes() -> None:
     w32, t32 = w.float(), t.float()
     g32, _ = solve_least_squares(w32, t32)
     g64, _ = solve_least_squares(w32.double(), t32.double())
-    assert g32.dtype == F64 and torch.allclose(g32, g64, rtol=0, atol=1e-12)
+    tol = _solve_tol(w32.double(), t32.double(), g64)  # the same float64 system solved twice
+    assert g32.dtype == F64 and torch.allclose(g32, g64, rtol=0, atol=tol)
     prior = 0.1 * torch.randn(6, 2, generator=gen(2), dtype=F64)
     gp32, _ = solve_least_squares(w, t, ridge=0.1, prior=prior.float())
     gp64, _ = solve_least_squares(w, t, ridge=0.1, prior=prior.float().double())
-    assert torch.allclose(gp32, gp64, rtol=0, atol=1e-14)
+    tol = _solve_tol(w, t - w @ prior.float().double(), gp64 - prior.float().double(), 0.1)
+    assert torch.allclose(gp32, gp64, rtol=0, atol=tol)
     with pytest.raises(ValueError, match="^cannot fit from 0 samples$"):
         solve_least_squares(w[:0], t[:0])
     with pytest.warns(UserWarning, match="underdetermined"):
         g1, rep1 = solve_least_squares(w[:1], t[:1])  # one sample is a (poor) fit, not an error
-    assert rep1.rank == 1 and torch.allclose(w[:1] @ g1, t[:1], atol=1e-12)
+    # the minimum-norm solution interpolates its one sample: a 6-term dot product's rounding
+    tol = numerics.roundoff(float((w[:1].abs() @ g1.abs()).max()) + float(t[:1].abs().max()), 6)
+    assert rep1.rank == 1 and torch.allclose(w[:1] @ g1, t[:1], rtol=0, atol=tol)
 
 
 def test_rank_cut_off_default_and_explicit() -> None:
@@ -262,15 +289,16 @@ def test_rank_cut_off_default_and_explicit() -> None:
         with pytest.warns(UserWarning, match="underdetermined"):
             g, rep = solve_least_squares(w, t, ridge=ridge)
         assert rep.rank == 5
-        if rep.ridge == 0.0:
-            assert torch.allclose(g, ref, atol=1e-9)
+        if rep.ridge == 0.0:  # both solve the rank-5 part (condition 1e4)
+            assert torch.allclose(g, ref, rtol=0, atol=_solve_tol(w, t, ref))
         assert float(g.norm()) < 10 * float(ref.norm())  # no 1/s blow-up on the zero direction
     # exact data in W's range: "auto" keeps λ = 0, and the zero direction stays at zero
     t_exact = w @ torch.randn(6, 2, generator=gen(4), dtype=F64)
     with pytest.warns(UserWarning, match="underdetermined"):
         g, rep = solve_least_squares(w, t_exact, ridge="auto")
     assert rep.ridge == 0.0 and rep.rank == 5 and rep.effective_dof == 5.0
-    assert torch.allclose(g, torch.linalg.pinv(w, rtol=1e-10) @ t_exact, atol=1e-9)
+    ref = torch.linalg.pinv(w, rtol=1e-10) @ t_exact
+    assert torch.allclose(g, ref, rtol=0, atol=_solve_tol(w, t_exact, ref))
     # an explicit rcond is used: 0.3 · s_max cuts everything but s_max
     with pytest.warns(UserWarning, match="underdetermined"):
         _, rep = solve_least_squares(w, t, rcond=0.3)
@@ -306,7 +334,9 @@ def test_float32_joint_values_are_fitted_in_float64() -> None:
     a, b = KBMapLayer("RR", 3, dtype=F64), KBMapLayer("RR", 3, dtype=F64)
     a.fit_exact(th32, target)
     b.fit_exact(th32.double(), target)
-    assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=1e-12)
+    wd = b.features(th32.double()).detach()
+    tol = _solve_tol(wd, target, b.control_net.detach())  # one float64 system solved twice
+    assert torch.allclose(a.control_net, b.control_net, rtol=0, atol=tol)
 
 
 def test_bad_sample_weight_type_names_the_argument() -> None:
