@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, dh_fk
@@ -64,6 +65,20 @@ def exact_2r(outputs: str = "position") -> KBMapLayer:
     return layer
 
 
+def exact_2r_bounds(layer: KBMapLayer) -> tuple[float, float]:
+    """``(mm, deg)``: the float64 fit's error bound (numerics.fit_error, on a grid over the
+    whole circle, where the test points of any region lie) as a position error in mm (√3: a
+    3-vector) and a rotation angle in degrees: the projection onto SO(3) at most doubles the
+    block's Frobenius error ``3e`` and the angle is ``2 asin(‖δR‖_F / √8) ≈ ‖δR‖_F / √2``."""
+    q = (2 * torch.rand(60, 2, generator=torch.Generator().manual_seed(3), dtype=F64) - 1) * math.pi
+    kappa = float(torch.linalg.cond(layer.features(q)))  # the fit of exact_2r
+    grid = torch.linspace(-math.pi, math.pi, 181, dtype=F64)
+    e = numerics.fit_error(
+        kappa, layer.features(torch.cartesian_prod(grid, grid)), layer.control_net
+    )
+    return 1000 * math.sqrt(3.0) * e, math.degrees(6 * e / math.sqrt(2.0))
+
+
 # ============================================================================== moved from test_cli
 def test_parse_region() -> None:
     assert parse_region("limits") == RegionSpec("limits")
@@ -103,11 +118,19 @@ def test_error_stats_against_an_independent_computation() -> None:
     s = error_stats(pred, true)
     mm = offset.norm(dim=-1) * 1000
     assert s.n == 50
-    assert s.mean_mm == pytest.approx(float(mm.mean()), rel=1e-12)
-    assert s.max_mm == pytest.approx(float(mm.max()), rel=1e-12)
-    assert s.median_mm == pytest.approx(float(mm.median()), rel=1e-12)
-    assert s.rot_max_deg == pytest.approx(math.degrees(float(angle.max())), rel=1e-9)
-    assert s.rot_mean_deg == pytest.approx(math.degrees(float(angle.mean())), rel=1e-9)
+    # pred = true + offset is rounded at |true|'s scale: each recovered offset is off by
+    # u·|true| relative to |offset| (the worst sample bounds the mean, max and median)
+    rel = numerics.roundoff(
+        float(true[:, :3].abs().max()) / float(offset.norm(dim=-1).min()), ops=3
+    )
+    assert s.mean_mm == pytest.approx(float(mm.mean()), rel=rel, abs=0)
+    assert s.max_mm == pytest.approx(float(mm.max()), rel=rel, abs=0)
+    assert s.median_mm == pytest.approx(float(mm.median()), rel=rel, abs=0)
+    # rotation entries (size 1) carry u-level absolute errors through a 3x3 product (27 ops)
+    # and matrix_exp into the angle: relative to the mean angle (≤ the max)
+    rel_rot = numerics.roundoff(1.0, ops=27) / float(angle.mean())
+    assert s.rot_max_deg == pytest.approx(math.degrees(float(angle.max())), rel=rel_rot, abs=0)
+    assert s.rot_mean_deg == pytest.approx(math.degrees(float(angle.mean())), rel=rel_rot, abs=0)
     pos, r = position_rotation_errors(pred[:, :3], true[:, :3])
     assert r is None
     assert torch.allclose(pos, offset.norm(dim=-1))
@@ -157,12 +180,15 @@ def test_error_stats_known_values() -> None:
     t12 = torch.cat([true, eye.reshape(4, 9)], dim=-1)
     p12 = torch.cat([pred, rz.reshape(4, 9)], dim=-1)
     st = error_stats(p12, t12)
-    assert st.rot_mean_deg == pytest.approx(1.5, rel=1e-12)
-    assert st.rot_median_deg == pytest.approx(1.0, rel=1e-12)
-    assert st.rot_max_deg == pytest.approx(3.0, rel=1e-12)
+    # u-level absolute errors of the unit-size entries (27 ops) relative to the angles (≥ 1°)
+    rel = numerics.roundoff(1.0, ops=27) / math.radians(1.0)
+    assert st.rot_mean_deg == pytest.approx(1.5, rel=rel, abs=0)
+    assert st.rot_median_deg == pytest.approx(1.0, rel=rel, abs=0)
+    assert st.rot_max_deg == pytest.approx(3.0, rel=rel, abs=0)
     # the model's rotation block is projected onto SO(3) first: a scaled rotation is no error
     _, rot = position_rotation_errors(torch.cat([pred, 2.0 * eye.reshape(4, 9)], -1), t12)
-    assert rot is not None and float(rot.max()) < 1e-7
+    # (the projection of 2I is I to round-off: an angle at the u-level of unit-size entries)
+    assert rot is not None and float(rot.max()) <= math.degrees(numerics.roundoff(1.0, ops=27))
 
 
 @pytest.mark.parametrize(
@@ -187,14 +213,17 @@ def test_sample_targets_are_the_closed_form_fk() -> None:
     )
     assert obs.shape == th.shape == (n, 2) and tgt.shape == (n, 3)
     torch.testing.assert_close(obs, th)  # no joint noise asked
-    torch.testing.assert_close(tgt, p2r(th), atol=1e-12, rtol=0)
+    # pk's chain against the closed form: two evaluations of a product of 4 transforms
+    # (2 joints, their fixed origins), lengths below 1 m: 16 sequential roundings
+    chain_tol = numerics.roundoff(1.0, ops=16)
+    torch.testing.assert_close(tgt, p2r(th), atol=chain_tol, rtol=0)
     assert float(th.abs().max()) <= math.pi / 4 + 1e-12  # Θ_in(45°)
     _, tgt12, th12 = sample_targets(
         arm, 10, RegionSpec("limits"), outputs="pose", generator=torch.Generator().manual_seed(1)
     )
     pose = p2r_pose(th12)
-    torch.testing.assert_close(tgt12[:, :3], pose[:, :3, 3], atol=1e-12, rtol=0)
-    torch.testing.assert_close(tgt12[:, 3:], pose[:, :3, :3].reshape(-1, 9), atol=1e-12, rtol=0)
+    torch.testing.assert_close(tgt12[:, :3], pose[:, :3, 3], atol=chain_tol, rtol=0)
+    torch.testing.assert_close(tgt12[:, 3:], pose[:, :3, :3].reshape(-1, 9), atol=chain_tol, rtol=0)
     noisy, _, true_th = sample_targets(
         arm,
         500,
@@ -212,13 +241,14 @@ def test_sample_targets_are_the_closed_form_fk() -> None:
 def test_evaluate_on_robot_exact_model(outputs: str) -> None:
     layer = exact_2r(outputs)
     arm = load("paper_2r", dtype=F64)
+    bound_mm, bound_deg = exact_2r_bounds(layer)
     for region in ("in:45", "whole"):
         s = evaluate_on_robot(layer, arm, region, 300, generator=torch.Generator().manual_seed(2))
         assert s.n == 300
-        assert s.max_mm < 1e-8
+        assert s.max_mm <= bound_mm
         assert (s.rot_max_deg is not None) == (outputs == "pose")
         if s.rot_max_deg is not None:
-            assert s.rot_max_deg < 1e-6
+            assert s.rot_max_deg <= bound_deg
     # a wrong model is reported, not averaged away: errors of a zero net are the arm's reach
     zero = KBMapLayer("RR", 3, dtype=F64)
     s0 = evaluate_on_robot(zero, arm, "limits", 200, generator=torch.Generator().manual_seed(3))
@@ -231,7 +261,8 @@ def test_predict_chunked_matches_one_call() -> None:
     with torch.no_grad():
         # equal to round-off: the 3-row tail chunk takes the numpy small-batch path (its own
         # summation order), the one call the torch path
-        torch.testing.assert_close(predict_chunked(layer, q), layer(q), atol=1e-15, rtol=1e-14)
+        tol = numerics.contraction(layer.features(q), layer.control_net)
+        torch.testing.assert_close(predict_chunked(layer, q), layer(q), atol=tol, rtol=0)
 
 
 def test_model_for_another_robot_is_refused() -> None:
@@ -264,7 +295,8 @@ def test_load_robot_and_metadata_round_trip(tmp_path: Path) -> None:
     arm2, src2 = load_robot(urdf=str(urdf), end_link=arm.end_link)
     assert src2["kind"] == "urdf" and src2["path"] == str(urdf.resolve())
     q = torch.tensor([[0.3, -1.2]], dtype=F64)
-    torch.testing.assert_close(arm2.position(q), p2r(q), atol=1e-12, rtol=0)
+    # pk's chain against the closed form: a product of 4 transforms, lengths below 1 m
+    torch.testing.assert_close(arm2.position(q), p2r(q), atol=numerics.roundoff(1.0, 16), rtol=0)
     assert robot_from_metadata(robot_metadata(arm2, src2)) is not None
     urdf.unlink()
     assert robot_from_metadata(robot_metadata(arm2, src2)) is None  # the file is gone
@@ -303,7 +335,8 @@ def test_evaluate_on_data(tmp_path: Path) -> None:
         "  outside training range",
     ]
     assert rows[0][1].n == 40 and rows[1][1].n == inside and rows[2][1].n == 40 - inside
-    assert all(s.max_mm < 1e-8 for _, s in rows)
+    bound_mm, _ = exact_2r_bounds(layer)
+    assert all(s.max_mm <= bound_mm for _, s in rows)
     with pytest.raises(ValueError, match="joint layout"):
         evaluate_on_data(layer, path, metadata=meta, robot=load("puma560"))
 
