@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 from torch import Tensor
@@ -229,8 +230,8 @@ def test_joint_noise_statistics_and_mask() -> None:
     assert joint_noise(torch.zeros(2, 5, 3, dtype=F64), 1.0, gen(4)).shape == (2, 5, 3)
     with pytest.raises(ValueError, match="sigma_deg"):
         joint_noise(theta, -1.0)
-    with pytest.raises(ValueError, match="mask"):
-        joint_noise(theta, 1.0, mask=[True])
+    with pytest.raises(ValueError, match="mask"):  # (it draws before it checks the mask)
+        joint_noise(theta, 1.0, gen(6), mask=[True])
     with pytest.raises(ValueError, match="NaN"):
         joint_noise(torch.full((2, 2), float("nan"), dtype=F64), 1.0)
 
@@ -257,16 +258,21 @@ def test_lengthen_last_link_equals_longer_a6(six_r: Robot) -> None:
     longer = load_urdf(dh_urdf([0.2] * 5 + [0.4], [0.0] * 6, [math.pi / 2] * 6), "tool0")
     tool = lengthen_last_link(0.2)
     th = theta_in(math.pi, 200, 6, gen(16))
-    torch.testing.assert_close(tool.fk(six_r, th), longer.fk(th), rtol=0, atol=1e-14)
+    # two evaluations of a 6-link chain (and the tool): 4 roundings per 4x4 product, 8 links
+    # (fixed frames and the tool counted), positions below the summed lengths 1.4 m
+    tol = numerics.roundoff(1.4, ops=4 * 8)
+    torch.testing.assert_close(tool.fk(six_r, th), longer.fk(th), rtol=0, atol=tol)
     data = make_dataset(six_r, 50, region=("in", D45), tool=tool, generator=gen(17))
-    torch.testing.assert_close(data.target, longer.position(data.theta_true), rtol=0, atol=1e-14)
+    torch.testing.assert_close(data.target, longer.position(data.theta_true), rtol=0, atol=tol)
 
 
 def test_tool_offset_with_rotation(six_r: Robot) -> None:
     tool = tool_offset([0.01, -0.02, 0.15], [0.1, -0.2, 0.3])
     assert isinstance(tool, ToolChange) and tool.transform.shape == (4, 4)
     r = tool.transform[:3, :3]
-    torch.testing.assert_close(r.T @ r, torch.eye(3, dtype=F64), rtol=0, atol=1e-14)
+    # a product of three elementary rotations, then RᵀR: 3 products of 3-term sums, entries ≤ 1
+    rot_tol = numerics.roundoff(1.0, ops=4 * 3)
+    torch.testing.assert_close(r.T @ r, torch.eye(3, dtype=F64), rtol=0, atol=rot_tol)
     # URDF convention Rz(yaw) Ry(pitch) Rx(roll)
     cr, sr, cp, sp, cy, sy = (
         math.cos(0.1),
@@ -279,14 +285,16 @@ def test_tool_offset_with_rotation(six_r: Robot) -> None:
     rz = torch.tensor([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]], dtype=F64)
     ry = torch.tensor([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]], dtype=F64)
     rx = torch.tensor([[1, 0, 0], [0, cr, -sr], [0, sr, cr]], dtype=F64)
-    torch.testing.assert_close(r, rz @ ry @ rx, rtol=0, atol=1e-15)
+    torch.testing.assert_close(r, rz @ ry @ rx, rtol=0, atol=rot_tol)
     assert torch.equal(
         ToolChange.from_xyz_rpy([0.01, -0.02, 0.15], [0.1, -0.2, 0.3]).transform, tool.transform
     )
     th = theta_in(1.0, 7, 6, gen(18))
     torch.testing.assert_close(tool.fk(six_r, th), six_r.fk(th) @ tool.transform, rtol=0, atol=0)
     tip = six_r.fk(th) @ torch.tensor([0.01, -0.02, 0.15, 1.0], dtype=F64)
-    torch.testing.assert_close(tool.fk(six_r, th)[:, :3, 3], tip[:, :3], rtol=0, atol=1e-15)
+    # T·[p, 1] against (T·T_tool)'s column: one 4-term sum each, entries below 1.2 m
+    tip_tol = numerics.roundoff(1.2, ops=4)
+    torch.testing.assert_close(tool.fk(six_r, th)[:, :3, 3], tip[:, :3], rtol=0, atol=tip_tol)
 
 
 @pytest.mark.parametrize(
