@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 
@@ -41,10 +42,18 @@ def test_revolute_basis_batch_shape_and_dtype(name: str) -> None:
     assert torch.allclose(basis.revolute_basis(th, m64), flat.reshape(4, 5, 3), atol=0)
     m32 = basis.revolute_matrix(name, 1.0, dtype=torch.float32)
     assert m32.dtype == torch.float32
-    assert torch.allclose(m32.double(), m64, atol=1e-7)
+    scale = float(m64.abs().max())
+    # one rounding of each entry to float32
+    u32 = numerics.unit_roundoff(torch.float32)
+    assert torch.allclose(m32.double(), m64, rtol=0, atol=u32 * scale)
     out32 = basis.revolute_basis(th.float(), m64)  # the matrix follows theta's dtype
     assert out32.dtype == torch.float32
-    assert torch.allclose(out32.double(), basis.revolute_basis(th, m64), atol=1e-6)
+    # float32 evaluation: θ cast (u32·|θ| through unit-derivative trig features, times the
+    # matrix's entries, 3 of them) plus a few-term combination in float32
+    th_max = float(th.abs().max())
+    tol = 3 * scale * numerics.roundoff(th_max, 1, torch.float32)
+    tol += numerics.roundoff(scale, 8, torch.float32)
+    assert torch.allclose(out32.double(), basis.revolute_basis(th, m64), rtol=0, atol=tol)
 
 
 def test_literal_references_accept_batch_shapes() -> None:
@@ -52,7 +61,10 @@ def test_literal_references_accept_batch_shapes() -> None:
     for fn in (lambda t: basis.bezier_basis_tan(t, 0.8), basis.spline_basis_piecewise):
         out = fn(th)
         assert out.shape == (4, 5, 3)
-        assert torch.allclose(out, fn(th.flatten()).reshape(4, 5, 3), atol=1e-15)
+        # the same formula on the same values (only the batch layout differs): a few-term
+        # evaluation's rounding at most (the tan form's terms reach tan(0.9π/2)² ≈ 40)
+        tol = numerics.roundoff(40.0, ops=8)
+        assert torch.allclose(out, fn(th.flatten()).reshape(4, 5, 3), rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("form", ["affine", "quadratic"])
@@ -84,4 +96,8 @@ def test_spline_piecewise_wraps_any_angle_and_has_no_pole() -> None:
     ref = basis.revolute_basis(th, basis.spline_matrix())
     out = basis.spline_basis_piecewise(th)
     assert torch.isfinite(out).all()
-    assert (out - ref).abs().max() < 1e-12
+    # the wrap of θ up to 5π + 0.5 costs u·|θ|, carried by the slope (|φ'| ≤ 2/3), plus two
+    # few-term evaluations' rounding
+    th_max = float(th.abs().max())
+    tol = 2 / 3 * numerics.roundoff(th_max, ops=2) + numerics.roundoff(math.pi, ops=8)
+    assert (out - ref).abs().max() <= tol

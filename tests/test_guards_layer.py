@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk
@@ -55,11 +56,22 @@ def test_every_form_of_prior_is_used_in_float64(kind: str) -> None:
             given.control_net.copy_(prior)
     layer = KBMapLayer("RR", 3, dtype=F64)
     rep = layer.fit_exact(theta, target, ridge=lam, prior=given)  # type: ignore[arg-type]
-    torch.testing.assert_close(layer.control_net.detach(), ref, rtol=0, atol=1e-12)
+    # the library's solve and the stacked reference: two backward-stable solves of one ridge
+    # problem (condition of the stacked matrix, a real residual: noise and ridge)
+    w = KBMapLayer("RR", 3, dtype=F64)._features_exact(theta)
+    a = torch.cat([w, math.sqrt(lam) * torch.eye(w.shape[1], dtype=F64)])
+    b = torch.cat([target, math.sqrt(lam) * prior])
+    s = torch.linalg.svdvals(a)
+    res = float((a @ ref - b).norm())
+    tol = 2 * numerics.lstsq_residual(float(s[0] / s[-1]), float(ref.norm()), res, float(s[0]))
+    torch.testing.assert_close(layer.control_net.detach(), ref, rtol=0, atol=tol)
     assert rep.ridge == lam
     # the prior is pulled toward: a huge λ returns the prior itself
     layer.fit_exact(theta, target, ridge=1e12, prior=given)  # type: ignore[arg-type]
-    torch.testing.assert_close(layer.control_net.detach(), prior, rtol=0, atol=1e-9)
+    # not rounding: the ridge's pull leaves G - G_prior = (WᵀW + λ)⁻¹ Wᵀ (P - W G_prior), at
+    # most ‖Wᵀ (P - W G_prior)‖ / λ (entrywise below its norm); 2x for the solve's rounding
+    pull = float((w.mT @ (target - w @ prior)).norm()) / 1e12
+    torch.testing.assert_close(layer.control_net.detach(), prior, rtol=0, atol=2 * pull)
 
 
 def test_bad_priors_are_named() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 
@@ -36,15 +37,21 @@ def test_project_is_a_proper_rotation_even_for_a_reflection_neighbourhood(shape)
     r = so3.project(m)
     assert r.shape == m.shape
     eye = torch.eye(3, dtype=F64).expand_as(r)
-    assert torch.allclose(r.mT @ r, eye, atol=1e-12)
+    # an orthogonal factor to round-off: 3x3 products of unit-size entries (27 roundings)
+    assert torch.allclose(r.mT @ r, eye, rtol=0, atol=numerics.roundoff(1.0, ops=27))
     assert torch.all(torch.det(r) > 0.999)
     # the reference: U diag(1, 1, det(U V^T)) V^T from an SVD
     u, _, vh = torch.linalg.svd(m)
     d = torch.ones(shape + (3,), dtype=F64)
     d[..., 2] = torch.det(u @ vh)
     ref = (u * d[..., None, :]) @ vh
-    assert torch.allclose(r, ref, atol=1e-10)
-    assert torch.allclose(project_to_so3(m), ref, atol=1e-10)
+    # the special polar factor's condition: ‖m‖ / (s_2 + s_3 det(UVᵀ)) (a flip on the smallest
+    # singular direction makes it s_2 - s_3), on unit-size outputs
+    s = torch.linalg.svdvals(m)
+    kappa = float((s[..., 0] / (s[..., 1] + s[..., 2] * d[..., 2])).max())
+    tol = 2 * numerics.lstsq(kappa, 1.0)
+    assert torch.allclose(r, ref, rtol=0, atol=tol)
+    assert torch.allclose(project_to_so3(m), ref, rtol=0, atol=tol)
 
 
 def test_project_gradient_is_finite_at_a_rotation():
@@ -63,7 +70,8 @@ def test_exp_log_against_rodrigues_including_near_pi():
     angle = torch.linspace(0.0, math.pi - 1e-9, 50, dtype=F64)[:, None]
     w = axis * angle
     r = so3.exp(w)
-    assert torch.allclose(r, _rodrigues(w), atol=1e-12)
+    # two closed forms of exp (unit-size entries, sin/cos of angles ≤ π, ≈ 16 roundings)
+    assert torch.allclose(r, _rodrigues(w), rtol=0, atol=numerics.roundoff(math.pi, ops=16))
     w_back = so3.log(r)
     assert torch.allclose(so3.exp(w_back), r, atol=1e-9)
     assert torch.allclose(w_back.norm(dim=-1), angle[:, 0], atol=1e-7)
@@ -82,7 +90,10 @@ def test_skew_vee_and_angle():
 def test_polar_newton_schulz_converges_near_a_rotation():
     r = _random_rotations(5)
     noisy = r + 1e-4 * torch.randn(5, 3, 3, dtype=F64, generator=torch.Generator().manual_seed(4))
-    assert torch.allclose(so3.polar_newton_schulz(noisy), so3.project(noisy), atol=1e-12)
+    # Newton-Schulz converges quadratically from 1e-4 ((1e-4)^(2^3) after its 3 steps: nil);
+    # what is left is the rounding of 3 steps of two 3x3 products each (54 roundings)
+    tol = numerics.roundoff(1.0, ops=54)
+    assert torch.allclose(so3.polar_newton_schulz(noisy), so3.project(noisy), rtol=0, atol=tol)
 
 
 def test_bad_shapes_are_refused():
