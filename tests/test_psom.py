@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, dh_fk
@@ -26,6 +27,22 @@ def _torus(theta: torch.Tensor) -> torch.Tensor:
     return dh_fk(theta, PAPER_2R["a"], PAPER_2R["d"], PAPER_2R["alpha"])[..., :3, 3]
 
 
+def _lagrange_tol(knots: torch.Tensor, x: torch.Tensor, derivative: bool = False) -> float:
+    """Two evaluations of a sum over the basis at ``x``: each ℓ_j is a product of 2(n-1)
+    roundings (its derivative a sum of n-1 such products), summed over n, on the scale
+    Σ_j |ℓ_j(x)| (which grows fast outside the knots)."""
+    n = knots.numel()
+    values = lagrange_basis(knots, x, derivative=derivative).abs().sum(-1)
+    return numerics.roundoff(float(values.max()), ops=3 * n * n)
+
+
+def _poly_tol(s: torch.Tensor, coef: torch.Tensor) -> float:
+    """Rounding of ``_poly``: Higham's bound on the polynomial with |coefficients| at |s|
+    (powers and the sum: ≤ 2·(a + b) + 2 roundings per term, terms summed)."""
+    ops = 2 * (coef.shape[0] + coef.shape[1]) + coef.shape[0] * coef.shape[1]
+    return numerics.roundoff(float(_poly(s.abs(), coef.abs()).max()), ops=ops)
+
+
 def _poly(s: torch.Tensor, coef: torch.Tensor) -> torch.Tensor:
     """``Σ_ab coef[a, b, :] s1^a s2^b``: ``s (..., 2) -> (..., out)`` written out directly."""
     out = torch.zeros(s.shape[:-1] + (coef.shape[-1],), dtype=s.dtype)
@@ -40,12 +57,20 @@ def _poly(s: torch.Tensor, coef: torch.Tensor) -> torch.Tensor:
 def test_lagrange_basis_is_cardinal_and_a_partition_of_unity(n: int) -> None:
     knots = torch.sort(torch.rand(n, generator=_gen(n), dtype=F64) * 4 - 2).values
     at_knots = lagrange_basis(knots, knots)
-    assert torch.allclose(at_knots, torch.eye(n, dtype=F64), atol=1e-12)
+    tol = _lagrange_tol(knots, knots)
+    assert torch.allclose(at_knots, torch.eye(n, dtype=F64), rtol=0, atol=tol)
     x = torch.linspace(-4, 4, 41, dtype=F64)
-    assert torch.allclose(lagrange_basis(knots, x).sum(-1), torch.ones(41, dtype=F64), atol=1e-10)
-    # The derivatives of a partition of unity sum to zero.
+    tol = _lagrange_tol(knots, x)
     assert torch.allclose(
-        lagrange_basis(knots, x, derivative=True).sum(-1), torch.zeros(41, dtype=F64), atol=1e-9
+        lagrange_basis(knots, x).sum(-1), torch.ones(41, dtype=F64), rtol=0, atol=tol
+    )
+    # The derivatives of a partition of unity sum to zero.
+    tol = _lagrange_tol(knots, x, derivative=True)
+    assert torch.allclose(
+        lagrange_basis(knots, x, derivative=True).sum(-1),
+        torch.zeros(41, dtype=F64),
+        rtol=0,
+        atol=tol,
     )
 
 
@@ -53,7 +78,8 @@ def test_lagrange_derivative_matches_autograd_also_at_the_knots() -> None:
     knots = torch.tensor([-1.0, 0.2, 0.7, 2.0], dtype=F64)
     x = torch.cat([knots, torch.linspace(-3, 3, 13, dtype=F64)])
     jac = torch.func.vmap(torch.func.jacrev(lambda t: lagrange_basis(knots, t[None])[0]))(x)
-    assert torch.allclose(lagrange_basis(knots, x, derivative=True), jac, atol=1e-12)
+    tol = _lagrange_tol(knots, x, derivative=True)
+    assert torch.allclose(lagrange_basis(knots, x, derivative=True), jac, rtol=0, atol=tol)
 
 
 # --------------------------------------------------------------------------- interpolation
@@ -66,7 +92,10 @@ def test_reproduces_polynomials_of_degree_below_the_knot_counts_exactly() -> Non
         torch.rand(200, 2, generator=_gen(2), dtype=F64) * 6 - 3
     )  # inside and far outside the lattice
     ref = _poly(s, coef)
-    assert torch.allclose(psom(s), ref, atol=1e-9 * (1 + ref.abs().max()))
+    # the node values' and the interpolant's rounding, carried far outside by |w(s)|, plus the
+    # direct polynomial's own rounding
+    tol = numerics.contraction(psom.features(s), psom.values.reshape(12, 2)) + _poly_tol(s, coef)
+    assert torch.allclose(psom(s), ref, rtol=0, atol=tol)
 
 
 def test_a_polynomial_of_too_high_degree_is_not_reproduced() -> None:
@@ -87,7 +116,8 @@ def test_interpolates_its_knots_exactly_in_c_order() -> None:
     grid = PSOM.grid(knots)
     assert grid.shape == (3, 2, 4, 3)
     assert torch.equal(grid[2, 1, 3], torch.tensor([3.0, 2.0, 0.5], dtype=F64))  # axis 1 slowest
-    assert torch.allclose(psom(grid), values, atol=1e-12)
+    tol = numerics.contraction(psom.features(grid), values.reshape(24, 5))
+    assert torch.allclose(psom(grid), values, rtol=0, atol=tol)
     assert psom.lattice_shape == (3, 2, 4) and psom.num_nodes == 24 and psom.out_features == 5
 
 
@@ -104,12 +134,16 @@ def test_forward_matches_dense_features_and_jacobian_matches_autograd(
     out = psom(s)
     assert out.shape == batch + (3,)
     dense = psom.features(s) @ psom.values.reshape(12, 3)
-    assert torch.allclose(out, dense, atol=1e-12)
+    assert torch.allclose(
+        out, dense, rtol=0, atol=numerics.contraction(psom.features(s), psom.values.reshape(12, 3))
+    )
     jac = psom.jacobian(s)
     assert jac.shape == batch + (3, 2)
     flat = s.reshape(-1, 2)
     ref = torch.func.vmap(torch.func.jacrev(lambda t: psom(t)))(flat).reshape(batch + (3, 2))
-    assert torch.allclose(jac, ref, atol=1e-10)
+    dfeat = torch.func.vmap(torch.func.jacfwd(psom.features))(flat).movedim(-1, -2)
+    tol = numerics.contraction(dfeat, psom.values.reshape(12, 3))
+    assert torch.allclose(jac, ref, rtol=0, atol=tol)
 
 
 def test_chunked_evaluation_matches_unchunked(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -121,7 +155,10 @@ def test_chunked_evaluation_matches_unchunked(monkeypatch: pytest.MonkeyPatch) -
     v, j = psom.forward_and_jacobian(s)
     monkeypatch.setattr(mod, "_CHUNK_ENTRIES", 100)  # a few rows per chunk
     v2, j2 = psom.forward_and_jacobian(s)
-    assert torch.allclose(v, v2, atol=1e-14) and torch.allclose(j, j2, atol=1e-14)
+    net = psom.values.reshape(27, 2)
+    dfeat = torch.func.vmap(torch.func.jacfwd(psom.features))(s).movedim(-1, -2)
+    vtol, jtol = numerics.contraction(psom.features(s), net), numerics.contraction(dfeat, net)
+    assert torch.allclose(v, v2, rtol=0, atol=vtol) and torch.allclose(j, j2, rtol=0, atol=jtol)
 
 
 # --------------------------------------------------------------------------- fitting
@@ -131,7 +168,9 @@ def test_fit_lattice_from_one_sample_per_node_is_the_classic_psom() -> None:
     psom = PSOM(knots, torch.zeros(3, 4, 2, dtype=F64))
     report = psom.fit_lattice(PSOM.grid(knots).reshape(-1, 2), vals.reshape(-1, 2))
     assert report.rank == 12
-    assert torch.allclose(psom.values, vals, atol=1e-12)
+    # the interpolation system at the nodes is the identity: κ = 1 on values of this size
+    tol = numerics.lstsq(report.condition_number, float(vals.abs().max()))
+    assert torch.allclose(psom.values, vals, rtol=0, atol=tol)
 
 
 def test_fit_lattice_least_squares_recovers_a_representable_polynomial() -> None:
@@ -139,9 +178,13 @@ def test_fit_lattice_least_squares_recovers_a_representable_polynomial() -> None
     coef = torch.randn(3, 3, 3, generator=_gen(9), dtype=F64)
     s = torch.rand(60, 2, generator=_gen(10), dtype=F64) * 2 - 1
     psom = PSOM([k, k], torch.zeros(3, 3, 3, dtype=F64))
-    psom.fit_lattice(s, _poly(s, coef))
+    report = psom.fit_lattice(s, _poly(s, coef))
     t = torch.randn(30, 2, generator=_gen(11), dtype=F64) * 2
-    assert torch.allclose(psom(t), _poly(t, coef), atol=1e-9)
+    # the zero-residual fit's forward error at t (outside [-1, 1]²: |w(t)| grows) plus the
+    # direct polynomial's own rounding
+    net = psom.values.reshape(9, 3)
+    tol = numerics.fit_error(report.condition_number, psom.features(t), net) + _poly_tol(t, coef)
+    assert torch.allclose(psom(t), _poly(t, coef), rtol=0, atol=tol)
     psom.fit_lattice(s, _poly(s, coef), ridge="auto")  # the ridge modes are accepted
     with pytest.raises(ValueError, match="target"):
         psom.fit_lattice(s, torch.zeros(60, 2, dtype=F64))
