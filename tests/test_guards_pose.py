@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 
+import numerics
 import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk, pose12
@@ -45,10 +46,22 @@ def _reflection_features(n: int, seed: int) -> torch.Tensor:
     return torch.cat([p, m.flatten(-2)], dim=-1)
 
 
+def _polar_tol(m: torch.Tensor, dtype: torch.dtype = F64) -> float:
+    """Two computations of the special polar factor of ``m (..., 3, 3)``: condition
+    ``s_1 / (s_2 + s_3 det(UVᵀ))`` (a reflection block flips the smallest direction: s_2 - s_3),
+    twice the backward-stable forward error on unit-size entries."""
+    s = torch.linalg.svdvals(m.to(F64))
+    sign = torch.sign(torch.det(m.to(F64)))
+    kappa = float((s[..., 0] / (s[..., 1] + sign * s[..., 2])).max())
+    return 2 * numerics.lstsq(kappa, 1.0, dtype)
+
+
 def _assert_proper_rotation(r: torch.Tensor) -> None:
     eye = torch.eye(3, dtype=r.dtype).expand_as(r)
-    assert torch.allclose(r.mT @ r, eye, atol=1e-10)
-    assert torch.allclose(torch.det(r), torch.ones(r.shape[:-2], dtype=r.dtype), atol=1e-10)
+    tol = numerics.roundoff(1.0, ops=27, dtype=r.dtype)  # 3x3 products of unit-size entries
+    assert torch.allclose(r.mT @ r, eye, rtol=0, atol=tol)
+    ones = torch.ones(r.shape[:-2], dtype=r.dtype)
+    assert torch.allclose(torch.det(r), ones, rtol=0, atol=tol)
 
 
 def test_features_to_pose_projects_a_reflection_block_onto_a_proper_rotation() -> None:
@@ -57,11 +70,12 @@ def test_features_to_pose_projects_a_reflection_block_onto_a_proper_rotation() -
     assert t.shape == (50, 4, 4)
     _assert_proper_rotation(t[:, :3, :3])
     m = f[:, 3:].reshape(50, 3, 3)
-    assert torch.allclose(t[:, :3, :3], _special_procrustes_reference(m), atol=1e-10)
+    tol = _polar_tol(m)
+    assert torch.allclose(t[:, :3, :3], _special_procrustes_reference(m), rtol=0, atol=tol)
     assert torch.equal(t[:, :3, 3], f[:, :3])
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).expand(50, 4)
     assert torch.equal(t[:, 3], bottom)
-    assert torch.allclose(project_to_so3(m), t[:, :3, :3], atol=1e-12)
+    assert torch.allclose(project_to_so3(m), t[:, :3, :3], rtol=0, atol=tol)
     # without projection the block is passed through untouched
     raw = features_to_pose(f, project=False)
     assert torch.equal(raw[:, :3, :3], m)
@@ -73,15 +87,20 @@ def test_layer_pose_returns_the_nearest_rotation_not_the_nearest_reflection() ->
     target = pose12(t_true).clone()
     target[:, 3:] = (t_true[:, :3, :3] @ C).flatten(-2)
     layer = KBMapLayer("RR", 12, dtype=F64)
-    layer.fit_exact(theta, target)
+    rep = layer.fit_exact(theta, target)
     test = box(100, 2, 1.5, gen(2))
     t_test = dh_fk(test, **PAPER_2R)
     pose = layer.pose(test)
     _assert_proper_rotation(pose[:, :3, :3])
-    assert torch.allclose(pose[:, :3, :3], t_test[:, :3, :3], atol=1e-8)
-    assert torch.allclose(pose[:, :3, 3], t_test[:, :3, 3], atol=1e-8)
+    # the fit's forward error e per entry (beyond the ±1 training box, via |w|); the block's
+    # Frobenius error ≤ 3e reaches the special polar factor of R·C amplified by at most
+    # 2 / (s_2 - s_3), with C's singular values 0.6 and 0.3 (the flipped one)
+    e = numerics.fit_error(rep.condition_number, layer.features(test), layer.control_net)
+    rot_tol = 2 * 3 * e / (0.6 - 0.3)
+    assert torch.allclose(pose[:, :3, :3], t_test[:, :3, :3], rtol=0, atol=rot_tol)
+    assert torch.allclose(pose[:, :3, 3], t_test[:, :3, 3], rtol=0, atol=e)
     raw = layer.pose(test, project=False)[:, :3, :3]
-    assert torch.allclose(raw, t_test[:, :3, :3] @ C, atol=1e-8)
+    assert torch.allclose(raw, t_test[:, :3, :3] @ C, rtol=0, atol=e)
     assert bool((torch.det(raw) < 0).all())
 
 
@@ -92,8 +111,10 @@ def test_low_precision_projection_is_a_proper_rotation(dtype: torch.dtype) -> No
     assert t.dtype == dtype
     r = t[:, :3, :3].to(F64)
     ref = _special_procrustes_reference(f[:, 3:].reshape(20, 3, 3))
-    tol = 1e-5 if dtype == torch.float32 else 5e-3
-    assert torch.allclose(r, ref, atol=tol)
+    # the polar factor's forward error in that dtype, plus the rounding of the input to it
+    m = f[:, 3:].reshape(20, 3, 3)
+    tol = _polar_tol(m, dtype) + numerics.lstsq(1.0, float(m.abs().max()), dtype)
+    assert torch.allclose(r, ref, rtol=0, atol=tol)
     assert bool((torch.det(r) > 0.99).all())
 
 
@@ -108,7 +129,10 @@ def test_batch_shapes_through_pose_and_so3() -> None:
     k = so3.skew(w)
     assert k.shape == (2, 5, 3, 3)
     v = torch.randn(2, 5, 3, generator=gen(6), dtype=F64)
-    assert torch.allclose((k @ v[..., None])[..., 0], torch.linalg.cross(w, v), atol=1e-15)
+    cross_tol = numerics.roundoff(float((w.abs() * v.abs()).sum(-1).max()), ops=3)  # 3-term sums
+    assert torch.allclose(
+        (k @ v[..., None])[..., 0], torch.linalg.cross(w, v), rtol=0, atol=cross_tol
+    )
     assert torch.allclose(so3.vee(k), w, atol=0)
     r1, r2 = so3.exp(w), so3.exp(v)
     ang = so3.angle_between(r1, r2)
@@ -116,7 +140,10 @@ def test_batch_shapes_through_pose_and_so3() -> None:
     ref = torch.arccos(
         ((torch.diagonal(r1 @ r2.mT, dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
     )
-    assert torch.allclose(ang, ref, atol=1e-7)
+    # acos amplifies the trace's rounding δ (27 roundings on unit entries) by 1/sin θ, and by
+    # √(2δ) at θ → 0 or π: the reference, not the library, bounds the agreement
+    delta = numerics.roundoff(1.0, ops=27)
+    assert torch.allclose(ang, ref, rtol=0, atol=math.sqrt(2 * delta))
     # a single vector (..., 3) with no batch dims
     assert so3.exp(w[0, 0]).shape == (3, 3) and so3.skew(w[0, 0]).shape == (3, 3)
     assert torch.allclose(so3.exp(w[0, 0]), r1[0, 0], atol=0)
@@ -221,6 +248,9 @@ def test_log_fast_on_each_of_shepperds_four_branches() -> None:
     angles = torch.tensor([0.4, math.pi - 0.05, math.pi - 0.3, 3.0], dtype=F64)
     w = axes * angles[:, None]
     r = so3.exp(w)
-    torch.testing.assert_close(so3.log_fast(r), w, rtol=0, atol=1e-12)
+    # Shepperd picks the best-conditioned quaternion entry (≥ 1/2), so the angle 2 atan2 and
+    # the axis are well conditioned: 3x3 sums on unit-size entries, on angles ≤ π
+    torch.testing.assert_close(so3.log_fast(r), w, rtol=0, atol=numerics.roundoff(math.pi, 27))
     so3._SHEPPERD.clear()
-    torch.testing.assert_close(so3.log_fast(r.float()), w.float(), rtol=0, atol=2e-5)
+    tol32 = numerics.roundoff(math.pi, 27, torch.float32)
+    torch.testing.assert_close(so3.log_fast(r.float()), w.float(), rtol=0, atol=tol32)
