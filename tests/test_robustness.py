@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import numerics
 import pytest
 import torch
 
@@ -54,8 +55,12 @@ def test_robot_to_returns_a_converted_copy() -> None:
     assert r32.lower.dtype == torch.float32 and r32.chain is not robot.chain
     theta = torch.rand(5, 6, generator=torch.Generator().manual_seed(54), dtype=F64)
     assert r32.position(theta).dtype == torch.float32
+    # a float32 chain: 8 transforms (4 roundings each) on lengths ≤ 1.2 m, plus the input
+    # cast (u32·|θ| ≤ u32 per joint, lever arms ≤ 1.2 m, 6 joints)
+    u32 = numerics.unit_roundoff(torch.float32)
+    tol = numerics.roundoff(1.2, ops=4 * 8, dtype=torch.float32) + 6 * 1.2 * u32
     torch.testing.assert_close(
-        r32.position(theta).double(), robot.position(theta), atol=1e-5, rtol=0
+        r32.position(theta).double(), robot.position(theta), atol=tol, rtol=0
     )
     assert robot.position(theta).dtype == F64  # the original is untouched
     meta = robot.to(device="meta")
@@ -385,7 +390,10 @@ def test_dropin_example_arm_has_isolated_ik_solutions() -> None:
     urdf = resources.files("kbmap_torch.robots") / "data" / "puma560.urdf"
     old = load_urdf(urdf.read_bytes(), end_link="link3")
     sv_old = torch.linalg.svdvals(old.jacobian(uniform_in_limits(old, 50, 0.8, gen))[:, :3])
-    assert float(sv_old[:, -1].max()) < 1e-12  # joint 3 does not move the link-3 origin
+    # joint 3 does not move the link-3 origin: a zero singular value, computed as the rounding
+    # of the 3x3 Jacobian's entries (a chain product, sizes below s_max) and of its SVD
+    zero = numerics.roundoff(float(sv_old[:, 0].max()), ops=27)
+    assert float(sv_old[:, -1].max()) <= zero
 
 
 # --------------------------------------------------------------------------------- gradients
@@ -398,16 +406,19 @@ def _fitted_pose_layer():
     theta = (torch.rand(1200, 6, generator=gen, dtype=F64) * 2 - 1) * math.pi
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        layer.fit_exact(theta, robot.pose_features(theta))
+        report = layer.fit_exact(theta, robot.pose_features(theta))
+    layer.fit_condition_number = report.condition_number  # for the bound below (not a buffer)
     return robot, layer
 
 
 def test_gradcheck_through_pose_at_a_fitted_model() -> None:
     robot, layer = _fitted_pose_layer()
     theta = torch.tensor([[0.3, -0.7, 1.1, 0.2, -0.4, 0.9]], dtype=F64, requires_grad=True)
-    # the fitted model is exact: its rotation block is a rotation (repeated singular values)
+    # the fitted model is exact: its rotation block is a rotation (repeated singular values);
+    # to the fit's forward error e, doubled by the projection for the block (3e Frobenius)
+    e = numerics.fit_error(layer.fit_condition_number, layer.features(theta), layer.control_net)
     torch.testing.assert_close(
-        layer.pose(theta.detach()), robot.fk(theta.detach()), atol=1e-9, rtol=0
+        layer.pose(theta.detach()), robot.fk(theta.detach()), atol=6 * e, rtol=0
     )
     assert torch.autograd.gradcheck(lambda t: layer.pose(t), (theta,))
     g = torch.autograd.grad(layer.pose(theta).sum(), layer.control_net)[0]
