@@ -47,7 +47,8 @@ pytest: $(STAMP)
 
 # The numerically sensitive tests (exactness, fits, IK accuracy, the executed doc pages) again on
 # other BLAS / ATen code paths than this CPU's default: the bounds must follow from the numerics,
-# not from one machine (issue 23). .ci/run runs it after `make test`.
+# not from one machine (issue 23). .ci/run runs it after `make test`. Each setting keeps its own
+# torch.compile cache (kernels compiled for one CPU capability do not build under another).
 NUMERICS_TESTS := tests/test_basis.py tests/test_layer.py tests/test_dense_paths.py \
 	tests/test_tensor_train.py tests/test_online.py tests/test_rls_kernel.py tests/test_blas.py \
 	tests/test_so3.py tests/test_robots.py tests/test_guards_fit.py tests/test_guards_pose.py \
@@ -59,7 +60,7 @@ NUMERICS_SETTINGS := MKL_CBWR=COMPATIBLE MKL_CBWR=AVX2 ATEN_CPU_CAPABILITY=defau
 test-numerics: $(STAMP)
 	@set -e; for s in $(NUMERICS_SETTINGS); do \
 		echo "== $$s (pytest-randomly seed $(SEED))"; \
-		env $$s $(PY) -m pytest -q -p randomly --randomly-seed=$(SEED) -m "not slow" -k "not bench_script and not quick_runs and not latency_rows and not site_builds_strict" $(NUMERICS_TESTS); \
+		env $$s TORCHINDUCTOR_CACHE_DIR=$(CURDIR)/.cache/inductor-$$s $(PY) -m pytest -q -p randomly --randomly-seed=$(SEED) -m "not slow" -k "not bench_script and not quick_runs and not latency_rows and not site_builds_strict" $(NUMERICS_TESTS); \
 	done
 
 test: lint typecheck pytest
