@@ -235,20 +235,22 @@ def test_cli_fit_refuses_an_output_that_is_an_input(tmp_path, capsys) -> None:
     _one_error(capsys, ["fit", "--urdf", urdf, "--end-link", "tool0", "-o", urdf], r"\(--urdf '")
 
 
-def test_cli_fit_on_a_14_joint_urdf_refuses_early(tmp_path, capsys) -> None:
-    import time
-
+def test_cli_fit_on_a_14_joint_urdf_refuses_early(tmp_path, capsys, monkeypatch) -> None:
+    from kbmap_torch import cli
     from kbmap_torch.robots import dh_urdf
 
     urdf = tmp_path / "long.urdf"
     urdf.write_text(dh_urdf([0.1] * 14, [0.0] * 14, [math.pi / 2] * 14))
-    t0 = time.perf_counter()
+
+    def never(*args, **kwargs):  # refused before drawing millions of samples (not a timing)
+        raise AssertionError("sample_targets was called")
+
+    monkeypatch.setattr(cli, "sample_targets", never)
     _one_error(
         capsys,
         ["fit", "--urdf", urdf, "--end-link", "tool0", "-o", tmp_path / "m.pt"],
         r"feature matrix.*TB.*TensorTrainKBMap",
     )
-    assert time.perf_counter() - t0 < 20.0  # refused before drawing millions of samples
     assert not (tmp_path / "m.pt").exists()
 
 
