@@ -352,7 +352,7 @@ def test_evaluation_splits_hold_out_each_row_once_per_kind() -> None:
     from kbmap_torch.calibration.pipeline import _evaluation_splits
 
     th = torch.randn(30, 4, generator=gen(14), dtype=F64)
-    sp = _evaluation_splits(th, None, 5, 0)
+    sp = _evaluation_splits(th, torch.zeros(30, 3, dtype=F64), None, 5, 0)
     for kind in ("select", "random"):
         held = torch.cat([s[1] for s in sp[kind]]).sort().values
         assert torch.equal(held, torch.arange(30)), kind
