@@ -362,7 +362,7 @@ def test_evaluation_splits_hold_out_each_row_once_per_kind() -> None:
         assert bool((sp["clusters"][out] == j).all())
     assert sp["selected_on"] == f"{len(sp['select'])}-fold region CV"
     val = (th[:7], torch.zeros(7, 1, 3, dtype=F64))
-    sv = _evaluation_splits(th, val, 5, 0)
+    sv = _evaluation_splits(th, torch.zeros(30, 3, dtype=F64), val, 5, 0)
     assert sv["random"] == [] and sv["selected_on"] == "validation"
     assert torch.equal(sv["clusters"], torch.arange(7)) and sv["select"][0][1] is None
 
