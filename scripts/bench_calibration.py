@@ -238,9 +238,7 @@ def deviation(quick: bool) -> dict[str, Any]:
     nominal kinematics (the registration), on the measured configurations and over uniform
     configurations in the joint limits; before (λ of random-row CV, every direction free)
     and after (λ of region CV, undetermined directions kept at nominal)."""
-    from kbmap_torch.calibration import chain_model, fit_chain
-    from kbmap_torch.calibration.compliance import GravityLever
-    from kbmap_torch.calibration.pipeline import _nominal_a, _reach, _start_frames
+    from kbmap_torch.calibration import GravityLever, chain_model, fit_chain, hand_eye
     from kbmap_torch.tensor_train import chain_geometry
 
     data = load_franka_fr3()
@@ -254,9 +252,9 @@ def deviation(quick: bool) -> dict[str, Any]:
         500 if quick else 2000, th.shape[1], generator=g, dtype=torch.float64
     )
     geom = chain_geometry(robot)
-    a = _nominal_a(geom, th)
-    b0, t0 = _start_frames(a, y, "pose", True, None)
-    rl = _reach(a, t0, "pose")
+    a = robot.fk(th)  # nominal end-link poses (m, 4, 4)
+    b0, t0 = hand_eye(a, y)  # the start frames calibrate() takes for poses
+    rl = max(float((a @ t0)[:, :3, 3].pow(2).sum(-1).mean().sqrt()), 0.05)  # its reach ℓ
     reg = fit_chain(geom, th, y, "pose", base0=b0, tool0=t0, twists="none", rot_length=rl)
     lever = GravityLever(geom, reg.tool[:3, 3])
     kw = {"base0": reg.base, "tool0": reg.tool, "rot_length": rl, "iterations": 60}

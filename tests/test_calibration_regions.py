@@ -25,7 +25,7 @@ from kbmap_torch.calibration import (
     plan_poses,
     region_folds,
 )
-from kbmap_torch.calibration.pipeline import _nominal_a, _start_frames
+from kbmap_torch.calibration.registration import _nominal_a, _start_frames
 from kbmap_torch.tensor_train import chain_geometry
 
 F64 = torch.float64
@@ -349,7 +349,7 @@ def test_cli_plan_writes_the_chosen_rows(tmp_path, capsys) -> None:
 
 
 def test_evaluation_splits_hold_out_each_row_once_per_kind() -> None:
-    from kbmap_torch.calibration.pipeline import _evaluation_splits
+    from kbmap_torch.calibration.choice import _evaluation_splits
 
     th = torch.randn(30, 4, generator=gen(14), dtype=F64)
     sp = _evaluation_splits(th, torch.zeros(30, 3, dtype=F64), None, 5, 0)
@@ -395,7 +395,7 @@ def test_identification_does_not_move_with_round_off_of_the_input() -> None:
     20 exactly confounded directions) are the same after a 1e-15 rad change of the joint
     values: the ranges are taken by SVD with the numerical-rank cut, not by a QR whose extra
     columns are round-off (which moved the noise estimate, hence the cut, run to run)."""
-    from kbmap_torch.calibration.pipeline import _reach
+    from kbmap_torch.calibration.registration import _reach
 
     robot, th, y, tr = _franka_split(0)
     th, y = th[tr], y[tr]

@@ -20,18 +20,16 @@ from kbmap_torch.calibration.data import (
     measurement_columns,
     read_measurements,
 )
-from kbmap_torch.calibration.pipeline import (
-    _check_rows,
-    _errors_raw,
+from kbmap_torch.calibration.candidates import (
     _fit_tt,
-    _form_of,
     _model_predict,
-    _Progress,
-    _reach,
     _scaled,
     _subsample,
     _tt_target,
 )
+from kbmap_torch.calibration.progress import _Progress
+from kbmap_torch.calibration.registration import _reach
+from kbmap_torch.calibration.result import _check_rows, _errors_raw, _form_of
 from kbmap_torch.pose import features_to_pose, pose_to_features
 from kbmap_torch.robots import dh_urdf, load_urdf
 from kbmap_torch.so3 import exp as so3_exp
@@ -487,7 +485,7 @@ def test_register_points_is_exact_and_names_bad_shapes() -> None:
 
 
 def test_start_frames_pose_without_a_base_solves_the_tool_exactly() -> None:
-    from kbmap_torch.calibration.pipeline import _start_frames
+    from kbmap_torch.calibration.registration import _start_frames
 
     a = _poses(8, 13)
     x = _poses(1, 14)[0]

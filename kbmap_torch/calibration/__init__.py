@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from .candidates import CANDIDATES as CANDIDATES
 from .checks import PlausibilityWarning as PlausibilityWarning
 from .checks import check_joint_origins as check_joint_origins
 from .checks import check_measurements as check_measurements
@@ -53,13 +54,12 @@ from .geometric import Identification as Identification
 from .geometric import chain_model as chain_model
 from .geometric import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
-from .pipeline import CANDIDATES as CANDIDATES
-from .pipeline import Calibration as Calibration
-from .pipeline import CalibrationCandidate as CalibrationCandidate
 from .pipeline import calibrate as calibrate
-from .pipeline import measurement_errors as measurement_errors
 from .planning import identification_jacobian as identification_jacobian
 from .planning import plan_poses as plan_poses
+from .result import Calibration as Calibration
+from .result import CalibrationCandidate as CalibrationCandidate
+from .result import measurement_errors as measurement_errors
 from .selection import OneSEChoice as OneSEChoice
 from .selection import joint_scale as joint_scale
 from .selection import nearest_distance as nearest_distance
@@ -114,14 +114,14 @@ __all__ = [
 def _register_model_files() -> None:
     """``save_model`` / ``load_model_file`` write and read the calibrated model classes."""
     from ..io import register_model_class
-    from .pipeline import _model_from_state, _model_state
+    from .model_state import model_from_state, model_state
 
     def build(state: dict[str, Any], dtype: torch.dtype | None) -> torch.nn.Module:
-        model = _model_from_state(state)
+        model = model_from_state(state)
         return model if dtype is None else model.to(dtype=dtype)
 
     for cls in (CompliantModel, CompliantChain):
-        register_model_class(cls, _model_state, build)
+        register_model_class(cls, model_state, build)
 
 
 _register_model_files()

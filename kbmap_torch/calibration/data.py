@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ..data_files import column_names, parse_columns, read_data
-from .pipeline import Calibration
+from .result import Calibration
 
 __all__ = [
     "ANGLES",

@@ -30,10 +30,11 @@ import torch
 from torch import Tensor
 
 from .._batch import as_float_tensor
-from ..tensor_train import ChainGeometry, chain_geometry
+from ..tensor_train import ChainGeometry
 from .data import MEASURES
 from .geometric import _Problem
-from .pipeline import Calibration, _nominal_a, _reach
+from .registration import _nominal_a, _reach, geometry_of
+from .result import Calibration
 
 __all__ = ["CRITERIA", "identification_jacobian", "plan_poses"]
 
@@ -84,12 +85,7 @@ def _checked(
 ) -> tuple[ChainGeometry, Tensor]:
     if measure not in MEASURES:
         raise ValueError(f"measure must be one of {MEASURES}, got {measure!r}")
-    try:
-        geometry = chain_geometry(robot)
-    except (ValueError, AttributeError) as exc:
-        raise TypeError(
-            f"robot: expected a kbmap_torch.robots.Robot or a SerialChain ({exc})"
-        ) from exc
+    geometry = geometry_of(robot)
     d = geometry.n_joints
     th = as_float_tensor(theta, "candidates").detach().to(F64).cpu()
     if th.dim() != 2 or th.shape[1] != d or th.shape[0] < 1:
