@@ -15,17 +15,17 @@ import types
 import pytest
 import torch
 
-from kbmap_torch.calibration.data import (
-    is_calibration_file,
-    measurement_columns,
-    read_measurements,
-)
 from kbmap_torch.calibration.candidates import (
     _fit_tt,
     _model_predict,
     _scaled,
     _subsample,
     _tt_target,
+)
+from kbmap_torch.calibration.data import (
+    is_calibration_file,
+    measurement_columns,
+    read_measurements,
 )
 from kbmap_torch.calibration.progress import _Progress
 from kbmap_torch.calibration.registration import _reach
