@@ -236,7 +236,7 @@ def test_cli_fit_refuses_an_output_that_is_an_input(tmp_path, capsys) -> None:
 
 
 def test_cli_fit_on_a_14_joint_urdf_refuses_early(tmp_path, capsys, monkeypatch) -> None:
-    from kbmap_torch import cli
+    from kbmap_torch.cli import fit as cli_fit
     from kbmap_torch.robots import dh_urdf
 
     urdf = tmp_path / "long.urdf"
@@ -245,7 +245,7 @@ def test_cli_fit_on_a_14_joint_urdf_refuses_early(tmp_path, capsys, monkeypatch)
     def never(*args, **kwargs):  # refused before drawing millions of samples (not a timing)
         raise AssertionError("sample_targets was called")
 
-    monkeypatch.setattr(cli, "sample_targets", never)
+    monkeypatch.setattr(cli_fit, "sample_targets", never)
     _one_error(
         capsys,
         ["fit", "--urdf", urdf, "--end-link", "tool0", "-o", tmp_path / "m.pt"],
@@ -260,7 +260,6 @@ def test_cli_turns_any_error_into_one_line(monkeypatch, capsys) -> None:
     def boom(args):
         raise RuntimeError("deep failure\nwith a second line")
 
-    monkeypatch.setattr(cli, "cmd_robots", boom)
     parser = cli.build_parser
     monkeypatch.setattr(
         cli,

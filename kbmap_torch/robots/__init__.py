@@ -17,6 +17,7 @@ Example::
 
 from __future__ import annotations
 
+from ._catalog import CATALOG as CATALOG
 from ._catalog import available as available
 from ._catalog import load as load
 from ._dh import dh_urdf as dh_urdf
@@ -26,6 +27,7 @@ from ._robot import URDFWarning as URDFWarning
 from ._urdf import load_urdf as load_urdf
 
 __all__ = [
+    "CATALOG",
     "JointLimitWarning",
     "Robot",
     "URDFWarning",

@@ -1,0 +1,7 @@
+"""``python -m kbmap_torch.cli``."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
