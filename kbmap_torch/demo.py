@@ -92,6 +92,175 @@ def _fmt_mm(v: float) -> str:
     return f"{v:.2e}" if v < 1e-2 else f"{v:.3f}"
 
 
+def _fit(
+    arm: Any,
+    layer: KBMapLayer,
+    spec: RegionSpec,
+    n_train: int,
+    joint_noise_deg: float,
+    gen: torch.Generator,
+    show_progress: bool,
+    timings: dict[str, float],
+    log: Callable[[str], None],
+) -> Any:
+    """Step 1: ``n_train`` samples in ``spec`` and the exact fit (GCV ridge with noise)."""
+    t0 = time.perf_counter()
+    theta, target, _ = sample_targets(
+        arm,
+        n_train,
+        spec,
+        outputs="pose",
+        joint_noise_deg=joint_noise_deg,
+        generator=gen,
+        show_progress=show_progress,
+        desc="training samples",
+    )
+    timings["sample"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fit = layer.fit_exact(theta, target, ridge="auto" if joint_noise_deg > 0 else 0.0)
+    timings["fit"] = time.perf_counter() - t0
+    log(
+        f"  fit: {timings['fit']:.2f} s, rank {fit.rank}/{fit.num_control_points}, "
+        f"condition number {fit.condition_number:.3g}, ridge {fit.ridge:.3g}"
+    )
+
+    return fit
+
+
+def _errors(
+    arm: Any,
+    layer: KBMapLayer,
+    spec: RegionSpec,
+    n_eval: int,
+    gen: torch.Generator,
+    show_progress: bool,
+    log: Callable[[str], None],
+) -> dict[str, tuple[ErrorStats, Tensor, Tensor | None]]:
+    """Step 2: errors on ``n_eval`` new samples inside the training region and outside it;
+    per region the stats and the per-sample position / rotation errors."""
+    errs: dict[str, tuple[ErrorStats, Tensor, Tensor | None]] = {}
+    for key, reg in (("interpolation", spec), ("extrapolation", spec.extrapolation())):
+        _, tgt, th = sample_targets(
+            arm,
+            n_eval,
+            reg,
+            outputs="pose",
+            generator=gen,
+            show_progress=show_progress,
+            desc=key,
+        )
+        with torch.no_grad():
+            pred = layer(th)
+        pos, rot = position_rotation_errors(pred, tgt)
+        errs[key] = (error_stats(pred, tgt), pos, rot)
+    interp, extrap = errs["interpolation"][0], errs["extrapolation"][0]
+    log(f"  errors of the learned model on {n_eval} new samples per region:")
+    log(f"    {'region':<50} {'mean mm':>9} {'max mm':>9} {'max deg':>9}")
+    for label, st in (
+        (f"interpolation: {spec.label}", interp),
+        (f"extrapolation: {spec.extrapolation().label}", extrap),
+    ):
+        log(
+            f"    {label:<50} {_fmt_mm(st.mean_mm):>9} {_fmt_mm(st.max_mm):>9} "
+            f"{_fmt_mm(st.rot_max_deg or 0.0):>9}"
+        )
+
+    return errs
+
+
+def _inverse_kinematics(
+    arm: Any,
+    layer: KBMapLayer,
+    n_targets: int,
+    gen: torch.Generator,
+    seed: int,
+    log: Callable[[str], None],
+) -> tuple[IKSummary, dict[str, Any]]:
+    """Step 3: pose IK on the learned model for FK targets of random configurations in the
+    joint limits, verified on the true chain; the summary and what the figure needs."""
+    from .ik import DampedLeastSquaresIK
+
+    pos_tol, rot_tol = 1e-4, 1e-3  # 0.1 mm, 0.057 deg
+    q_true = torch.rand(n_targets, arm.n_joints, generator=gen, dtype=torch.float64)
+    q_true = arm.lower + q_true * (arm.upper - arm.lower)
+    poses = arm.fk(q_true)
+    solver = DampedLeastSquaresIK(
+        layer, joint_limits=arm, num_restarts=8, pos_tol=pos_tol, rot_tol=rot_tol, seed=seed
+    )
+    t0 = time.perf_counter()
+    res = solver.solve(poses)
+    seconds = time.perf_counter() - t0
+    reached = arm.pose_features(res.q)
+    true_pos, true_rot = position_rotation_errors(reached, arm.pose_features(q_true))
+    assert true_rot is not None
+    ok_true = (true_pos <= pos_tol) & (true_rot <= rot_tol)
+    # Only the converged ones are "solutions"; the stats cover them (all if none converged).
+    conv = res.converged
+    sel = conv if bool(conv.any()) else torch.ones_like(conv)
+    ik = IKSummary(
+        n_targets=n_targets,
+        converged_on_model=int(conv.sum()),
+        verified_on_robot=int((ok_true & conv).sum()),
+        pos_tol_mm=pos_tol * 1000,
+        rot_tol_deg=math.degrees(rot_tol),
+        true_errors=error_stats(reached[sel], arm.pose_features(q_true)[sel]),
+        seconds=seconds,
+    )
+    log(
+        f"  IK on the learned model: {ik.converged_on_model}/{n_targets} pose targets from "
+        f"random configurations in the joint limits converged in {ik.seconds:.2f} s "
+        f"(tolerance {ik.pos_tol_mm:g} mm, {ik.rot_tol_deg:.2f} deg)"
+    )
+    log(
+        f"  verified on the true chain: {ik.verified_on_robot}/{ik.converged_on_model} within "
+        f"tolerance; error of the solutions: max {_fmt_mm(ik.true_errors.max_mm)} mm, "
+        f"{_fmt_mm(ik.true_errors.rot_max_deg or 0.0)} deg"
+    )
+
+    fig = {"targets": poses[:, :3, 3], "q": res.q, "ik_pos_err": true_pos, "ik_converged": conv}
+    return ik, fig
+
+
+def _metadata(
+    arm: Any, robot: str, spec: RegionSpec, n_train: int, joint_noise_deg: float, seed: int
+) -> dict[str, Any]:
+    """The model file's metadata: the robot (to find it again), the region and the samples."""
+    return {
+        "created_by": "kbmap demo",
+        "robot": robot,
+        "robot_source": {"kind": "shipped", "name": robot},
+        "joint_names": list(arm.joint_names),
+        "joint_types": list(arm.joint_types),
+        "joint_lower": [float(v) for v in arm.lower],
+        "joint_upper": [float(v) for v in arm.upper],
+        "region": str(spec),
+        "samples": n_train,
+        "joint_noise_deg": joint_noise_deg,
+        "seed": seed,
+    }
+
+
+def _figure(
+    out: Path,
+    arm: Any,
+    errs: dict[str, tuple[ErrorStats, Tensor, Tensor | None]],
+    spec: RegionSpec,
+    ik: IKSummary,
+    ik_fig: dict[str, Any],
+    log: Callable[[str], None],
+) -> str | None:
+    """Step 4's figure (:func:`plot_demo`); ``None`` without matplotlib."""
+    return plot_demo(
+        out / "demo.png",
+        robot=arm,
+        errors={k: (v[1], v[2]) for k, v in errs.items()},
+        labels={"interpolation": spec.label, "extrapolation": spec.extrapolation().label},
+        pos_tol=ik.pos_tol_mm / 1000.0,
+        **ik_fig,
+        log=log,
+    )
+
+
 def run_demo(
     robot: str = "iiwa14",
     *,
@@ -127,7 +296,6 @@ def run_demo(
     Returns:
         The :class:`DemoReport`.
     """
-    from .ik import DampedLeastSquaresIK
     from .robots import load
 
     t_start = time.perf_counter()
@@ -150,127 +318,24 @@ def run_demo(
     log(f"  training: {n_train} samples in {spec.label}{noise}")
 
     # ---- 1. fit
-    t0 = time.perf_counter()
-    theta, target, _ = sample_targets(
-        arm,
-        n_train,
-        spec,
-        outputs="pose",
-        joint_noise_deg=joint_noise_deg,
-        generator=gen,
-        show_progress=show_progress,
-        desc="training samples",
-    )
-    timings["sample"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    fit = layer.fit_exact(theta, target, ridge="auto" if joint_noise_deg > 0 else 0.0)
-    timings["fit"] = time.perf_counter() - t0
-    log(
-        f"  fit: {timings['fit']:.2f} s, rank {fit.rank}/{fit.num_control_points}, "
-        f"condition number {fit.condition_number:.3g}, ridge {fit.ridge:.3g}"
-    )
+    fit = _fit(arm, layer, spec, n_train, joint_noise_deg, gen, show_progress, timings, log)
 
     # ---- 2. errors
     t0 = time.perf_counter()
-    errs: dict[str, tuple[ErrorStats, Tensor, Tensor | None]] = {}
-    for key, reg in (("interpolation", spec), ("extrapolation", spec.extrapolation())):
-        _, tgt, th = sample_targets(
-            arm,
-            n_eval,
-            reg,
-            outputs="pose",
-            generator=gen,
-            show_progress=show_progress,
-            desc=key,
-        )
-        with torch.no_grad():
-            pred = layer(th)
-        pos, rot = position_rotation_errors(pred, tgt)
-        errs[key] = (error_stats(pred, tgt), pos, rot)
+    errs = _errors(arm, layer, spec, n_eval, gen, show_progress, log)
     timings["evaluate"] = time.perf_counter() - t0
     interp, extrap = errs["interpolation"][0], errs["extrapolation"][0]
-    log(f"  errors of the learned model on {n_eval} new samples per region:")
-    log(f"    {'region':<50} {'mean mm':>9} {'max mm':>9} {'max deg':>9}")
-    for label, st in (
-        (f"interpolation: {spec.label}", interp),
-        (f"extrapolation: {spec.extrapolation().label}", extrap),
-    ):
-        log(
-            f"    {label:<50} {_fmt_mm(st.mean_mm):>9} {_fmt_mm(st.max_mm):>9} "
-            f"{_fmt_mm(st.rot_max_deg or 0.0):>9}"
-        )
 
     # ---- 3. IK on the learned model, verified on the true chain
-    pos_tol, rot_tol = 1e-4, 1e-3  # 0.1 mm, 0.057 deg
-    q_true = torch.rand(n_targets, arm.n_joints, generator=gen, dtype=torch.float64)
-    q_true = arm.lower + q_true * (arm.upper - arm.lower)
-    poses = arm.fk(q_true)
-    solver = DampedLeastSquaresIK(
-        layer, joint_limits=arm, num_restarts=8, pos_tol=pos_tol, rot_tol=rot_tol, seed=seed
-    )
-    t0 = time.perf_counter()
-    res = solver.solve(poses)
-    timings["ik"] = time.perf_counter() - t0
-    reached = arm.pose_features(res.q)
-    true_pos, true_rot = position_rotation_errors(reached, arm.pose_features(q_true))
-    assert true_rot is not None
-    ok_true = (true_pos <= pos_tol) & (true_rot <= rot_tol)
-    # Only the converged ones are "solutions"; the stats cover them (all if none converged).
-    conv = res.converged
-    sel = conv if bool(conv.any()) else torch.ones_like(conv)
-    ik = IKSummary(
-        n_targets=n_targets,
-        converged_on_model=int(conv.sum()),
-        verified_on_robot=int((ok_true & conv).sum()),
-        pos_tol_mm=pos_tol * 1000,
-        rot_tol_deg=math.degrees(rot_tol),
-        true_errors=error_stats(reached[sel], arm.pose_features(q_true)[sel]),
-        seconds=timings["ik"],
-    )
-    log(
-        f"  IK on the learned model: {ik.converged_on_model}/{n_targets} pose targets from "
-        f"random configurations in the joint limits converged in {ik.seconds:.2f} s "
-        f"(tolerance {ik.pos_tol_mm:g} mm, {ik.rot_tol_deg:.2f} deg)"
-    )
-    log(
-        f"  verified on the true chain: {ik.verified_on_robot}/{ik.converged_on_model} within "
-        f"tolerance; error of the solutions: max {_fmt_mm(ik.true_errors.max_mm)} mm, "
-        f"{_fmt_mm(ik.true_errors.rot_max_deg or 0.0)} deg"
-    )
+    ik, ik_fig = _inverse_kinematics(arm, layer, n_targets, gen, seed, log)
+    timings["ik"] = ik.seconds
 
     # ---- 4. files
     model_path = out / "model.pt"
     save_model(
-        layer,
-        model_path,
-        metadata={
-            "created_by": "kbmap demo",
-            "robot": robot,
-            "robot_source": {"kind": "shipped", "name": robot},
-            "joint_names": list(arm.joint_names),
-            "joint_types": list(arm.joint_types),
-            "joint_lower": [float(v) for v in arm.lower],
-            "joint_upper": [float(v) for v in arm.upper],
-            "region": str(spec),
-            "samples": n_train,
-            "joint_noise_deg": joint_noise_deg,
-            "seed": seed,
-        },
+        layer, model_path, metadata=_metadata(arm, robot, spec, n_train, joint_noise_deg, seed)
     )
-    fig_path: str | None = None
-    if figure:
-        fig_path = plot_demo(
-            out / "demo.png",
-            robot=arm,
-            errors={k: (v[1], v[2]) for k, v in errs.items()},
-            labels={"interpolation": spec.label, "extrapolation": spec.extrapolation().label},
-            targets=poses[:, :3, 3],
-            q=res.q,
-            ik_pos_err=true_pos,
-            ik_converged=conv,
-            pos_tol=pos_tol,
-            log=log,
-        )
+    fig_path = _figure(out, arm, errs, spec, ik, ik_fig, log) if figure else None
     timings["total"] = time.perf_counter() - t_start
     report = DemoReport(
         robot=robot,

@@ -162,6 +162,59 @@ def _choice(value: Any, allowed: Sequence[str], name: str) -> str:
     return str(value)
 
 
+def _rotation_format(
+    measure: str, quaternion: str | None, euler: str | None, euler_units: str | None
+) -> str:
+    """How a pose's orientation is written: ``"matrix"``, ``"wxyz"`` / ``"xyzw"`` or
+    ``"euler"``; ``ValueError`` for contradicting or incomplete options."""
+    from .. import so3
+
+    if quaternion is not None and euler is not None:
+        raise ValueError("give the orientation as a quaternion or as Euler angles, not both")
+    if (quaternion is not None or euler is not None) and measure != "pose":
+        raise ValueError(f"quaternion / euler describe a pose's orientation, not a {measure!r}")
+    rotation = "matrix"
+    if quaternion is not None:
+        rotation = _choice(quaternion, ("wxyz", "xyzw"), "quaternion")
+    if euler is not None:
+        if euler_units is None:
+            raise ValueError(
+                "Euler angles: say whether they are in degrees or radians (euler_units='deg' "
+                "or 'rad'; kbmap calibrate --euler-units deg|rad)"
+            )
+        _choice(euler_units, ANGLES, "euler_units")
+        so3.from_euler(torch.zeros(3, dtype=F64), euler, degrees=False)  # checks the convention
+        rotation = "euler"
+    elif euler_units is not None:
+        raise ValueError("euler_units applies to Euler angles: give euler= as well")
+    return rotation
+
+
+def _measured(
+    t: Tensor, measure: str, scale: float, rotation: str, euler: str | None, euler_units: str | None
+) -> Tensor:
+    """The table's measurement columns ``t (m, k)`` in :func:`calibrate`'s form (metres)."""
+    from .. import so3
+
+    m = t.shape[0]
+    if measure == "point":
+        meas = t * scale
+    elif measure == "points":
+        meas = t.reshape(m, -1, 3) * scale
+    else:
+        meas = torch.zeros(m, 4, 4, dtype=F64)
+        meas[:, :3, 3] = t[:, :3] * scale
+        if rotation == "matrix":
+            meas[:, :3, :3] = t[:, 3:].reshape(m, 3, 3)
+        elif rotation == "euler":
+            assert euler is not None
+            meas[:, :3, :3] = so3.from_euler(t[:, 3:], euler, degrees=euler_units == "deg")
+        else:
+            meas[:, :3, :3] = so3.from_quaternion(t[:, 3:], rotation)
+        meas[:, 3, 3] = 1.0
+    return meas
+
+
 def read_measurements(
     path: str | os.PathLike[str],
     measure: str,
@@ -208,29 +261,11 @@ def read_measurements(
             ``quaternion`` and ``euler``, or anything :func:`~kbmap_torch.data_files.read_data`
             refuses.
     """
-    from .. import so3
     from .._joints import parse_joint_types
 
     _choice(units, tuple(UNITS), "units")
     _choice(angles, ANGLES, "angles")
-    if quaternion is not None and euler is not None:
-        raise ValueError("give the orientation as a quaternion or as Euler angles, not both")
-    if (quaternion is not None or euler is not None) and measure != "pose":
-        raise ValueError(f"quaternion / euler describe a pose's orientation, not a {measure!r}")
-    rotation = "matrix"
-    if quaternion is not None:
-        rotation = _choice(quaternion, ("wxyz", "xyzw"), "quaternion")
-    if euler is not None:
-        if euler_units is None:
-            raise ValueError(
-                "Euler angles: say whether they are in degrees or radians (euler_units='deg' "
-                "or 'rad'; kbmap calibrate --euler-units deg|rad)"
-            )
-        _choice(euler_units, ANGLES, "euler_units")
-        so3.from_euler(torch.zeros(3, dtype=F64), euler, degrees=False)  # checks the convention
-        rotation = "euler"
-    elif euler_units is not None:
-        raise ValueError("euler_units applies to Euler angles: give euler= as well")
+    rotation = _rotation_format(measure, quaternion, euler, euler_units)
     types = parse_joint_types(joint_types) if joint_types is not None else ("revolute",) * n_joints
     if len(types) != n_joints:
         raise ValueError(f"joint_types: {len(types)} joints, expected {n_joints}")
@@ -248,27 +283,10 @@ def read_measurements(
     if angles == "deg":
         rev = torch.tensor([t != "prismatic" for t in types])
         theta[:, rev] = torch.deg2rad(theta[:, rev])
-    t = table.target
-    m = t.shape[0]
-    scale = UNITS[units]
-    if measure == "point":
-        meas = t * scale
-    elif measure == "points":
-        meas = t.reshape(m, -1, 3) * scale
-    else:
-        meas = torch.zeros(m, 4, 4, dtype=F64)
-        meas[:, :3, 3] = t[:, :3] * scale
-        if rotation == "matrix":
-            meas[:, :3, :3] = t[:, 3:].reshape(m, 3, 3)
-        elif rotation == "euler":
-            assert euler is not None
-            meas[:, :3, :3] = so3.from_euler(t[:, 3:], euler, degrees=euler_units == "deg")
-        else:
-            try:
-                meas[:, :3, :3] = so3.from_quaternion(t[:, 3:], rotation)
-            except ValueError as exc:
-                raise ValueError(f"{table.path}: {exc}") from None
-        meas[:, 3, 3] = 1.0
+    try:
+        meas = _measured(table.target, measure, UNITS[units], rotation, euler, euler_units)
+    except ValueError as exc:
+        raise ValueError(f"{table.path}: {exc}") from None
     read = {
         "units": units,
         "angles": angles,
