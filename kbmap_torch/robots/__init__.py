@@ -25,14 +25,18 @@ from ._robot import JointLimitWarning as JointLimitWarning
 from ._robot import Robot as Robot
 from ._robot import URDFWarning as URDFWarning
 from ._urdf import load_urdf as load_urdf
+from ._writer import URDFJoint as URDFJoint
+from ._writer import write_urdf as write_urdf
 
 __all__ = [
     "CATALOG",
     "JointLimitWarning",
     "Robot",
+    "URDFJoint",
     "URDFWarning",
     "available",
     "dh_urdf",
     "load",
     "load_urdf",
+    "write_urdf",
 ]

@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from ._writer import URDFJoint, write_urdf
+
 __all__ = ["dh_urdf"]
 
 END_LINK = "tool0"
@@ -39,11 +41,6 @@ _TYPE_CODES = {
 }
 
 Matrix3 = list[list[float]]
-
-
-def _fmt(x: float) -> str:
-    """``repr``-level (round-trip) precision; ``-0.0`` is written as ``0.0``."""
-    return repr(float(x) + 0.0)
 
 
 def _cs(angle: float) -> tuple[float, float]:
@@ -66,18 +63,6 @@ def _rot_x(angle: float) -> Matrix3:
 def _rot_z(angle: float) -> Matrix3:
     c, s = _cs(angle)
     return [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-
-
-def _rpy(r: Matrix3) -> tuple[float, float, float]:
-    """URDF roll-pitch-yaw of ``r = Rz(yaw) Ry(pitch) Rx(roll)``, robust at gimbal lock."""
-    cp = math.hypot(r[0][0], r[1][0])
-    pitch = math.atan2(-r[2][0], cp)
-    if cp > 1e-12:
-        return math.atan2(r[2][1], r[2][2]), pitch, math.atan2(r[1][0], r[0][0])
-    # cos(pitch) = 0: only roll -/+ yaw is defined; put it all into roll (yaw = 0).
-    if r[2][0] < 0.0:  # pitch = +pi/2: r[0][1] = sin(roll - yaw), r[1][1] = cos(roll - yaw)
-        return math.atan2(r[0][1], r[1][1]), math.pi / 2, 0.0
-    return math.atan2(-r[0][1], r[1][1]), -math.pi / 2, 0.0  # pitch = -pi/2
 
 
 def _floats(values: Sequence[float] | None, n: int, name: str, default: float) -> list[float]:
@@ -140,6 +125,33 @@ def _limits(
             raise ValueError(f"{name}[{k}]: limits must be finite, got {f}")
         out.append(f)
     return out
+
+
+def _origins(
+    convention: str, a_: list[float], d_: list[float], alpha_: list[float], off_: list[float]
+) -> list[tuple[Matrix3, tuple[float, float, float]]]:
+    """The constant transforms (rotation, translation) placed before each joint and before
+    ``tool0`` (``N + 1`` of them)."""
+    n = len(a_)
+    origins: list[tuple[Matrix3, tuple[float, float, float]]] = []
+    identity: tuple[Matrix3, tuple[float, float, float]] = (_rot_z(0.0), (0.0, 0.0, 0.0))
+    if convention == "standard":
+        prev = identity
+        for k in range(n):
+            origins.append(prev)
+            c, s = _cs(off_[k])
+            # C_k = Rz(off) Tz(d) Tx(a) Rx(alpha): rotation Rz(off) Rx(alpha), rpy (alpha, 0, off).
+            prev = (_matmul(_rot_z(off_[k]), _rot_x(alpha_[k])), (a_[k] * c, a_[k] * s, d_[k]))
+        origins.append(prev)
+    else:
+        for k in range(n):
+            ca, sa = _cs(alpha_[k])
+            # D_k = Rx(alpha) Tx(a) Rz(off) Tz(d): position Rx(alpha) (a, 0, d).
+            rot = _matmul(_rot_x(alpha_[k]), _rot_z(off_[k]))
+            origins.append((rot, (a_[k], -d_[k] * sa, d_[k] * ca)))
+        origins.append(identity)
+
+    return origins
 
 
 def dh_urdf(
@@ -205,76 +217,25 @@ def dh_urdf(
         raise ValueError("dh_urdf: the DH table has no movable joint (all rows are fixed)")
     lo_ = _limits(lower, types, "lower")
     hi_ = _limits(upper, types, "upper")
-    if comment is not None and "--" in comment:
-        raise ValueError("comment must not contain '--' (not allowed inside an XML comment)")
-    for ch in "<>&\"'":
-        if ch in name:
-            raise ValueError(f"name must not contain {ch!r}")
-
-    # Constant transforms (rotation, translation) placed before each joint and before tool0.
-    origins: list[tuple[Matrix3, tuple[float, float, float]]] = []
-    identity: tuple[Matrix3, tuple[float, float, float]] = (_rot_z(0.0), (0.0, 0.0, 0.0))
-    if convention == "standard":
-        prev = identity
-        for k in range(n):
-            origins.append(prev)
-            c, s = _cs(off_[k])
-            # C_k = Rz(off) Tz(d) Tx(a) Rx(alpha): rotation Rz(off) Rx(alpha), rpy (alpha, 0, off).
-            prev = (_matmul(_rot_z(off_[k]), _rot_x(alpha_[k])), (a_[k] * c, a_[k] * s, d_[k]))
-        origins.append(prev)
-    else:
-        for k in range(n):
-            ca, sa = _cs(alpha_[k])
-            # D_k = Rx(alpha) Tx(a) Rz(off) Tz(d): position Rx(alpha) (a, 0, d).
-            rot = _matmul(_rot_x(alpha_[k]), _rot_z(off_[k]))
-            origins.append((rot, (a_[k], -d_[k] * sa, d_[k] * ca)))
-        origins.append(identity)
-
-    lines: list[str] = []
-    if comment is not None:
-        lines.append("<!--")
-        lines.extend(("  " + ln).rstrip() for ln in comment.strip("\n").splitlines())
-        lines.append("-->")
-    lines.append(f'<robot name="{name}">')
-    lines.append('  <link name="base_link"/>')
+    origins = _origins(convention, a_, d_, alpha_, off_)
+    joints = []
     for k in range(n):
-        lines.append(f'  <link name="link{k + 1}"/>')
-    lines.append(f'  <link name="{END_LINK}"/>')
-
-    def origin_tag(o: tuple[Matrix3, tuple[float, float, float]]) -> str:
-        xyz = " ".join(_fmt(v) for v in o[1])
-        rpy = " ".join(_fmt(v) for v in _rpy(o[0]))
-        return f'<origin xyz="{xyz}" rpy="{rpy}"/>'
-
-    for k in range(n):
-        parent = "base_link" if k == 0 else f"link{k}"
         jt = types[k]
-        lines.append(f'  <joint name="joint{k + 1}" type="{jt}">')
-        lines.append(f'    <parent link="{parent}"/>')
-        lines.append(f'    <child link="link{k + 1}"/>')
-        lines.append("    " + origin_tag(origins[k]))
-        if jt != "fixed":
-            lines.append('    <axis xyz="0 0 1"/>')
-        if jt in ("revolute", "prismatic"):
-            lo, hi = lo_[k], hi_[k]
-            if jt == "revolute":
-                lo = -math.pi if lo is None else lo
-                hi = math.pi if hi is None else hi
-            elif lo is None or hi is None:
-                raise ValueError(
-                    f"joint{k + 1} is prismatic and needs finite lower and upper limits"
-                )
-            if not lo < hi:
-                raise ValueError(f"joint{k + 1}: need lower < upper, got ({lo}, {hi})")
-            # effort/velocity are required by the URDF schema; they play no role in kinematics.
-            lines.append(
-                f'    <limit lower="{_fmt(lo)}" upper="{_fmt(hi)}" effort="0" velocity="0"/>'
+        lo, hi = lo_[k], hi_[k]
+        if jt == "revolute":
+            lo = -math.pi if lo is None else lo
+            hi = math.pi if hi is None else hi
+        elif jt == "prismatic" and (lo is None or hi is None):
+            raise ValueError(f"joint{k + 1} is prismatic and needs finite lower and upper limits")
+        if jt in ("revolute", "prismatic") and not lo < hi:  # type: ignore[operator]
+            raise ValueError(f"joint{k + 1}: need lower < upper, got ({lo}, {hi})")
+        joints.append(
+            URDFJoint(
+                f"joint{k + 1}", jt, "base_link" if k == 0 else f"link{k}", f"link{k + 1}",
+                origins[k][0], origins[k][1],
+                lower=lo if jt in ("revolute", "prismatic") else None,
+                upper=hi if jt in ("revolute", "prismatic") else None,
             )
-        lines.append("  </joint>")
-    lines.append(f'  <joint name="{END_LINK}_joint" type="fixed">')
-    lines.append(f'    <parent link="link{n}"/>')
-    lines.append(f'    <child link="{END_LINK}"/>')
-    lines.append("    " + origin_tag(origins[n]))
-    lines.append("  </joint>")
-    lines.append("</robot>")
-    return "\n".join(lines) + "\n"
+        )  # fmt: skip
+    joints.append(URDFJoint(f"{END_LINK}_joint", "fixed", f"link{n}", END_LINK, *origins[n]))
+    return write_urdf(name, joints, comment=comment)

@@ -425,6 +425,29 @@ def _limits(
     return lo, hi
 
 
+def _parse(data: bytes, path: list[Any], root: str, end_link: str, where: str) -> tuple[Any, Any]:
+    """The pruned URDF through pytorch-kinematics' parser: its ``URDF`` object (geometry
+    checked) and its serial chain; ``ValueError`` for whatever the parser refuses."""
+    import pytorch_kinematics as pk
+    from pytorch_kinematics.urdf_parser_py.urdf import URDF
+
+    with quiet_urdf_parser():
+        try:
+            raw = URDF.from_xml_string(data)
+        except Exception as exc:  # the parser raises assorted types; report them uniformly
+            raise ValueError(
+                f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
+            ) from exc
+        _check_geometry(raw, path)
+        try:
+            pk_chain = pk.build_serial_chain_from_urdf(data, end_link, root)
+        except Exception as exc:
+            raise ValueError(
+                f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
+            ) from exc
+    return raw, pk_chain
+
+
 def load_urdf(
     urdf: UrdfSource,
     end_link: str,
@@ -475,23 +498,7 @@ def load_urdf(
     _check_types(path, root, end_link)
     data = _pruned_bytes(robot_el, links, path, root)
 
-    import pytorch_kinematics as pk
-    from pytorch_kinematics.urdf_parser_py.urdf import URDF
-
-    with quiet_urdf_parser():
-        try:
-            raw = URDF.from_xml_string(data)
-        except Exception as exc:  # the parser raises assorted types; report them uniformly
-            raise ValueError(
-                f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
-            ) from exc
-        _check_geometry(raw, path)
-        try:
-            pk_chain = pk.build_serial_chain_from_urdf(data, end_link, root)
-        except Exception as exc:
-            raise ValueError(
-                f"pytorch-kinematics could not parse URDF {where}: {type(exc).__name__}: {exc}"
-            ) from exc
+    raw, pk_chain = _parse(data, path, root, end_link, where)
     chain = _exact_serial_chain(raw, path, root, end_link)
     _cross_check(chain, pk_chain)
     chain = chain.to(dtype=dtype)
