@@ -38,6 +38,7 @@ from .data import calibration_report as calibration_report
 from .data import evaluate_file as evaluate_file
 from .data import is_calibration_file as is_calibration_file
 from .data import plot_calibration_errors as plot_calibration_errors
+from .data import read_like_training as read_like_training
 from .data import read_measurements as read_measurements
 from .frames import check_poses as check_poses
 from .frames import fit_base_transform as fit_base_transform
@@ -90,6 +91,7 @@ __all__ = [
     "evaluate_file",
     "is_calibration_file",
     "plot_calibration_errors",
+    "read_like_training",
     "read_measurements",
     "fit_base_transform",
     "fit_chain",

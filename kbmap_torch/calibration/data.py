@@ -364,15 +364,16 @@ def is_calibration_file(path: str | os.PathLike[str]) -> bool:
     return isinstance(st, dict) and str(st.get("format", "")).startswith("kbmap_torch.calibration")
 
 
-def evaluate_file(
+def read_like_training(
     cal: Calibration,
     path: str | os.PathLike[str],
     *,
     joint_columns: str | Sequence[str] | None = None,
     columns: str | Sequence[str] | None = None,
-) -> dict[str, Any]:
-    """:meth:`Calibration.errors` on a data file read like the training file (its columns,
-    units, angle and orientation formats by default, from ``cal.metadata``)."""
+) -> tuple[Tensor, Tensor]:
+    """A data file read like the calibration's training file (its columns, units, angle and
+    orientation formats by default, from ``cal.metadata``): ``theta (m, d)`` (rad, m) and the
+    measurements in ``cal.form`` (metres), as :func:`read_measurements` returns them."""
     meta = cal.metadata
     th, meas, _ = read_measurements(
         path,
@@ -383,7 +384,19 @@ def evaluate_file(
         joint_types=meta.get("joint_types"),
         **dict(meta.get("read") or {}),
     )
-    return cal.errors(th, meas)
+    return th, meas
+
+
+def evaluate_file(
+    cal: Calibration,
+    path: str | os.PathLike[str],
+    *,
+    joint_columns: str | Sequence[str] | None = None,
+    columns: str | Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """:meth:`Calibration.errors` on a data file read like the training file
+    (:func:`read_like_training`)."""
+    return cal.errors(*read_like_training(cal, path, joint_columns=joint_columns, columns=columns))
 
 
 def _held_out_rows(cal: Calibration) -> list[int]:
