@@ -11,7 +11,7 @@ import math
 
 import pytest
 import torch
-from test_calibration import Truth
+from truth import Truth
 
 from kbmap_torch.calibration import (
     Calibration,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_calibration import Truth
+from truth import Truth
 
 from kbmap_torch.calibration import CANDIDATES, chain_predict
 from kbmap_torch.calibration.pipeline import _assemble, _fit_and_choose, _plan
