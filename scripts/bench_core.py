@@ -61,7 +61,7 @@ def pinocchio_anchor(robot_name: str) -> tuple[object, object, int] | None:
         return None
     from importlib import resources
 
-    from kbmap_torch.robots._catalog import CATALOG
+    from kbmap_torch.robots import CATALOG
 
     xml = (resources.files("kbmap_torch.robots") / "data" / f"{robot_name}.urdf").read_text()
     model = pin.buildModelFromXML(xml)
