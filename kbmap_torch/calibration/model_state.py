@@ -23,6 +23,7 @@ __all__ = ["identification_from_state", "identification_state", "model_from_stat
 
 
 def identification_state(ident: Identification | None) -> dict[str, Any] | None:
+    """An :class:`~.geometric.Identification` as plain data (``None`` stays ``None``)."""
     if ident is None:
         return None
     return {
@@ -36,6 +37,7 @@ def identification_state(ident: Identification | None) -> dict[str, Any] | None:
 
 
 def identification_from_state(st: dict[str, Any] | None) -> Identification | None:
+    """The inverse of :func:`identification_state`."""
     if st is None:
         return None
     return Identification(
@@ -61,6 +63,9 @@ def _lever_state(lv: Any) -> dict[str, Any]:
 
 
 def model_state(model: nn.Module) -> dict[str, Any]:
+    """A calibrated model (:class:`~.geometric.CompliantChain`, a
+    :class:`~kbmap_torch.tensor_train.TensorTrainKBMap` or a :class:`~.compliance.CompliantModel`
+    around one) as plain data: its layout, tensors and dtype; ``TypeError`` for other models."""
     if isinstance(model, CompliantChain):
         lv = model.lever
         return {
@@ -103,6 +108,7 @@ def _lever_from_state(lv: dict[str, Any]) -> GravityLever:
 
 
 def model_from_state(st: dict[str, Any]) -> nn.Module:
+    """The inverse of :func:`model_state`."""
     if st.get("kind") == "compliant chain":
         b = st["buffers"]
         lever = _lever_from_state(st["lever"])

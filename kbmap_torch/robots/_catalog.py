@@ -288,6 +288,7 @@ none there, [-180, 180] deg is used.""",
         ),
     ]
 }
+"""The shipped arms by name: each a :class:`DHSpec` (DH table, joint types, limits, source)."""
 
 
 def available() -> tuple[str, ...]:
