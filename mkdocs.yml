@@ -74,6 +74,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - What you can rely on: guarantees.md
   - Architecture: ARCHITECTURE.md
   - How-to guides:
       - Learn a URDF arm: howto/learn-urdf-arm.md
@@ -87,5 +88,6 @@ nav:
   - Paper reproduction:
       - How to reproduce: reproduction.md
       - Results (Section IV): results/results.md
+  - Development: development.md
   - Changelog: changelog.md
   - Licences and citation: licences.md

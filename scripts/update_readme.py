@@ -1,18 +1,20 @@
 #!/usr/bin/env python
-"""Regenerate the README's measured tables from the benchmarks' own outputs.
+"""Regenerate the measured tables of README.md and docs/benchmarks.md from the benchmarks' JSON.
 
-Every table in the README's "Measured" section sits between two markers::
+Every measured table sits between two markers::
 
     <!-- generated: NAME (scripts/update_readme.py; do not edit) -->
     ...
     <!-- end generated: NAME -->
 
 and is rebuilt here from the JSON a benchmark wrote into ``docs/benchmarks/`` (``--json``), with
-the benchmark's own formatter where it has one. So the README quotes only what a script
-printed, and ``tests/test_readme.py`` (``--check``) fails when a table and its source disagree.
+the benchmark's own formatter where it has one. The README keeps one headline block (the
+targets); every other block is on the benchmarks page. So neither file quotes a table no script
+printed, and ``tests/test_readme.py`` (``--check``) fails when a table and its source disagree,
+when a known block is in neither file, or when a file names a block this script does not know.
 
-    python scripts/update_readme.py           # rewrite README.md in place
-    python scripts/update_readme.py --check   # exit 1 (and say which block) if out of date
+    python scripts/update_readme.py           # rewrite both files in place
+    python scripts/update_readme.py --check   # exit 1 (and say which file and block) if out of date
 """
 
 from __future__ import annotations
@@ -322,49 +324,79 @@ BLOCKS: dict[str, Callable[[], str]] = {
 }
 
 
-def render(text: str) -> tuple[str, list[str]]:
-    """``text`` with every generated block rebuilt; the names of the blocks that changed."""
+# The files whose generated blocks this script owns, by the name it reports them under.
+PAGES: dict[str, Path] = {
+    "README.md": ROOT / "README.md",
+    "docs/benchmarks.md": ROOT / "docs" / "benchmarks.md",
+}
+_START = re.compile(r"<!-- generated: ([\w-]+) ")
+
+
+def render(text: str, where: str = "README.md") -> tuple[str, list[str], set[str]]:
+    """``text`` with every generated block rebuilt: the new text, the names of the blocks that
+    changed and the names of all blocks found. ``where`` names the file in error messages."""
     changed: list[str] = []
     seen: set[str] = set()
 
     def sub(m: re.Match[str]) -> str:
         name = m.group("name")
         if name not in BLOCKS:
-            raise SystemExit(f"README: unknown generated block {name!r} (known: {sorted(BLOCKS)})")
+            raise SystemExit(f"{where}: unknown generated block {name!r} (known: {sorted(BLOCKS)})")
         seen.add(name)
         body = BLOCKS[name]().rstrip("\n") + "\n"
         if body != m.group("body"):
             changed.append(name)
         return m.group(1) + body + m.group(4)
 
-    out = _BLOCK.sub(sub, text)
+    out, n = _BLOCK.subn(sub, text)
+    opened = _START.findall(text)
+    if len(opened) != n:
+        unmatched = sorted(set(opened) - seen) or opened
+        raise SystemExit(f"{where}: generated block without its end marker: {unmatched}")
+    return out, changed, seen
+
+
+def render_all(paths: dict[str, Path]) -> dict[str, tuple[str, list[str]]]:
+    """Every file rendered: ``{label: (new text, changed blocks)}``; each known block must be in
+    one of the files at least."""
+    out: dict[str, tuple[str, list[str]]] = {}
+    seen: set[str] = set()
+    for label, path in paths.items():
+        new, changed, found = render(path.read_text(encoding="utf-8"), label)
+        out[label] = (new, changed)
+        seen |= found
     missing = sorted(set(BLOCKS) - seen)
     if missing:
-        raise SystemExit(f"README: no generated block for {missing}")
-    return out, changed
+        raise SystemExit(f"{' / '.join(paths)}: no generated block for {missing}")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     ap.add_argument("--check", action="store_true", help="only check; exit 1 if out of date")
-    ap.add_argument("--readme", default=str(ROOT / "README.md"), help=argparse.SUPPRESS)
+    # other copies of the two files (the tests check stale copies)
+    ap.add_argument("--readme", default=str(PAGES["README.md"]), help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--benchmarks", default=str(PAGES["docs/benchmarks.md"]), help=argparse.SUPPRESS
+    )
     args = ap.parse_args(argv)
-    path = Path(args.readme)
-    text = path.read_text(encoding="utf-8")
-    new, changed = render(text)
+    paths = {"README.md": Path(args.readme), "docs/benchmarks.md": Path(args.benchmarks)}
+    rendered = render_all(paths)
+    stale = [f"{label}: {', '.join(ch)}" for label, (_, ch) in rendered.items() if ch]
     if args.check:
-        if changed:
+        if stale:
             print(
-                "README.md is out of date with docs/benchmarks/ in: "
-                + ", ".join(changed)
+                "out of date with docs/benchmarks/*.json: "
+                + "; ".join(stale)
                 + " (run: python scripts/update_readme.py)",
                 file=sys.stderr,
             )
             return 1
-        print("README.md tables match docs/benchmarks/")
+        print("README.md and docs/benchmarks.md tables match docs/benchmarks/*.json")
         return 0
-    path.write_text(new, encoding="utf-8")
-    print("rebuilt: " + (", ".join(changed) if changed else "nothing (up to date)"))
+    for label, (new, _) in rendered.items():
+        paths[label].write_text(new, encoding="utf-8")
+    print("rebuilt: " + ("; ".join(stale) if stale else "nothing (up to date)"))
     return 0
 
 
