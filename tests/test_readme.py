@@ -19,7 +19,9 @@ README = ROOT / "README.md"
 BENCHMARKS = ROOT / "docs" / "benchmarks.md"
 
 
-def _check(readme: Path = README, benchmarks: Path = BENCHMARKS) -> subprocess.CompletedProcess[str]:  # fmt: skip
+def _check(
+    readme: Path = README, benchmarks: Path = BENCHMARKS
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [
             sys.executable,
@@ -29,7 +31,7 @@ def _check(readme: Path = README, benchmarks: Path = BENCHMARKS) -> subprocess.C
             str(readme),
             "--benchmarks",
             str(benchmarks),
-        ],  # fmt: skip
+        ],
         capture_output=True,
         text=True,
         cwd=ROOT,
