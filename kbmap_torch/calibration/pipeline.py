@@ -84,6 +84,7 @@ from .. import so3
 from .._batch import as_float_tensor
 from ..pose import features_to_pose
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, chain_geometry
+from .chains import CalibratedChain
 from .checks import check_joint_origins, check_measurements, duplicate_groups, group_folds
 from .compliance import CompliantModel, GravityLever, _features
 from .frames import check_poses, hand_eye, make_rigid, register_points
@@ -264,8 +265,15 @@ class Calibration:
         metadata: dict[str, Any] | None = None,
         bound: ErrorBound | None = None,
         identification: Identification | None = None,
+        chain: CalibratedChain | None = None,
+        online: dict[str, Any] | None = None,
     ) -> None:
         self.model = model
+        #: The chain part (:class:`~.chains.CalibratedChain`: what a URDF holds and what
+        #: :meth:`update` moves); ``None`` for files written before it existed.
+        self.chain = chain
+        #: The online-update state (:mod:`~.update`), plain data; ``None`` before the first.
+        self.online = online
         self.bound = bound
         self.identification = identification
         self.method = method
@@ -337,6 +345,25 @@ class Calibration:
         _check_rows(th, "theta")
         return self.bound(th.to(F64).cpu(), level).to(dtype=self.dtype)
 
+    # ------------------------------------------------------------------ export, update
+    def to_urdf(self, path: str | Path, *, validation: tuple[Any, Any] | None = None) -> Any:
+        """Write the calibrated chain as a URDF; see :func:`~.export.export_urdf`."""
+        from .export import export_urdf
+
+        return export_urdf(self, path, validation=validation)
+
+    def parameter_table(self) -> dict[str, Any]:
+        """The parameters as JSON-serialisable data; see :func:`~.export.parameter_table`."""
+        from .export import parameter_table
+
+        return parameter_table(self)
+
+    def update(self, theta: Any, measured: Any, **options: Any) -> Any:
+        """Predict-then-update on new measurements; see :func:`~.update.update_calibration`."""
+        from .update import update_calibration
+
+        return update_calibration(self, theta, measured, **options)
+
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict[str, Any]:
         """Plain-data state (tensors, numbers, strings) for :meth:`save`."""
@@ -361,6 +388,8 @@ class Calibration:
             "model": _model_state(self.model),
             "bound": None if self.bound is None else self.bound.state(),
             "identification": _identification_state(self.identification),
+            "chain": None if self.chain is None else self.chain.state(),
+            "online": self.online,
         }
 
     def save(self, path: str | Path) -> None:
@@ -408,6 +437,8 @@ class Calibration:
             metadata=st.get("metadata", {}),
             bound=None if st.get("bound") is None else ErrorBound.from_state(st["bound"]),
             identification=_identification_from_state(st.get("identification")),
+            chain=None if st.get("chain") is None else CalibratedChain.from_state(st["chain"]),
+            online=st.get("online"),
         )
 
     # ------------------------------------------------------------------ report
@@ -1231,6 +1262,7 @@ def _calibrate(
         n_samples=m_all,
         bound=_error_bound(run, chosen.name, final),
         identification=src_fit.identification,
+        chain=CalibratedChain.from_fit(geometry, src_fit, robot, fit_base=fit_base),
     )
     cal.models = {n: (cal.model if n == chosen.name else to_out(mm)) for n, mm in models.items()}
     return cal
