@@ -228,19 +228,18 @@ class CalibratedChain:
         if dl.shape != (self.n_local,):
             raise ValueError(f"delta: expected shape ({self.n_local},), got {tuple(dl.shape)}")
         d, dp = self.n_joints, int(self.prismatic_scale.numel())
-        tw = dl[: 6 * d].reshape(d, 6)
-        origins = self.origins @ make_rigid(so3.exp(tw[:, :3]), tw[:, 3:])
-        o = 6 * d
-        scale = self.prismatic_scale + dl[o : o + dp]
-        o += dp
-        base = self.base
-        if self.fit_base:
-            b = dl[o : o + 6]
-            base = make_rigid(so3.exp(b[:3]), b[3:]) @ base
-            o += 6
-        t = dl[o:]
+        o = 6 * d + dp
+        b, t = dl[o : o + 6 * self.fit_base], dl[o + 6 * self.fit_base :]
+        blocks = [dl[: 6 * d].reshape(d, 6), b.reshape(-1, 6)]
         if self.form == "pose":
-            tool = self.tool @ make_rigid(so3.exp(t[:3]), t[3:])
+            blocks.append(t.reshape(1, 6))
+        tw = torch.cat(blocks)
+        moves = make_rigid(_exp(tw[:, :3]), tw[:, 3:])  # one batched exp for every twist
+        origins = self.origins @ moves[:d]
+        scale = self.prismatic_scale + dl[6 * d : o]
+        base = moves[d] @ self.base if self.fit_base else self.base
+        if self.form == "pose":
+            tool = self.tool @ moves[-1]
         else:
             tool = self.tool + t.reshape(-1, 3)
         return replace(self, origins=origins, prismatic_scale=scale, base=base, tool=tool)
@@ -258,45 +257,50 @@ class CalibratedChain:
             vector of the pose's orientation).
         """
         d = self.n_joints
-        right = self.right()
-        suffix = [right]
-        for k in range(d - 1, -1, -1):
-            suffix.append(self.origins[k] @ (motions[k] @ suffix[-1]))
-        suffix.reverse()  # suffix[k] = O'_k M_k ... right; suffix[d] = right
         pose = self.form == "pose"
-        n_rows = 6 if pose else 3 * self.n_points
-        jac = torch.zeros(n_rows, self.n_local, dtype=F64)
-        pre = self.base
-        j_pri, o_pri = 0, 6 * d
+        om = self.origins @ motions  # (d, 4, 4): O'_k M_k
+        suffix = [self.right()]
+        for k in range(d - 1, -1, -1):
+            suffix.append(om[k] @ suffix[-1])
+        suffix.reverse()  # suffix[k] = O'_k M_k ... right; suffix[d] = right
+        pres = [self.base]
         for k in range(d):
-            pk = pre @ self.origins[k]  # the frame the twist of joint k acts in
-            s = motions[k] @ suffix[k + 1]  # (4, q) after the twist
-            rk = pk[:3, :3]
-            cols = slice(6 * k, 6 * k + 6)
-            _twist_block(jac, cols, rk, s, pose)
+            pres.append(pres[-1] @ om[k])
+        pk = torch.stack(pres[:d]) @ self.origins  # the frames the joint twists act in
+        after = motions @ torch.stack(suffix[1:])  # (d, 4, q): what each twist moves
+        full = self.base @ suffix[0]
+        # the twists' columns: joints, then the measurement frame (acting on the left)
+        rks, pts = pk[:, :3, :3], after[:, :3, 3:] if pose else after[:, :3, :]
+        if self.fit_base:
+            rks = torch.cat([rks, torch.eye(3, dtype=F64)[None]])
+            pts = torch.cat([pts, (full[:3, 3:] if pose else full[:3, :])[None]])
+        q = pts.shape[2]
+        rot_cols = -(rks[:, None] @ so3.skew(pts.transpose(1, 2)))  # (t, q, 3, 3)
+        tw = torch.cat([rot_cols, rks[:, None].expand(-1, q, 3, 3)], -1)  # (t, q, 3, 6)
+        tw = tw.permute(1, 2, 0, 3).reshape(3 * q, -1)  # rows (point, xyz), cols (twist, 6)
+        n_rows = 6 if pose else 3 * q
+        jac = torch.zeros(n_rows, self.n_local, dtype=F64)
+        dp = int(self.prismatic_scale.numel())
+        o_pri = 6 * d
+        cols = list(range(6 * d)) + list(range(o_pri + dp, o_pri + dp + 6 * self.fit_base))
+        jac[: 3 * q, cols] = tw
+        if pose:
+            jac[3:, cols] = _rotation_columns(rks)
+        j_pri = 0
+        for k in range(d):
             if self.geometry.joint_types[k] == "prismatic":
                 # ∂/∂s of Trans((1 + s) u a): the translation u a, carried by the prefix
-                mv = rk @ (self.geometry.axes[k].to(F64) * theta[k])
-                c = o_pri + j_pri
-                if pose:
-                    jac[:3, c] = mv
-                else:
-                    jac[:, c] = mv.repeat(self.n_points)
+                mv = pk[k, :3, :3] @ (self.geometry.axes[k].to(F64) * theta[k])
+                jac[: 3 * q, o_pri + j_pri] = mv.repeat(q)
                 j_pri += 1
-            pre = pk @ motions[k]
-        full = self.base @ suffix[0]
-        o = o_pri + int(self.prismatic_scale.numel())
-        if self.fit_base:
-            _twist_block(jac, slice(o, o + 6), torch.eye(3, dtype=F64), full, pose)
-            o += 6
-        end = pre @ self.geometry.end  # the end-link frame in the measurement frame
+        o = o_pri + dp + 6 * self.fit_base
         if pose:
             r = full[:3, :3]
             jac[:3, o + 3 : o + 6] = r
             jac[3:, o : o + 3] = r
             return full, jac
-        for i in range(self.n_points):
-            jac[3 * i : 3 * i + 3, o + 3 * i : o + 3 * i + 3] = end[:3, :3]
+        end = pres[d] @ self.geometry.end  # the end-link frame in the measurement frame
+        jac[:, o:] = torch.block_diag(*([end[:3, :3]] * q))
         return full[:3].T, jac
 
     # ------------------------------------------------------------------ persistence
@@ -357,20 +361,25 @@ class CalibratedChain:
         )
 
 
-def _twist_block(jac: Tensor, cols: slice, rk: Tensor, s: Tensor, pose: bool) -> None:
-    """Columns ``[ω, v]`` of a twist acting in a frame with rotation ``rk`` on the suffix
-    ``s`` (``(4, q)`` homogeneous points or a ``(4, 4)`` frame); the measurement frame's
-    twist acts on the left of everything (``rk = I``, ``s`` already in that frame)."""
-    if pose:
-        p = s[:3, 3]
-        jac[:3, cols.start : cols.start + 3] = -rk @ so3.skew(p)
-        jac[:3, cols.start + 3 : cols.stop] = rk
-        jac[3:, cols.start : cols.start + 3] = rk
-        return
-    q = s.shape[1]
-    for i in range(q):
-        jac[3 * i : 3 * i + 3, cols.start : cols.start + 3] = -rk @ so3.skew(s[:3, i])
-        jac[3 * i : 3 * i + 3, cols.start + 3 : cols.stop] = rk
+def _exp(w: Tensor) -> Tensor:
+    """Rodrigues ``(k, 3) -> (k, 3, 3)`` (series near 0); :func:`kbmap_torch.so3.exp`'s value
+    without its per-call overhead, for the online step's small twists."""
+    t2 = w.pow(2).sum(-1)[:, None, None]
+    small = t2 < 1e-8
+    t = t2.clamp_min(1e-300).sqrt()
+    a = torch.where(small, 1.0 - t2 / 6.0, t.sin() / t)
+    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - t.cos()) / t2.clamp_min(1e-300))
+    k = so3.skew(w)
+    return torch.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
+
+
+def _rotation_columns(rks: Tensor) -> Tensor:
+    """``(3, 6 t)``: the spatial rotation of a pose under twists ``[ω, v]`` acting in frames
+    with rotations ``rks (t, 3, 3)`` (``R_k ω``; ``v`` does not rotate)."""
+    t = rks.shape[0]
+    out = torch.zeros(3, t, 6, dtype=F64)
+    out[:, :, :3] = rks.permute(1, 0, 2)
+    return out.reshape(3, 6 * t)
 
 
 def _robot_names(robot: Any, d: int) -> dict[str, Any]:

@@ -241,7 +241,7 @@ def _comment_lines(comment: str) -> list[str]:
 
 def _fixed(name: str, parent: str, child: str, t: Tensor) -> str:
     return (
-        f"  <joint name={quoteattr(name)} type=\"fixed\">\n"
+        f'  <joint name={quoteattr(name)} type="fixed">\n'
         f"    <parent link={quoteattr(parent)}/>\n    <child link={quoteattr(child)}/>\n"
         f"    {_origin_tag(t)}\n  </joint>"
     )
@@ -336,7 +336,9 @@ def _validation(cal: Any, chain: CalibratedChain, data: tuple[Any, Any]) -> dict
         if pose:
             from .. import so3
 
-            rot = float(torch.rad2deg(so3.angle_between(so3.project(pred[:, :3, :3]), y[:, :3, :3])).mean())
+            rot = float(
+                torch.rad2deg(so3.angle_between(so3.project(pred[:, :3, :3]), y[:, :3, :3])).mean()
+            )
         out[f"{key}_rotation_mean_deg"] = rot
     return out
 
@@ -351,7 +353,9 @@ def _chain_of(cal: Any) -> CalibratedChain:
     return chain
 
 
-def export_urdf(cal: Any, path: str | Path, *, validation: tuple[Any, Any] | None = None) -> ExportReport:
+def export_urdf(
+    cal: Any, path: str | Path, *, validation: tuple[Any, Any] | None = None
+) -> ExportReport:
     """Write ``cal``'s calibrated chain as a URDF to ``path`` (see the module docstring).
 
     Args:
@@ -373,7 +377,9 @@ def export_urdf(cal: Any, path: str | Path, *, validation: tuple[Any, Any] | Non
     held: dict[str, float] = {}
     for c in getattr(cal, "candidates", ()):
         if c.name in (cal.method, "geometric") and not c.skipped:
-            held[c.name] = float(c.region_rmse_mm if not math.isnan(c.region_rmse_mm) else c.position_rmse_mm)
+            held[c.name] = float(
+                c.region_rmse_mm if not math.isnan(c.region_rmse_mm) else c.position_rmse_mm
+            )
     draft = ExportReport(
         Path(path),
         _end_links(chain, _form(chain, cal.n_points)),
