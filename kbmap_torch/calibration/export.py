@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -286,7 +287,9 @@ def _read_back(text: str, chain: CalibratedChain, theta: Tensor) -> float:
     ours = _urdf_points(chain, theta)
     worst = 0.0
     for i, link in enumerate(_end_links(chain, _form(chain, chain.n_points))):
-        robot = load_urdf(text, link, ROOT_LINK, dtype=F64)
+        with warnings.catch_warnings():  # the robot's own limits, warned about when it loaded
+            warnings.simplefilter("ignore")
+            robot = load_urdf(text, link, ROOT_LINK, dtype=F64)
         got = robot.fk(theta)[:, :3, 3]
         want = ours[:, :3, 3] if chain.form == "pose" else ours[:, i]
         worst = max(worst, float((got - want).norm(dim=-1).max()))
