@@ -164,7 +164,7 @@ class CalibratedChain:
         for k, kind in enumerate(g.joint_types):
             a = g.axes[k].to(F64)
             if kind == "prismatic":
-                s = 1.0 + float(self.prismatic_scale[j]) if scale else 1.0
+                s = 1.0 + self.prismatic_scale[j] if scale else torch.ones((), dtype=F64)
                 j += 1
                 out[:, k, :3, :3] = torch.eye(3, dtype=F64)
                 out[:, k, :3, 3] = (s * th[:, k])[:, None] * a

@@ -11,11 +11,10 @@ calibration's form and measurement frame, row by row:
    origin for poses; ``σ²`` the mean square of the calibration's own held-out errors):
    ``S ← max(0, S + z - k)`` with ``k = 2 ln 2``, the log-likelihood-ratio allowance for a
    doubling of the squared error, and an alarm when ``S > h``. The threshold ``h`` comes from
-   the data: the CUSUM is run on streams resampled from the calibration's held-out ``z``
-   (:func:`cusum_threshold`), and ``h`` is the ``1 - e⁻¹`` quantile of their maxima over
-   ``1 / false_alarm_rate`` samples, so that under the stationary law of those residuals the
-   first false alarm comes after ``1 / false_alarm_rate`` samples on average (first passage
-   of a renewal process: ``P(T ≤ L) = 1 - e^{-L / ARL}``). After an alarm the detector is
+   the data: the CUSUM (restarted after each alarm) is run on streams resampled from the
+   calibration's held-out ``z`` (:func:`cusum_threshold`) and ``h`` is set where its alarm
+   count per row equals ``false_alarm_rate``: the designed rate under the stationary law of
+   those residuals (rows independent). After an alarm the detector is
    restarted and held off for ``2 · settle`` rows (``settle = ⌈P / q⌉``, the rows that
    determine every parameter), during which the Huber weight is off (large errors are then
    the change, not outliers).
@@ -67,7 +66,7 @@ HUBER = 3.0
 """Rows whose normalised error ``√z`` exceeds this are down-weighted by ``HUBER / √z``."""
 KEEP = 0.5
 """After an alarm the data part of ``Λ`` keeps ``KEEP · settle`` rows' worth of information."""
-_STREAMS = 256
+_STREAMS = 128
 _MIN_REFERENCE = 5
 _STATE = "kbmap_torch.calibration.online/1"
 
@@ -106,10 +105,12 @@ def cusum_threshold(
 ) -> float:
     """The CUSUM threshold ``h`` for a false-alarm rate per row, from reference ``z``.
 
-    Runs ``S ← max(0, S + z* - k)`` on ``streams`` resampled streams (``z*`` drawn with
-    replacement from ``z``) of ``L = ⌈1 / false_alarm_rate⌉`` rows and returns the ``1 - e⁻¹``
-    quantile of their maxima: then ``P(first alarm ≤ L) = 1 - e⁻¹``, i.e. one false alarm per
-    ``L`` rows on average for an exponential first passage (see the module docstring).
+    ``S ← max(0, S + z* - k)`` restarted at 0 after each alarm (``S > h``) is run on
+    ``streams`` streams of ``4 L`` rows (``L = ⌈1 / false_alarm_rate⌉``, ``z*`` drawn with
+    replacement from ``z``) for a grid of ``h`` at once; ``h`` is where the alarm count per row
+    crosses the rate (interpolated in ``log`` rate). The grid spans a first guess: the
+    ``1 - e⁻¹`` quantile of the streams' maxima over ``L`` rows (exact for an exponential
+    first passage) times 0.25 to 3.
 
     Args:
         z: ``(n,)`` reference values (``e² / σ²`` of stationary rows), ``n ≥ 5``.
@@ -122,16 +123,40 @@ def cusum_threshold(
         raise ValueError(f"false_alarm_rate must be in (0, 0.5), got {false_alarm_rate!r}")
     length = math.ceil(1.0 / false_alarm_rate)
     gen = torch.Generator().manual_seed(seed)
+
+    def increments(n: int) -> Tensor:
+        return zz[torch.randint(zz.numel(), (n, streams), generator=gen)] - allowance
+
     s = torch.zeros(streams, dtype=F64)
     top = torch.zeros(streams, dtype=F64)
     for start in range(0, length, 1024):
-        n = min(1024, length - start)
-        idx = torch.randint(zz.numel(), (n, streams), generator=gen)
-        inc = zz[idx] - allowance
-        for t in range(n):
+        inc = increments(min(1024, length - start))
+        for t in range(inc.shape[0]):
             s = (s + inc[t]).clamp_min(0.0)
             top = torch.maximum(top, s)
-    return float(torch.quantile(top, 1.0 - math.exp(-1.0)))
+    guess = max(float(torch.quantile(top, 1.0 - math.exp(-1.0))), 1e-6)
+    grid = guess * torch.linspace(0.25, 3.0, 56, dtype=F64)
+    s = torch.zeros(streams, grid.numel(), dtype=F64)
+    count = torch.zeros(grid.numel(), dtype=F64)
+    steps = 4 * length
+    for start in range(0, steps, 1024):
+        inc = increments(min(1024, steps - start))
+        for t in range(inc.shape[0]):
+            s = (s + inc[t][:, None]).clamp_min(0.0)
+            hit = s > grid
+            count += hit.sum(0)
+            s = s.masked_fill(hit, 0.0)
+    rate = count / (streams * steps)
+    below = (rate <= false_alarm_rate).nonzero()
+    if below.numel() == 0:
+        return float(grid[-1])
+    j = int(below[0])
+    if j == 0:
+        return float(grid[0])
+    lo, hi = math.log(max(float(rate[j - 1]), 1e-300)), math.log(max(float(rate[j]), 1e-300))
+    target = math.log(false_alarm_rate)
+    w = 0.0 if hi == lo else (lo - target) / (lo - hi)
+    return float(grid[j - 1] + w * (grid[j] - grid[j - 1]))
 
 
 # ============================================================================== the state
