@@ -100,9 +100,9 @@ def test_chain_predicts_the_model_and_its_jacobian_is_the_derivative(form, metho
         assert float((jac[: ref.shape[0]] - ref).abs().max()) <= tol
         if form == "pose":
 
-            def rotation(delta: torch.Tensor, i: int = i) -> torch.Tensor:
+            def rotation(delta: torch.Tensor, i: int = i, at: torch.Tensor = got) -> torch.Tensor:
                 out = chain.moved(delta).predict(th[i : i + 1])[0]
-                return so3.log(out[:3, :3] @ got[:3, :3].T)
+                return so3.log(out[:3, :3] @ at[:3, :3].T)
 
             # the log reference is exact only up to the chain's own orthogonality defect
             eye = torch.eye(3, dtype=F64)
@@ -214,3 +214,31 @@ def test_update_refuses_clear_cases() -> None:
     assert tt.method == "TT, nominal prior"
     with pytest.raises(ValueError, match="TT"):
         tt.update(th, tr.measure(th, "point", 0.0))
+
+
+# ----------------------------------------------------------------------------- the benchmark
+def test_bench_online_calibration_quick(capsys: pytest.CaptureFixture[str], tmp_path) -> None:
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "bench_online_calibration.py"
+    spec = importlib.util.spec_from_file_location("bench_online_calibration", path)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    threads = torch.get_num_threads()
+    try:
+        res = bench.main(["--quick", "--json", str(tmp_path / "b.json")])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    for text in ("URDF round trip", "prequential errors", "synthetic drift", "ms/row"):
+        assert text in out, text
+    assert res["franka"]["urdf_chosen"]["pk_float64_max_m"] < 1e-9
+    p = res["franka"]["prequential"]
+    assert (
+        p["n"] == 57 and math.isfinite(p["online_rmse_mm"]) and math.isfinite(p["frozen_rmse_mm"])
+    )
+    for r in res["drift"]:
+        assert r["delay_rows"] is not None and r["online_after_mm"] < r["frozen_after_mm"]
+    assert (tmp_path / "b.json").exists()

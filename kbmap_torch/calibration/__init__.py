@@ -17,7 +17,12 @@ One idea per module, lowest first:
 * :mod:`~kbmap_torch.calibration.uncertainty`: the error bound per query, calibrated on
   held-out residuals;
 * :mod:`~kbmap_torch.calibration.planning`: :func:`plan_poses`, which poses to measure;
-* :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI).
+* :mod:`~kbmap_torch.calibration.data`: measurements from CSV / NPZ files (for the CLI);
+* :mod:`~kbmap_torch.calibration.chains`: :class:`CalibratedChain`, the chain part of a
+  calibration as plain data (what a URDF holds, what the online update moves);
+* :mod:`~kbmap_torch.calibration.export`: :func:`export_urdf` and :func:`parameter_table`;
+* :mod:`~kbmap_torch.calibration.update`: :func:`update_calibration`, predict-then-update
+  with change detection.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from typing import Any
 
 import torch
 
+from .chains import CalibratedChain as CalibratedChain
 from .checks import PlausibilityWarning as PlausibilityWarning
 from .checks import check_joint_origins as check_joint_origins
 from .checks import check_measurements as check_measurements
@@ -38,6 +44,9 @@ from .data import evaluate_file as evaluate_file
 from .data import is_calibration_file as is_calibration_file
 from .data import plot_calibration_errors as plot_calibration_errors
 from .data import read_measurements as read_measurements
+from .export import ExportReport as ExportReport
+from .export import export_urdf as export_urdf
+from .export import parameter_table as parameter_table
 from .frames import check_poses as check_poses
 from .frames import fit_base_transform as fit_base_transform
 from .frames import fit_tool_offset as fit_tool_offset
@@ -66,15 +75,21 @@ from .selection import nearest_distance as nearest_distance
 from .selection import one_standard_error as one_standard_error
 from .selection import region_folds as region_folds
 from .uncertainty import ErrorBound as ErrorBound
+from .update import CalibrationUpdate as CalibrationUpdate
+from .update import cusum_threshold as cusum_threshold
+from .update import update_calibration as update_calibration
 
 __all__ = [
     "CANDIDATES",
+    "CalibratedChain",
     "Calibration",
     "CalibrationCandidate",
+    "CalibrationUpdate",
     "ChainFit",
     "CompliantChain",
     "CompliantModel",
     "ErrorBound",
+    "ExportReport",
     "GravityLever",
     "Identification",
     "OneSEChoice",
@@ -86,8 +101,10 @@ __all__ = [
     "check_joint_origins",
     "check_measurements",
     "check_poses",
+    "cusum_threshold",
     "duplicate_groups",
     "evaluate_file",
+    "export_urdf",
     "is_calibration_file",
     "plot_calibration_errors",
     "read_measurements",
@@ -103,9 +120,11 @@ __all__ = [
     "measurement_errors",
     "nearest_distance",
     "one_standard_error",
+    "parameter_table",
     "plan_poses",
     "region_folds",
     "register_points",
+    "update_calibration",
     "with_base_transform",
     "with_tool_offset",
 ]

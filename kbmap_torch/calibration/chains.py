@@ -105,6 +105,7 @@ class CalibratedChain:
 
     @property
     def n_joints(self) -> int:
+        """``d``, the movable joints."""
         return self.geometry.n_joints
 
     @property
@@ -118,6 +119,8 @@ class CalibratedChain:
         return self.compliance is None and self.tilt is None
 
     def lever(self) -> GravityLever | None:
+        """The :class:`~kbmap_torch.calibration.GravityLever` of the compliance and tilt, or
+        ``None``."""
         if self.lever_point is None:
             return None
         return GravityLever(self.geometry, self.lever_point)

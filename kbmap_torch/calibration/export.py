@@ -114,6 +114,7 @@ class ExportReport:
         return "\n".join(lines)
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain data (JSON)."""
         return {
             "path": None if self.path is None else str(self.path),
             "end_links": list(self.end_links),
