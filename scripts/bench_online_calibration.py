@@ -73,13 +73,15 @@ def rms_mm(e: torch.Tensor) -> float:
 def timed_update(
     cal: Calibration, th: torch.Tensor, y: torch.Tensor, chunk: int = 50
 ) -> dict[str, Any]:
-    """``cal.update`` in chunks; the errors, alarms and median ms per row over the chunks."""
+    """``cal.update`` on row 0 (which also sets the detector up), then in chunks; the errors,
+    alarms and the median ms per row over the chunks."""
     errors, changes, per_row = [], [], []
-    for s in range(0, th.shape[0], chunk):
+    starts = [0, 1] + list(range(1 + chunk, th.shape[0], chunk))
+    for s, e in zip(starts, starts[1:] + [th.shape[0]], strict=True):
         t0 = time.perf_counter()
-        up = cal.update(th[s : s + chunk], y[s : s + chunk])
+        up = cal.update(th[s:e], y[s:e])
         dt = time.perf_counter() - t0
-        if s > 0 or th.shape[0] <= chunk:  # the first call also sets the threshold up
+        if s > 0:
             per_row.append(dt / up.errors.numel())
         errors.append(up.errors)
         changes += [s + c for c in up.changes]
@@ -91,7 +93,8 @@ def timed_update(
 
 
 def urdf_check(cal: Calibration, val: tuple[torch.Tensor, torch.Tensor] | None) -> dict[str, Any]:
-    """Export, read back (float64 pk chain and pk's float32 builder), errors on ``val``."""
+    """Export; read back (pk chain in float64, and pk's own float32 builder) against the URDF's
+    chain and against ``predict``; the URDF-alone and full errors on ``val``."""
     import pytorch_kinematics as pk
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +108,8 @@ def urdf_check(cal: Calibration, val: tuple[torch.Tensor, torch.Tensor] | None) 
         500, lo.numel(), generator=torch.Generator().manual_seed(9), dtype=F64
     )
     pred = cal.predict(th)
-    worst64 = worst32 = 0.0
+    held = cal.chain.without_compliance().predict(th, scale=False)  # what the URDF holds
+    worst = {"f64_vs_urdf": 0.0, "f32_vs_urdf": 0.0, "f64_vs_predict": 0.0}
     for i, link in enumerate(rep.end_links):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -115,13 +119,18 @@ def urdf_check(cal: Calibration, val: tuple[torch.Tensor, torch.Tensor] | None) 
         want = (
             pred[:, :3, 3] if cal.form == "pose" else (pred if cal.form == "point" else pred[:, i])
         )
-        worst64 = max(worst64, float((fk - want).norm(dim=-1).max()))
-        worst32 = max(worst32, float((fk32 - want).norm(dim=-1).max()))
+        mine = held[:, :3, 3] if cal.form == "pose" else held[:, i]
+        worst["f64_vs_urdf"] = max(worst["f64_vs_urdf"], float((fk - mine).norm(dim=-1).max()))
+        worst["f32_vs_urdf"] = max(worst["f32_vs_urdf"], float((fk32 - mine).norm(dim=-1).max()))
+        worst["f64_vs_predict"] = max(
+            worst["f64_vs_predict"], float((fk - want).norm(dim=-1).max())
+        )
     return {
         "method": cal.method,
         "dropped": list(rep.dropped),
-        "pk_float64_max_m": worst64,
-        "pk_float32_builder_max_m": worst32,
+        "read_back_f64_m": worst["f64_vs_urdf"],
+        "read_back_f32_builder_m": worst["f32_vs_urdf"],
+        "read_back_vs_predict_m": worst["f64_vs_predict"],
         "deviation_max_mm": rep.deviation_max_mm,
         "deviation_rms_mm": rep.deviation_rms_mm,
         "validation": rep.validation,
@@ -130,7 +139,7 @@ def urdf_check(cal: Calibration, val: tuple[torch.Tensor, torch.Tensor] | None) 
 
 def prequential(cal: Calibration, th: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
     frozen = row_errors(cal.predict(th).to(F64), y, cal.form)
-    run = timed_update(cal, th, y, chunk=10)
+    run = timed_update(cal, th, y, chunk=th.shape[0])
     return {
         "n": int(th.shape[0]),
         "method": cal.method,
@@ -283,10 +292,10 @@ def drift(form: str, quick: bool) -> dict[str, Any]:
 def _fmt_urdf(name: str, r: dict[str, Any]) -> str:
     v = r["validation"] or {}
     return (
-        f"  {name:34s} {r['method']:30s} pk f64 {r['pk_float64_max_m']:.1e} m  pk f32-builder "
-        f"{r['pk_float32_builder_max_m']:.1e} m  URDF vs full {r['deviation_max_mm']:7.3f} mm max  "
-        f"held-out URDF {v.get('urdf_rmse_mm', math.nan):6.3f} / full {v.get('full_rmse_mm', math.nan):6.3f} mm"
-        + (f"  not held: {', '.join(r['dropped'])}" if r["dropped"] else "")
+        f"  {name:18s} {r['method']:30s} {r['read_back_f64_m']:9.1e} {r['read_back_f32_builder_m']:9.1e} "
+        f"{r['read_back_vs_predict_m']:10.1e} {r['deviation_max_mm']:9.3f} {r['deviation_rms_mm']:8.3f} "
+        f"{v.get('urdf_rmse_mm', math.nan):9.3f} {v.get('full_rmse_mm', math.nan):8.3f}"
+        + (f"  {', '.join(r['dropped'])}" if r["dropped"] else "")
     )
 
 

@@ -178,16 +178,17 @@ def test_cusum_threshold_gives_the_stated_false_alarm_rate() -> None:
     rate = 0.01
     h = cusum_threshold(ref, rate)
     # a long stationary stream from the same law, the CUSUM restarted after each alarm
-    idx = torch.randint(ref.numel(), (200_000,), generator=g)
+    stream = torch.randn(200_000, 3, generator=g, dtype=F64).pow(2).mean(-1)
     s, alarms = 0.0, 0
-    for v in (ref[idx] - ALLOWANCE).tolist():
+    for v in (stream - ALLOWANCE).tolist():
         s = max(0.0, s + v)
         if s > h:
             alarms, s = alarms + 1, 0.0
     measured = alarms / 200_000
-    # the threshold's own simulation: 128 streams x 400 rows at rate 0.01 (~500 alarms, a
-    # relative sd of ~5 %) interpolated on its grid; the check: ~2000 alarms (sd ~2 %)
-    assert 0.8 * rate < measured < 1.25 * rate
+    # the threshold's own simulation (128 streams x 400 rows at rate 0.01: ~500 alarms, a
+    # relative sd of ~5 %) from the moments of 400 reference rows (their variance to ~7 %,
+    # which moves the rate by ~25 %); the check: ~2000 alarms (sd ~2 %)
+    assert 0.65 * rate < measured < 1.5 * rate
     with pytest.raises(ValueError, match="at least 5"):
         cusum_threshold(ref[:3], rate)
     with pytest.raises(ValueError, match="false_alarm_rate"):
@@ -234,7 +235,8 @@ def test_bench_online_calibration_quick(capsys: pytest.CaptureFixture[str], tmp_
     out = capsys.readouterr().out
     for text in ("URDF round trip", "prequential errors", "synthetic drift", "ms/row"):
         assert text in out, text
-    assert res["franka"]["urdf_chosen"]["pk_float64_max_m"] < 1e-9
+    u = res["franka"]["urdf_chosen"]
+    assert u["read_back_f64_m"] < 1e-9 and u["read_back_vs_predict_m"] < 1e-9
     p = res["franka"]["prequential"]
     assert (
         p["n"] == 57 and math.isfinite(p["online_rmse_mm"]) and math.isfinite(p["frozen_rmse_mm"])

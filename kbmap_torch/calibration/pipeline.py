@@ -75,7 +75,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -99,6 +99,10 @@ from .geometric import (
 )
 from .selection import joint_scale, nearest_distance, one_standard_error, region_folds
 from .uncertainty import ErrorBound
+
+if TYPE_CHECKING:
+    from .export import ExportReport
+    from .update import CalibrationUpdate
 
 __all__ = [
     "CANDIDATES",
@@ -346,7 +350,9 @@ class Calibration:
         return self.bound(th.to(F64).cpu(), level).to(dtype=self.dtype)
 
     # ------------------------------------------------------------------ export, update
-    def to_urdf(self, path: str | Path, *, validation: tuple[Any, Any] | None = None) -> Any:
+    def to_urdf(
+        self, path: str | Path, *, validation: tuple[Any, Any] | None = None
+    ) -> ExportReport:
         """Write the calibrated chain as a URDF; see :func:`~.export.export_urdf`."""
         from .export import export_urdf
 
@@ -358,8 +364,10 @@ class Calibration:
 
         return parameter_table(self)
 
-    def update(self, theta: Any, measured: Any, **options: Any) -> Any:
-        """Predict-then-update on new measurements; see :func:`~.update.update_calibration`."""
+    def update(self, theta: Any, measured: Any, **options: Any) -> CalibrationUpdate:
+        """Predict-then-update on new measurements (in place); ``options``: ``memory``,
+        ``prior_m``, ``false_alarm_rate``, ``reference_errors``; see
+        :func:`~.update.update_calibration`."""
         from .update import update_calibration
 
         return update_calibration(self, theta, measured, **options)

@@ -11,11 +11,11 @@ calibration's form and measurement frame, row by row:
    origin for poses; ``σ²`` the mean square of the calibration's own held-out errors):
    ``S ← max(0, S + z - k)`` with ``k = 2 ln 2``, the log-likelihood-ratio allowance for a
    doubling of the squared error, and an alarm when ``S > h``. The threshold ``h`` comes from
-   the data: the CUSUM (restarted after each alarm) is run on streams resampled from the
-   calibration's held-out ``z`` (:func:`cusum_threshold`) and ``h`` is set where its alarm
-   count per row equals ``false_alarm_rate``: the designed rate under the stationary law of
-   those residuals (rows independent). After an alarm the detector is
-   restarted and held off for ``2 · settle`` rows (``settle = ⌈P / q⌉``, the rows that
+   the data: the CUSUM (restarted after each alarm) is run on streams drawn from the Gamma law
+   with the mean and variance of the calibration's held-out ``z`` (:func:`cusum_threshold`)
+   and ``h`` is set where its alarm count per row equals ``false_alarm_rate``: the designed
+   rate for independent rows of that law. After an alarm the detector is
+   restarted and held off for ``HOLD · settle`` rows (``settle = ⌈P / q⌉``, the rows that
    determine every parameter), during which the Huber weight is off (large errors are then
    the change, not outliers).
 3. **Update** the chain's parameters by one Gauss-Newton step of recursive least squares
@@ -50,6 +50,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -66,6 +67,9 @@ HUBER = 3.0
 """Rows whose normalised error ``√z`` exceeds this are down-weighted by ``HUBER / √z``."""
 KEEP = 0.5
 """After an alarm the data part of ``Λ`` keeps ``KEEP · settle`` rows' worth of information."""
+HOLD = 4
+"""After an alarm the detector waits ``HOLD · settle`` rows: until the rows since the change
+determine every parameter several times over (a model still converging would raise again)."""
 _STREAMS = 128
 _MIN_REFERENCE = 5
 _STATE = "kbmap_torch.calibration.online/1"
@@ -105,12 +109,14 @@ def cusum_threshold(
 ) -> float:
     """The CUSUM threshold ``h`` for a false-alarm rate per row, from reference ``z``.
 
-    ``S ← max(0, S + z* - k)`` restarted at 0 after each alarm (``S > h``) is run on
-    ``streams`` streams of ``4 L`` rows (``L = ⌈1 / false_alarm_rate⌉``, ``z*`` drawn with
-    replacement from ``z``) for a grid of ``h`` at once; ``h`` is where the alarm count per row
-    crosses the rate (interpolated in ``log`` rate). The grid spans a first guess: the
-    ``1 - e⁻¹`` quantile of the streams' maxima over ``L`` rows (exact for an exponential
-    first passage) times 0.25 to 3.
+    The stationary law of ``z`` is taken as the Gamma distribution with the reference's mean
+    and variance (``e²`` of Gaussian residuals is a scaled χ², a Gamma; matching two moments
+    keeps the tail a few dozen rows cannot show, which resampling them would cut off).
+    ``S ← max(0, S + z* - k)``, restarted at 0 after each alarm (``S > h``), is run on
+    ``streams`` streams of ``4 L`` draws (``L = ⌈1 / false_alarm_rate⌉``) for a grid of ``h``
+    at once; ``h`` is where the alarm count per row crosses the rate (interpolated in ``log``
+    rate). The grid spans a first guess, the ``1 - e⁻¹`` quantile of the streams' maxima over
+    ``L`` rows (exact for an exponential first passage), times 0.25 to 3.
 
     Args:
         z: ``(n,)`` reference values (``e² / σ²`` of stationary rows), ``n ≥ 5``.
@@ -122,10 +128,15 @@ def cusum_threshold(
     if not (0.0 < false_alarm_rate < 0.5):
         raise ValueError(f"false_alarm_rate must be in (0, 0.5), got {false_alarm_rate!r}")
     length = math.ceil(1.0 / false_alarm_rate)
-    gen = torch.Generator().manual_seed(seed)
+    mean, var = float(zz.mean()), float(zz.var())
+    if not (mean > 0 and var > 0):
+        raise ValueError("z: the reference values need a positive mean and spread")
+    shape = mean * mean / var
+    rng = np.random.default_rng(seed)
 
     def increments(n: int) -> Tensor:
-        return zz[torch.randint(zz.numel(), (n, streams), generator=gen)] - allowance
+        draw = rng.gamma(shape, mean / shape, size=(n, streams))
+        return torch.from_numpy(draw) - allowance
 
     s = torch.zeros(streams, dtype=F64)
     top = torch.zeros(streams, dtype=F64)
@@ -307,7 +318,7 @@ def _step(
         st.cusum = max(0.0, st.cusum + z - st.allowance)
         if st.cusum > st.threshold:
             alarm = True
-            st.cusum, st.hold, st.alarms = 0.0, 2 * st.settle, st.alarms + 1
+            st.cusum, st.hold, st.alarms = 0.0, HOLD * st.settle, st.alarms + 1
             # the data part of Λ shrunk to KEEP · settle rows' worth: its shape (which
             # directions are determined) stays, the next rows outweigh the old ones
             keep = min(1.0, KEEP * st.settle / max(st.rows_worth, 1.0))
