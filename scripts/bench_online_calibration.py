@@ -301,7 +301,12 @@ def _fmt_urdf(name: str, r: dict[str, Any]) -> str:
 
 def report(res: dict[str, Any]) -> str:
     lines = [
-        "== URDF round trip (500 configurations in the joint limits; held-out = the update rows) =="
+        "== URDF round trip: 500 configurations in the joint limits; the file read back by "
+        "pytorch-kinematics (load_urdf: float64 chain; pk's own float32 builder) vs the URDF's "
+        "chain and vs predict (m); URDF vs full model over the joint range (mm); held-out "
+        "position RMSE (mm) of the URDF alone and of the full model on the update rows ==",
+        f"  {'data':18s} {'model':30s} {'f64 back':>9s} {'f32 back':>9s} {'vs predict':>10s} "
+        f"{'dev max':>9s} {'dev rms':>8s} {'URDF held':>9s} {'full':>8s}  not held",
     ]
     for data in ("franka", "tiago"):
         if res.get(data):
