@@ -79,6 +79,7 @@ from torch import Tensor
 from .._batch import as_float_tensor
 from ..tensor_train import ChainGeometry
 from .candidates import CANDIDATES, _candidate_specs
+from .chains import CalibratedChain
 from .checks import check_joint_origins
 from .choice import (
     _cap_notes,
@@ -359,6 +360,7 @@ def _assemble(
         n_samples=plan.th.shape[0],
         bound=_error_bound(run, chosen.name, final),
         identification=src_fit.identification,
+        chain=CalibratedChain.from_fit(plan.geometry, src_fit, plan.robot, fit_base=plan.fit_base),
     )
     cal.models = {n: (cal.model if n == chosen.name else to_out(mm)) for n, mm in models.items()}
     return cal

@@ -8,7 +8,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -16,6 +16,7 @@ from torch import Tensor, nn
 from .. import so3
 from .._batch import as_float_tensor
 from ..pose import features_to_pose
+from .chains import CalibratedChain
 from .frames import check_poses
 from .geometric import (
     Identification,
@@ -27,6 +28,10 @@ from .model_state import (
     model_state,
 )
 from .uncertainty import ErrorBound
+
+if TYPE_CHECKING:
+    from .export import ExportReport
+    from .update import CalibrationUpdate
 
 F64 = torch.float64
 
@@ -163,8 +168,15 @@ class Calibration:
         metadata: dict[str, Any] | None = None,
         bound: ErrorBound | None = None,
         identification: Identification | None = None,
+        chain: CalibratedChain | None = None,
+        online: dict[str, Any] | None = None,
     ) -> None:
         self.model = model
+        #: The chain part (:class:`~.chains.CalibratedChain`: what a URDF holds and what
+        #: :meth:`update` moves); ``None`` for files written before it existed.
+        self.chain = chain
+        #: The online-update state (:mod:`~.update`), plain data; ``None`` before the first.
+        self.online = online
         self.bound = bound
         self.identification = identification
         self.method = method
@@ -236,6 +248,29 @@ class Calibration:
         _check_rows(th, "theta")
         return self.bound(th.to(F64).cpu(), level).to(dtype=self.dtype)
 
+    # ------------------------------------------------------------------ export, update
+    def to_urdf(
+        self, path: str | Path, *, validation: tuple[Any, Any] | None = None
+    ) -> ExportReport:
+        """Write the calibrated chain as a URDF; see :func:`~.export.export_urdf`."""
+        from .export import export_urdf
+
+        return export_urdf(self, path, validation=validation)
+
+    def parameter_table(self) -> dict[str, Any]:
+        """The parameters as JSON-serialisable data; see :func:`~.export.parameter_table`."""
+        from .export import parameter_table
+
+        return parameter_table(self)
+
+    def update(self, theta: Any, measured: Any, **options: Any) -> CalibrationUpdate:
+        """Predict-then-update on new measurements (in place); ``options``: ``memory``,
+        ``prior_m``, ``false_alarm_rate``, ``reference_errors``; see
+        :func:`~.update.update_calibration`."""
+        from .update import update_calibration
+
+        return update_calibration(self, theta, measured, **options)
+
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict[str, Any]:
         """Plain-data state (tensors, numbers, strings) for :meth:`save`."""
@@ -260,6 +295,8 @@ class Calibration:
             "model": model_state(self.model),
             "bound": None if self.bound is None else self.bound.state(),
             "identification": identification_state(self.identification),
+            "chain": None if self.chain is None else self.chain.state(),
+            "online": self.online,
         }
 
     def save(self, path: str | Path) -> None:
@@ -307,6 +344,8 @@ class Calibration:
             metadata=st.get("metadata", {}),
             bound=None if st.get("bound") is None else ErrorBound.from_state(st["bound"]),
             identification=identification_from_state(st.get("identification")),
+            chain=None if st.get("chain") is None else CalibratedChain.from_state(st["chain"]),
+            online=st.get("online"),
         )
 
     # ------------------------------------------------------------------ report
