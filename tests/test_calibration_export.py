@@ -22,10 +22,9 @@ from kbmap_torch.calibration.export import (
     export_urdf,
     matrix_from_rpy,
     parameter_table,
-    rpy_from_matrix,
     urdf_text,
 )
-from kbmap_torch.robots import load, load_urdf
+from kbmap_torch.robots import load, load_urdf, rpy_from_matrix
 from kbmap_torch.tensor_train import chain_geometry
 
 F64 = torch.float64

@@ -11,7 +11,8 @@ that any URDF reader takes (pytorch-kinematics, pinocchio, MoveIt, Robotics Tool
 The joint-origin twists and offsets are folded into the joint origins; the joints keep the
 robot's names, types, axes and limits. Numbers are written with 17 significant digits
 (``repr``), rotations as URDF ``rpy`` (``R = Rz(yaw) Ry(pitch) Rx(roll)``), extracted so that
-they rebuild the matrix to round-off also at ``pitch = ±π/2`` (:func:`rpy_from_matrix`).
+they rebuild the matrix to round-off also at ``pitch = ±π/2``
+(:func:`kbmap_torch.robots.rpy_from_matrix`).
 
 What a URDF cannot hold is left out and its cost stated (:class:`ExportReport`, and the
 file's leading comment): the gravity compliance and the bearing tilt, a TT residual, and a
@@ -32,14 +33,14 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from xml.sax.saxutils import quoteattr
 
 import torch
 from torch import Tensor
 
+from ..robots import URDFJoint, rpy_from_matrix, write_urdf
 from .chains import CalibratedChain
 
-__all__ = ["ExportReport", "export_urdf", "parameter_table", "rpy_from_matrix", "urdf_text"]
+__all__ = ["ExportReport", "export_urdf", "parameter_table", "urdf_text"]
 
 F64 = torch.float64
 ROOT_LINK = "measurement_frame"
@@ -129,22 +130,6 @@ class ExportReport:
 
 
 # ============================================================================== rotations
-def rpy_from_matrix(r: Tensor) -> tuple[float, float, float]:
-    """URDF ``(roll, pitch, yaw)`` of a rotation ``(3, 3)``: ``R = Rz(y) Ry(p) Rx(r)``.
-
-    ``pitch = atan2(-R20, hypot(R00, R10))`` (accurate everywhere), ``yaw = atan2(R10, R00)``,
-    then ``roll`` from ``Ry(p)ᵀ Rz(y)ᵀ R`` (a rotation about x up to round-off): near
-    ``pitch = ±π/2`` yaw is poorly determined, but roll then absorbs its error, so the three
-    angles rebuild ``R`` to round-off.
-    """
-    m = r.to(F64).tolist()
-    pitch = math.atan2(-m[2][0], math.hypot(m[0][0], m[1][0]))
-    yaw = math.atan2(m[1][0], m[0][0]) if math.hypot(m[0][0], m[1][0]) > 0 else 0.0
-    rest = (_rot_y(pitch).T @ _rot_z(yaw).T @ r.to(F64)).tolist()
-    roll = math.atan2(rest[2][1] - rest[1][2], rest[1][1] + rest[2][2])
-    return roll, pitch, yaw
-
-
 def matrix_from_rpy(roll: float, pitch: float, yaw: float) -> Tensor:
     """``Rz(yaw) Ry(pitch) Rx(roll)`` (``(3, 3)`` float64), the URDF convention."""
     return _rot_z(yaw) @ _rot_y(pitch) @ _rot_x(roll)
@@ -165,17 +150,8 @@ def _rot_z(a: float) -> Tensor:
     return torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1.0]], dtype=F64)
 
 
-def _numbers(values: Any) -> str:
-    return " ".join(repr(float(v)) for v in values)
-
-
 def _origin(t: Tensor) -> dict[str, list[float]]:
     return {"xyz": [float(v) for v in t[:3, 3]], "rpy": list(rpy_from_matrix(t[:3, :3]))}
-
-
-def _origin_tag(t: Tensor) -> str:
-    o = _origin(t)
-    return f'<origin xyz="{_numbers(o["xyz"])}" rpy="{_numbers(o["rpy"])}"/>'
 
 
 # ============================================================================== the URDF
@@ -193,8 +169,9 @@ def _form(chain: CalibratedChain, n_points: int) -> str:
 
 
 def urdf_text(chain: CalibratedChain, comment: str = "", *, name: str | None = None) -> str:
-    """The URDF (XML text) of ``chain``'s rigid part without prismatic scales (see the module
-    docstring); ``comment`` goes into the leading XML comment.
+    """The URDF (XML text, :func:`kbmap_torch.robots.write_urdf`) of ``chain``'s rigid part
+    without prismatic scales (see the module docstring); ``comment`` goes into the leading XML
+    comment.
 
     Raises:
         ValueError: a robot link is called ``measurement_frame``, ``measured`` or
@@ -206,20 +183,14 @@ def urdf_text(chain: CalibratedChain, comment: str = "", *, name: str | None = N
     if clash:
         raise ValueError(f"the robot has links named {clash}, which the export reserves")
     g = chain.geometry
-    body = [f"<!-- {line} -->" for line in _comment_lines(comment)]
-    body.append(f"<robot name={quoteattr(name or chain.robot_name)}>")
-    links = [ROOT_LINK, chain.root_link]
     joints = [_fixed(f"{ROOT_LINK}_joint", ROOT_LINK, chain.root_link, chain.base)]
     parent = chain.root_link
     for k in range(chain.n_joints):
-        child = chain.link_names[k]
-        joints.append(_movable(chain, k, parent, child))
-        links.append(child)
-        parent = child
+        joints.append(_movable(chain, k, parent, chain.link_names[k]))
+        parent = chain.link_names[k]
     end_is_last = chain.end_link == parent
     if not end_is_last:
         joints.append(_fixed(f"{chain.end_link}_joint", parent, chain.end_link, g.end))
-        links.append(chain.end_link)
         parent = chain.end_link
     end_t = torch.eye(4, dtype=F64) if not end_is_last else g.end
     if chain.form == "pose":
@@ -229,43 +200,25 @@ def urdf_text(chain: CalibratedChain, comment: str = "", *, name: str | None = N
             t = torch.eye(4, dtype=F64)
             t[:3, 3] = chain.tool[i]
             joints.append(_fixed(f"{link}_joint", parent, link, end_t @ t))
-    links += list(ends)
-    body += [f"  <link name={quoteattr(n)}/>" for n in links]
-    body += joints
-    body.append("</robot>")
-    return "\n".join(body) + "\n"
-
-
-def _comment_lines(comment: str) -> list[str]:
     head = "kbmap_torch calibration export: the calibrated chain, measurement frame and tool"
-    return [head] + [ln.replace("--", "- -") for ln in comment.splitlines() if ln.strip()]
+    text = "\n".join([head] + [ln for ln in comment.splitlines() if ln.strip()])
+    return write_urdf(name or chain.robot_name, joints, comment=text.replace("--", "- -"))
 
 
-def _fixed(name: str, parent: str, child: str, t: Tensor) -> str:
-    return (
-        f'  <joint name={quoteattr(name)} type="fixed">\n'
-        f"    <parent link={quoteattr(parent)}/>\n    <child link={quoteattr(child)}/>\n"
-        f"    {_origin_tag(t)}\n  </joint>"
-    )
+def _fixed(name: str, parent: str, child: str, t: Tensor) -> URDFJoint:
+    return URDFJoint(name, "fixed", parent, child, t[:3, :3].tolist(), t[:3, 3].tolist())
 
 
-def _movable(chain: CalibratedChain, k: int, parent: str, child: str) -> str:
+def _movable(chain: CalibratedChain, k: int, parent: str, child: str) -> URDFJoint:
     kind = chain.joint_kinds[k]
-    lines = [
-        f"  <joint name={quoteattr(chain.joint_names[k])} type={quoteattr(kind)}>",
-        f"    <parent link={quoteattr(parent)}/>",
-        f"    <child link={quoteattr(child)}/>",
-        f"    {_origin_tag(chain.origins[k])}",
-        f'    <axis xyz="{_numbers(chain.geometry.axes[k])}"/>',
-    ]
-    vel, eff = repr(chain.velocity[k]), repr(chain.effort[k])
-    if kind == "continuous":
-        lines.append(f'    <limit effort="{eff}" velocity="{vel}"/>')
-    else:
-        lo, hi = repr(chain.lower[k]), repr(chain.upper[k])
-        lines.append(f'    <limit lower="{lo}" upper="{hi}" effort="{eff}" velocity="{vel}"/>')
-    lines.append("  </joint>")
-    return "\n".join(lines)
+    o = chain.origins[k]
+    return URDFJoint(
+        chain.joint_names[k], kind, parent, child, o[:3, :3].tolist(), o[:3, 3].tolist(),
+        axis=chain.geometry.axes[k].tolist(),
+        lower=None if kind == "continuous" else chain.lower[k],
+        upper=None if kind == "continuous" else chain.upper[k],
+        effort=chain.effort[k], velocity=chain.velocity[k],
+    )  # fmt: skip
 
 
 # ============================================================================== checks

@@ -26,6 +26,7 @@ from ._robot import Robot as Robot
 from ._robot import URDFWarning as URDFWarning
 from ._urdf import load_urdf as load_urdf
 from ._writer import URDFJoint as URDFJoint
+from ._writer import rpy_from_matrix as rpy_from_matrix
 from ._writer import write_urdf as write_urdf
 
 __all__ = [
@@ -38,5 +39,6 @@ __all__ = [
     "dh_urdf",
     "load",
     "load_urdf",
+    "rpy_from_matrix",
     "write_urdf",
 ]

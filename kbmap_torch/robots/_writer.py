@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
-__all__ = ["URDFJoint", "write_urdf"]
+__all__ = ["URDFJoint", "rpy_from_matrix", "write_urdf"]
 
 JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
 
@@ -22,16 +23,29 @@ def _fmt(x: float) -> str:
     return repr(float(x) + 0.0)
 
 
-def rpy(r: Sequence[Sequence[float]]) -> tuple[float, float, float]:
-    """URDF roll-pitch-yaw of ``r = Rz(yaw) Ry(pitch) Rx(roll)``, robust at gimbal lock."""
-    cp = math.hypot(r[0][0], r[1][0])
-    pitch = math.atan2(-r[2][0], cp)
-    if cp > 1e-12:
-        return math.atan2(r[2][1], r[2][2]), pitch, math.atan2(r[1][0], r[0][0])
-    # cos(pitch) = 0: only roll -/+ yaw is defined; put it all into roll (yaw = 0).
-    if r[2][0] < 0.0:  # pitch = +pi/2: r[0][1] = sin(roll - yaw), r[1][1] = cos(roll - yaw)
-        return math.atan2(r[0][1], r[1][1]), math.pi / 2, 0.0
-    return math.atan2(-r[0][1], r[1][1]), -math.pi / 2, 0.0  # pitch = -pi/2
+def _mul(a: Sequence[Sequence[float]], b: Sequence[Sequence[float]]) -> list[list[float]]:
+    return [[sum(a[i][k] * b[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+
+
+def rpy_from_matrix(r: Any) -> tuple[float, float, float]:
+    """URDF ``(roll, pitch, yaw)`` of a rotation ``r`` (``3 x 3``: nested sequences or a
+    tensor), ``r = Rz(yaw) Ry(pitch) Rx(roll)``.
+
+    ``pitch = atan2(-r20, hypot(r00, r10))`` (accurate everywhere), ``yaw = atan2(r10, r00)``,
+    then ``roll`` from ``Ry(pitch)ᵀ Rz(yaw)ᵀ r`` (a rotation about x up to round-off): near
+    ``pitch = ±π/2`` yaw is poorly determined, but roll then absorbs its error, so the three
+    angles rebuild ``r`` to round-off; at ``pitch = ±π/2`` exactly, yaw is 0.
+    """
+    m = [[float(v) for v in row] for row in r]  # a tensor row iterates as 0-d tensors
+    cp = math.hypot(m[0][0], m[1][0])
+    pitch = math.atan2(-m[2][0], cp)
+    yaw = math.atan2(m[1][0], m[0][0]) if cp > 0.0 else 0.0
+    cy, sy, cq, sq = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    rz_t = [[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]]
+    ry_t = [[cq, 0.0, -sq], [0.0, 1.0, 0.0], [sq, 0.0, cq]]
+    rest = _mul(ry_t, _mul(rz_t, m))
+    roll = math.atan2(rest[2][1] - rest[1][2], rest[1][1] + rest[2][2])
+    return roll, pitch, yaw
 
 
 @dataclass(frozen=True)
@@ -46,6 +60,9 @@ class URDFJoint:
         xyz: ``(3,)`` translation of the joint origin (metres).
         axis: ``(3,)`` joint axis in the joint frame (ignored for fixed joints).
         lower, upper: limits (rad or m); required for revolute and prismatic joints.
+        effort, velocity: the URDF ``<limit>``'s effort and velocity (required by the
+            schema, no role in kinematics); a continuous joint with them gets a ``<limit>``
+            without a range.
     """
 
     name: str
@@ -57,6 +74,8 @@ class URDFJoint:
     axis: Sequence[float] = (0.0, 0.0, 1.0)
     lower: float | None = None
     upper: float | None = None
+    effort: float = 0.0
+    velocity: float = 0.0
 
 
 def _check_name(text: str, what: str) -> None:
@@ -74,7 +93,7 @@ def _joint_lines(j: URDFJoint) -> list[str]:
     if len(vals) != 12 or not all(math.isfinite(v) for v in vals):
         raise ValueError(f"joint {j.name!r}: origin needs a finite 3 x 3 rotation and (3,) xyz")
     xyz = " ".join(_fmt(v) for v in j.xyz)
-    ang = " ".join(_fmt(v) for v in rpy(j.rotation))
+    ang = " ".join(_fmt(v) for v in rpy_from_matrix(j.rotation))
     out = [
         f'  <joint name="{j.name}" type="{j.type}">',
         f'    <parent link="{j.parent}"/>',
@@ -91,12 +110,17 @@ def _joint_lines(j: URDFJoint) -> list[str]:
             )
         if not j.lower < j.upper:
             raise ValueError(f"joint {j.name!r}: need lower < upper, got ({j.lower}, {j.upper})")
-        # effort/velocity are required by the URDF schema; they play no role in kinematics.
-        out.append(
-            f'    <limit lower="{_fmt(j.lower)}" upper="{_fmt(j.upper)}" effort="0" velocity="0"/>'
-        )
+        rng = f'lower="{_fmt(j.lower)}" upper="{_fmt(j.upper)}"'
+        out.append(f"    <limit {rng} {_effort_velocity(j)}/>")
+    elif j.type == "continuous" and (j.effort or j.velocity):
+        out.append(f"    <limit {_effort_velocity(j)}/>")
     out.append("  </joint>")
     return out
+
+
+def _effort_velocity(j: URDFJoint) -> str:
+    num = (str(int(v)) if float(v).is_integer() else _fmt(v) for v in (j.effort, j.velocity))
+    return 'effort="{}" velocity="{}"'.format(*num)
 
 
 def write_urdf(name: str, joints: Sequence[URDFJoint], *, comment: str | None = None) -> str:
