@@ -22,10 +22,11 @@ from kbmap_torch.calibration import (
     CompliantModel,
     calibrate,
     make_rigid,
+    read_like_training,
     read_measurements,
 )
 from kbmap_torch.cli import main
-from kbmap_torch.robots import load
+from kbmap_torch.robots import load, load_urdf
 
 F64 = torch.float64
 EPS = torch.finfo(F64).eps
@@ -272,3 +273,36 @@ def test_save_model_writes_every_calibrated_model_class(tmp_path: Path) -> None:
         assert mf.outputs == "position"
         with torch.no_grad():
             assert torch.equal(mf.model(th[:5]), model(th[:5]))
+
+
+def test_cli_urdf_out_export_and_update(
+    tracker_cal: tuple[Path, Path, list[str]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--urdf-out``, ``kbmap export`` and ``kbmap calibrate --update`` on one calibration."""
+    f, _, argv = tracker_cal
+    cal_pt, urdf = tmp_path / "c.pt", tmp_path / "c.urdf"
+    argv = argv[: argv.index("--methods")] + ["--methods", "registration,geometric"]
+    assert main(argv + ["--units", "mm", "-o", str(cal_pt), "--urdf-out", str(urdf)]) == 0
+    assert "wrote " + str(urdf) in capsys.readouterr().out
+    cal = Calibration.load(cal_pt)
+    robot = load_urdf(urdf.read_text(), "measured", "measurement_frame")
+    th, meas = read_like_training(cal, f)
+    torch.testing.assert_close(robot.fk(th), cal.predict(th), rtol=0, atol=1e-9)  # the issue's 1 nm
+    # export: the same URDF again, and the parameter table
+    urdf2, table = tmp_path / "d.urdf", tmp_path / "t.json"
+    assert (
+        main(["export", "--model", str(cal_pt), "--urdf", str(urdf2), "--table", str(table)]) == 0
+    )
+    assert urdf2.read_text() == urdf.read_text()
+    assert json.loads(table.read_text()) == json.loads(json.dumps(cal.parameter_table()))
+    assert main(["export", "--model", str(cal_pt)]) == 1
+    assert "--urdf FILE and / or --table" in capsys.readouterr().err
+    # update: the rows predicted before they are learned; the state saved and loaded
+    out2 = tmp_path / "c2.pt"
+    rc = main(["calibrate", "--update", str(cal_pt), "--data", str(f), "-o", str(out2), "--json"])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["rows"] == 40 and rep["prequential_rmse_mm"] < 1.0
+    assert Calibration.load(out2).online is not None
+    assert main(["calibrate", "--robot", "ur5", "--data", str(f), "-o", str(out2)]) == 1
+    assert "--measure is required" in capsys.readouterr().err

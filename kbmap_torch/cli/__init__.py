@@ -6,8 +6,13 @@ Subcommands (``kbmap <command> --help`` for the options of each)::
     kbmap fit  --robot panda --pose -o m.pt      learn a model from samples (or --data FILE)
     kbmap eval --model m.pt                      interpolation / extrapolation errors (mm)
     kbmap ik   --model m.pt --target X Y Z ...   solve IK on the learned model
-    kbmap calibrate --robot panda --data F --measure pose -o cal.pt
+    kbmap calibrate --robot panda --data F --measure pose -o cal.pt [--urdf-out cal.urdf]
                                                  calibrate a real robot from measurements
+    kbmap calibrate --update cal.pt --data new.csv -o cal2.pt
+                                                 keep calibrating on new measurements
+    kbmap export --model cal.pt --urdf cal.urdf  the calibrated chain as a URDF
+    kbmap plan --robot panda --candidates F -k N -o rows.csv
+                                                 which configurations to measure
     kbmap demo [--out DIR] [--quick]             the README's end-to-end demonstration
 
 Also ``python -m kbmap_torch.cli``. Bad input (a missing or malformed URDF, an unknown link, a
@@ -31,7 +36,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from ._shared import _DESCRIPTION, PROG
-from .calibrate import add_calibrate_parser, add_plan_parser
+from .calibrate import add_calibrate_parser, add_export_parser, add_plan_parser
 from .evaluate import add_demo_parser, add_eval_parser, add_ik_parser
 from .fit import add_fit_parser, add_robots_parser
 
@@ -58,6 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_calibrate_parser,
         add_eval_parser,
         add_plan_parser,
+        add_export_parser,
         add_ik_parser,
         add_demo_parser,
     ):

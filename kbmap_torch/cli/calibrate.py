@@ -35,6 +35,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         read_measurements,
     )
 
+    if args.update is not None:
+        return _update(args)
+    if args.measure is None:
+        raise ValueError("--measure is required (point, points or pose) unless --update is given")
     robot, source = load_robot(args.urdf, args.robot, args.end_link, args.root_link)
     kw = {
         "n_joints": robot.n_joints,
@@ -92,6 +96,65 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.plot:
         plot_calibration_errors(cal, args.plot, theta, measured)
         _say(args, f"wrote {args.plot}")
+    if args.urdf_out:
+        rep = cal.to_urdf(args.urdf_out, validation=validation)
+        _say(args, f"wrote {args.urdf_out}: " + rep.summary().replace("\n", "; "))
+    return 0
+
+
+def _update(args: argparse.Namespace) -> int:
+    """``kbmap calibrate --update cal.pt --data new.csv -o cal2.pt``: predict-then-update."""
+    from ..calibration import Calibration, read_like_training
+
+    if args.validation is not None or args.urdf_out is not None or args.plot is not None:
+        raise ValueError("--update takes --data and -o only (no --validation, --urdf-out, --plot)")
+    cal = Calibration.load(args.update)
+    theta, measured = read_like_training(
+        cal, args.data, joint_columns=args.joint_columns, columns=args.columns
+    )
+    up = cal.update(theta, measured)
+    cal.save(args.output)
+    rms = float(up.errors.pow(2).mean().sqrt()) * 1000.0
+    out = {
+        "rows": int(theta.shape[0]),
+        "prequential_rmse_mm": rms,
+        "change_at": up.change_at,
+        "changes": list(up.changes),
+        "output": args.output,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    change = (
+        "no change detected"
+        if up.change_at is None
+        else (f"change detected at row {up.change_at} (all: {', '.join(map(str, up.changes))})")
+    )
+    print(
+        f"{args.update} + {theta.shape[0]} rows of {args.data}: prequential position RMSE "
+        f"{rms:.3f} mm (each row predicted before it was learned); {change}"
+    )
+    _say(args, f"wrote {args.output}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """``kbmap export``: a calibration as a URDF and / or a parameter table (JSON)."""
+    from ..calibration import Calibration, read_like_training
+
+    if args.urdf is None and args.table is None:
+        raise ValueError("give --urdf FILE and / or --table FILE.json")
+    cal = Calibration.load(args.model)
+    if args.urdf is not None:
+        val = None if args.data is None else read_like_training(cal, args.data)
+        rep = cal.to_urdf(args.urdf, validation=val)
+        print(rep.summary())
+        _say(args, f"wrote {args.urdf}")
+    if args.table is not None:
+        with open(args.table, "w", encoding="utf-8") as fh:
+            json.dump(cal.parameter_table(), fh, indent=2)
+            fh.write("\n")
+        _say(args, f"wrote {args.table}")
     return 0
 
 
@@ -195,11 +258,18 @@ def add_calibrate_parser(sub: Any) -> None:
             "column) are warnings. Data rows are numbered from 0, file lines from 1.",
         ),
     )
-    _add_robot_args(p, " (required)")
-    p.add_argument("--data", required=True, metavar="FILE", help="training measurements (CSV/NPZ)")
+    _add_robot_args(p, " (required unless --update)")
+    p.add_argument(
+        "--data",
+        required=True,
+        metavar="FILE",
+        help="training measurements (CSV/NPZ); with --update: the new measurements",
+    )
     p.add_argument("--validation", metavar="FILE", help="measurements to choose on (default: CV)")
     p.add_argument(
-        "--measure", required=True, choices=("point", "points", "pose"), help="what was measured"
+        "--measure",
+        choices=("point", "points", "pose"),
+        help="what was measured (required unless --update)",
     )
     p.add_argument("--columns", metavar="A,B,...", help="measurement columns (see above)")
     p.add_argument(
@@ -228,6 +298,17 @@ def add_calibrate_parser(sub: Any) -> None:
     )
     p.add_argument("-o", "--output", required=True, metavar="cal.pt", help="calibration file")
     p.add_argument("--plot", metavar="PNG", help="figure of per-sample errors before/after")
+    p.add_argument(
+        "--urdf-out",
+        metavar="FILE",
+        help="also write the calibrated chain as a URDF (what it cannot hold is stated)",
+    )
+    p.add_argument(
+        "--update",
+        metavar="cal.pt",
+        help="keep calibrating: predict-then-update this calibration on --data (read like its "
+        "training file; no robot needed), write the result to -o",
+    )
     add_common(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -264,3 +345,26 @@ def add_plan_parser(sub: Any) -> None:
     p.add_argument("-o", "--output", required=True, metavar="rows.csv", help="output CSV")
     add_common(p)
     p.set_defaults(func=cmd_plan)
+
+
+def add_export_parser(sub: Any) -> None:
+    """The ``export`` subcommand."""
+    p = sub.add_parser(
+        "export",
+        help="write a calibration as a URDF and / or a parameter table",
+        formatter_class=_Formatter,
+        description=_wrap(
+            "Write the calibrated chain of a calibration file as a URDF: a chain from the root "
+            "link 'measurement_frame' to 'measured' (one link per marker for marker sets, "
+            "marker_0 ...), the joint-origin corrections folded into the joint origins; what a "
+            "URDF cannot hold (compliance, tilt, prismatic scales, a TT residual) is stated with "
+            "its cost, and with --data the URDF alone and the full model are both evaluated on "
+            "those measurements. --table writes every parameter with names and units (JSON)."
+        ),
+    )
+    p.add_argument("--model", required=True, metavar="cal.pt", help="calibration file")
+    p.add_argument("--urdf", metavar="FILE", help="URDF to write")
+    p.add_argument("--table", metavar="FILE.json", help="parameter table to write")
+    p.add_argument("--data", metavar="FILE", help="measurements to evaluate the URDF alone on")
+    add_common(p, json_flag=False)
+    p.set_defaults(func=cmd_export)
