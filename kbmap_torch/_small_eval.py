@@ -45,7 +45,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["SMALL_NUMPY_BATCH", "SmallEvaluator", "numpy_eligible"]
+__all__ = [
+    "NUMPY_GEMM_MACS",
+    "SMALL_NUMPY_BATCH",
+    "BoundSmallEvaluator",
+    "SmallEvaluator",
+    "numpy_eligible",
+]
 
 # Batches up to this size (and at least one row) take the numpy path: above it the GEMM's
 # arithmetic, not dispatch, dominates and torch's kernels win (measured: scripts/bench_core.py).
@@ -55,7 +61,7 @@ SMALL_NUMPY_BATCH = 32
 # (``SMP_THRESHOLD_MIN · GEMM_MULTITHREAD_THRESHOLD`` in its gemm interface); such a product
 # costs ~2 µs in numpy against ~4 µs through torch (``from_numpy`` + ``mm`` + ``numpy``).
 # Larger ones go through torch, whose GEMM follows ``torch.set_num_threads``.
-_NUMPY_GEMM_MACS = 65536 * 4
+NUMPY_GEMM_MACS = 65536 * 4
 
 _is_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", None)
 
@@ -152,7 +158,7 @@ class SmallEvaluator:
         torch round trip), else by torch, whose GEMM follows ``torch.set_num_threads`` (numpy's
         OpenBLAS would start its own threads, which on a busy machine costs milliseconds)."""
         g_np = self._g_np
-        if g_np is not None and a.shape[0] * a.shape[1] * g_np.shape[1] < _NUMPY_GEMM_MACS:
+        if g_np is not None and a.shape[0] * a.shape[1] * g_np.shape[1] < NUMPY_GEMM_MACS:
             return a @ g_np
         return torch.mm(torch.from_numpy(np.ascontiguousarray(a)), g).numpy()
 
@@ -167,7 +173,7 @@ class SmallEvaluator:
         """:meth:`evaluate` with the Jacobian for one row ``th (d,)``: value ``(out,)`` and the
         *transposed* Jacobian ``(d, out)``, in the fewest numpy calls (~15; the IK's tracking
         loop calls it once per iteration). ``g_np``: :meth:`g_array`. Same products as
-        :meth:`evaluate` at ``B = 1`` (the GEMM by torch above ``_NUMPY_GEMM_MACS``, as there)."""
+        :meth:`evaluate` at ``B = 1`` (the GEMM by torch above ``NUMPY_GEMM_MACS``, as there)."""
         d = th.shape[0]
         x = np.empty((d, 2), dtype=self.dtype)  # (cos, sin) per revolute joint, (τ, τ²) else
         if self.all_revolute:
@@ -188,7 +194,7 @@ class SmallEvaluator:
         na, nb, out, da = self.na, self.nb, self.out, self.da
         off = (1 + da) * na
         a = rows[:off].reshape(1 + da, na)
-        if a.size * g_np.shape[1] < _NUMPY_GEMM_MACS:
+        if a.size * g_np.shape[1] < NUMPY_GEMM_MACS:
             t_all = (a @ g_np).reshape(1 + da, nb, out)
         else:  # a large model: torch's GEMM (follows set_num_threads)
             t_all = torch.mm(torch.from_numpy(a), torch.from_numpy(g_np)).numpy()
@@ -249,3 +255,36 @@ class SmallEvaluator:
         jac_a = (rows_b[:, None, :1] @ t_all[:, 1:])[:, :, 0]  # F_B · (F_A' @ G): (B, d_a, out)
         jac = np.concatenate([jac_a, vb[:, 1:]], axis=1).transpose(0, 2, 1)
         return vb[:, 0], jac
+
+
+class BoundSmallEvaluator:
+    """A :class:`SmallEvaluator` bound to one control net: the ``NumpyKinematics`` capability
+    of :class:`~kbmap_torch.KBMapLayer` (``kbmap_torch.ik.NumpyKinematics``; returned by
+    ``KBMapLayer.numpy_kinematics()``). ``G`` is read through a numpy view of the parameter's
+    memory, so in-place writes are seen; take a new one after the storage changes (``.to``).
+
+    Attributes:
+        dtype, n_joints, out_features: the model's (``q`` and outputs live in ``dtype``).
+        snapshot_key: the ``(N_a, N_b · out)`` control-net view; its bits determine every
+            output (the IK's tracking memo compares it with a copy).
+    """
+
+    __slots__ = ("_ev", "_net", "dtype", "n_joints", "out_features", "snapshot_key")
+
+    def __init__(self, ev: SmallEvaluator, net: Tensor, n_joints: int) -> None:
+        self._ev, self._net = ev, net
+        self.dtype: np.dtype[Any] = ev.dtype
+        self.n_joints, self.out_features = n_joints, ev.out
+        self.snapshot_key: np.ndarray = ev.g_array(net)
+
+    def valid(self, q: np.ndarray) -> bool:
+        """``q (B, d)`` finite and the prismatic joints within the validation range."""
+        return self._ev.valid(q)
+
+    def evaluate(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """``q (B, d)`` -> value ``(B, out)``, Jacobian ``(B, out, d)`` or ``None``."""
+        return self._ev.evaluate(q, self._net, jacobian)
+
+    def evaluate_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q (d,)`` -> value ``(out,)``, transposed Jacobian ``(d, out)``."""
+        return self._ev.evaluate_one(q, self.snapshot_key)

@@ -76,7 +76,12 @@ from ._joints import HALF_DTYPES, check_module_dtype
 from ._joints import JointLayoutMixin as JointLayoutMixin
 from ._joints import parse_joint_types as parse_joint_types
 from ._model_file import read_model_file, write_model_file
-from ._small_eval import SmallEvaluator, is_functorch_wrapped, numpy_eligible
+from ._small_eval import (
+    BoundSmallEvaluator,
+    SmallEvaluator,
+    is_functorch_wrapped,
+    numpy_eligible,
+)
 from .fit import FitReport, solve_least_squares
 from .pose import POSE_FEATURES, features_to_pose
 
@@ -1139,6 +1144,18 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
             )
             self._numpy_cache[dtype] = ev
         return ev
+
+    def numpy_kinematics(self) -> BoundSmallEvaluator | None:
+        """A numpy snapshot of the map for numpy loops (``kbmap_torch.ik.NumpyKinematics``),
+        equal to :meth:`forward_and_jacobian` to rounding; ``None`` off the CPU or when a
+        subclass overrides the evaluation. Detached; valid until the parameters change."""
+        net = self.control_net
+        if net.device.type != "cpu" or (
+            type(self).forward_and_jacobian is not KBMapLayer.forward_and_jacobian
+        ):
+            return None
+        ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
+        return BoundSmallEvaluator(ev, net, len(self.joint_types))
 
     def _numpy_contract(
         self, theta: Tensor, with_jacobian: bool

@@ -9,7 +9,8 @@ learned model numerically with its analytic Jacobian.
   differentiable ``extra_cost(q)`` that can change between calls (rest posture, barriers);
 * :func:`differentiable_ik`: solutions differentiable w.r.t. the targets and the model's
   parameters (implicit function theorem at the solution);
-* :class:`IKModel`: the protocol a model must satisfy (``KBMapLayer`` does);
+* :class:`IKModel`: the protocol a model must satisfy (``KBMapLayer`` does), and
+  :class:`NumpyKinematics`, the optional numpy capability of the small-problem route;
   :class:`ChainModel` gives a pytorch-kinematics chain the same interface;
 * :class:`IKResult`: solutions, convergence and errors, best and per restart;
 * :class:`Damping`, :class:`Stopping`, :class:`Batching`, :class:`GradientStopping`: the
@@ -26,6 +27,7 @@ from ._gradient import GradientIK as GradientIK
 from ._implicit import differentiable_ik as differentiable_ik
 from ._model import ChainModel as ChainModel
 from ._model import IKModel as IKModel
+from ._model import NumpyKinematics as NumpyKinematics
 from ._options import Batching as Batching
 from ._options import Damping as Damping
 from ._options import GradientStopping as GradientStopping
@@ -41,6 +43,7 @@ __all__ = [
     "IKModel",
     "IKResult",
     "JointLimits",
+    "NumpyKinematics",
     "Stopping",
     "differentiable_ik",
     "geodesic_angle",

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,6 +27,7 @@ __all__ = [
     "finish",
     "geodesic_angle",
     "initial_configs",
+    "make_result",
     "model_dtype_device",
     "pose_step_terms",
 ]
@@ -604,11 +606,7 @@ def finish(
     the tolerances are asked of ``model`` again, so every convergence flag comes from ``model``.
     Every restart that ran is evaluated on ``model``.
 
-    The best restart is the converged one with the lowest ``objective (N, R)`` if given, else
-    the one with the smallest ``max(err_pos / pos_tol, err_rot / rot_tol)``. With
-    ``prefer_first`` (a warm start ``q0`` was given) a converged restart 0 wins outright: a
-    tracking caller must not be handed a distant IK branch because a random restart landed a
-    hair closer to the target.
+    The best restart and the result: :func:`make_result`.
     """
     n, r, d = q_all.shape
     if n * r:
@@ -641,29 +639,57 @@ def finish(
             put(rows, task.errors(model.forward(flat[rows]), index[rows], exact=True), False)
     else:
         ep = er = q_all.new_zeros(0)
-    ep, er = ep.reshape(n, r), er.reshape(n, r)
+    return make_result(
+        q_all, ep.reshape(n, r), er.reshape(n, r), task, pos_tol=pos_tol, rot_tol=rot_tol,
+        iterations=iterations, failures=linear_solve_failures, prefer_first=prefer_first,
+        objective=objective,
+    )  # fmt: skip
+
+
+def make_result(
+    q_all: Any, ep: Any, er: Any, task: Task, *, pos_tol: float, rot_tol: float,
+    iterations: int, failures: int, prefer_first: bool, objective: Tensor | None = None,
+) -> IKResult:  # fmt: skip
+    """The one :class:`IKResult` builder: the best restart of every target and the result,
+    from ``q_all (N, R, d)`` and its exact errors ``ep, er (N, R)`` (torch tensors or numpy
+    arrays, which become tensors without a copy where they can).
+
+    The best restart is the converged one with the lowest ``objective (N, R)`` if given, else
+    the one with the smallest ``max(err_pos / pos_tol, err_rot / rot_tol)`` (a NaN error
+    scoring inf, the first of ties). With ``prefer_first`` (a warm start ``q0`` was given) a
+    converged restart 0 wins outright: a tracking caller must not be handed a distant IK
+    branch because a random restart landed a hair closer to the target.
+    """
+    xp: Any = np if isinstance(q_all, np.ndarray) else torch
+    n, r, d = q_all.shape
     conv = (ep <= pos_tol) & (er <= rot_tol)
-    score = torch.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
-    score = torch.nan_to_num(score, nan=math.inf)
-    best = score.argmin(dim=1) if r else torch.zeros(n, dtype=torch.long)
+    score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
+    score = xp.where(score == score, score, math.inf)  # NaN scores inf (nan_to_num: 4x slower)
+    best = score.argmin(1) if r else xp.zeros(n, dtype=xp.int64)
     if objective is not None and r:
         key = torch.where(conv, torch.nan_to_num(objective, nan=math.inf), math.inf)
         best = torch.where(conv.any(dim=1), key.argmin(dim=1), best)
     if prefer_first and r:
-        best = torch.where(conv[:, 0], torch.zeros_like(best), best)
-    rows = torch.arange(n, device=q_all.device)
+        best = xp.where(conv[:, 0], 0, best)
+    rows = xp.arange(n) if xp is np else torch.arange(n, device=q_all.device)
     b = tuple(task.batch)
+
+    def t(a: Any, shape: tuple[int, ...]) -> Tensor:  # (fancy indexing copies: no sharing)
+        if xp is np:  # (a numpy reshape costs a fifth of a torch one)
+            return torch.from_numpy(a.reshape(shape))
+        return a.reshape(shape)  # type: ignore[no-any-return]
+
     return IKResult(
-        q=q_all[rows, best].reshape(b + (d,)),
-        converged=conv[rows, best].reshape(b),
-        err_pos=ep[rows, best].reshape(b),
-        err_rot=er[rows, best].reshape(b),
+        q=t(q_all[rows, best], b + (d,)),
+        converged=t(conv[rows, best], b),
+        err_pos=t(ep[rows, best], b),
+        err_rot=t(er[rows, best], b),
         iterations=int(iterations),
-        q_all=q_all.reshape(b + (r, d)),
-        err_pos_all=ep.reshape(b + (r,)),
-        err_rot_all=er.reshape(b + (r,)),
-        converged_all=conv.reshape(b + (r,)),
-        linear_solve_failures=int(linear_solve_failures),
+        q_all=t(q_all, b + (r, d)),
+        err_pos_all=t(ep, b + (r,)),
+        err_rot_all=t(er, b + (r,)),
+        converged_all=t(conv, b + (r,)),
+        linear_solve_failures=int(failures),
     )
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -17,7 +18,7 @@ from .. import so3
 from .._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
 from ..pose import POSE_FEATURES
 
-__all__ = ["ChainModel", "IKModel", "evaluate"]
+__all__ = ["ChainModel", "IKModel", "NumpyKinematics", "evaluate", "numpy_kinematics"]
 
 
 @runtime_checkable
@@ -46,6 +47,47 @@ class IKModel(Protocol):
     def forward(self, theta: Tensor) -> Tensor: ...
 
     def jacobian(self, theta: Tensor) -> Tensor: ...
+
+
+@runtime_checkable
+class NumpyKinematics(Protocol):
+    """A snapshot of a model's forward kinematics for numpy loops: valid until the model's
+    parameters change (call ``model.numpy_kinematics()`` again then). CPU, no autograd.
+
+    The optional capability behind the IK's small-problem route: a model offers it by a
+    method ``numpy_kinematics() -> NumpyKinematics | None`` (``None`` when not eligible: not on
+    the CPU, a dtype it cannot serve). Outputs equal the model's ``forward_and_jacobian`` to
+    rounding. ``KBMapLayer`` offers it (:class:`kbmap_torch._small_eval.BoundSmallEvaluator`).
+    Optional: ``snapshot_key``, an array whose bits determine every output (its control net);
+    with it a tracking step reuses the last step's evaluation while the bits are unchanged.
+
+    Attributes:
+        dtype: ``float32`` or ``float64``, the model's; ``q`` and the outputs live in it.
+        n_joints: ``d``.
+        out_features: ``out``, the layout of ``model.forward`` (3 position, 12 pose, ...).
+    """
+
+    dtype: np.dtype[Any]
+    n_joints: int
+    out_features: int
+
+    def valid(self, q: np.ndarray) -> bool:
+        """Whether ``q (B, d)`` lies in the model's domain (finite, prismatic range)."""
+        ...
+
+    def evaluate(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """``q (B, d) -> (f (B, out), J (B, out, d) or None)``."""
+        ...
+
+    def evaluate_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``q (d,) -> (f (out,), Jᵀ (d, out))`` (one row, the fewest numpy calls)."""
+        ...
+
+
+def numpy_kinematics(model: Any) -> NumpyKinematics | None:
+    """``model.numpy_kinematics()`` if the model offers the capability, else ``None``."""
+    get = getattr(model, "numpy_kinematics", None)
+    return get() if callable(get) else None
 
 
 def evaluate(model: Any, theta: Tensor) -> tuple[Tensor, Tensor]:
