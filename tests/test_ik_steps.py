@@ -1,37 +1,81 @@
-"""The residual-space (dual) damped step of position targets against the joint-space one."""
+"""The linear-solve strategies of the LM core (``kbmap_torch/ik/_lm.py``) against LAPACK, the
+seed bank, and the batch-last ``LDLᵀ`` step of large batches."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
+from numerics import lstsq
 
-from kbmap_torch.ik._dls import _solve_dual3
+from kbmap_torch.ik._lm import LMRules, NumpyLU, OneLU, TorchLDL, TorchLU
 
 F64 = torch.float64
 
 
 @pytest.mark.parametrize("d", [4, 7])
-def test_dual_step_equals_the_joint_space_step_with_held_joints(d: int) -> None:
+def test_solve_strategies_give_the_damped_step_with_held_joints(d: int) -> None:
+    """Every strategy builds ``H = JᵀWJ + λ diag + μ``, solves it and re-solves it with held
+    joints fixed: the same step as ``torch.linalg.solve`` on the reduced system, to the
+    forward error of a backward-stable solve (``κ(H) u |Δq|``)."""
     g = torch.Generator().manual_seed(d)
     m = 64
-    je = torch.randn(m, 3, d, generator=g, dtype=F64)
+    je = torch.randn(m, 6, d, generator=g, dtype=F64)
     je[:5, :, 1] = 0.0  # a joint with no effect: only the floor keeps the system definite
-    e = torch.randn(m, 3, generator=g, dtype=F64)
-    w = torch.tensor([1.0, 2.0, 0.5], dtype=F64)
+    e = torch.randn(m, 6, generator=g, dtype=F64)
+    w = torch.tensor([1.0, 2.0, 0.5, 1.0, 1.0, 3.0], dtype=F64)
     lam = 10.0 ** torch.empty(m, dtype=F64).uniform_(-6, 2, generator=g)
     free = (torch.rand(m, d, generator=g, dtype=F64) > 0.3).to(F64)
-    jf = je * free[:, None, :]
-    diag = (je * je * w[:, None]).sum(1)
-    dvec = lam[:, None] * diag + 1e-9
-    dq, ok = _solve_dual3(jf, 1.0 / dvec, 1.0 / w, e)
-    # reference: the reduced joint-space system (JᵀWJ + D) on the free joints, identity on held
-    a = jf.mT @ (jf * w[:, None])
-    h = a + torch.diag_embed(dvec)
-    h = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
-    ref = torch.linalg.solve(h, (jf.mT @ (w * e)[:, :, None])[:, :, 0])
-    assert bool(ok.all())
-    torch.testing.assert_close(dq, ref * free, rtol=1e-9, atol=1e-12)
-    assert bool((dq[free == 0] == 0).all())  # held joints do not move
+    rules = LMRules(1e-3, 1e-2, 0.1, 1e-9, 1e6, 0.3, 3.0, 1e-9, 100 * 2.2e-16, 30, 5, 1e-3)
+    a = je.mT @ (je * w[:, None])
+    diag = a.diagonal(dim1=-2, dim2=-1)
+    h = a + torch.diag_embed(lam[:, None] * diag + 1e-9 + rules.rel_floor * diag.amax(-1, True))
+    rhs = (je.mT @ (w * e)[:, :, None])[:, :, 0]
+    want = torch.linalg.solve(h, rhs)
+    h_r = h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+    want_r = torch.linalg.solve(h_r, rhs * free) * free
+    kappa = max(float(torch.linalg.cond(h).max()), float(torch.linalg.cond(h_r).max()))
+    tol = lstsq(kappa, float(want.abs().max()), F64)  # a backward-stable solve's forward error
+    rows = torch.arange(0, m, 2)  # the re-solve of some rows only
+    for solve in (TorchLU(), TorchLDL()):
+        hh, gg = solve.system(je, e, w, lam, rules)
+        dq, ok = solve.solve(hh, gg)
+        torch.testing.assert_close(dq, want, rtol=0, atol=tol)
+        dq_r, ok_r = solve.solve(*solve.restrict(hh, gg, rows, free[rows]))
+        dq2, ok2 = solve.put(dq, ok, rows, dq_r * free[rows], ok_r)
+        assert bool(solve.finite(dq2, ok2).all())
+        torch.testing.assert_close(dq2[rows], want_r[rows], rtol=0, atol=tol)
+        torch.testing.assert_close(dq2[1::2], want[1::2], rtol=0, atol=tol)
+    jn, en, wn, ln = je.numpy(), e.numpy(), w.numpy(), lam.numpy()
+    hh, gg = NumpyLU().system(jn.copy(), en, wn, ln, rules)
+    with np.errstate(all="ignore"):
+        dq, ok = NumpyLU().solve(hh, gg)
+        dq_r, ok_r = NumpyLU().solve(*NumpyLU().restrict(hh, gg, None, free.numpy()))
+    np.testing.assert_allclose(dq, want.numpy(), rtol=0, atol=tol)
+    np.testing.assert_allclose(dq_r * free.numpy(), want_r.numpy(), rtol=0, atol=tol)
+    for i in (0, 3, 7):  # one row (the tracking step): the transposed Jacobian
+        one = OneLU()
+        hh, gg = one.system(jn[i].T.copy(), en[i], wn, float(ln[i]), rules)
+        dq, ok = one.solve(hh, gg)
+        dq_r, ok_r = one.solve(*one.restrict(hh, gg, None, free[i].numpy()))
+        assert ok and ok_r
+        np.testing.assert_allclose(dq, want[i].numpy(), rtol=0, atol=tol)
+        np.testing.assert_allclose(dq_r * free[i].numpy(), want_r[i].numpy(), rtol=0, atol=tol)
+
+
+def test_a_singular_system_fails_its_row_alone() -> None:
+    """A singular row: ``ok`` False there only (LU ``info``, LDLᵀ pivots, NaN of the gufunc)."""
+    h = torch.eye(3, dtype=F64).repeat(4, 1, 1)
+    h[2] = 0.0
+    g = torch.ones(4, 3, dtype=F64)
+    _, ok = TorchLU().solve(h, g)
+    assert ok.tolist() == [True, True, False, True]
+    _, ok = TorchLDL().solve(h.permute(1, 2, 0).contiguous(), g.T.contiguous())
+    assert ok.tolist() == [True, True, False, True]
+    with np.errstate(all="ignore"):
+        _, ok = NumpyLU().solve(h.numpy(), g.numpy())
+        _, ok1 = OneLU().solve(h[2].numpy(), g[2].numpy())
+    assert ok.tolist() == [True, True, False, True] and not ok1
 
 
 def _seeding_problem(n_targets: int, seeds: int) -> tuple:
@@ -152,7 +196,7 @@ def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch,
     with none: the same steps, so the same iterations and answers up to round-off."""
     from learned import learn_exact, uniform
 
-    import kbmap_torch.ik._dls as dls
+    import kbmap_torch.ik._ldl as ldl
     from kbmap_torch.ik import DampedLeastSquaresIK
     from kbmap_torch.robots import load
 
@@ -162,7 +206,7 @@ def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch,
     tol = {"pos_tol": 1e-4, "rot_tol": 1e-3} if dtype == F64 else {"pos_tol": 1e-3, "rot_tol": 1e-2}
     out = {}
     for name, rows in (("row-major", 10**9), ("batch-last", 0)):
-        monkeypatch.setattr(dls, "BATCH_LAST_ROWS", rows)
+        monkeypatch.setattr(ldl, "BATCH_LAST_ROWS", rows)
         solver = DampedLeastSquaresIK(
             model, joint_limits=robot, num_restarts=6, surrogate="none", seed=2, **tol
         )

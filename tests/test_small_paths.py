@@ -21,8 +21,9 @@ from learned import uniform as _uniform
 
 from kbmap_torch import KBMapLayer, so3
 from kbmap_torch._small_eval import SMALL_NUMPY_BATCH
-from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _small
+from kbmap_torch.ik import Batching, DampedLeastSquaresIK, NumpyKinematics, Stopping, _numpy, _small
 from kbmap_torch.ik._common import initial_configs
+from kbmap_torch.ik._lm import solve_nan
 from kbmap_torch.ik._seeds import seed_restarts
 from kbmap_torch.robots import load
 
@@ -235,7 +236,7 @@ def models5(arm5):
 
 
 def _torch_route(monkeypatch):
-    monkeypatch.setattr(_small, "_numpy_route", lambda *a: False)
+    monkeypatch.setattr(_small, "kinematics_for", lambda *a: None)
 
 
 @pytest.mark.parametrize("outputs", ["pose", "position"])
@@ -250,7 +251,7 @@ def test_ik_numpy_route_matches_the_torch_loops(arm5, models5, outputs, dtype, m
     kw = dict(num_restarts=8, seed=5, stopping=Stopping(max_iterations=40))
     fast = DampedLeastSquaresIK(model, joint_limits=arm5, **kw)
     general = DampedLeastSquaresIK(model, joint_limits=arm5, batching=Batching(small_rows=0), **kw)
-    assert _small._numpy_route(model, 8)
+    assert _small.kinematics_for(model, 8) is not None
     res_np = [fast.solve(targets[k]) for k in range(4)]
     warm_np = [fast.solve(targets[k], (q_true[k] + 0.02).to(dtype)) for k in range(4)]
     with monkeypatch.context() as mp:
@@ -341,8 +342,8 @@ def test_ik_lean_route_restarts_seed_and_q0_checks(arm5, models5, monkeypatch):
                 want = initial_configs(lim, 1, 6, fast.seed, q0, task.batch)
                 if q0 is None:
                     seed_restarts(fast, task, lim, want, seeds, fast.batching.seeded_restarts)
-                prob = _small._NpProblem(model, task, lim)
-                table = _small.restart_table(fast, task, lim, prob.project, q0)
+                prob = _numpy.NpProblem(model, model.numpy_kinematics(), task, lim)
+                table = _numpy.restart_table(fast, task, lim, prob.project, q0)
                 assert table.dtype == np.float64
                 np.testing.assert_array_equal(table, want.numpy())
         for a, b in zip(got + warm, ref + warm_ref, strict=True):
@@ -394,8 +395,9 @@ def test_small_route_solve_flags_a_singular_row_alone(dt):
     h[2] = 0.0  # singular: LAPACK's info > 0
     rhs = g.standard_normal((4, 7)).astype(dt)
     with np.errstate(all="ignore"):
-        sol, bad = _small._solve_batched(h, rhs)
-        one = _small._solve_nan(h[2], rhs[2])
+        sol = solve_nan(h, rhs)
+        one = solve_nan(h[2], rhs[2])
+    bad = ~np.isfinite(sol).all(axis=-1)
     assert bad.tolist() == [False, False, True, False] and sol.dtype == dt
     assert np.isnan(one).all()
     for i in (0, 1, 3):
@@ -412,8 +414,8 @@ def test_ik_lean_restart_table_for_a_batch_of_targets(arm5, models5, monkeypatch
     lim = solver.limits
     want = initial_configs(lim, 8, 1, solver.seed, None, task.batch)
     seed_restarts(solver, task, lim, want, solver.batching.seeds, solver.batching.seeded_restarts)
-    prob = _small._NpProblem(model, task, lim)
-    table = _small.restart_table(solver, task, lim, prob.project, None)
+    prob = _numpy.NpProblem(model, model.numpy_kinematics(), task, lim)
+    table = _numpy.restart_table(solver, task, lim, prob.project, None)
     np.testing.assert_array_equal(table, want.numpy())
     res = solver.solve(targets)
     with monkeypatch.context() as mp:
@@ -421,3 +423,69 @@ def test_ik_lean_restart_table_for_a_batch_of_targets(arm5, models5, monkeypatch
         ref = solver.solve(targets)
     assert res.q.shape == (8, arm5.n_joints) and torch.equal(res.converged, ref.converged)
     torch.testing.assert_close(res.q, ref.q, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize(
+    "layout", LAYOUTS[:3], ids=lambda x: f"{x[0]}-{x[1]}" if isinstance(x, tuple) else ""
+)
+def test_numpy_kinematics_is_the_model_to_rounding(dtype, layout):
+    """``KBMapLayer.numpy_kinematics()`` (the ``NumpyKinematics`` capability): the protocol,
+    and outputs equal to ``forward_and_jacobian`` (the torch path) to rounding."""
+    types, out, kw = layout
+    layer = _layer(types, out, dtype, **kw)
+    kin = layer.numpy_kinematics()
+    assert isinstance(kin, NumpyKinematics)
+    assert kin.dtype == np.dtype(str(dtype).replace("torch.", ""))
+    assert (kin.n_joints, kin.out_features) == (layer.n_joints, out)
+    theta = _theta(layer, 3, seed=7)
+    tol = 1e-12 if dtype == F64 else 2e-5
+    with torch.no_grad():
+        ref_v, ref_j = layer._contract_small(theta, True)  # the torch few-kernel path
+    th = theta.numpy()
+    assert kin.valid(th)
+    f, jac = kin.evaluate(th, True)
+    f0, none = kin.evaluate(th, False)
+    assert none is None
+    np.testing.assert_allclose(f, ref_v.numpy(), rtol=tol, atol=tol)
+    np.testing.assert_allclose(f0, ref_v.numpy(), rtol=tol, atol=tol)
+    np.testing.assert_allclose(jac, ref_j.numpy(), rtol=tol, atol=tol)
+    f1, jt1 = kin.evaluate_one(th[1])
+    np.testing.assert_allclose(f1, ref_v[1].numpy(), rtol=tol, atol=tol)
+    np.testing.assert_allclose(jt1, ref_j[1].numpy().T, rtol=tol, atol=tol)
+    assert not kin.valid(np.full((1, layer.n_joints), np.nan, dtype=kin.dtype))
+    with torch.no_grad():  # a write to the parameter is seen by the snapshot (a view)
+        layer.control_net.mul_(2.0)
+    np.testing.assert_allclose(kin.evaluate(th, False)[0], 2.0 * f0, rtol=tol, atol=tol)
+
+
+def test_numpy_route_is_chosen_by_capability(arm5, models5):
+    """Any model offering ``numpy_kinematics()`` takes the numpy route, whatever its class; a
+    KBMapLayer subclass overriding its evaluation offers none (the torch route)."""
+    layer = models5["position"]
+
+    class Wrapped:  # not a KBMapLayer: the IK protocol and the capability
+        n_joints, out_features, dtype = layer.n_joints, 3, layer.dtype
+        joint_types = layer.joint_types
+
+        def forward(self, theta):
+            return layer(theta)
+
+        def forward_and_jacobian(self, theta):
+            return layer.forward_and_jacobian(theta)
+
+        def numpy_kinematics(self):
+            return layer.numpy_kinematics()
+
+    class Override(KBMapLayer):
+        def forward_and_jacobian(self, theta):
+            return super().forward_and_jacobian(theta)
+
+    other = Override("RRR", 3, dtype=F64)
+    assert other.numpy_kinematics() is None and layer.numpy_kinematics() is not None
+    assert _small.kinematics_for(Wrapped(), 8) is not None
+    target = arm5.position(_uniform(arm5, 1, 65))[0]
+    kw = dict(joint_limits=arm5, num_restarts=4, seed=2)
+    a = DampedLeastSquaresIK(Wrapped(), **kw).solve(target)
+    b = DampedLeastSquaresIK(layer, **kw).solve(target)
+    assert torch.equal(a.q_all, b.q_all) and bool(a.converged)

@@ -1,10 +1,10 @@
-"""Issue 14, the warm-started tracking step (``kbmap_torch.ik._small``'s one-row loop).
+"""Issue 14, the warm-started tracking step (the one-row route of ``kbmap_torch.ik``).
 
 Every fast piece against its slow reference:
 
 * ``SmallEvaluator.evaluate_one`` against ``evaluate`` (and through it the torch paths);
 * ``so3.polar_newton_schulz_one`` against ``so3.polar_newton_schulz``;
-* the one-row residual (``_NpProblem.terms_one``, Python floats) against the batched numpy
+* the one-row residual (``NpProblem.terms_one``, Python floats) against the batched numpy
   residual and ``pose_step_terms`` (float64, pose and position);
 * the one-target finish without re-evaluation (``_finish_warm``: the loop's last value for
   the warm start, the memo for the restarts that never ran) against the full finish over
@@ -28,7 +28,7 @@ from learned import learn_exact as _learn
 from learned import uniform as _uniform
 
 from kbmap_torch import KBMapLayer, so3
-from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _small
+from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _numpy, _small
 from kbmap_torch.ik._common import Task, pose_step_terms
 from kbmap_torch.robots import dh_urdf, load_urdf
 
@@ -148,10 +148,10 @@ def test_one_row_residual_matches_the_batched_one(models, name):
     for k in range(3):
         task = solver.task(fk(q_true[k : k + 1])[0])
         assert task.one is not None
-        prob = _small._NpProblem(model, task, lim)
+        prob = _numpy.NpProblem(model, model.numpy_kinematics(), task, lim)
         q = (q_true[k] + 0.05).numpy()
         e, je, ep, er, cost, f, jt = prob.terms_one(q)
-        e_b, je_b, ep_b, er_b, cost_b = prob.terms(q[None], prob.y, prob.rot)
+        e_b, je_b, ep_b, er_b, cost_b = prob.terms_rows(q[None], prob.y, prob.rot)
         np.testing.assert_allclose(e, e_b[0], rtol=0, atol=1e-13)
         np.testing.assert_allclose(je, je_b[0].T, rtol=0, atol=1e-12)
         assert ep == pytest.approx(float(ep_b[0]), abs=1e-14)
@@ -170,16 +170,16 @@ def test_one_row_exact_output_matches_the_batched_one_and_falls_back_to_the_svd(
     robot, model = models["arm6-pose"]
     solver = DampedLeastSquaresIK(model, joint_limits=robot)
     task = solver.task(robot.fk(_uniform(robot, 1, 6))[0])
-    prob = _small._NpProblem(model, task, solver.limits)
-    f, _ = prob.ev.evaluate(_uniform(robot, 4, 7).numpy(), prob.net, False)
+    prob = _numpy.NpProblem(model, model.numpy_kinematics(), task, solver.limits)
+    f, _ = prob.kin.evaluate(_uniform(robot, 4, 7).numpy(), False)
     far = f[0].copy()
     far[3:12] = (2.0 * np.arange(9.0)).reshape(3, 3).T.reshape(9) + 0.5  # far from a rotation
     refl = f[1].copy()
     refl[3:6] *= -1.0  # a reflection: det < 0
     rows = np.stack([f[2], f[3], far, refl])
-    want = _small._exact_outputs(prob, rows)
+    want = _numpy.exact_outputs(prob, rows)
     for i in range(4):
-        got = np.array(_small._exact_output_one(prob, rows[i]))
+        got = np.array(_numpy._exact_output_one(prob, rows[i]))
         np.testing.assert_allclose(got, want[i], rtol=0, atol=1e-12)
         r = got[3:12].reshape(3, 3)
         np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-12)
@@ -214,7 +214,7 @@ def test_tracking_with_the_memo_equals_tracking_without(models, name, dtype, mon
     solver = DampedLeastSquaresIK(model, joint_limits=robot, num_restarts=6, seed=3)
     path = _path(robot, 12, seed=8)
     q0 = path[0].to(dtype)
-    _small._MEMO.clear()
+    _numpy._MEMO.clear()
     ev = model._numpy_evaluator()
     counts, runs = [], []
     for memo in (True, False):  # the model's evaluations: the memo saves one per step
@@ -255,25 +255,28 @@ def test_converged_warm_start_finish_equals_the_full_finish(models, name, monkey
     solver = DampedLeastSquaresIK(model, joint_limits=robot, **kw)
     general = DampedLeastSquaresIK(model, joint_limits=robot, batching=Batching(small_rows=0), **kw)
     q_true = _uniform(robot, 4, 9)
-    full_calls = []
-    orig = _small._finish_one
+    warm_calls = []
+    orig = _small._finish_warm
 
-    def full_finish(solver_, prob, task, q_all, it, fl, prefer, exact=None):
-        ref = orig(solver_, prob, task, q_all, it, fl, prefer)  # evaluates every restart
-        full_calls.append(ref)
-        return orig(solver_, prob, task, q_all, it, fl, prefer, exact)
+    def spy(*a):
+        warm_calls.append(1)
+        return orig(*a)
 
-    monkeypatch.setattr(_small, "_finish_one", full_finish)
     for k in range(4):
         target = fk(q_true[k : k + 1])[0]
         for _rep in range(2):  # the second call: the never-ran rows from the memo
-            full_calls.clear()
-            res = solver.solve(target, q_true[k] + 0.01)
-            assert bool(res.converged_all[0]) and len(full_calls) == 1
-            _assert_same_result(res, full_calls[0], exact=False, atol=1e-12)
-            assert torch.equal(res.q, res.q_all[0]) and torch.equal(res.q_all, full_calls[0].q_all)
+            warm_calls.clear()
+            with monkeypatch.context() as mp:
+                mp.setattr(_small, "_finish_warm", spy)
+                res = solver.solve(target, q_true[k] + 0.01)
+            with monkeypatch.context() as mp:  # the finish that evaluates every restart
+                mp.setattr(_small, "_finish_warm", lambda *a: None)
+                full = solver.solve(target, q_true[k] + 0.01)
+            assert bool(res.converged_all[0]) and len(warm_calls) == 1
+            _assert_same_result(res, full, exact=False, atol=1e-12)
+            assert torch.equal(res.q, res.q_all[0]) and torch.equal(res.q_all, full.q_all)
         with monkeypatch.context() as mp:  # the torch small loop
-            mp.setattr(_small, "_numpy_route", lambda *a: False)
+            mp.setattr(_small, "kinematics_for", lambda *a: None)
             ref_t = solver.solve(target, q_true[k] + 0.01)
         _assert_same_result(res, ref_t, exact=False, atol=1e-9)
         ref_g = general.solve(target, q_true[k] + 0.01)
@@ -287,20 +290,20 @@ def test_the_memo_sees_every_write_to_the_model(models):
     solver = DampedLeastSquaresIK(model, joint_limits=robot, num_restarts=4)
     path = _path(robot, 3, seed=11)
     targets = robot.fk(path)
-    _small._MEMO.clear()
+    _numpy._MEMO.clear()
     first = solver.solve(targets[1], path[0])
     again = solver.solve(targets[1], first.q)  # memo hit: q0 is the last result
     with torch.no_grad():
         model.control_net.data[0, :3] += 0.05  # through .data: no version bump
     changed = solver.solve(targets[1], first.q)
-    _small._MEMO.clear()
+    _numpy._MEMO.clear()
     fresh = solver.solve(targets[1], first.q)  # no memo at all
     _assert_same_result(changed, fresh)
     assert not torch.equal(changed.err_pos_all, again.err_pos_all)
     with torch.no_grad():  # and a write in place through the parameter
         model.control_net.mul_(1.0 + 1e-9)
     changed2 = solver.solve(targets[2], fresh.q)
-    _small._MEMO.clear()
+    _numpy._MEMO.clear()
     _assert_same_result(changed2, solver.solve(targets[2], fresh.q))
 
 

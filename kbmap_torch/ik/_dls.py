@@ -279,7 +279,7 @@ class DampedLeastSquaresIK(TaskMixin):
         # iteration; elsewhere a look waits for the device and only every compact_every.
         small = n * big_r <= bt.fill_batch
         check_every = 1 if small or q_init.device.type == "cpu" else bt.compact_every
-        ctx = _Context(self, task, lim, q_init, q_all, rules.lam0, prob, check_every, small)
+        ctx = _Context(self, task, lim, q_init, q_all, prob, check_every, small)
         st = ctx.top_up(ctx.launch(*ctx.no_slots()))
         max_loops = (stop.max_iterations + 1) * big_r
         st, loops = run(st, prob, rules, ctx, max_loops) if st.m else (st, 0)
@@ -362,7 +362,8 @@ class _Context:
 
     def __init__(
         self, solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, q_init: Tensor,
-        q_all: Tensor, lam0: float, prob: TorchProblem, check_every: int, small: bool,
+        q_all: Tensor, prob: TorchProblem | None = None, check_every: int = 1,
+        small: bool = False,
     ) -> None:  # fmt: skip
         n, big_r, d = q_init.shape
         self.task, self.lim, self.n, self.big_r = task, lim, n, big_r
@@ -370,7 +371,7 @@ class _Context:
         self.q_all_flat = q_all.view(n * big_r, d)
         self.ke = 6 if task.pose else 3
         dt, dev = q_init.dtype, q_init.device
-        self.lam0 = lam0
+        self.lam0 = solver.damping.initial
         self.hits = torch.zeros(n, dtype=dt, device=dev)  # converged restarts
         self.ran = torch.zeros(n * big_r, dtype=torch.bool, device=dev)  # started
         self.next = torch.zeros(n, dtype=torch.long, device=dev)  # restarts launched
@@ -379,7 +380,8 @@ class _Context:
         self.rows = solver.batching.fill_batch
         self.seen_live = -1  # live slots at the last top-up (-1: never)
         self.exhausted = False  # no restart left to launch
-        self.solver, self.prob = solver, prob
+        self.solver = solver
+        self.prob = prob if prob is not None else TorchProblem(solver.model, task, lim)
         self.check_every, self.small = check_every, small
         self.tail: NumpyKinematics | None = None  # set when the rest goes to _np_tail
 
