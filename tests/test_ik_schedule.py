@@ -19,8 +19,8 @@ from learned import uniform as _uniform
 from kbmap_torch.ik import Batching, DampedLeastSquaresIK, Stopping, _dls
 from kbmap_torch.ik._common import initial_configs
 from kbmap_torch.ik._lm import damped_step
-from kbmap_torch.ik._small import rules_of
 from kbmap_torch.ik._seeds import seed_restarts
+from kbmap_torch.ik._small import rules_of
 from kbmap_torch.robots import load
 
 F64 = torch.float64

@@ -196,7 +196,7 @@ def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch,
     with none: the same steps, so the same iterations and answers up to round-off."""
     from learned import learn_exact, uniform
 
-    import kbmap_torch.ik._ldl as ldl
+    import kbmap_torch.ik._small as small
     from kbmap_torch.ik import DampedLeastSquaresIK
     from kbmap_torch.robots import load
 
@@ -206,7 +206,7 @@ def test_batch_last_step_gives_the_same_solve_as_the_row_major_step(monkeypatch,
     tol = {"pos_tol": 1e-4, "rot_tol": 1e-3} if dtype == F64 else {"pos_tol": 1e-3, "rot_tol": 1e-2}
     out = {}
     for name, rows in (("row-major", 10**9), ("batch-last", 0)):
-        monkeypatch.setattr(ldl, "BATCH_LAST_ROWS", rows)
+        monkeypatch.setattr(small, "BATCH_LAST_ROWS", rows)
         solver = DampedLeastSquaresIK(
             model, joint_limits=robot, num_restarts=6, surrogate="none", seed=2, **tol
         )

@@ -647,7 +647,8 @@ def finish(
 
 
 def make_result(
-    q_all: Any, ep: Any, er: Any, task: Task, *, pos_tol: float, rot_tol: float,
+    q_all: Tensor | np.ndarray, ep: Tensor | np.ndarray, er: Tensor | np.ndarray, task: Task,
+    *, pos_tol: float, rot_tol: float,
     iterations: int, failures: int, prefer_first: bool, objective: Tensor | None = None,
 ) -> IKResult:  # fmt: skip
     """The one :class:`IKResult` builder: the best restart of every target and the result,
@@ -662,7 +663,7 @@ def make_result(
     """
     xp: Any = np if isinstance(q_all, np.ndarray) else torch
     n, r, d = q_all.shape
-    conv = (ep <= pos_tol) & (er <= rot_tol)
+    conv: Any = (ep <= pos_tol) & (er <= rot_tol)
     score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
     score = xp.where(score == score, score, math.inf)  # NaN scores inf (nan_to_num: 4x slower)
     best = score.argmin(1) if r else xp.zeros(n, dtype=xp.int64)

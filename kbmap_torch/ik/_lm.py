@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._ldl import gauss_newton_terms, ldl_solve
 from ._options import Damping, Stopping
 
 __all__ = [
@@ -181,7 +182,6 @@ class LMState:
     fi: Any = None
     extra: Any = None  # Terms.extra of the current iterate
 
-
     def map_rows(self, fn: Callable[[Any], Any], it: bool = True) -> LMState:
         """A state whose per-row fields are ``fn(field)`` (a selection, a concatenation)."""
         kw = {f: (fn(getattr(self, f)) if getattr(self, f) is not None else None) for f in ROWS}
@@ -260,16 +260,12 @@ class TorchLDL(TorchLU):
     rows instead of one LU per matrix); ``H`` is ``(d, d, m)``, ``g`` ``(d, m)``."""
 
     def system(self, je: Tensor, e: Tensor, w: Tensor, lam: Tensor, rules: LMRules) -> Any:
-        from ._ldl import gauss_newton_terms
-
         h, g = gauss_newton_terms(je, w, e)  # (d, d, m), (d, m)
         diag = h.diagonal(dim1=0, dim2=1)  # (m, d), a view of h
         diag.add_(lam[:, None] * diag + _floor(rules, diag.amax(dim=-1, keepdim=True)))
         return h, g
 
     def solve(self, h: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
-        from ._ldl import ldl_solve
-
         x, ok = ldl_solve(h, g)
         return x.T, ok
 
@@ -444,7 +440,9 @@ def accept(st: LMState, trial: Terms, q_try: Array, ok: Array, rules: LMRules, l
         slow = not acc or (cur[5] - trial.cost) / cur[5] < rules.stall_tol
     else:
         slow = lib.not_(acc) | ((cur[5] - trial.cost) / cur[5] < rules.stall_tol)
-    lam = lib.where(acc, lib.maximum(st.lam * rules.decrease, rules.lam_min), st.lam * rules.increase)
+    lam = lib.where(
+        acc, lib.maximum(st.lam * rules.decrease, rules.lam_min), st.lam * rules.increase
+    )
     if fresh is None:
         st.lam, st.stall, st.it = lam, lib.where(slow, st.stall + 1, 0), st.it + 1
         return None
@@ -551,6 +549,7 @@ class Groups:
             return st if bool(live.any()) else None
         if live.all():
             return st
+        assert self.q_out is not None and self.rows is not None
         self.q_out[self.rows] = st.q
         if not live.any():
             return None

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -36,7 +36,11 @@ from ._seeds import _bank
 
 _det3: Any = getattr(getattr(np.linalg, "_umath_linalg", None), "det", np.linalg.det)
 
+if TYPE_CHECKING:
+    from ._dls import DampedLeastSquaresIK
+
 __all__ = ["NpProblem", "OneProblem", "exact_outputs", "np_errors", "restart_table"]
+
 
 class _NpLimits:
     """float64 numpy copies of a :class:`JointLimits`' projection and bound data."""
@@ -257,7 +261,6 @@ class NpProblem:
         return e, j_e, err_pos, err_rot, (e * e * self.w).sum(axis=-1)
 
 
-
 class OneProblem:
     """The :class:`~._lm.LMProblem` of one row of target 0 (a tracking step's warm start):
     ``J_eᵀ (d, k)``, errors and cost as Python floats (:meth:`NpProblem.terms_one`); the first
@@ -309,7 +312,9 @@ def np_errors(prob: NpProblem, exact: np.ndarray, n: int, big_r: int) -> tuple[A
     return ep, (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(prob.dtype)
 
 
-def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: Any) -> np.ndarray:
+def restart_table(
+    solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, project: Any, q0: Any
+) -> np.ndarray:
     """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
     ``seed_restarts``, in numpy (``project``: the limits' projection on arrays). The
     uniform draw (a fresh generator seeded with the solver's seed: a constant) is cached per
@@ -341,7 +346,7 @@ def restart_table(solver: Any, task: Task, lim: JointLimits, project: Any, q0: A
     return qi
 
 
-def _lim_np_dtype(lim: JointLimits) -> Any:
+def _lim_np_dtype(lim: JointLimits) -> type[np.floating[Any]]:
     """The numpy dtype of the limits' (the model's) dtype."""
     return np.float32 if lim.dtype == torch.float32 else np.float64
 
@@ -368,7 +373,7 @@ def _uniform_restarts(lim: JointLimits, n: int, big_r: int, seed: int) -> np.nda
     return hit
 
 
-def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
+def _seed_np(solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
     """:func:`~kbmap_torch.ik._seeds.seed_restarts` on ``qi (N, R, d)`` in numpy (same bank,
     same count, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, nearest first)."""
     q_b, f_b = _bank(solver, lim, solver.batching.seeds)
@@ -385,7 +390,7 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
         sw = w.sqrt()
         b = f_b[:, : task.k] * sw
         hit = (q_b, wkey, b.numpy(), (b * b).sum(-1).numpy(), q_b.numpy())
-        solver._seed_bank_np = hit
+        solver._seed_bank_np = hit  # type: ignore[attr-defined]
     _, _, b_np, bb_np, qb_np = hit
     one = task.one  # one CPU target: its floats (task.y stays unbuilt)
     y = np.array([one[0]], dtype=_lim_np_dtype(lim)) if one is not None else task.y.numpy()
@@ -403,9 +408,6 @@ def _seed_np(solver: Any, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
         near = np.argpartition(dist, count - 1, axis=-1)[:, :count]
         order = np.take_along_axis(dist, near, axis=-1).argsort(axis=-1, kind="stable")
         qi[:, :count] = qb_np[np.take_along_axis(near, order, axis=-1)]
-
-
-
 
 
 def exact_outputs(prob: NpProblem, f: np.ndarray) -> np.ndarray:
@@ -529,5 +531,3 @@ def _finish_warm(
     out[0] = row0
     out[1:] = x_rest
     return out
-
-

@@ -26,20 +26,33 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from .._small_eval import SMALL_NUMPY_BATCH
-from ._common import IKResult, JointLimits, Task, make_result
-from ._lm import NUMPY, ONE, TORCH, Groups, Lib, LMProblem, LMRules, LMState, run
-from ._model import NumpyKinematics, numpy_kinematics
+from ._common import IKResult, JointLimits, Task, make_result, pose_step_terms
+from ._ldl import BATCH_LAST_ROWS
+from ._lm import (
+    NUMPY,
+    ONE,
+    TORCH,
+    Groups,
+    Lib,
+    LMProblem,
+    LMRules,
+    LMState,
+    Terms,
+    TorchLDL,
+    TorchLU,
+    run,
+)
+from ._model import NumpyKinematics, evaluate, numpy_kinematics
 from ._numpy import (
     NpProblem,
     OneProblem,
-    _exact_output_one,
     _finish_warm,
     _memo,
     exact_outputs,
@@ -47,7 +60,18 @@ from ._numpy import (
     restart_table,
 )
 
-__all__ = ["kinematics_for", "rules_of", "run_rows", "run_torch", "solve_numpy"]
+if TYPE_CHECKING:
+    from ._dls import DampedLeastSquaresIK
+
+__all__ = [
+    "TorchProblem",
+    "kinematics_for",
+    "new_state",
+    "rules_of",
+    "run_rows",
+    "run_torch",
+    "solve_numpy",
+]
 
 
 def kinematics_for(model: Any, rows: int) -> NumpyKinematics | None:
@@ -57,7 +81,7 @@ def kinematics_for(model: Any, rows: int) -> NumpyKinematics | None:
     return numpy_kinematics(model)
 
 
-def rules_of(solver: Any, eps: float) -> LMRules:
+def rules_of(solver: DampedLeastSquaresIK, eps: float) -> LMRules:
     """The solver's :class:`~._lm.LMRules` in a working precision of epsilon ``eps``."""
     return _rules(solver.damping, solver.stopping, eps, solver.pos_tol, solver.rot_tol)
 
@@ -70,6 +94,9 @@ def new_state(lib: Lib, q: Any, y: Any, rot: Any, lam0: float) -> LMState:
     if lib is ONE:
         return LMState(q, None, None, None, None, math.inf, lam0, 0, 0, True)
     m = q.shape[0]
+    lam: Any
+    stall: Any
+    live: Any
     if lib is TORCH:
         lam = torch.full((m,), lam0, dtype=q.dtype, device=q.device)
         stall = torch.zeros(m, dtype=torch.long, device=q.device)
@@ -135,19 +162,15 @@ class TorchProblem:
 
     lib = TORCH
 
-    def __init__(self, model: Any, task: Task, lim: JointLimits, polar_steps: int = 2) -> None:
-        from ._ldl import BATCH_LAST_ROWS
+    _LU, _LDL = TorchLU(), TorchLDL()
 
+    def __init__(self, model: Any, task: Task, lim: JointLimits, polar_steps: int = 2) -> None:
         self.model, self.lim, self.w = model, lim, task.weight_geometric
         self.polar_steps = polar_steps
         self.cpu = lim.device.type == "cpu"
         self.batch_last = BATCH_LAST_ROWS * max(1, torch.finfo(lim.dtype).bits // 32)
 
-    def terms(self, q: Tensor, st: LMState) -> Any:
-        from ._common import pose_step_terms
-        from ._lm import Terms
-        from ._model import evaluate
-
+    def terms(self, q: Tensor, st: LMState) -> Terms:
         f, jac = evaluate(self.model, q)
         e, je, ep, er = pose_step_terms(f, jac, st.y, st.rot, self.polar_steps)
         return Terms(e, je, ep, er, (e * e * self.w).sum(-1))
@@ -166,23 +189,17 @@ class TorchProblem:
         rows = (free < 1).any(-1).nonzero()[:, 0]
         return (rows, free[rows]) if rows.numel() else None
 
-    def solver(self, m: int) -> Any:
-        from ._lm import TorchLDL, TorchLU
-
-        return _LDL if m >= self.batch_last else _LU
-
-
-def _solvers() -> tuple[Any, Any]:
-    from ._lm import TorchLDL, TorchLU
-
-    return TorchLU(), TorchLDL()
-
-
-_LU, _LDL = _solvers()
+    def solver(self, m: int) -> TorchLU:
+        return self._LDL if m >= self.batch_last else self._LU
 
 
 def run_torch(
-    solver: Any, task: Task, lim: JointLimits, q_init: Tensor, q_all: Tensor, warm: bool
+    solver: DampedLeastSquaresIK,
+    task: Task,
+    lim: JointLimits,
+    q_init: Tensor,
+    q_all: Tensor,
+    warm: bool,
 ) -> tuple[int, Any]:
     """The torch small route: writes every restart's final ``q`` into ``q_all (n, R, d)``;
     returns ``(passes, failures)``."""
@@ -212,7 +229,9 @@ def run_torch(
 
 # ---------------------------------------------------------------------------------------------
 # the numpy route
-def solve_numpy(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
+def solve_numpy(
+    solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, q0: Any
+) -> IKResult | None:
     """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
     the restart table (:func:`~._numpy.restart_table`: the values of ``initial_configs`` and,
     without ``q0``, ``seed_restarts``), the schedule of :func:`run_torch`, the exact errors
@@ -264,7 +283,3 @@ def solve_numpy(solver: Any, task: Task, lim: JointLimits, q0: Any) -> IKResult 
         out, ep, er, task, pos_tol=solver.pos_tol, rot_tol=solver.rot_tol, iterations=loops,
         failures=fails, prefer_first=q0 is not None,
     )  # fmt: skip
-
-
-__all__ += ["TorchProblem", "new_state"]
-_ = _exact_output_one  # (re-exported for the tests)
