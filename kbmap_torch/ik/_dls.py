@@ -4,6 +4,11 @@ The paper's third way to use a KB-Map (Introduction; Appendix IV gives the Jacob
 the learned model numerically. Every running target/restart pair is one row (*slot*) of a
 single batch; the small ``d x d`` systems are solved batched.
 
+The iteration is the one LM core (:mod:`._lm`: state, damped step, acceptance, stopping,
+the linear solve as a strategy, the array library as a parameter); this module holds the
+large-batch route: the torch problem on ``(m, d)`` slots, the restart scheduler
+(:class:`_Context`) and the hand-over of the last rows to numpy (:func:`_np_tail`).
+
 Cost per iteration on ``m`` slots: one ``forward_and_jacobian`` of the model on ``(m, d)``,
 one batched ``d x d`` solve (LU, or ``LDLᵀ`` batch-last for large batches: ``_ldl.py``), a
 second one for the slots with a joint held on a bound, and ``O(m k d²)`` elementwise work
@@ -17,9 +22,9 @@ and a look at the batch costs a few µs (less than one row of an iteration), els
 gathered, and gives every target still running ``max(parallel_restarts, fill_batch //
 running)`` slots, launching its next restarts in order: two per target while most targets
 run, then, as targets converge, the remaining hard ones side by side so that the batch keeps
-about ``fill_batch`` rows (an iteration costs a fixed ~1 ms plus ~5 µs a row: panda pose,
-float32, one thread). Once every restart is launched and at most 32 rows are live, a CPU
-``KBMapLayer`` finishes in numpy (:func:`_np_tail`: the same iterations at ~0.1-0.4 ms each).
+about ``fill_batch`` rows. Once every restart is launched and at most ``SMALL_NUMPY_BATCH``
+rows are live, a model offering :class:`~kbmap_torch.ik.NumpyKinematics` finishes in numpy
+(:func:`_np_tail`: the same iterations, a few times cheaper per iteration).
 
 Measured (``scripts/bench_ik.py`` protocol, panda, 1000 pose targets, learned float32 model,
 16 restarts, one thread; A/B in one process against the schedule it replaced -- two slots

@@ -16,7 +16,7 @@ growth factor is 1); ``D_j > 0`` for every pivot is checked and reported as ``ok
 ``solve_ex``'s ``info == 0``. Column ``j``: ``v_k = L_jk D_k`` (``k < j``),
 ``D_j = H_jj - Σ_k L_jk v_k``, ``L_ij = (H_ij - Σ_k L_ik v_k) / D_j`` (``i > j``); then
 ``L z = g``, ``x = L⁻ᵀ (z / D)``. Tested against ``torch.linalg.solve`` and against the
-row-major step of ``_dls.py`` (``tests/test_ik_steps.py``).
+row-major LU strategy of ``_lm.py`` (``tests/test_ik_steps.py``).
 """
 
 from __future__ import annotations
@@ -25,8 +25,9 @@ from torch import Tensor
 
 __all__ = ["BATCH_LAST_ROWS", "gauss_newton_terms", "ldl_solve"]
 
-#: rows from which the damped step of ``_dls.py`` runs batch-last in float32 (twice as many in
-#: float64, where the per-matrix path is relatively cheaper; measured as in the docstring).
+#: rows from which the damped step (``_small.TorchProblem.solver``) runs batch-last in float32
+#: (twice as many in float64, where the per-matrix path is relatively cheaper; measured as in
+#: the docstring).
 BATCH_LAST_ROWS = 1024
 
 
