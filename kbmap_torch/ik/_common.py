@@ -664,14 +664,17 @@ def make_result(
     xp: Any = np if isinstance(q_all, np.ndarray) else torch
     n, r, d = q_all.shape
     conv: Any = (ep <= pos_tol) & (er <= rot_tol)
-    score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
-    score = xp.where(score == score, score, math.inf)  # NaN scores inf (nan_to_num: 4x slower)
-    best = score.argmin(1) if r else xp.zeros(n, dtype=xp.int64)
-    if objective is not None and r:
-        key = torch.where(conv, torch.nan_to_num(objective, nan=math.inf), math.inf)
-        best = torch.where(conv.any(dim=1), key.argmin(dim=1), best)
-    if prefer_first and r:
-        best = xp.where(conv[:, 0], 0, best)
+    if xp is np and prefer_first and r and conv[:, 0].all():  # (no score needed: numpy only,
+        best = np.zeros(n, dtype=np.int64)  # where a look at the values costs no device wait)
+    else:
+        score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
+        score = xp.where(score == score, score, math.inf)  # NaN: inf (nan_to_num: 4x slower)
+        best = score.argmin(1) if r else xp.zeros(n, dtype=xp.int64)
+        if objective is not None and r:
+            key = torch.where(conv, torch.nan_to_num(objective, nan=math.inf), math.inf)
+            best = torch.where(conv.any(dim=1), key.argmin(dim=1), best)
+        if prefer_first and r:
+            best = xp.where(conv[:, 0], 0, best)
     rows = xp.arange(n) if xp is np else torch.arange(n, device=q_all.device)
     b = tuple(task.batch)
 

@@ -314,7 +314,7 @@ class NumpyLU:
         return dq, ok
 
     def finite(self, dq: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        return ok & np.isfinite(dq).all(axis=-1)
+        return ok  # (ok is a finite solution already: the gufunc's failures are NaN)
 
 
 class OneLU:
@@ -325,7 +325,7 @@ class OneLU:
         jw = je_t * w
         h = jw.dot(je_t.T)  # JᵀWJ (d, d)
         dv = h.reshape(-1)[:: h.shape[0] + 1]  # a writable view of the diagonal
-        dv += dv * lam + _floor(rules, max(dv.tolist()))
+        dv += dv * lam + (rules.floor + rules.rel_floor * max(dv.tolist()))
         return h, jw.dot(e)
 
     def solve(self, h: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -464,7 +464,10 @@ def ended(st: LMState, rules: LMRules, bad_start: Array, lib: Lib) -> tuple[Arra
         return conv, failed
     conv = (st.ep <= rules.pos_tol) & (st.er <= rules.rot_tol) & st.live
     give_up = (st.lam > rules.lam_max) | (st.stall >= rules.stall_patience)
-    give_up = give_up | (st.it >= rules.max_iterations)
+    if not isinstance(st.it, int):  # per row
+        give_up = give_up | (st.it >= rules.max_iterations)
+    elif st.it >= rules.max_iterations:  # every row started together: all out of iterations
+        give_up = lib.not_(conv)
     if bad_start is not None:
         give_up = give_up | bad_start
     return conv, lib.not_(conv) & give_up

@@ -302,14 +302,17 @@ def np_errors(prob: NpProblem, exact: np.ndarray, n: int, big_r: int) -> tuple[A
     """``(err_pos, err_rot)`` ``(n, R)`` in the model's dtype from the exact outputs
     ``(n R, out)`` (:func:`exact_outputs`) of rows ordered target-major; the rotation error
     ``2 asin(||R̂ - R*||_F / √8)`` (:func:`~._common.geodesic_angle`)."""
-    x = exact.reshape(n, big_r, -1)
-    e_p = x[:, :, :3] - prob.y[:, None, :3]
-    ep = np.sqrt((e_p * e_p).sum(axis=-1))
+    k = prob.y.shape[1]  # [p, R*] at once against the target features
+    diff = exact[:, :k].reshape(n, big_r, k) - prob.y[:, None]
+    diff *= diff
+    ep = np.sqrt(diff[:, :, :3].sum(axis=-1))
     if prob.rot is None:
         return ep, np.zeros_like(ep)
-    diff = x[:, :, 3:12] - prob.rot.reshape(n, 1, 9)
-    dist = np.sqrt((diff * diff).sum(axis=-1))
-    return ep, (2.0 * np.arcsin(np.minimum(dist / math.sqrt(8.0), 1.0))).astype(prob.dtype)
+    dist = np.sqrt(diff[:, :, 3:].sum(axis=-1))
+    return ep, (2.0 * np.arcsin(np.minimum(dist / _SQRT8, 1.0))).astype(prob.dtype)
+
+
+_SQRT8 = math.sqrt(8.0)
 
 
 def restart_table(
