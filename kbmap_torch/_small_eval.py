@@ -39,6 +39,8 @@ calls it once per iteration (``tests/test_tracking_step.py``).
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -269,13 +271,18 @@ class BoundSmallEvaluator:
             output (the IK's tracking memo compares it with a copy).
     """
 
-    __slots__ = ("_ev", "_net", "dtype", "n_joints", "out_features", "snapshot_key")
+    __slots__ = ("_ev", "_net", "dtype", "evaluate_one", "n_joints", "out_features", "snapshot_key")
 
     def __init__(self, ev: SmallEvaluator, net: Tensor, n_joints: int) -> None:
         self._ev, self._net = ev, net
         self.dtype: np.dtype[Any] = ev.dtype
         self.n_joints, self.out_features = n_joints, ev.out
         self.snapshot_key: np.ndarray = ev.g_array(net)
+        # ``q (d,)`` -> value ``(out,)``, transposed Jacobian ``(d, out)``: the evaluator's
+        # own method bound to G (the tracking loop's call: no Python frame in between)
+        self.evaluate_one: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] = (
+            functools.partial(ev.evaluate_one, g_np=self.snapshot_key)
+        )
 
     def valid(self, q: np.ndarray) -> bool:
         """``q (B, d)`` finite and the prismatic joints within the validation range."""
@@ -284,7 +291,3 @@ class BoundSmallEvaluator:
     def evaluate(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """``q (B, d)`` -> value ``(B, out)``, Jacobian ``(B, out, d)`` or ``None``."""
         return self._ev.evaluate(q, self._net, jacobian)
-
-    def evaluate_one(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``q (d,)`` -> value ``(out,)``, transposed Jacobian ``(d, out)``."""
-        return self._ev.evaluate_one(q, self.snapshot_key)

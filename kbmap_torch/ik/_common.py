@@ -664,6 +664,7 @@ def make_result(
     xp: Any = np if isinstance(q_all, np.ndarray) else torch
     n, r, d = q_all.shape
     conv: Any = (ep <= pos_tol) & (er <= rot_tol)
+    best: Any
     if xp is np and prefer_first and r and conv[:, 0].all():  # (no score needed: numpy only,
         best = np.zeros(n, dtype=np.int64)  # where a look at the values costs no device wait)
     else:
@@ -677,24 +678,24 @@ def make_result(
             best = xp.where(conv[:, 0], 0, best)
     rows = xp.arange(n) if xp is np else torch.arange(n, device=q_all.device)
     b = tuple(task.batch)
-
-    def t(a: Any, shape: tuple[int, ...]) -> Tensor:  # (fancy indexing copies: no sharing)
-        if xp is np:  # (a numpy reshape costs a fifth of a torch one)
-            return torch.from_numpy(a.reshape(shape))
-        return a.reshape(shape)  # type: ignore[no-any-return]
-
+    br = b + (r,)
+    # (fancy indexing copies: the best rows share no memory with the tables; numpy arrays are
+    # reshaped before from_numpy, a numpy reshape costing a fifth of a torch one)
+    fields = (
+        (q_all[rows, best], b + (d,)), (conv[rows, best], b), (ep[rows, best], b),
+        (er[rows, best], b), (q_all, br + (d,)), (ep, br), (er, br), (conv, br),
+    )  # fmt: skip
+    out: list[Tensor]
+    if xp is np:
+        out = [torch.from_numpy(a.reshape(shape)) for a, shape in fields]
+    else:
+        out = [a.reshape(shape) for a, shape in fields]  # type: ignore[misc]
+    q, converged, err_pos, err_rot, q_r, ep_r, er_r, conv_r = out
     return IKResult(
-        q=t(q_all[rows, best], b + (d,)),
-        converged=t(conv[rows, best], b),
-        err_pos=t(ep[rows, best], b),
-        err_rot=t(er[rows, best], b),
-        iterations=int(iterations),
-        q_all=t(q_all, b + (r, d)),
-        err_pos_all=t(ep, b + (r,)),
-        err_rot_all=t(er, b + (r,)),
-        converged_all=t(conv, b + (r,)),
+        q=q, converged=converged, err_pos=err_pos, err_rot=err_rot, iterations=int(iterations),
+        q_all=q_r, err_pos_all=ep_r, err_rot_all=er_r, converged_all=conv_r,
         linear_solve_failures=int(failures),
-    )
+    )  # fmt: skip
 
 
 def check_tolerances(pos_tol: float, rot_tol: float) -> None:

@@ -271,6 +271,8 @@ class OneProblem:
 
     def __init__(self, prob: NpProblem, memo: _Memo | None) -> None:
         self.p, self.w, self.memo = prob, prob.w, memo
+        self.evaluate_one = prob.kin.evaluate_one
+        self.project = prob.project_one  # (bound once: the loop's call)
         self._bq: np.ndarray | None = None  # the last q asked about bounds, and the answer
         self._on_bound = False
 
@@ -279,11 +281,8 @@ class OneProblem:
         if last is not None and last[0] == q.tobytes():
             e, je, ep, er, cost, f, jt = self.p.residual_one(last[1], last[2])
         else:
-            e, je, ep, er, cost, f, jt = self.p.terms_one(q)
+            e, je, ep, er, cost, f, jt = self.p.residual_one(*self.evaluate_one(q))
         return Terms(e, je, ep, er, cost, (f, jt))
-
-    def project(self, q: np.ndarray) -> np.ndarray:
-        return self.p.project_one(q)
 
     def active(self, q: np.ndarray, dq: np.ndarray) -> tuple[None, np.ndarray] | None:
         if q is not self._bq:  # (a Python test of the bounds: once per accepted q)

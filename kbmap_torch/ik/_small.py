@@ -23,7 +23,6 @@ iterations, and the warm start is returned (a converged restart 0 wins).
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
@@ -82,11 +81,13 @@ def kinematics_for(model: Any, rows: int) -> NumpyKinematics | None:
 
 
 def rules_of(solver: DampedLeastSquaresIK, eps: float) -> LMRules:
-    """The solver's :class:`~._lm.LMRules` in a working precision of epsilon ``eps``."""
-    return _rules(solver.damping, solver.stopping, eps, solver.pos_tol, solver.rot_tol)
-
-
-_rules = functools.lru_cache(maxsize=64)(LMRules.of)  # (the options are frozen dataclasses)
+    """The solver's :class:`~._lm.LMRules` in a working precision of epsilon ``eps`` (kept
+    on the solver while its options are the same objects: a latency call builds none)."""
+    key = (solver.damping, solver.stopping, eps, solver.pos_tol, solver.rot_tol)
+    hit = solver.__dict__.get("_lm_rules")
+    if hit is None or any(a is not b and a != b for a, b in zip(hit[0], key, strict=True)):
+        hit = solver.__dict__["_lm_rules"] = (key, LMRules.of(*key))
+    return hit[1]  # type: ignore[no-any-return]
 
 
 def new_state(lib: Lib, q: Any, y: Any, rot: Any, lam0: float) -> LMState:
@@ -245,7 +246,7 @@ def solve_numpy(
     qi = restart_table(solver, task, lim, prob.project, q0)
     rules = rules_of(solver, prob.eps)
     d = qi.shape[2]
-    out = np.array(qi)
+    out = qi  # (a fresh table: every row is read before its result is written over it)
     exact: list[np.ndarray | None] = [None]  # a converged one-row warm start's outputs
 
     def rows(todo: np.ndarray | None, r0: int, per: int) -> Any:
