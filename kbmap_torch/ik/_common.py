@@ -665,8 +665,8 @@ def make_result(
     n, r, d = q_all.shape
     conv: Any = (ep <= pos_tol) & (er <= rot_tol)
     best: Any
-    if xp is np and prefer_first and r and conv[:, 0].all():  # (no score needed: numpy only,
-        best = np.zeros(n, dtype=np.int64)  # where a look at the values costs no device wait)
+    if xp is np and prefer_first and r and np.logical_and.reduce(conv[:, 0]):
+        best = np.zeros(n, dtype=np.int64)  # (no score needed; numpy only: no device wait)
     else:
         score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
         score = xp.where(score == score, score, math.inf)  # NaN: inf (nan_to_num: 4x slower)
