@@ -222,9 +222,9 @@ def test_tracking_with_the_memo_equals_tracking_without(models, name, dtype, mon
             calls = [0]
             orig = ev.evaluate_one
 
-            def counted(*a, orig=orig, calls=calls):
+            def counted(*a, orig=orig, calls=calls, **k):
                 calls[0] += 1
-                return orig(*a)
+                return orig(*a, **k)
 
             mp.setattr(ev, "evaluate_one", counted)
             out = _track(solver, fk, path, q0, memo, monkeypatch)
