@@ -229,7 +229,9 @@ def _floor(rules: LMRules, diag_max: Any) -> Any:
 class TorchLU:
     """Batched LU (``torch.linalg.solve_ex``, ``info`` checked), row-major ``(m, d, d)``."""
 
-    def system(self, je: Tensor, e: Tensor, w: Tensor, lam: Tensor, rules: LMRules) -> Any:
+    def system(
+        self, je: Tensor, e: Tensor, w: Tensor, lam: Tensor, rules: LMRules
+    ) -> tuple[Tensor, Tensor]:
         jw = je * w[:, None]
         a_mat = je.mT @ jw  # (m, d, d) JᵀWJ
         g = (jw.mT @ e[:, :, None])[:, :, 0]  # (m, d) JᵀWe = -½ ∇cost
@@ -241,12 +243,16 @@ class TorchLU:
         sol, info = torch.linalg.solve_ex(h, g[:, :, None])
         return sol[:, :, 0], info == 0
 
-    def restrict(self, h: Tensor, g: Tensor, rows: Tensor | None, free: Tensor) -> Any:
+    def restrict(
+        self, h: Tensor, g: Tensor, rows: Tensor | None, free: Tensor
+    ) -> tuple[Tensor, Tensor]:
         if rows is not None:
             h, g = h[rows], g[rows]
         return h * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free), g * free
 
-    def put(self, dq: Tensor, ok: Tensor, rows: Any, dq_r: Tensor, ok_r: Tensor) -> Any:
+    def put(
+        self, dq: Tensor, ok: Tensor, rows: Tensor | None, dq_r: Tensor, ok_r: Tensor
+    ) -> tuple[Tensor, Tensor]:
         if rows is None:
             return dq_r, ok & ok_r
         return dq.index_copy(0, rows, dq_r), ok.index_copy(0, rows, ok[rows] & ok_r)
@@ -259,7 +265,9 @@ class TorchLDL(TorchLU):
     """The batch-last ``LDLᵀ`` of ``_ldl.py`` (large batches on the CPU: vectorised over the
     rows instead of one LU per matrix); ``H`` is ``(d, d, m)``, ``g`` ``(d, m)``."""
 
-    def system(self, je: Tensor, e: Tensor, w: Tensor, lam: Tensor, rules: LMRules) -> Any:
+    def system(
+        self, je: Tensor, e: Tensor, w: Tensor, lam: Tensor, rules: LMRules
+    ) -> tuple[Tensor, Tensor]:
         h, g = gauss_newton_terms(je, w, e)  # (d, d, m), (d, m)
         diag = h.diagonal(dim1=0, dim2=1)  # (m, d), a view of h
         diag.add_(lam[:, None] * diag + _floor(rules, diag.amax(dim=-1, keepdim=True)))
@@ -269,7 +277,9 @@ class TorchLDL(TorchLU):
         x, ok = ldl_solve(h, g)
         return x.T, ok
 
-    def restrict(self, h: Tensor, g: Tensor, rows: Tensor | None, free: Tensor) -> Any:
+    def restrict(
+        self, h: Tensor, g: Tensor, rows: Tensor | None, free: Tensor
+    ) -> tuple[Tensor, Tensor]:
         if rows is not None:
             h, g = h[:, :, rows], g[:, rows]
         free_t = free.T
@@ -282,7 +292,9 @@ class NumpyLU:
     """Batched LU in numpy: LAPACK's ``gesv`` gufunc called directly (a singular row gives
     NaN, a failed solve alone: ``solve_ex``'s ``info``)."""
 
-    def system(self, je: np.ndarray, e: np.ndarray, w: np.ndarray, lam: Any, rules: LMRules) -> Any:
+    def system(
+        self, je: np.ndarray, e: np.ndarray, w: np.ndarray, lam: np.ndarray, rules: LMRules
+    ) -> tuple[np.ndarray, np.ndarray]:
         d = je.shape[-1]
         di = np.arange(d)
         jw = je * w[:, None]
@@ -296,7 +308,9 @@ class NumpyLU:
         sol = solve_nan(h, g)
         return sol, np.isfinite(sol).all(axis=-1)
 
-    def restrict(self, h: np.ndarray, g: np.ndarray, rows: Any, free: np.ndarray) -> Any:
+    def restrict(
+        self, h: np.ndarray, g: np.ndarray, rows: np.ndarray | None, free: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         if rows is not None:
             h, g = h[rows], g[rows]
         di = np.arange(h.shape[-1])
@@ -304,7 +318,10 @@ class NumpyLU:
         h_r[:, di, di] += 1.0 - free
         return h_r, g * free
 
-    def put(self, dq: np.ndarray, ok: np.ndarray, rows: Any, dq_r: Any, ok_r: Any) -> Any:
+    def put(
+        self, dq: np.ndarray, ok: np.ndarray, rows: np.ndarray | None, dq_r: np.ndarray,
+        ok_r: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         if rows is None:
             return dq_r, ok & ok_r
         dq = dq.copy()
@@ -321,7 +338,9 @@ class OneLU:
     """One row (the tracking step): ``J_eᵀ (d, k)``, 2-D products, the LU gufunc, ``ok`` a
     Python bool (fewest numpy calls)."""
 
-    def system(self, je_t: np.ndarray, e: np.ndarray, w: np.ndarray, lam: float, rules: Any) -> Any:
+    def system(
+        self, je_t: np.ndarray, e: np.ndarray, w: np.ndarray, lam: float, rules: LMRules
+    ) -> tuple[np.ndarray, np.ndarray]:
         jw = je_t * w
         h = jw.dot(je_t.T)  # JᵀWJ (d, d)
         dv = h.reshape(-1)[:: h.shape[0] + 1]  # a writable view of the diagonal
@@ -332,12 +351,16 @@ class OneLU:
         dq = solve_nan(h, g)  # NaN: a failed solve
         return dq, all(map(math.isfinite, dq.tolist()))
 
-    def restrict(self, h: np.ndarray, g: np.ndarray, rows: Any, free: np.ndarray) -> Any:
+    def restrict(
+        self, h: np.ndarray, g: np.ndarray, rows: None, free: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         h_r = h * (free[:, None] * free[None, :])
         h_r.reshape(-1)[:: h.shape[0] + 1] += 1.0 - free
         return h_r, g * free
 
-    def put(self, dq: Any, ok: bool, rows: Any, dq_r: np.ndarray, ok_r: bool) -> Any:
+    def put(
+        self, dq: np.ndarray, ok: bool, rows: None, dq_r: np.ndarray, ok_r: bool
+    ) -> tuple[np.ndarray, bool]:
         return dq_r, ok and ok_r
 
     def finite(self, dq: np.ndarray, ok: bool) -> bool:
@@ -524,7 +547,9 @@ class Groups:
     converged, a row when it gives up. ``drop``: rows that ended leave the arrays (their
     final ``q`` kept in :attr:`q_out` at :attr:`rows`). ``hits (n_t,)``: converged targets."""
 
-    def __init__(self, lib: Lib, t_loc: Any, n_t: int, q: Array, drop: bool = False) -> None:
+    def __init__(
+        self, lib: Lib, t_loc: Tensor | np.ndarray | None, n_t: int, q: Array, drop: bool = False
+    ) -> None:
         self.lib, self.t_loc, self.drop = lib, t_loc, drop
         if lib is ONE:
             self.hits: Any = False

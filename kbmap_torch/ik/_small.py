@@ -128,7 +128,7 @@ def run_rows(
     return st.q, groups.hits, loops, st.fails
 
 
-def _repeat(t: Any, per: int) -> Any:
+def _repeat(t: Tensor | np.ndarray, per: int) -> Tensor | np.ndarray:
     return np.repeat(t, per) if isinstance(t, np.ndarray) else t.repeat_interleave(per)
 
 
