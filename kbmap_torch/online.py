@@ -39,6 +39,7 @@ covariance larger than :func:`kbmap_torch._batch.memory_limit`.
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -96,11 +97,19 @@ def compiled_step_available() -> bool:
 
 
 # --------------------------------------------------------------------------- input handling
-def _check_model(model: Any) -> None:
-    from .layer import KBMapLayer
+# What a learner needs from a model (checked by capability, not by class): a module linear in
+# its control net, with its feature rows, per-joint basis vectors and the revolute basis matrix
+# (the compiled step's), as KBMapLayer offers them.
+_CAPABILITIES = ("control_net", "features", "joint_bases", "joint_types", "basis_matrix")
 
-    if not isinstance(model, KBMapLayer):
-        raise TypeError(f"model: expected a KBMapLayer, got {type(model).__name__}")
+
+def _check_model(model: Any) -> None:
+    missing = [a for a in _CAPABILITIES if not hasattr(model, a)]
+    if missing or not isinstance(model, torch.nn.Module):
+        raise TypeError(
+            f"model: expected a KBMapLayer (a module linear in its control net, with "
+            f"{', '.join(_CAPABILITIES)}), got {type(model).__name__}"
+        )
 
 
 def _check_mu0(mu0: float) -> float:
@@ -136,17 +145,8 @@ def _pairs(model: KBMapLayer, theta: Any, target: Any) -> tuple[Tensor, Tensor, 
 
 
 def _features64(model: KBMapLayer, theta: Tensor) -> Tensor:
-    """Exact float64 features ``(B, N)`` of validated float64 ``theta (B, d)``.
-
-    A float64 model's constant buffers are already exact, so its per-joint bases are used
-    directly (skipping ``_features_exact``'s validation and constant rebuild, which dominate a
-    single-sample update); other dtypes go through ``_features_exact``.
-    """
-    if model.dtype == F64:
-        from .layer import _khatri_rao
-
-        return _khatri_rao(model._joint_bases(theta, False))
-    return model._features_exact(theta)
+    """Exact float64 features ``(B, N)`` of float64 ``theta (B, d)`` (``model.features``)."""
+    return model.features(theta, dtype=F64)
 
 
 def _feature_chunks(model: KBMapLayer, theta: Tensor) -> list[tuple[int, Tensor]]:
@@ -292,28 +292,28 @@ def minibatch_nlms(
 class _FeatureRow:
     """Fast exact float64 feature row ``w(θ) (N,)`` of one sample, constants built once.
 
-    Equivalent to ``model._features_exact(theta[None])[0]`` (tested) without the per-call
-    validation and constant rebuilding, for the single-sample hot path.
+    Equivalent to ``model.features(theta[None], dtype=torch.float64)[0]`` (tested) without the
+    per-call validation, for the single-sample hot path.
     """
 
     def __init__(self, model: KBMapLayer) -> None:
-        from .layer import KBMapLayer
-
-        # A float64 CPU layer of the same layout carries exactly derived float64 constants.
-        self._layer = KBMapLayer(**model.get_config(), dtype=F64)
-        self._all_revolute = not self._layer._pri
-        # φ = [1, cos, sin] @ Mᵀ; numpy copies of the constants: a single row is a few dozen element-wise ops on
-        # vectors of 3 ... N entries, which numpy dispatches ~5x faster than torch (and with no
-        # BLAS call, so no thread pool either).
-        m = self._layer.basis_matrix.numpy()
+        # A float64 CPU twin of the model carries exactly derived float64 constants; its inputs
+        # are checked by the learner (`_check_row`).
+        self._twin = copy.deepcopy(model).to(device=_CPU, dtype=F64)
+        self._twin.validate = False
+        self.all_revolute = all(t == "revolute" for t in model.joint_types)
+        # φ = [1, cos, sin] @ Mᵀ; numpy copies of the constants: a single row is a few dozen
+        # element-wise ops on vectors of 3 ... N entries, which numpy dispatches ~5x faster
+        # than torch (and with no BLAS call, so no thread pool either).
+        m = self._twin.basis_matrix.numpy()
         self._m0, self._m1, self._m2 = m[:, 0].copy(), m[:, 1].copy(), m[:, 2].copy()
         self.basis_np = np.ascontiguousarray(m, dtype=np.float64)  # (3, 3): the compiled step's
 
     def __call__(self, theta: Tensor) -> Tensor:
         """``theta (d,)`` float64 -> ``(N,)``."""
-        if self._all_revolute:
+        if self.all_revolute:
             return torch.from_numpy(self.row_np(theta.numpy()))
-        rows = tuple(r[0] for r in self._layer._joint_bases(theta[None], False))
+        rows = tuple(r[0] for r in self._twin.joint_bases(theta[None]))
         res = rows[0]
         for r in rows[1:]:
             res = torch.outer(res, r).view(-1)
@@ -517,7 +517,7 @@ class RecursiveLeastSquares:
         caps = _blas.capsules("dsymv", "dgemv") if not self._sqrt_form else None
         if caps is not None and _rls_kernel is not None and be in ("auto", "compiled"):
             self._wn = np.empty(n)  # the feature row (the kernel writes it, or it is copied in)
-            basis = self._feat.basis_np if self._feat._all_revolute else None
+            basis = self._feat.basis_np if self._feat.all_revolute else None
             self._kernel = _rls_kernel.Stepper(
                 self._mn, self._un, self._netn, self._en, self._gn, self._wn, basis,
                 self.forgetting, *caps,
@@ -527,7 +527,7 @@ class RecursiveLeastSquares:
             self._row = self._row_reference
         elif self._kernel is not None:
             self._row = self._row_kernel
-        elif self._sqrt_form or not self._feat._all_revolute:
+        elif self._sqrt_form or not self._feat.all_revolute:
             self._row = self._row_general
         else:
             self._row = self._row_numpy
@@ -699,7 +699,7 @@ class RecursiveLeastSquares:
         view = pv[1] if pv is not None else None
         sig, kernel = self._sigma, self._kernel
         with self._threads:
-            if self._feat._all_revolute:
+            if self._feat.all_revolute:
                 st, alpha, wpw, gg = kernel.step(tn, pn, self._pending, sig, view)
             else:
                 np.copyto(self._wn, self._feat(torch.from_numpy(tn)).numpy())

@@ -1,12 +1,13 @@
 """The large-batch evaluation paths of ``KBMapLayer`` against the literal contraction (float64).
 
-* the chunked block path (``_contract_blocks``: Jacobian at B > ``_SMALL_BATCH``, d >= 6),
+* the chunked block backend (``contract_blocks``: Jacobian at B > ``SMALL_BATCH``, d >= 6),
   including ragged last chunks and both finishing contractions (``bmm`` for blocks of more
   than 9 control points, fused multiply-adds for the small ones);
-* the dispatch in ``_contract`` (which path runs at which B), value-only and with the Jacobian;
+* the backend choice (``select_backend``, a pure function: case by case) and the layer's use
+  of it (which backend runs at which B), value-only and with the Jacobian;
 * gradients through the chunked path (it is differentiable in the control net).
 
-Ground truth: ``_contract_reference`` (the literal factorised contraction), the dense features
+Ground truth: ``contract_reference`` (the literal factorised contraction), the dense features
 ``features(θ) @ G`` and ``torch.func.jacrev``; inputs far outside the training range (angles
 up to ±4π, prismatic values 50 widths outside their limits), revolute + prismatic joints,
 position (3) and pose (12) outputs, d = 2 ... 8.
@@ -19,8 +20,11 @@ import pytest
 import torch
 from reference import box, dh_fk, pose12
 
+import kbmap_torch._backends.lowrank as lowrank_mod
+import kbmap_torch._backends.select as select_mod
 import kbmap_torch.layer as layer_mod
 from kbmap_torch import KBMapLayer
+from kbmap_torch._backends import Backend, contract_blocks, contract_lowrank, select_backend
 
 F64 = torch.float64
 
@@ -37,6 +41,23 @@ def _layer(types: str, out: int, prismatic: str = "affine", basis: str = "spline
     with torch.no_grad():
         layer.control_net.normal_(generator=gen(len(types) + out))
     return layer
+
+
+def _blocks(
+    layer: KBMapLayer, theta: torch.Tensor, chunk: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The block backend on ``layer``'s net (value and Jacobian)."""
+    c = layer._eval_constants(theta.dtype, theta.device)
+    value, jac = contract_blocks(layer.control_net, c, theta, True, chunk=chunk)
+    assert jac is not None
+    return value, jac
+
+
+def _lowrank(
+    layer: KBMapLayer, theta: torch.Tensor, factors: tuple[torch.Tensor, torch.Tensor], **kw: object
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    c = layer._eval_constants(theta.dtype, theta.device)
+    return contract_lowrank(factors, c, theta, kw.pop("with_jacobian", True), **kw)  # type: ignore[arg-type]
 
 
 def _inputs(types: str, n: int, seed: int) -> torch.Tensor:
@@ -57,6 +78,20 @@ BLOCK_LAYOUTS = [
 ]
 
 
+def _spy_backends(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Record which backend function the layer calls (by name), in order."""
+    calls: list[str] = []
+    for name in ("contract_blocks", "contract_small", "contract_reference", "contract_lowrank"):
+        orig = getattr(layer_mod, name)
+
+        def spy(*args, _orig=orig, _name=name, **kwargs):  # type: ignore[no-untyped-def]
+            calls.append(_name)
+            return _orig(*args, **kwargs)
+
+        monkeypatch.setattr(layer_mod, name, spy)
+    return calls
+
+
 @pytest.mark.parametrize(("types", "prismatic", "basis"), BLOCK_LAYOUTS)
 @pytest.mark.parametrize("out", [3, 12])
 def test_chunked_block_path_equals_the_literal_contraction(
@@ -68,7 +103,7 @@ def test_chunked_block_path_equals_the_literal_contraction(
     vtol, jtol = numerics.layer_contraction(layer, theta)  # two orderings of the N-term sums
     assert torch.allclose(v_ref, layer.features(theta) @ layer.control_net, rtol=0, atol=vtol)
     for chunk in (None, 1, 5, 23, 64):  # one chunk, ragged last chunk, chunk = B, > B
-        v, j = layer._contract_blocks(theta, chunk=chunk)
+        v, j = _blocks(layer, theta, chunk=chunk)
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
         assert torch.allclose(v, v_ref, rtol=0, atol=vtol)
         assert torch.allclose(j, j_ref, rtol=0, atol=jtol)
@@ -92,26 +127,18 @@ def test_dispatch_uses_each_path_at_its_batch_size(monkeypatch: pytest.MonkeyPat
     jac_rev = torch.func.vmap(torch.func.jacrev(layer))(theta)
     vtol, jtol = numerics.layer_contraction(layer, theta)  # two orderings of the N-term sums
     assert torch.allclose(ref_j, jac_rev, rtol=0, atol=jtol)
-    calls: list[str] = []
-    for name in ("_contract_blocks", "_contract_small", "_contract_reference"):
-        orig = getattr(layer_mod.KBMapLayer, name)
-
-        def spy(self, *args, _orig=orig, _name=name, **kwargs):  # type: ignore[no-untyped-def]
-            calls.append(_name)
-            return _orig(self, *args, **kwargs)
-
-        monkeypatch.setattr(layer_mod.KBMapLayer, name, spy)
-    monkeypatch.setattr(layer_mod, "_SMALL_BATCH", 16)
-    monkeypatch.setattr(layer_mod, "_SMALL_FORWARD", 16)
-    monkeypatch.setattr(layer_mod, "_BLOCK_CHUNK", 7)
+    calls = _spy_backends(monkeypatch)
+    monkeypatch.setattr(select_mod, "SMALL_BATCH", 16)
+    monkeypatch.setattr(select_mod, "SMALL_FORWARD", 16)
+    monkeypatch.setattr("kbmap_torch._backends.blocks.BLOCK_CHUNK", 7)
     value, jac = layer.forward_and_jacobian(theta)
-    assert calls == ["_contract_blocks"]
+    assert calls == ["contract_blocks"]
     calls.clear()
     forward = layer(theta)
-    assert calls == ["_contract_reference"]
+    assert calls == ["contract_reference"]
     calls.clear()
     small_v, small_j = layer.forward_and_jacobian(theta[:16])
-    assert calls == ["_contract_small"]
+    assert calls == ["contract_small"]
     for got, want, tol in (
         (value, ref_v, vtol),
         (forward, ref_v, vtol),
@@ -130,7 +157,7 @@ def test_gradients_flow_through_the_chunked_block_path() -> None:
     wj = torch.randn(11, 3, 7, generator=gen(2), dtype=F64)
     grads = []
     for fn in (
-        lambda: layer._contract_blocks(theta, chunk=4),
+        lambda: _blocks(layer, theta, chunk=4),
         lambda: layer._contract_reference(theta, True),
     ):
         layer.control_net.grad = None
@@ -213,13 +240,13 @@ def test_low_rank_path_equals_the_literal_contraction(
     # like the contraction's own rounding), hence 2x the two orderings' bound
     vtol, jtol = (2 * t for t in numerics.layer_contraction(layer, theta))
     for chunk, sub in ((None, 256), (1, 256), (6, 4), (29, 4), (29, 7), (64, 256)):
-        monkeypatch.setattr(layer_mod, "_LOWRANK_SUB", sub)  # ragged sub-chunks of T = s^T V
-        v, j = layer._contract_lowrank(theta, factors, chunk=chunk)
+        monkeypatch.setattr(lowrank_mod, "_LOWRANK_SUB", sub)  # ragged sub-chunks of T = s^T V
+        v, j = _lowrank(layer, theta, factors, chunk=chunk)
         assert j is not None
         assert v.shape == v_ref.shape and j.shape == j_ref.shape
         assert torch.allclose(v, v_ref, rtol=0, atol=vtol)
         assert torch.allclose(j, j_ref, rtol=0, atol=jtol)
-        v_only, none = layer._contract_lowrank(theta, factors, chunk=chunk, with_jacobian=False)
+        v_only, none = _lowrank(layer, theta, factors, chunk=chunk, with_jacobian=False)
         assert none is None and torch.allclose(v_only, v_ref, rtol=0, atol=vtol)
 
 
@@ -241,21 +268,16 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     assert factors is not None and factors[0].shape[0] == 12
     assert model32._lowrank_factors() is factors  # cached while the net is unchanged
 
-    monkeypatch.setattr(layer_mod, "_SMALL_FORWARD", 300)  # the forward's dispatch too
-    theta = box(600, 7, torch.pi, gen(1))  # B > _SMALL_BATCH
-    calls: list[str] = []
-    orig = layer_mod.KBMapLayer._contract_lowrank
-
-    def spy(self, *args, **kwargs):  # type: ignore[no-untyped-def]
-        calls.append("lowrank")
-        return orig(self, *args, **kwargs)
-
-    monkeypatch.setattr(layer_mod.KBMapLayer, "_contract_lowrank", spy)
+    monkeypatch.setattr(select_mod, "SMALL_FORWARD", 300)  # the forward's dispatch too
+    theta = box(600, 7, torch.pi, gen(1))  # B > SMALL_BATCH
+    calls = _spy_backends(monkeypatch)
     with torch.no_grad():
         v32, j32 = model32.forward_and_jacobian(theta.float())
         f32 = model32(theta.float())
-        vb32, jb32 = model32._contract_blocks(theta.float())
-    assert calls == ["lowrank", "lowrank"]
+    assert calls == ["contract_lowrank", "contract_lowrank"]
+    with torch.no_grad():
+        vb32, jb32 = _blocks(model32, theta.float())
+    calls.clear()
     with torch.no_grad():
         v_ref, j_ref = model64._contract_reference(theta, True)
     v_true = _chain_pose(theta)
@@ -286,7 +308,9 @@ def test_float32_chain_model_takes_the_low_rank_path_at_rounding_level(
     # With an autograd graph to record (the net requires grad), the dense path runs.
     calls.clear()
     v_g, _ = model32.forward_and_jacobian(theta.float())
-    assert calls == [] and v_g.requires_grad and model32(theta.float()).requires_grad
+    f_g = model32(theta.float())
+    assert calls == ["contract_blocks", "contract_reference"]
+    assert v_g.requires_grad and f_g.requires_grad
 
 
 def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> None:
@@ -312,7 +336,7 @@ def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> N
         model32.control_net.normal_(generator=gen(3))  # full rank again
         assert model32._lowrank_factors() is None
         v2, j2 = model32.forward_and_jacobian(theta)
-        v2_ref, j2_ref = model32._contract_blocks(theta)
+        v2_ref, j2_ref = _blocks(model32, theta)
         assert torch.equal(v2, v2_ref) and torch.equal(j2, j2_ref)
         # a swapped-in tensor (not an in-place change) is seen too; a NaN net keeps the dense
         # path (its NaN propagate) and is never factored
@@ -322,3 +346,74 @@ def test_full_rank_net_keeps_the_dense_path_and_the_cache_follows_the_net() -> N
         assert model32._lowrank_factors() is None
         v3, j3 = model32.forward_and_jacobian(theta)
         assert bool(v3.isnan().all()) and bool(j3.isnan().all())
+
+
+# ----------------------------------------------------------------------------- backend choice
+_FREE = {"native": True, "cpu": True, "graph": False, "traced": False, "low_rank": False}
+
+
+@pytest.mark.parametrize(
+    ("batch", "jac", "d", "changes", "want"),
+    [
+        # the numpy backend: small native CPU batches without a graph, not traced
+        (1, False, 7, {}, Backend.NUMPY),
+        (32, True, 7, {}, Backend.NUMPY),
+        (33, True, 7, {}, Backend.FEW_KERNEL),
+        (0, False, 7, {}, Backend.FEW_KERNEL),
+        (1, False, 7, {"native": False}, Backend.FEW_KERNEL),
+        (1, False, 7, {"cpu": False}, Backend.FEW_KERNEL),
+        (1, True, 7, {"graph": True}, Backend.FEW_KERNEL),
+        (1, True, 7, {"traced": True}, Backend.FEW_KERNEL),
+        (1, True, 1, {}, Backend.NUMPY),
+        # the Jacobian at large batches: low rank when the net factors, else block (d >= 6)
+        (512, True, 7, {"low_rank": True}, Backend.FEW_KERNEL),
+        (513, True, 7, {}, Backend.BLOCK),
+        (513, True, 7, {"low_rank": True}, Backend.LOW_RANK),
+        (513, True, 7, {"low_rank": True, "graph": True}, Backend.BLOCK),
+        (513, True, 7, {"low_rank": True, "traced": True}, Backend.BLOCK),
+        (513, True, 7, {"low_rank": True, "cpu": False}, Backend.LOW_RANK),
+        (513, True, 5, {}, Backend.FEW_KERNEL),
+        (513, True, 5, {"low_rank": True}, Backend.LOW_RANK),
+        (10_000, True, 1, {"low_rank": True}, Backend.FEW_KERNEL),
+        (10_000, True, 6, {}, Backend.BLOCK),
+        # value only: low rank above SMALL_FORWARD when the net factors, else literal
+        (2048, False, 7, {"low_rank": True}, Backend.FEW_KERNEL),
+        (2049, False, 7, {}, Backend.LITERAL),
+        (2049, False, 7, {"low_rank": True}, Backend.LOW_RANK),
+        (2049, False, 7, {"low_rank": True, "graph": True}, Backend.LITERAL),
+        (2049, False, 1, {"low_rank": True}, Backend.LITERAL),
+        (2049, True, 3, {}, Backend.FEW_KERNEL),
+    ],
+)
+def test_select_backend_case_by_case(
+    batch: int, jac: bool, d: int, changes: dict[str, bool], want: Backend
+) -> None:
+    assert select_backend(batch, jac, d, **(_FREE | changes)) is want
+
+
+def test_the_layer_asks_select_backend_and_falls_back_when_the_net_does_not_factor(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The layer passes what it knows of the call; a LOW_RANK answer is confirmed by the split
+    # (a random net has none: the block backend runs, as select_backend says with low_rank=False).
+    layer = _layer("RRRRRRR", 12)
+    asked: list[tuple[int, bool, dict[str, bool]]] = []
+
+    def spy(batch: int, jac: bool, d: int, **kw: bool) -> Backend:
+        asked.append((batch, jac, kw))
+        return select_backend(batch, jac, d, **kw)
+
+    monkeypatch.setattr(layer_mod, "select_backend", spy)
+    calls = _spy_backends(monkeypatch)
+    theta = _inputs("RRRRRRR", 600, seed=2)
+    with torch.no_grad():
+        layer.forward_and_jacobian(theta)
+        layer(theta[:3])
+    assert calls == ["contract_blocks"]  # the numpy backend ran the second call
+    assert asked[0] == (600, True, _FREE | {"low_rank": True})
+    assert asked[1] == (600, True, _FREE | {"native": False, "cpu": False})
+    assert asked[2] == (3, False, _FREE | {"low_rank": True})
+    layer.control_net.requires_grad_(True)
+    layer(theta[:3].float())  # converted (not native), a graph to record
+    assert asked[3][2] == _FREE | {"native": False, "graph": True, "low_rank": True}
+    assert calls[-1] == "contract_small"

@@ -31,7 +31,7 @@ def _data(m: int = 30) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _reference(theta: torch.Tensor, target: torch.Tensor, lam: float, prior: torch.Tensor):
-    w = KBMapLayer("RR", 3, dtype=F64)._features_exact(theta)
+    w = KBMapLayer("RR", 3, dtype=F64).features(theta, dtype=F64)
     a = torch.cat([w, math.sqrt(lam) * torch.eye(w.shape[1], dtype=F64)])
     b = torch.cat([target, math.sqrt(lam) * prior])
     return torch.linalg.lstsq(a, b, driver="gelsd").solution
@@ -58,7 +58,7 @@ def test_every_form_of_prior_is_used_in_float64(kind: str) -> None:
     rep = layer.fit_exact(theta, target, ridge=lam, prior=given)  # type: ignore[arg-type]
     # the library's solve and the stacked reference: two backward-stable solves of one ridge
     # problem (condition of the stacked matrix, a real residual: noise and ridge)
-    w = KBMapLayer("RR", 3, dtype=F64)._features_exact(theta)
+    w = KBMapLayer("RR", 3, dtype=F64).features(theta, dtype=F64)
     a = torch.cat([w, math.sqrt(lam) * torch.eye(w.shape[1], dtype=F64)])
     b = torch.cat([target, math.sqrt(lam) * prior])
     s = torch.linalg.svdvals(a)

@@ -119,7 +119,11 @@ def test_bad_input_names_the_argument() -> None:
         nlms_update(model, theta, target, mu0=2.0)
     with pytest.raises(ValueError, match=r"^mu0 must be a float in \(0, 2\), got 'big'$"):
         nlms_update(model, theta, target, mu0="big")  # type: ignore[arg-type]
-    with pytest.raises(TypeError, match="^model: expected a KBMapLayer, got str$"):
+    with pytest.raises(
+        TypeError,
+        match=r"^model: expected a KBMapLayer \(a module linear in its control net, with "
+        r"control_net, features, joint_bases, joint_types, basis_matrix\), got str$",
+    ):
         nlms_update("model", theta, target)  # type: ignore[arg-type]
     for name in ("block_size", "repeats"):
         with pytest.raises(ValueError, match=f"^{name} must be a positive int, got 0$"):

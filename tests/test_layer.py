@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from reference import PAPER_2R, PAPER_6R, URDF_RRPR, box, dh_fk, outside_box, pose12
 
 from kbmap_torch import KBMapLayer, UnderdeterminedFitWarning
+from kbmap_torch._backends import contract_blocks
 
 F64 = torch.float64
 
@@ -230,8 +231,10 @@ def test_fast_paths_equal_the_literal_contraction(types: str, prismatic: str, ba
         assert none is None
         for got, want, tol in ((v, v_ref, vtol), (v_only, v_ref, vtol), (j, j_ref, jtol)):
             assert torch.allclose(got, want, rtol=0, atol=tol)
-        if layer._eval_constants(F64, theta.device).blocks is not None:
-            vb, jb = layer._contract_blocks(theta)
+        c = layer._eval_constants(F64, theta.device)
+        if c.blocks is not None:
+            vb, jb = contract_blocks(layer.control_net, c, theta, True)
+            assert jb is not None
             assert torch.allclose(vb, v_ref, rtol=0, atol=vtol)
             assert torch.allclose(jb, j_ref, rtol=0, atol=jtol)
 
@@ -243,11 +246,9 @@ def test_large_batches_take_the_block_path_and_agree(monkeypatch: pytest.MonkeyP
     theta = whole_range(30, 7, seed=3)
     small = layer.forward_and_jacobian(theta)
     called = []
-    monkeypatch.setattr(layer_mod, "_SMALL_BATCH", 8)
-    orig = layer_mod.KBMapLayer._contract_blocks
-    monkeypatch.setattr(
-        layer_mod.KBMapLayer, "_contract_blocks", lambda s, t: called.append(1) or orig(s, t)
-    )
+    monkeypatch.setattr("kbmap_torch._backends.select.SMALL_BATCH", 8)
+    orig = layer_mod.contract_blocks
+    monkeypatch.setattr(layer_mod, "contract_blocks", lambda *a: called.append(1) or orig(*a))
     big = layer.forward_and_jacobian(theta)
     assert called  # the dispatch really used the block path
     vtol, jtol = value_tol(layer, theta), jac_tol(layer, theta)

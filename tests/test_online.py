@@ -230,7 +230,7 @@ def test_feature_row_matches_the_layer_features() -> None:
     ):
         fr = _FeatureRow(layer)
         theta = box(4, layer.n_joints, 2.5, gen(21))
-        ref = layer._features_exact(theta)
+        ref = layer.features(theta, dtype=torch.float64)
         # the same products of d per-joint basis values (each a 3-term sum, |φ| <= 1) in
         # another order: 3 d roundings on terms of size 1
         tol = numerics.roundoff(1.0, ops=3 * layer.n_joints)
@@ -374,7 +374,7 @@ def test_rls_long_run_stays_symmetric_positive_definite_and_exact() -> None:
     p = rls.covariance
     torch.testing.assert_close(p, p.T, rtol=0, atol=0)  # symmetric by construction
     assert float(torch.linalg.svdvals(s).min()) > 0  # P = S Sᵀ positive definite
-    w = model._features_exact(theta)
+    w = model.features(theta, dtype=torch.float64)
     info = w.T @ w + delta * torch.eye(9, dtype=F64)
     torch.testing.assert_close(p @ info, torch.eye(9, dtype=F64), rtol=0, atol=1e-8)
     ref = KBMapLayer("RR", 3, dtype=F64)
@@ -550,7 +550,7 @@ def test_rls_covariance_form_long_run_equals_the_square_root_recursion(
     assert not rls._sqrt_form  # a finite cap: the covariance form
     for j in range(n_up):
         rls.update(theta[j], target[j])
-    w = model._features_exact(theta)
+    w = model.features(theta, dtype=torch.float64)
     cap_value = 81 / delta if cap is None else cap
     g_ref, p_ref = _potter_reference(w, target, g0, lam, delta, cap_value)
     p = rls.covariance

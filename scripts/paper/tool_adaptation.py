@@ -79,7 +79,7 @@ def exact_model_on_grid(layer: KBMapLayer, fn: Callable[[Tensor], Tensor]) -> KB
         )
     # φ for one joint: the layout is separable, so read it off a 1-joint layer of the same basis.
     one = KBMapLayer("R", 1, basis=layer.basis, alpha=layer.alpha, dtype=F64)
-    phi = one._features_exact(nodes[:, None])  # (3 nodes, 3 basis functions)
+    phi = one.features(nodes[:, None], dtype=torch.float64)  # (3 nodes, 3 basis functions)
     inv = torch.linalg.inv(phi)
     coef = target.reshape((3,) * d + (layer.out_features,))
     for k in range(d):
