@@ -439,21 +439,21 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         net = self.control_net
         return self._lowrank.factors(net, self._eval_constants(net.dtype, net.device))
 
-    def _select(self, t: Tensor, with_jacobian: bool, native: bool) -> Backend:
+    def _select(self, t: Tensor, with_jacobian: bool, native: bool, net: Tensor) -> Backend:
         """The backend for ``t (B, d)`` (``native``: passed as given, not converted)."""
-        net = self.control_net
         traced = (
             type(t) is not Tensor
             or torch.compiler.is_compiling()
             or torch.jit.is_tracing()
             or is_functorch_wrapped(t)
         )
+        cpu = t.is_cpu and net.is_cpu
         return select_backend(
             t.shape[0],
             with_jacobian,
             len(self.joint_types),
-            native=native and not traced and not t.is_neg(),
-            cpu=t.is_cpu and net.is_cpu,
+            native=native and cpu and not traced and not t.is_neg(),
+            cpu=cpu,
             graph=torch.is_grad_enabled() and (t.requires_grad or net.requires_grad),
             traced=traced,
             low_rank=True,
@@ -464,9 +464,9 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
     ) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` of validated ``t (B, d)``
         by ``backend`` (default: the torch backend :func:`select_backend` picks)."""
-        if backend is None or backend is Backend.NUMPY:
-            backend = self._select(t, with_jacobian, False)
         net = self.control_net
+        if backend is None or backend is Backend.NUMPY:
+            backend = self._select(t, with_jacobian, False, net)
         c = self._eval_constants(t.dtype, t.device)
         if backend is Backend.LOW_RANK:
             factors = self._lowrank.factors(net, c)
@@ -513,12 +513,15 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         """The numpy backend (:mod:`kbmap_torch._small_eval`) on ``theta (B, d)``, or ``None``
         when :func:`select_backend` does not choose it or ``theta`` fails the validation (the
         torch path then raises the error)."""
-        if self._select(theta, with_jacobian, self._native(theta)) is not Backend.NUMPY:
-            return None
-        return self._numpy_run(theta, with_jacobian)
-
-    def _numpy_run(self, t: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor | None] | None:
         net = self.control_net
+        native = self._native(theta, net)
+        if self._select(theta, with_jacobian, native, net) is not Backend.NUMPY:
+            return None
+        return self._numpy_run(theta, with_jacobian, net)
+
+    def _numpy_run(
+        self, t: Tensor, with_jacobian: bool, net: Tensor
+    ) -> tuple[Tensor, Tensor | None] | None:
         ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
         th = t.detach().numpy() if t.requires_grad else t.numpy()
         if self.validate and not ev.valid(th):
@@ -526,31 +529,40 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         value, jac = ev.evaluate(th, net, with_jacobian)
         return torch.from_numpy(value), (torch.from_numpy(jac) if jac is not None else None)
 
-    def _native(self, theta: Any) -> bool:
-        """``theta`` needs no conversion: a ``(B, d)`` tensor of the module's dtype and device."""
-        net = self.control_net
+    def _native(self, theta: Any, net: Tensor) -> bool:
+        """``theta`` needs no conversion: a ``(B, d)`` tensor of the net's dtype and device."""
         return (
             isinstance(theta, Tensor)
             and theta.dtype == net.dtype
             and theta.dim() == 2
             and theta.shape[1] == len(self.joint_types)
-            and theta.device == net.device
+            and ((theta.is_cpu and net.is_cpu) or theta.device == net.device)
         )
 
     def _evaluate(self, theta: Any, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
         """Value ``(..., out)`` and, if asked, Jacobian ``(..., out, d)`` of ``theta (..., d)``."""
-        native = self._native(theta)
-        t, batch = (theta, theta.shape[:1]) if native else self._prepare(theta)
-        backend = self._select(t, with_jacobian, native)
+        net = self.control_net
+        if not (  # not native (`_native`, inlined: this runs on every call)
+            isinstance(theta, Tensor)
+            and theta.dtype == net.dtype
+            and theta.dim() == 2
+            and theta.shape[1] == len(self.joint_types)
+            and ((theta.is_cpu and net.is_cpu) or theta.device == net.device)
+        ):
+            t, batch = self._prepare(theta)
+            value, jac = self._contract(
+                t, with_jacobian, self._select(t, with_jacobian, False, net)
+            )
+            return unflatten(value, batch), (unflatten(jac, batch) if jac is not None else None)
+        backend = self._select(theta, with_jacobian, True, net)
         if backend is Backend.NUMPY:
-            fast = self._numpy_run(t, with_jacobian)
+            fast = self._numpy_run(theta, with_jacobian, net)
             if fast is not None:
                 return fast
             backend = Backend.FEW_KERNEL  # an invalid input: the validation below raises
-        if native and self.validate:
-            self._validate(t)
-        value, jac = self._contract(t, with_jacobian, backend)
-        return unflatten(value, batch), (unflatten(jac, batch) if jac is not None else None)
+        if self.validate:
+            self._validate(theta)
+        return self._contract(theta, with_jacobian, backend)
 
     def forward(self, theta: Tensor) -> Tensor:
         """``theta (..., n_joints) -> (..., out_features)``: factorised evaluation of eq. (3)."""

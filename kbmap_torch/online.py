@@ -39,7 +39,6 @@ covariance larger than :func:`kbmap_torch._batch.memory_limit`.
 
 from __future__ import annotations
 
-import copy
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -50,11 +49,18 @@ from torch import Tensor
 from . import _blas
 from ._batch import (
     KBMapDtypeError,
-    as_float_tensor,
-    check_finite,
     check_memory,
-    flatten,
     unflatten,
+)
+from ._linear import (
+    F64,
+    FeatureRow,
+    check_model,
+    check_no_grad,
+    features64,
+    net_t,
+    pairs,
+    write_back,
 )
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -75,7 +81,6 @@ except ImportError:  # pragma: no cover - older torch: the copy_ write-back
 
 __all__ = ["RecursiveLeastSquares", "compiled_step_available", "minibatch_nlms", "nlms_update"]
 
-F64 = torch.float64
 _CPU = torch.device("cpu")
 _ALPHA_MAX = 1e150
 # Feature rows computed at once: (rows x N) float64 entries per chunk (2^22 -> 32 MiB).
@@ -83,7 +88,7 @@ _CHUNK_ENTRIES = 1 << 22
 # Recompute trace(P) exactly every this many updates (the O(N) recurrence drifts; the covariance
 # form also takes the exact O(N) trace at every fold, the square-root form's costs O(N²)).
 _TRACE_REFRESH = 4096
-# Rank-1 downdates of P kept pending before one GEMM folds them in (see `_step`).
+# Rank-1 downdates of P kept pending before one GEMM folds them in (see `_step_cov`).
 _PENDING = 32
 # RecursiveLeastSquares(backend=...): see the class docstring.
 _BACKENDS = ("auto", "compiled", "numpy", "potter", "reference", "reference-potter")
@@ -94,22 +99,6 @@ def compiled_step_available() -> bool:
     extension ``kbmap_torch._ext._rls_kernel`` was built at install and SciPy's BLAS is usable). If
     not, the same step runs in numpy (``scripts/bench_online.py`` times both)."""
     return _rls_kernel is not None and _blas.capsules("dsymv", "dgemv") is not None
-
-
-# --------------------------------------------------------------------------- input handling
-# What a learner needs from a model (checked by capability, not by class): a module linear in
-# its control net, with its feature rows, per-joint basis vectors and the revolute basis matrix
-# (the compiled step's), as KBMapLayer offers them.
-_CAPABILITIES = ("control_net", "features", "joint_bases", "joint_types", "basis_matrix")
-
-
-def _check_model(model: Any) -> None:
-    missing = [a for a in _CAPABILITIES if not hasattr(model, a)]
-    if missing or not isinstance(model, torch.nn.Module):
-        raise TypeError(
-            f"model: expected a KBMapLayer (a module linear in its control net, with "
-            f"{', '.join(_CAPABILITIES)}), got {type(model).__name__}"
-        )
 
 
 def _check_mu0(mu0: float) -> float:
@@ -124,36 +113,11 @@ def _check_mu0(mu0: float) -> float:
     return mu
 
 
-def _pairs(model: KBMapLayer, theta: Any, target: Any) -> tuple[Tensor, Tensor, torch.Size]:
-    """Validate ``theta (..., d)``/``target (..., out)``; return float64 ``(B, d)``, ``(B, out)``."""
-    t = as_float_tensor(theta, "theta")
-    p = as_float_tensor(target, "target")
-    d, o = model.n_joints, model.out_features
-    if t.dim() == 0 or t.shape[-1] != d:
-        raise ValueError(f"theta: expected shape (..., {d}) ({d} joints), got {tuple(t.shape)}")
-    if p.dim() == 0 or p.shape[-1] != o:
-        raise ValueError(f"target: expected shape (..., {o}) ({o} outputs), got {tuple(p.shape)}")
-    if t.shape[:-1] != p.shape[:-1]:
-        raise ValueError(
-            f"theta {tuple(t.shape)} and target {tuple(p.shape)} must have the same batch shape"
-        )
-    check_finite(t, "theta")
-    check_finite(p, "target")
-    t2, batch = flatten(t.to(dtype=F64, device=model.device))
-    p2, _ = flatten(p.to(dtype=F64, device=model.device))
-    return t2, p2, batch
-
-
-def _features64(model: KBMapLayer, theta: Tensor) -> Tensor:
-    """Exact float64 features ``(B, N)`` of float64 ``theta (B, d)`` (``model.features``)."""
-    return model.features(theta, dtype=F64)
-
-
 def _feature_chunks(model: KBMapLayer, theta: Tensor) -> list[tuple[int, Tensor]]:
     """Exact float64 feature rows ``[(start, W_chunk (b, N))]`` for ``theta (B, d)``, chunked."""
     n = model.num_control_points
     rows = max(1, _CHUNK_ENTRIES // n)
-    return [(s, _features64(model, theta[s : s + rows])) for s in range(0, theta.shape[0], rows)]
+    return [(s, features64(model, theta[s : s + rows])) for s in range(0, theta.shape[0], rows)]
 
 
 def _nlms_pass(w: Tensor, p: Tensor, g_t: Tensor, mu0: float, err_out: Tensor | None) -> None:
@@ -171,35 +135,6 @@ def _nlms_pass(w: Tensor, p: Tensor, g_t: Tensor, mu0: float, err_out: Tensor | 
         if err_out is not None:
             err_out[j] = e
         g_t.addr_(e, wj, alpha=steps[j])  # b_i <- b_i - μ e_j w_ij for all i at once
-
-
-def _net_t(model: KBMapLayer) -> Tensor:
-    """A float64 copy of the control net, transposed and contiguous: ``(out, N)``."""
-    return model.control_net.detach().T.to(F64).contiguous()
-
-
-def _check_no_grad(theta: Any, target: Any, where: str) -> None:
-    """Online updates are not differentiable: refuse inputs that expect a gradient."""
-    for name, x in (("theta", theta), ("target", target)):
-        if isinstance(x, Tensor) and x.requires_grad:
-            raise ValueError(
-                f"{where}: {name} requires grad, but an online update is not differentiable "
-                f"(the model is changed in place under no_grad); pass {name}.detach()"
-            )
-
-
-def _write_back(model: KBMapLayer, g_t: Tensor, check: bool = False) -> None:
-    """Copy the transposed float64 net ``g_t (out, N)`` into ``model.control_net`` (no_grad).
-
-    ``check``: refuse (``ValueError``, model unchanged) a net holding NaN/inf.
-    """
-    if check and not bool(torch.isfinite(g_t).all()):
-        raise ValueError(
-            "the update overflowed: the new control net would hold NaN/inf (targets too "
-            "large for float64?); the model was left unchanged"
-        )
-    with torch.no_grad():
-        model.control_net.copy_(g_t.T)
 
 
 # --------------------------------------------------------------------------- NLMS (III-B)
@@ -224,15 +159,15 @@ def nlms_update(model: KBMapLayer, theta: Tensor, target: Tensor, mu0: float = 1
         The a-priori errors ``f(θ_j; G_{j-1}) - p_j``, ``(..., out_features)`` float64: the
         error of each sample just before it was learned.
     """
-    _check_model(model)
+    check_model(model)
     mu = _check_mu0(mu0)
-    t, p, batch = _pairs(model, theta, target)
-    g_t = _net_t(model)
+    t, p, batch = pairs(model, theta, target)
+    g_t = net_t(model)
     errors = torch.empty_like(p)
     for s, w in _feature_chunks(model, t):
         b = w.shape[0]
         _nlms_pass(w, p[s : s + b], g_t, mu, errors[s : s + b])
-    _write_back(model, g_t, check=True)
+    write_back(model, g_t, check=True)
     return unflatten(errors, batch)
 
 
@@ -267,67 +202,28 @@ def minibatch_nlms(
     Returns:
         The a-priori errors of each sample's *first* presentation, ``(..., out_features)``.
     """
-    _check_model(model)
+    check_model(model)
     mu = _check_mu0(mu0)
     for name, val in (("block_size", block_size), ("repeats", repeats)):
         if not isinstance(val, int) or isinstance(val, bool) or val < 1:
             raise ValueError(f"{name} must be a positive int, got {val!r}")
-    t, p, batch = _pairs(model, theta, target)
-    g_t = _net_t(model)
+    t, p, batch = pairs(model, theta, target)
+    g_t = net_t(model)
     errors = torch.empty_like(p)
     # Whole blocks per feature chunk so a block's rows are computed once and re-used r times.
     per_chunk = max(1, _CHUNK_ENTRIES // (model.num_control_points * block_size)) * block_size
     for s in range(0, t.shape[0], per_chunk):
-        w = _features64(model, t[s : s + per_chunk])
+        w = features64(model, t[s : s + per_chunk])
         for b0 in range(0, w.shape[0], block_size):
             wb, pb = w[b0 : b0 + block_size], p[s + b0 : s + b0 + block_size]
             eb = errors[s + b0 : s + b0 + wb.shape[0]]
             for r in range(repeats):
                 _nlms_pass(wb, pb, g_t, mu, eb if r == 0 else None)
-    _write_back(model, g_t, check=True)
+    write_back(model, g_t, check=True)
     return unflatten(errors, batch)
 
 
 # --------------------------------------------------------------------------- RLS
-class _FeatureRow:
-    """Fast exact float64 feature row ``w(θ) (N,)`` of one sample, constants built once.
-
-    Equivalent to ``model.features(theta[None], dtype=torch.float64)[0]`` (tested) without the
-    per-call validation, for the single-sample hot path.
-    """
-
-    def __init__(self, model: KBMapLayer) -> None:
-        # A float64 CPU twin of the model carries exactly derived float64 constants; its inputs
-        # are checked by the learner (`_check_row`).
-        self._twin = copy.deepcopy(model).to(device=_CPU, dtype=F64)
-        self._twin.validate = False
-        self.all_revolute = all(t == "revolute" for t in model.joint_types)
-        # φ = [1, cos, sin] @ Mᵀ; numpy copies of the constants: a single row is a few dozen
-        # element-wise ops on vectors of 3 ... N entries, which numpy dispatches ~5x faster
-        # than torch (and with no BLAS call, so no thread pool either).
-        m = self._twin.basis_matrix.numpy()
-        self._m0, self._m1, self._m2 = m[:, 0].copy(), m[:, 1].copy(), m[:, 2].copy()
-        self.basis_np = np.ascontiguousarray(m, dtype=np.float64)  # (3, 3): the compiled step's
-
-    def __call__(self, theta: Tensor) -> Tensor:
-        """``theta (d,)`` float64 -> ``(N,)``."""
-        if self.all_revolute:
-            return torch.from_numpy(self.row_np(theta.numpy()))
-        rows = tuple(r[0] for r in self._twin.joint_bases(theta[None]))
-        res = rows[0]
-        for r in rows[1:]:
-            res = torch.outer(res, r).view(-1)
-        return res
-
-    def row_np(self, th: np.ndarray) -> np.ndarray:
-        """``th (d,)`` float64 numpy -> ``(N,)`` numpy (all-revolute layers only)."""
-        phi = self._m0 + np.cos(th)[:, None] * self._m1 + np.sin(th)[:, None] * self._m2
-        out = phi[0]
-        for r in phi[1:]:
-            out = np.multiply.outer(out, r).reshape(-1)  # joint 1 most significant (C order)
-        return out
-
-
 class RecursiveLeastSquares:
     r"""Exact online least squares for a KB-Map's control net (recursive least squares).
 
@@ -430,7 +326,7 @@ class RecursiveLeastSquares:
         max_covariance_trace: float | None = None,
         backend: str = "auto",
     ) -> None:
-        _check_model(model)
+        check_model(model)
         if backend not in _BACKENDS:
             raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
         if backend == "compiled" and not compiled_step_available():
@@ -458,7 +354,7 @@ class RecursiveLeastSquares:
         )
         self.model = model
         self.forgetting = lam
-        self._feat = _FeatureRow(model)
+        self._feat = FeatureRow(model)
         dev = _CPU  # the state lives on the CPU in float64, whatever the model's device
         self._rank = min(_PENDING, n)
         self._g = torch.empty(n, dtype=F64, device=dev)
@@ -491,7 +387,7 @@ class RecursiveLeastSquares:
         self.prior_strength = delta
         self.max_covariance_trace = cap
         dev = _CPU
-        self._net_t = _net_t(self.model)  # (out, N): contiguous rows for mv / addr_
+        self._net_t = net_t(self.model)  # (out, N): contiguous rows for mv / addr_
         self._prior = self._net_t.T.clone()
         # λ < 1 without a cap lets P wind up without bound (condition numbers past 1/ε, where
         # the covariance form loses definiteness): that case keeps the square-root form.
@@ -527,8 +423,8 @@ class RecursiveLeastSquares:
             self._row = self._row_reference
         elif self._kernel is not None:
             self._row = self._row_kernel
-        elif self._sqrt_form or not self._feat.all_revolute:
-            self._row = self._row_general
+        elif self._sqrt_form:
+            self._row = self._row_potter
         else:
             self._row = self._row_numpy
         if self._sqrt_form:
@@ -621,7 +517,7 @@ class RecursiveLeastSquares:
             The a-priori errors ``f(θ_j; G_{j-1}) - p_j``, shape ``(..., out_features)``
             (``(out_features,)`` for a single sample), float64.
         """
-        _check_no_grad(theta, target, "RecursiveLeastSquares.update")
+        check_no_grad(theta, target, "RecursiveLeastSquares.update")
         if (
             isinstance(theta, Tensor)
             and isinstance(target, Tensor)
@@ -630,7 +526,7 @@ class RecursiveLeastSquares:
             and theta.shape[:-1].numel() == 1
         ):
             return self._update_one(theta, target)
-        t, p, batch = _pairs(self.model, theta, target)
+        t, p, batch = pairs(self.model, theta, target)
         tn, pn = t.to(_CPU).numpy(), p.to(_CPU).numpy()
         errors = np.empty_like(pn)
         row = self._row
@@ -673,21 +569,21 @@ class RecursiveLeastSquares:
             raise ValueError("theta/target: contain NaN/inf values")
 
     def _row_numpy(self, tn: np.ndarray, pn: np.ndarray) -> None:
-        """The covariance-form step in numpy (all-revolute layers)."""
+        """The covariance-form step in numpy (:meth:`_step_cov`)."""
         self._check_row(tn, pn)
-        self._step_cov(self._feat.row_np(tn), pn)
+        self._step_cov(self._feat.row(tn), pn)
         self._write_back_fast()
 
-    def _row_general(self, tn: np.ndarray, pn: np.ndarray) -> None:
-        """Either form, any joint types (feature row through the layer's bases)."""
+    def _row_potter(self, tn: np.ndarray, pn: np.ndarray) -> None:
+        """The square-root form's step (:meth:`_step_sqrt`)."""
         self._check_row(tn, pn)
-        self._step(self._feat(torch.from_numpy(tn)), torch.from_numpy(pn))
+        self._step_sqrt(torch.from_numpy(self._feat.row(tn)), torch.from_numpy(pn))
         self._write_back_fast()
 
     def _row_reference(self, tn: np.ndarray, pn: np.ndarray) -> None:
         """The literal step on the materialised ``P`` (or ``S``): the tests' reference."""
         self._check_row(tn, pn)
-        self._step_reference(self._feat(torch.from_numpy(tn)), torch.from_numpy(pn))
+        self._step_reference(torch.from_numpy(self._feat.row(tn)), torch.from_numpy(pn))
         self._write_back_fast()
 
     def _row_kernel(self, tn: np.ndarray, pn: np.ndarray) -> None:
@@ -702,7 +598,7 @@ class RecursiveLeastSquares:
             if self._feat.all_revolute:
                 st, alpha, wpw, gg = kernel.step(tn, pn, self._pending, sig, view)
             else:
-                np.copyto(self._wn, self._feat(torch.from_numpy(tn)).numpy())
+                np.copyto(self._wn, self._feat.row(tn))
                 st, alpha, wpw, gg = kernel.step_row(pn, self._pending, sig, view)
         if st:  # (ST_OK is 0)
             if st in _ST_BAD_INPUT:
@@ -713,7 +609,7 @@ class RecursiveLeastSquares:
         if pv is not None:
             _increment_version(pv[0])
         else:
-            _write_back(self.model, self._net_t)
+            write_back(self.model, self._net_t)
             self._cache_write_back()
 
     def _write_back_fast(self) -> None:
@@ -726,7 +622,7 @@ class RecursiveLeastSquares:
             np.copyto(pv[1], self._netn.T)
             _increment_version(pv[0])
         else:
-            _write_back(self.model, self._net_t)
+            write_back(self.model, self._net_t)
             self._cache_write_back()
 
     def _param_view(self) -> tuple[Tensor, np.ndarray] | None:
@@ -803,22 +699,15 @@ class RecursiveLeastSquares:
             self._trace = tr
         return scale
 
-    def _step(self, w: Tensor, p: Tensor) -> None:
-        """One update with feature row ``w (N,)`` and target ``p (out,)`` (see class doc).
+    def _step_cov(self, wn: np.ndarray, pn: np.ndarray) -> None:
+        """One covariance-form update with feature row ``wn (N,)`` and target ``pn (out,)``.
 
         ``P`` is kept as ``σ (P_b - Uᵀ U)`` with up to ``_PENDING`` rank-1 downdates pending
-        (rows of ``U``), so one sample reads ``P_b`` once (``P_b w``) instead
-        of reading and rewriting it; every ``_PENDING`` samples one GEMM folds the downdates in.
-        The arithmetic is the recursion re-associated, not an approximation (tested against
-        the literal step, an independent square-root recursion and the batch fit).
+        (rows of ``U``), so one sample reads ``P_b`` once (``P_b w``) instead of reading and
+        rewriting it; every ``_PENDING`` samples one GEMM folds the downdates in. The
+        arithmetic is the recursion re-associated, not an approximation (tested against the
+        literal step, an independent square-root recursion and the batch fit).
         """
-        if self._sqrt_form:
-            self._step_sqrt(w, p)
-        else:
-            self._step_cov(w.numpy(), p.numpy())
-
-    def _step_cov(self, wn: np.ndarray, pn: np.ndarray) -> None:
-        """The covariance-form step on numpy views."""
         r, sig = self._pending, self._sigma
         gn = self._gn
         # g = P_b w from P_b's upper triangle (the step's one read pass, half of P_b), then the

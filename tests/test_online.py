@@ -23,7 +23,8 @@ from reference import PAPER_2R, box, dh_fk
 
 from kbmap_torch import KBMapDtypeError, KBMapLayer
 from kbmap_torch import online as online_mod
-from kbmap_torch.online import RecursiveLeastSquares, _FeatureRow, minibatch_nlms, nlms_update
+from kbmap_torch._linear import FeatureRow
+from kbmap_torch.online import RecursiveLeastSquares, minibatch_nlms, nlms_update
 
 F64 = torch.float64
 ARM3 = {"a": [0.2, 0.15, 0.1], "d": [0.05, 0.0, 0.02], "alpha": [math.pi / 2, -math.pi / 3, 0.4]}
@@ -228,14 +229,15 @@ def test_feature_row_matches_the_layer_features() -> None:
         KBMapLayer("RPR", 3, prismatic_limits=[(-0.1, 0.3)], prismatic="quadratic"),
         KBMapLayer("PRP", 3, prismatic_limits=[(0.0, 1.0), (0.2, 0.5)]),
     ):
-        fr = _FeatureRow(layer)
+        fr = FeatureRow(layer)
         theta = box(4, layer.n_joints, 2.5, gen(21))
         ref = layer.features(theta, dtype=torch.float64)
         # the same products of d per-joint basis values (each a 3-term sum, |φ| <= 1) in
         # another order: 3 d roundings on terms of size 1
         tol = numerics.roundoff(1.0, ops=3 * layer.n_joints)
         for j in range(4):
-            torch.testing.assert_close(fr(theta[j]), ref[j], rtol=tol, atol=tol)
+            row = torch.from_numpy(fr.row(theta[j].numpy()))
+            torch.testing.assert_close(row, ref[j], rtol=tol, atol=tol)
 
 
 @pytest.mark.parametrize(
