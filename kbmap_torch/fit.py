@@ -180,6 +180,86 @@ def _check_weights(sample_weight: Tensor, m: int) -> Tensor:
     return sw
 
 
+def _weighted(
+    w: Tensor, p: Tensor, sample_weight: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """The rows of positive weight of ``w (m, N)``, ``p (m, o)`` and the square roots of their
+    weights ``(m', 1)`` (None without weights)."""
+    if sample_weight is None:
+        return w, p, None
+    sw = _check_weights(sample_weight, w.shape[0])
+    keep = sw > 0
+    return w[keep], p[keep], sw[keep].sqrt()[:, None]
+
+
+def _check_inputs(w: Tensor, p: Tensor, ridge: float | str, driver: str) -> None:
+    _check_finite_matrix(
+        w,
+        "the feature matrix W",
+        "the basis cannot represent these inputs (joint values far outside a prismatic "
+        "joint's limits, or an unusable basis parameter)",
+    )
+    _check_finite_matrix(p, "target", "every target must be a finite number")
+    if w.shape[0] == 0:
+        raise ValueError("cannot fit from 0 samples")
+    if isinstance(ridge, str):
+        if ridge not in _RIDGE_MODES:
+            raise ValueError(f"ridge must be a float >= 0 or one of {_RIDGE_MODES}, got {ridge!r}")
+    elif isinstance(ridge, bool) or not (
+        isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0
+    ):
+        raise ValueError(
+            f"ridge must be a finite float >= 0 or one of {_RIDGE_MODES}, got {ridge!r}"
+        )
+    if driver not in ("gelsd", "gelsy"):
+        raise ValueError(f"driver must be 'gelsd' or 'gelsy', got {driver!r}")
+
+
+def _svd_solve(
+    ww: Tensor, rw: Tensor, ridge: float | str, cut: float
+) -> tuple[Tensor, Tensor, float, str, float]:
+    """The ridge solve ``(W^T W + λ I)^{-1} W^T r`` from one SVD of ``ww (m, N)`` (λ fixed or
+    chosen by GCV / LOO): ``(Δ (N, o), singular values, λ, mode, effective dof)``."""
+    m = ww.shape[0]
+    u, s, vh = torch.linalg.svd(ww, full_matrices=False)
+    if isinstance(ridge, str):
+        mode = "loo" if ridge == "loo" else "gcv"
+        lam, _ = select_ridge(u, s, rw, mode=mode, rcond=cut)
+        if m <= int((s > cut * s[0]).sum()):
+            warnings.warn(
+                f"ridge={ridge!r} with {m} samples for rank {int((s > cut * s[0]).sum())}: "
+                "no residual degrees of freedom, so cross-validation cannot tell noise from "
+                f"signal; λ = {lam:.3g} is a guess (use more samples or a fixed ridge)",
+                UserWarning,
+                stacklevel=4,  # the caller of fit_exact / of solve_least_squares' caller
+            )
+    else:
+        lam, mode = float(ridge), "fixed"
+    significant = s > cut * s[0]
+    if lam > 0:
+        filt = s / (s**2 + lam)
+    else:
+        filt = torch.where(significant, 1.0 / s, torch.zeros_like(s))
+    delta = vh.mT @ (filt[:, None] * (u.mT @ rw))
+    dof = float((s**2 / (s**2 + lam)).sum()) if lam > 0 else float(significant.sum())
+    return delta, s, lam, mode, dof
+
+
+def _lstsq_solve(ww: Tensor, rw: Tensor, cut: float, driver: str) -> tuple[Tensor, Tensor, int]:
+    """``torch.linalg.lstsq`` (λ = 0): ``(Δ, singular values (gelsd; empty for gelsy), rank
+    (gelsy's pivoted QR; -1 for gelsd))``."""
+    try:
+        sol = torch.linalg.lstsq(ww, rw, rcond=cut, driver=driver)
+    except RuntimeError as exc:  # LAPACK argument errors surface as INTERNAL ASSERTs
+        raise ValueError(
+            f"least squares ({driver}) failed on a finite {ww.shape[0]} x {ww.shape[1]} "
+            f"system: {str(exc).splitlines()[0][:200]}"
+        ) from exc
+    if driver == "gelsd":
+        return sol.solution, sol.singular_values, -1
+    return sol.solution, torch.empty(0, dtype=torch.float64), int(sol.rank)
+
+
 def solve_least_squares(
     w: Tensor,
     target: Tensor,
@@ -216,83 +296,29 @@ def solve_least_squares(
     w = w.detach().to(device=_CPU, dtype=torch.float64)
     p = target.detach().to(device=_CPU, dtype=torch.float64)
     m, n = w.shape
-    _check_finite_matrix(
-        w,
-        "the feature matrix W",
-        "the basis cannot represent these inputs (joint values far outside a prismatic "
-        "joint's limits, or an unusable basis parameter)",
-    )
-    _check_finite_matrix(p, "target", "every target must be a finite number")
-    if m == 0:
-        raise ValueError("cannot fit from 0 samples")
-    if isinstance(ridge, str):
-        if ridge not in _RIDGE_MODES:
-            raise ValueError(f"ridge must be a float >= 0 or one of {_RIDGE_MODES}, got {ridge!r}")
-    elif isinstance(ridge, bool) or not (
-        isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0
-    ):
-        raise ValueError(
-            f"ridge must be a finite float >= 0 or one of {_RIDGE_MODES}, got {ridge!r}"
-        )
-    if driver not in ("gelsd", "gelsy"):
-        raise ValueError(f"driver must be 'gelsd' or 'gelsy', got {driver!r}")
+    _check_inputs(w, p, ridge, driver)
     g0 = (
         prior.detach().to(device=_CPU, dtype=torch.float64)
         if prior is not None
         else torch.zeros(n, p.shape[1], dtype=torch.float64)
     )
-    if sample_weight is not None:
-        sw = _check_weights(sample_weight, m)
-        keep = sw > 0
-        w, p, sw = w[keep], p[keep], sw[keep]
-        m = w.shape[0]
-        sq = sw.sqrt()[:, None]
-    else:
-        sq = None
+    w, p, sq = _weighted(w, p, sample_weight)
+    m = w.shape[0]
     r = p - w @ g0
     ww, rw = (w * sq, r * sq) if sq is not None else (w, r)
     cut = rcond if rcond is not None else torch.finfo(torch.float64).eps * max(m, n)
 
     if isinstance(ridge, str) or ridge > 0:
-        u, s, vh = torch.linalg.svd(ww, full_matrices=False)
-        if isinstance(ridge, str):
-            mode = "loo" if ridge == "loo" else "gcv"
-            lam, _ = select_ridge(u, s, rw, mode=mode, rcond=cut)
-            if m <= int((s > cut * s[0]).sum()):
-                warnings.warn(
-                    f"ridge={ridge!r} with {m} samples for rank {int((s > cut * s[0]).sum())}: "
-                    "no residual degrees of freedom, so cross-validation cannot tell noise from "
-                    f"signal; λ = {lam:.3g} is a guess (use more samples or a fixed ridge)",
-                    UserWarning,
-                    stacklevel=3,
-                )
-        else:
-            lam, mode = float(ridge), "fixed"
-        significant = s > cut * s[0]
-        if lam > 0:
-            filt = s / (s**2 + lam)
-        else:
-            filt = torch.where(significant, 1.0 / s, torch.zeros_like(s))
-        delta = vh.mT @ (filt[:, None] * (u.mT @ rw))
-        sv = s
-        dof = float((s**2 / (s**2 + lam)).sum()) if lam > 0 else float(significant.sum())
+        delta, sv, lam, mode, dof = _svd_solve(ww, rw, ridge, cut)
+        qr_rank = -1
     else:
-        try:
-            sol = torch.linalg.lstsq(ww, rw, rcond=cut, driver=driver)
-        except RuntimeError as exc:  # LAPACK argument errors surface as INTERNAL ASSERTs
-            raise ValueError(
-                f"least squares ({driver}) failed on a finite {m} x {n} system: "
-                f"{str(exc).splitlines()[0][:200]}"
-            ) from exc
-        delta = sol.solution
-        sv = sol.singular_values if driver == "gelsd" else torch.empty(0, dtype=torch.float64)
-        lam, mode = 0.0, "fixed"
-        dof = math.nan
+        delta, sv, qr_rank = _lstsq_solve(ww, rw, cut, driver)
+        lam, mode, dof = 0.0, "fixed", math.nan
     if sv.numel():
         rank = int((sv > cut * sv[0]).sum())
         cond = float(sv[0] / sv[-1]) if float(sv[-1]) > 0 and rank == min(m, n) else math.inf
     else:  # gelsy: the rank comes from its pivoted QR; no singular values, no condition number
-        rank, cond = int(sol.rank), math.nan
+        rank, cond = qr_rank, math.nan
     if lam == 0:
         dof = float(rank)
     g = g0 + delta

@@ -460,11 +460,14 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         )
 
     def _contract(
-        self, t: Tensor, with_jacobian: bool, backend: Backend | None = None
+        self, t: Tensor, with_jacobian: bool, backend: Backend | str | None = None
     ) -> tuple[Tensor, Tensor | None]:
         """Value ``(B, out)`` and, if asked, Jacobian ``(B, out, d)`` of validated ``t (B, d)``
-        by ``backend`` (default: the torch backend :func:`select_backend` picks)."""
+        by ``backend`` (a :class:`Backend` or its name; default: the torch backend
+        :func:`select_backend` picks)."""
         net = self.control_net
+        if type(backend) is str:
+            backend = Backend(backend)
         if backend is None or backend is Backend.NUMPY:
             backend = self._select(t, with_jacobian, False, net)
         c = self._eval_constants(t.dtype, t.device)

@@ -7,11 +7,11 @@ Every candidate is timed interleaved in this process on the same chain (medians 
 repeats); the ratio column is throughput / pytorch-kinematics throughput. Anchors: pytorch-
 kinematics (always) and pinocchio (``pip install pin``, the ``bench`` extra; float64 C++, one
 call per sample in a Python loop, as a user would call it): a missing anchor is skipped with a
-note. "KB-Map (dense block)" is the chunked block path (``KBMapLayer._contract_blocks``) that a
+note. "KB-Map (dense block)" is the chunked block path (``kbmap_torch._backends.contract_blocks``) that a
 full-rank net takes for large-batch Jacobians; "KB-Map" is the dispatched call, which takes the
 low-rank path when the net is low rank at the dtype's rounding level (printed first).
 "KB-Map pose (literal)" is the literal factorised contraction
-(``KBMapLayer._contract_reference``, the evaluation before the few-kernel and block paths),
+(``kbmap_torch._backends.contract_reference``, the evaluation before the few-kernel and block paths),
 timed in the same run as the before/after comparison.
 """
 
@@ -30,8 +30,11 @@ import torch
 from bench.timing import compare, format_table
 
 from kbmap_torch import KBMapLayer, UnderdeterminedFitWarning
-from kbmap_torch.layer import _SMALL_BATCH as SMALL_BATCH
 from kbmap_torch.robots import Robot, load
+
+# Jacobian batches above this size take the block backend when the net is full rank
+# (kbmap_torch._backends.select.SMALL_BATCH; tests/test_dense_paths.py pins the choice).
+SMALL_BATCH = 512
 
 
 def uniform_in_limits(robot: Robot, n: int, generator: torch.Generator) -> torch.Tensor:
@@ -61,11 +64,9 @@ def pinocchio_anchor(robot_name: str) -> tuple[object, object, int] | None:
         return None
     from importlib import resources
 
-    from kbmap_torch.robots._catalog import CATALOG
-
     xml = (resources.files("kbmap_torch.robots") / "data" / f"{robot_name}.urdf").read_text()
     model = pin.buildModelFromXML(xml)
-    return model, model.createData(), model.getFrameId(CATALOG[robot_name].end_link)
+    return model, model.createData(), model.getFrameId(load(robot_name).end_link)
 
 
 def pinocchio_fns(anchor: tuple, theta: torch.Tensor) -> dict:
@@ -146,12 +147,14 @@ def throughput_rows(robot_name: str, batches: list[int], repeats: int, tt: bool)
                 fns[f"kb_{outputs}_fk"] = lambda lay=lay, x=theta: lay(x)
                 fns[f"kb_{outputs}_jac"] = lambda lay=lay, x=theta: lay.forward_and_jacobian(x)
                 if outputs == "pose":
-                    fns["lit_pose_fk"] = lambda lay=lay, x=theta: lay._contract_reference(x, False)
-                    fns["lit_pose_jac"] = lambda lay=lay, x=theta: lay._contract_reference(x, True)
+                    fns["lit_pose_fk"] = lambda lay=lay, x=theta: lay._contract(x, False, "literal")
+                    fns["lit_pose_jac"] = lambda lay=lay, x=theta: lay._contract(x, True, "literal")
                     consts = lay._eval_constants(dtype, torch.device("cpu"))
                     if b > SMALL_BATCH and consts.blocks is not None:
                         # the dense path a full-rank net takes (this net may go low-rank)
-                        fns["blk_pose_jac"] = lambda lay=lay, x=theta: lay._contract_blocks(x)
+                        fns["blk_pose_jac"] = lambda lay=lay, x=theta: lay._contract(
+                            x, True, "block"
+                        )
                 if ttm is not None:
                     t = ttm[outputs].to(dtype)
                     fns[f"tt_{outputs}_fk"] = lambda t=t, x=theta: t(x)

@@ -42,12 +42,56 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from kbmap_torch._batch import as_float_tensor, check_finite, check_last_dim, flatten, unflatten
+from kbmap_torch import KBMapDtypeError
 from kbmap_torch.fit import FitReport, solve_least_squares
 
 __all__ = ["PSOM", "PSOMCompletion", "lagrange_basis"]
 
 _CHUNK_ENTRIES = 1 << 22
+
+
+# ----------------------------------------------------------------------------- input handling
+# (this baseline uses the library as a user does: its own checks, with the library's error type)
+def as_float_tensor(x: object, name: str) -> Tensor:
+    """``x`` (tensor, array, nested numbers) as a floating tensor; ``KBMapDtypeError`` (a
+    ``TypeError`` and a ``ValueError``) for integer, boolean or complex input."""
+    if isinstance(x, Tensor):
+        t = x
+    else:
+        try:
+            keep = hasattr(x, "__array__") and hasattr(x, "dtype")  # numpy keeps its dtype
+            t = torch.as_tensor(x) if keep else torch.as_tensor(x, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise KBMapDtypeError(f"{name}: cannot convert a {type(x).__name__}") from exc
+    if not t.is_floating_point():
+        raise KBMapDtypeError(f"{name}: expected a floating-point tensor, got dtype {t.dtype}")
+    return t
+
+
+def check_last_dim(x: Tensor, size: int, name: str, what: str) -> None:
+    if x.dim() == 0 or x.shape[-1] != size:
+        raise ValueError(
+            f"{name}: expected shape (..., {size}) ({size} {what}), got {tuple(x.shape)}"
+        )
+
+
+def check_finite(x: Tensor, name: str) -> None:
+    """``ValueError`` for NaN/inf (skipped under ``torch.func`` transforms and ``torch.compile``,
+    where a data-dependent check cannot run, and on the meta device)."""
+    wrapped = torch._C._functorch.is_functorch_wrapped_tensor(x)
+    if x.device.type == "meta" or wrapped or torch.compiler.is_compiling():
+        return
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains {int((~torch.isfinite(x)).sum())} NaN/inf value(s)")
+
+
+def flatten(x: Tensor) -> tuple[Tensor, torch.Size]:
+    """``(..., k) -> (B, k)`` and the batch shape."""
+    return x.reshape(-1, x.shape[-1]), x.shape[:-1]
+
+
+def unflatten(x: Tensor, batch: Sequence[int]) -> Tensor:
+    return x.reshape(tuple(batch) + tuple(x.shape[1:]))
 
 
 def _lagrange_parts(knots: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
