@@ -402,14 +402,15 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         t, batch = self._inputs(theta, dtype)
         c = self._eval_constants(t.dtype, t.device)
         phis, dphis = self._bases(t, c, derivative)
-        return [unflatten(v, batch) for v in (dphis if dphis is not None else phis)]
+        rows = dphis if dphis is not None else phis
+        return rows if len(batch) == 1 else [unflatten(v, batch) for v in rows]
 
     @staticmethod
     def _bases(
         t: Tensor, c: EvalConstants, with_derivative: bool
     ) -> tuple[list[Tensor], list[Tensor] | None]:
         m, lo, hi = c.basis_matrix, c.prismatic_low, c.prismatic_high
-        return joint_bases(t, m, lo, hi, c.joint_types, c.prismatic, with_derivative)
+        return joint_bases(t, m, lo, hi, c.rev, c.pri, c.prismatic, with_derivative)
 
     def _feature_rows(self, t: Tensor, c: EvalConstants) -> Tensor:
         """``features`` of validated ``t (B, d)`` in the constants' dtype: ``(B, N)``."""

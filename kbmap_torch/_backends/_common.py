@@ -75,20 +75,20 @@ def joint_bases(
     basis_matrix: Tensor,
     low: Tensor,
     high: Tensor,
-    joint_types: Sequence[str],
+    rev: Sequence[int],
+    pri: Sequence[int],
     prismatic: str,
     with_derivative: bool,
 ) -> tuple[list[Tensor], list[Tensor] | None]:
     """Per-joint weight vectors ``[(B, n_k)]`` of ``theta (B, d)`` and, if asked, their
     derivatives ``dφ/dθ_k``, literally from :mod:`kbmap_torch.basis`: ``basis_matrix (3, 3)``
-    (revolute joints), ``low, high (d_p,)`` the prismatic limits, all in ``theta``'s dtype."""
-    d = len(joint_types)
-    rev = [k for k, t in enumerate(joint_types) if t == "revolute"]
-    pri = [k for k, t in enumerate(joint_types) if t == "prismatic"]
+    for the revolute joints ``rev``, ``low, high (d_p,)`` the limits of the prismatic joints
+    ``pri``, all in ``theta``'s dtype."""
+    d = len(rev) + len(pri)
     phis: list[Tensor] = [theta] * d  # placeholders, all overwritten
     dphis: list[Tensor] = [theta] * d
     if rev:
-        th = theta if len(rev) == d else theta[:, rev]
+        th = theta if len(rev) == d else theta[:, list(rev)]
         c, s = torch.cos(th), torch.sin(th)
         mt = basis_matrix.mT
         values = torch.stack([torch.ones_like(c), c, s], dim=-1) @ mt  # (B, d_r, 3)
@@ -98,7 +98,7 @@ def joint_bases(
             if derivs is not None:
                 dphis[k] = derivs[:, j]
     if pri:
-        u = theta[:, pri]
+        u = theta[:, list(pri)]
         values = _basis.prismatic_basis(u, low, high, prismatic)
         derivs = (
             _basis.prismatic_basis(u, low, high, prismatic, derivative=True)
@@ -168,8 +168,9 @@ class EvalConstants:
     buffers; :meth:`build` makes them, a ``KBMapLayer`` caches them per ``(dtype, device)``.
     """
 
-    joint_types: tuple[str, ...]
     sizes: tuple[int, ...]
+    rev: tuple[int, ...]  # the revolute joints
+    pri: tuple[int, ...]  # the prismatic joints
     prismatic: str  # the prismatic form ("affine" / "quadratic")
     basis_matrix: Tensor  # (3, 3) the revolute basis (the literal path's)
     prismatic_low: Tensor  # (d_p,)
@@ -223,8 +224,9 @@ class EvalConstants:
         limits = torch.tensor(layout.prismatic_limits, dtype=torch.float64).reshape(-1, 2)
         matrix = _basis.revolute_matrix(layout.basis, layout.alpha, torch.float64)
         return cls(
-            joint_types=tuple(layout.joint_types),
             sizes=tuple(sizes),
+            rev=tuple(k for k, t in enumerate(layout.joint_types) if t == "revolute"),
+            pri=tuple(k for k, t in enumerate(layout.joint_types) if t == "prismatic"),
             prismatic=layout.prismatic,
             basis_matrix=matrix.to(**kw),
             prismatic_low=limits[:, 0].to(**kw),

@@ -52,7 +52,8 @@ def contract_reference(
         c.basis_matrix,
         c.prismatic_low,
         c.prismatic_high,
-        c.joint_types,
+        c.rev,
+        c.pri,
         c.prismatic,
         with_jacobian,
     )
