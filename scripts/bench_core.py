@@ -64,9 +64,11 @@ def pinocchio_anchor(robot_name: str) -> tuple[object, object, int] | None:
         return None
     from importlib import resources
 
+    from kbmap_torch.robots import CATALOG
+
     xml = (resources.files("kbmap_torch.robots") / "data" / f"{robot_name}.urdf").read_text()
     model = pin.buildModelFromXML(xml)
-    return model, model.createData(), model.getFrameId(load(robot_name).end_link)
+    return model, model.createData(), model.getFrameId(CATALOG[robot_name].end_link)
 
 
 def pinocchio_fns(anchor: tuple, theta: torch.Tensor) -> dict:

@@ -40,30 +40,16 @@ MAX_FUNCTION_LINES = 100
 # Each row is an offender another engineer is fixing now (issue 24); the lead deletes rows as
 # their fixes merge. Do not add a row for new code: fix the code.
 KNOWN_EXCEPTIONS: dict[tuple[str, str], int] = {
-    # issue 24 item 4: a thin CLI (its parser and command bodies shrink or move)
-    ("module", "kbmap_torch/cli.py"): 1157,
-    ("function", "kbmap_torch/cli.py::build_parser"): 308,
-    ("function", "kbmap_torch/cli.py::cmd_fit"): 123,
-    ("function", "kbmap_torch/cli.py::cmd_ik"): 107,
-    ("function", "kbmap_torch/demo.py::run_demo"): 202,
-    # issue 24 item 1: one LM core (ik/_small.py)
+    # issue 24 item 1: one LM core (ik/_small.py shrinks; it reads the numpy evaluator's
+    # GEMM threshold, a private constant of _small_eval)
     ("module", "kbmap_torch/ik/_small.py"): 1098,
     ("private-import", "kbmap_torch/ik/_small.py::kbmap_torch._small_eval._NUMPY_GEMM_MACS"): 1,
     # the calibration modules (the calibration issues, beside issue 24)
-    ("module", "kbmap_torch/calibration/pipeline.py"): 1641,
     ("module", "kbmap_torch/calibration/geometric.py"): 902,
-    ("function", "kbmap_torch/calibration/pipeline.py::_calibrate"): 182,
     ("function", "kbmap_torch/calibration/geometric.py::_Problem.residual_and_jacobian"): 103,
-    ("function", "kbmap_torch/calibration/data.py::read_measurements"): 122,
-    ("user-private-import", "scripts/bench_calibration.py::kbmap_torch.calibration.pipeline._nominal_a"): 1,
-    ("user-private-import", "scripts/bench_calibration.py::kbmap_torch.calibration.pipeline._reach"): 1,
-    ("user-private-import", "scripts/bench_calibration.py::kbmap_torch.calibration.pipeline._start_frames"): 1,
     # the tensor_train _fit <-> _model circle (issue 24, Why) and TensorTrainKBMap.fit
     ("cycle", "kbmap_torch.tensor_train._fit | kbmap_torch.tensor_train._model"): 2,
     ("function", "kbmap_torch/tensor_train/_model.py::TensorTrainKBMap.fit"): 136,
-    # the robot readers (not yet claimed by anyone: left for the lead to assign)
-    ("function", "kbmap_torch/robots/_dh.py::dh_urdf"): 136,
-    ("function", "kbmap_torch/robots/_urdf.py::load_urdf"): 104,
 }  # fmt: skip
 
 

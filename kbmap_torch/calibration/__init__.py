@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from .candidates import CANDIDATES as CANDIDATES
 from .checks import PlausibilityWarning as PlausibilityWarning
 from .checks import check_joint_origins as check_joint_origins
 from .checks import check_measurements as check_measurements
@@ -37,6 +38,7 @@ from .data import calibration_report as calibration_report
 from .data import evaluate_file as evaluate_file
 from .data import is_calibration_file as is_calibration_file
 from .data import plot_calibration_errors as plot_calibration_errors
+from .data import read_like_training as read_like_training
 from .data import read_measurements as read_measurements
 from .frames import check_poses as check_poses
 from .frames import fit_base_transform as fit_base_transform
@@ -53,13 +55,12 @@ from .geometric import Identification as Identification
 from .geometric import chain_model as chain_model
 from .geometric import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
-from .pipeline import CANDIDATES as CANDIDATES
-from .pipeline import Calibration as Calibration
-from .pipeline import CalibrationCandidate as CalibrationCandidate
 from .pipeline import calibrate as calibrate
-from .pipeline import measurement_errors as measurement_errors
 from .planning import identification_jacobian as identification_jacobian
 from .planning import plan_poses as plan_poses
+from .result import Calibration as Calibration
+from .result import CalibrationCandidate as CalibrationCandidate
+from .result import measurement_errors as measurement_errors
 from .selection import OneSEChoice as OneSEChoice
 from .selection import joint_scale as joint_scale
 from .selection import nearest_distance as nearest_distance
@@ -90,6 +91,7 @@ __all__ = [
     "evaluate_file",
     "is_calibration_file",
     "plot_calibration_errors",
+    "read_like_training",
     "read_measurements",
     "fit_base_transform",
     "fit_chain",
@@ -114,14 +116,14 @@ __all__ = [
 def _register_model_files() -> None:
     """``save_model`` / ``load_model_file`` write and read the calibrated model classes."""
     from ..io import register_model_class
-    from .pipeline import _model_from_state, _model_state
+    from .model_state import model_from_state, model_state
 
     def build(state: dict[str, Any], dtype: torch.dtype | None) -> torch.nn.Module:
-        model = _model_from_state(state)
+        model = model_from_state(state)
         return model if dtype is None else model.to(dtype=dtype)
 
     for cls in (CompliantModel, CompliantChain):
-        register_model_class(cls, _model_state, build)
+        register_model_class(cls, model_state, build)
 
 
 _register_model_files()
