@@ -75,6 +75,7 @@ _MAX_BASIS_COND = 1e6
 _MAX_RANGE_OFFSET = 1e6
 _MAX_EXTRAPOLATION = 1e6
 _F64 = torch.float64
+_NUMPY = Backend.NUMPY  # (a module constant: compared on every call)
 _CPU = torch.device("cpu")
 
 
@@ -440,15 +441,19 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         net = self.control_net
         return self._lowrank.factors(net, self._eval_constants(net.dtype, net.device))
 
-    def _select(self, t: Tensor, with_jacobian: bool, native: bool, net: Tensor) -> Backend:
-        """The backend for ``t (B, d)`` (``native``: passed as given, not converted)."""
+    def _select(
+        self, t: Tensor, with_jacobian: bool, net: Tensor, native: bool = False, cpu: bool = False
+    ) -> Backend:
+        """The backend for ``t (B, d)`` (``native``: passed as given, not converted; then
+        ``cpu``: ``t`` and the net are on the CPU)."""
         traced = (
             type(t) is not Tensor
             or torch.compiler.is_compiling()
             or torch.jit.is_tracing()
             or is_functorch_wrapped(t)
         )
-        cpu = t.is_cpu and net.is_cpu
+        if not native:
+            cpu = t.is_cpu and net.is_cpu
         return select_backend(
             t.shape[0],
             with_jacobian,
@@ -470,7 +475,7 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         if type(backend) is str:
             backend = Backend(backend)
         if backend is None or backend is Backend.NUMPY:
-            backend = self._select(t, with_jacobian, False, net)
+            backend = self._select(t, with_jacobian, net)
         c = self._eval_constants(t.dtype, t.device)
         if backend is Backend.LOW_RANK:
             factors = self._lowrank.factors(net, c)
@@ -517,53 +522,39 @@ class KBMapLayer(JointLayoutMixin, nn.Module):
         """The numpy backend (:mod:`kbmap_torch._small_eval`) on ``theta (B, d)``, or ``None``
         when :func:`select_backend` does not choose it or ``theta`` fails the validation (the
         torch path then raises the error)."""
+        return self._evaluate(theta, with_jacobian, numpy_only=True)
+
+    def _evaluate(
+        self, theta: Any, with_jacobian: bool, numpy_only: bool = False
+    ) -> tuple[Tensor, Tensor | None] | Any:  # (None with numpy_only)
+        """Value ``(..., out)`` and, if asked, Jacobian ``(..., out, d)`` of ``theta (..., d)``
+        (``numpy_only``: the numpy backend's result, or None where another would run)."""
         net = self.control_net
-        native = self._native(theta, net)
-        if self._select(theta, with_jacobian, native, net) is not Backend.NUMPY:
-            return None
-        return self._numpy_run(theta, with_jacobian, net)
-
-    def _numpy_run(
-        self, t: Tensor, with_jacobian: bool, net: Tensor
-    ) -> tuple[Tensor, Tensor | None] | None:
-        ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
-        th = t.detach().numpy() if t.requires_grad else t.numpy()
-        if self.validate and not ev.valid(th):
-            return None
-        value, jac = ev.evaluate(th, net, with_jacobian)
-        return torch.from_numpy(value), (torch.from_numpy(jac) if jac is not None else None)
-
-    def _native(self, theta: Any, net: Tensor) -> bool:
-        """``theta`` needs no conversion: a ``(B, d)`` tensor of the net's dtype and device."""
-        return (
+        cpu = isinstance(theta, Tensor) and theta.is_cpu and net.is_cpu
+        if not (  # native: a (B, d) tensor of the net's dtype and device, used as it is
             isinstance(theta, Tensor)
             and theta.dtype == net.dtype
             and theta.dim() == 2
             and theta.shape[1] == len(self.joint_types)
-            and ((theta.is_cpu and net.is_cpu) or theta.device == net.device)
-        )
-
-    def _evaluate(self, theta: Any, with_jacobian: bool) -> tuple[Tensor, Tensor | None]:
-        """Value ``(..., out)`` and, if asked, Jacobian ``(..., out, d)`` of ``theta (..., d)``."""
-        net = self.control_net
-        if not (  # not native (`_native`, inlined: this runs on every call)
-            isinstance(theta, Tensor)
-            and theta.dtype == net.dtype
-            and theta.dim() == 2
-            and theta.shape[1] == len(self.joint_types)
-            and ((theta.is_cpu and net.is_cpu) or theta.device == net.device)
+            and (cpu or theta.device == net.device)
         ):
+            if numpy_only:
+                return None
             t, batch = self._prepare(theta)
-            value, jac = self._contract(
-                t, with_jacobian, self._select(t, with_jacobian, False, net)
-            )
+            value, jac = self._contract(t, with_jacobian, self._select(t, with_jacobian, net))
             return unflatten(value, batch), (unflatten(jac, batch) if jac is not None else None)
-        backend = self._select(theta, with_jacobian, True, net)
-        if backend is Backend.NUMPY:
-            fast = self._numpy_run(theta, with_jacobian, net)
-            if fast is not None:
-                return fast
+        backend = self._select(theta, with_jacobian, net, True, cpu)
+        if backend is _NUMPY:
+            ev = self._numpy_cache.get(net.dtype) or self._numpy_evaluator()
+            th = theta.detach().numpy() if theta.requires_grad else theta.numpy()
+            if not self.validate or ev.valid(th):
+                v_np, j_np = ev.evaluate(th, net, with_jacobian)
+                return torch.from_numpy(v_np), (
+                    torch.from_numpy(j_np) if j_np is not None else None
+                )
             backend = Backend.FEW_KERNEL  # an invalid input: the validation below raises
+        if numpy_only:
+            return None
         if self.validate:
             self._validate(theta)
         return self._contract(theta, with_jacobian, backend)

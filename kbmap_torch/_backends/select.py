@@ -45,6 +45,12 @@ class Backend(str, Enum):
     LITERAL = "literal"
 
 
+# the members as module constants (an Enum attribute lookup costs about as much as the rest
+# of a small call's choice; this runs on every evaluation)
+_NUMPY, _FEW_KERNEL, _BLOCK = Backend.NUMPY, Backend.FEW_KERNEL, Backend.BLOCK
+_LOW_RANK, _LITERAL = Backend.LOW_RANK, Backend.LITERAL
+
+
 def select_backend(
     batch: int,
     with_jacobian: bool,
@@ -74,13 +80,13 @@ def select_backend(
             (cached), and if there is none the function is asked again with ``False``.
     """
     if native and cpu and not graph and not traced and 0 < batch <= NUMPY_MAX_BATCH:
-        return Backend.NUMPY
+        return _NUMPY
     factored = low_rank and not graph and not traced and n_joints >= 2
     if with_jacobian and batch > SMALL_BATCH and n_joints >= 2:
         if factored:
-            return Backend.LOW_RANK
+            return _LOW_RANK
         if n_joints >= BLOCK_MIN_JOINTS:
-            return Backend.BLOCK
+            return _BLOCK
     if not with_jacobian and batch > SMALL_FORWARD:
-        return Backend.LOW_RANK if factored else Backend.LITERAL
-    return Backend.FEW_KERNEL
+        return _LOW_RANK if factored else _LITERAL
+    return _FEW_KERNEL
