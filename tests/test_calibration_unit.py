@@ -27,9 +27,10 @@ from kbmap_torch.calibration.data import (
     measurement_columns,
     read_measurements,
 )
+from kbmap_torch.calibration.inputs import _check_rows, _form_of
 from kbmap_torch.calibration.progress import _Progress
 from kbmap_torch.calibration.registration import _reach
-from kbmap_torch.calibration.result import _check_rows, _errors_raw, _form_of
+from kbmap_torch.calibration.result import _errors_raw
 from kbmap_torch.pose import features_to_pose, pose_to_features
 from kbmap_torch.robots import dh_urdf, load_urdf
 from kbmap_torch.so3 import exp as so3_exp

@@ -278,7 +278,7 @@ def _dropped(cal: Any, chain: CalibratedChain, theta: Tensor) -> tuple[list[str]
 
 
 def _validation(cal: Any, chain: CalibratedChain, data: tuple[Any, Any]) -> dict[str, float]:
-    from .result import _prepare
+    from .inputs import _prepare
 
     th, y, _ = _prepare(data[0], data[1], cal.n_joints, "validation", cal.form)
     pose = cal.form == "pose"

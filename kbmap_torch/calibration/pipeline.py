@@ -92,9 +92,10 @@ from .choice import (
     _Run,
 )
 from .frames import check_poses
+from .inputs import _prepare
 from .progress import _Progress
 from .registration import _Registered, geometry_of, register
-from .result import BOUND_LEVEL, Calibration, CalibrationCandidate, _prepare, measurement_errors
+from .result import BOUND_LEVEL, Calibration, CalibrationCandidate, measurement_errors
 
 __all__ = [
     "BOUND_LEVEL",

@@ -393,7 +393,7 @@ def _update(
     false_alarm_rate: float,
     reference_errors: Any,
 ) -> CalibrationUpdate:
-    from .result import _prepare
+    from .inputs import _prepare
 
     chain = getattr(cal, "chain", None)
     if not isinstance(chain, CalibratedChain):

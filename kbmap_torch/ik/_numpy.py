@@ -37,7 +37,7 @@ from ._seeds import _bank
 _det3: Any = getattr(getattr(np.linalg, "_umath_linalg", None), "det", np.linalg.det)
 
 if TYPE_CHECKING:
-    from ._dls import DampedLeastSquaresIK
+    from ._options import SolverSettings
 
 __all__ = ["NpProblem", "OneProblem", "exact_outputs", "np_errors", "restart_table"]
 
@@ -315,7 +315,7 @@ _SQRT8 = math.sqrt(8.0)
 
 
 def restart_table(
-    solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, project: Any, q0: Any
+    solver: SolverSettings, task: Task, lim: JointLimits, project: Any, q0: Any
 ) -> np.ndarray:
     """``(N, R, d)`` in the limits' dtype: ``initial_configs`` then, without ``q0``,
     ``seed_restarts``, in numpy (``project``: the limits' projection on arrays). The
@@ -375,7 +375,7 @@ def _uniform_restarts(lim: JointLimits, n: int, big_r: int, seed: int) -> np.nda
     return hit
 
 
-def _seed_np(solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
+def _seed_np(solver: SolverSettings, task: Task, lim: JointLimits, qi: np.ndarray) -> None:
     """:func:`~kbmap_torch.ik._seeds.seed_restarts` on ``qi (N, R, d)`` in numpy (same bank,
     same count, same feature cost ``||a - b||² - ||a||²`` in the model's dtype, nearest first)."""
     q_b, f_b = _bank(solver, lim, solver.batching.seeds)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 __all__ = ["Batching", "Damping", "GradientStopping", "Stopping"]
 
@@ -176,3 +177,18 @@ class GradientStopping:
         if self.patience is not None:
             _posint("GradientStopping.patience", self.patience)
         _nonneg("GradientStopping.ftol", self.ftol)
+
+
+class SolverSettings(Protocol):
+    """What the small routes and the numpy problem read of a
+    :class:`~kbmap_torch.ik.DampedLeastSquaresIK` (a structural type: the routes live below the
+    solver's module and do not import it)."""
+
+    model: Any
+    num_restarts: int
+    pos_tol: float
+    rot_tol: float
+    seed: int
+    damping: Damping
+    stopping: Stopping
+    batching: Batching

@@ -60,7 +60,7 @@ from ._numpy import (
 )
 
 if TYPE_CHECKING:
-    from ._dls import DampedLeastSquaresIK
+    from ._options import SolverSettings
 
 __all__ = [
     "TorchProblem",
@@ -80,7 +80,7 @@ def kinematics_for(model: Any, rows: int) -> NumpyKinematics | None:
     return numpy_kinematics(model)
 
 
-def rules_of(solver: DampedLeastSquaresIK, eps: float) -> LMRules:
+def rules_of(solver: SolverSettings, eps: float) -> LMRules:
     """The solver's :class:`~._lm.LMRules` in a working precision of epsilon ``eps`` (kept
     on the solver while its options are the same objects: a latency call builds none)."""
     key = (solver.damping, solver.stopping, eps, solver.pos_tol, solver.rot_tol)
@@ -195,7 +195,7 @@ class TorchProblem:
 
 
 def run_torch(
-    solver: DampedLeastSquaresIK,
+    solver: SolverSettings,
     task: Task,
     lim: JointLimits,
     q_init: Tensor,
@@ -230,9 +230,7 @@ def run_torch(
 
 # ---------------------------------------------------------------------------------------------
 # the numpy route
-def solve_numpy(
-    solver: DampedLeastSquaresIK, task: Task, lim: JointLimits, q0: Any
-) -> IKResult | None:
+def solve_numpy(solver: SolverSettings, task: Task, lim: JointLimits, q0: Any) -> IKResult | None:
     """The whole small solve on the numpy route, from the warm start ``q0`` (or ``None``):
     the restart table (:func:`~._numpy.restart_table`: the values of ``initial_configs`` and,
     without ``q0``, ``seed_restarts``), the schedule of :func:`run_torch`, the exact errors
