@@ -181,3 +181,18 @@ def layer_contraction(layer, theta: torch.Tensor) -> tuple[float, float]:  # noq
     value = contraction(layer.features(flat), net, layer.dtype)
     dfeat = torch.func.vmap(torch.func.jacfwd(layer.features))(flat).movedim(-1, -2)
     return value, contraction(dfeat, net, layer.dtype)
+
+
+def central_difference(
+    scale: float,
+    third: float,
+    h: float,
+    ops: int = 1,
+    dtype: torch.dtype = F64,
+    margin: float = MARGIN,
+) -> float:
+    """Bound on ``|(f(x + h) - f(x - h)) / 2h - f'(x)|`` for an ``f`` evaluated in ``ops``-deep
+    arithmetic on terms of size ``scale``, with ``|f'''| ≤ third`` near ``x``: Taylor's
+    remainder ``h² third / 6`` plus the two evaluations' rounding over ``2h``
+    (``2 γ_ops scale / 2h``), times the margin."""
+    return margin * (h * h * float(third) / 6.0 + gamma(max(int(ops), 1), dtype) * float(scale) / h)

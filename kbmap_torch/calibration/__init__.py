@@ -7,7 +7,10 @@ One idea per module, lowest first:
 * :mod:`~kbmap_torch.calibration.compliance`: the gravity-lever joint compliance and the
   bearing tilt under the same load;
 * :mod:`~kbmap_torch.calibration.geometric`: joint-origin twists (joint offsets included),
-  prismatic scale, frames and compliance fitted by Levenberg-Marquardt, as an exact TT model;
+  prismatic scale, frames and compliance fitted by Levenberg-Marquardt;
+* :mod:`~kbmap_torch.calibration.chain`: the fitted chain (:class:`ChainFit`) and the models
+  it becomes (:func:`chain_model`: an exact TT model, :class:`CompliantModel`,
+  :class:`CompliantChain`), whose closed-form Jacobians live in ``_kinematics``;
 * :mod:`~kbmap_torch.calibration.checks`: plausibility checks before and after the fit (units,
   degrees, joint order, copied rows, exceeded limits);
 * :mod:`~kbmap_torch.calibration.pipeline`: :func:`calibrate` (candidates fitted and chosen on
@@ -47,11 +50,11 @@ from .frames import make_rigid as make_rigid
 from .frames import register_points as register_points
 from .frames import with_base_transform as with_base_transform
 from .frames import with_tool_offset as with_tool_offset
-from .geometric import ChainFit as ChainFit
-from .geometric import CompliantChain as CompliantChain
-from .geometric import Identification as Identification
-from .geometric import chain_model as chain_model
-from .geometric import chain_predict as chain_predict
+from .chain import ChainFit as ChainFit
+from .chain import CompliantChain as CompliantChain
+from .chain import Identification as Identification
+from .chain import chain_model as chain_model
+from .chain import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
 from .pipeline import CANDIDATES as CANDIDATES
 from .pipeline import Calibration as Calibration

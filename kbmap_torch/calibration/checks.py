@@ -49,7 +49,7 @@ from torch import Tensor
 
 from ..tensor_train import ChainGeometry
 from .compliance import _features
-from .geometric import ChainFit, _chain, chain_predict
+from .chain import ChainFit, _chain, chain_predict
 
 __all__ = [
     "DUPLICATE_RTOL",

@@ -31,7 +31,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..tensor_train import ChainGeometry
+from ..tensor_train import ChainGeometry, numpy_route
+from ._kinematics import CompliantNumpyKinematics, LeverConstants, lever_terms
 
 __all__ = ["CompliantModel", "GravityLever"]
 
@@ -76,6 +77,7 @@ class GravityLever(nn.Module):
         self.register_buffer("axes", geometry.axes.detach().to(F64).cpu().clone())
         self.register_buffer("end", geometry.end.detach().to(F64).cpu().clone())
         self.register_buffer("point", point.detach().to(F64).cpu().reshape(3).clone())
+        self._cache: tuple[tuple[Any, ...], LeverConstants, dict[Any, LeverConstants]] | None = None
 
     @property
     def geometry(self) -> ChainGeometry:
@@ -87,40 +89,38 @@ class GravityLever(nn.Module):
             self.prismatic_limits,  # type: ignore[arg-type]
         )
 
-    def _loads(self, theta: Tensor) -> tuple[list[Tensor], list[Tensor], Tensor]:
-        """Nominal joint frames before / after each joint's motion ``[(m, 4, 4)] * d`` and the
-        load point ``p (m, 3)`` in the base frame."""
-        g = self.geometry
+    def _constants(self, like: Tensor) -> LeverConstants:
+        """The nominal chain as arrays on ``like``'s side (torch: its dtype and device), rebuilt
+        when a buffer's storage or in-place version changes."""
+        key = tuple((b.data_ptr(), b._version) for b in self.buffers())
+        cached = self._cache
+        if cached is None or cached[0] != key:
+            cached = self._cache = (key, LeverConstants.build(self), {})
+        on = cached[2]
+        dev = (like.dtype, like.device)
+        if dev not in on:
+            on[dev] = cached[1].on(torch, like)
+        return on[dev]
+
+    def numpy_constants(self) -> LeverConstants:
+        """The float64 numpy constants of :func:`~._kinematics.lever_terms` (a snapshot)."""
+        self._constants(self.origins)
+        assert self._cache is not None
+        return self._cache[1]
+
+    def terms(
+        self, theta: Tensor, jacobian: bool = False, moments: bool = False
+    ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
+        """``theta (m, d)`` -> ``τ (m, d)``, ``∂τ/∂θ (m, d, d)``, the bearing moments
+        ``(m, d, 3)`` and their derivatives ``(m, d, d, 3)`` (``[.., k, j, ..]``: of joint
+        ``k``'s term in ``θ_j``), the closed form of :func:`~._kinematics.lever_terms` (float64,
+        differentiable); the derivatives only with ``jacobian``, the moments only with
+        ``moments`` (else ``None``)."""
         th = theta.to(self.origins.dtype)
-        m = th.shape[0]
-        cores = g.cores()
-        phis = _features(g, th)
-        t = torch.eye(4, dtype=th.dtype, device=th.device).expand(m, 4, 4)
-        before: list[Tensor] = []
-        after: list[Tensor] = []
-        for k in range(g.n_joints):
-            before.append(t @ g.origins[k])  # joint frame before its motion
-            t = t @ torch.einsum("bj,jac->bac", phis[k], cores[k])
-            after.append(t)
-        te = t @ g.end
-        return before, after, te[:, :3, :3] @ self.point + te[:, :3, 3]
+        return lever_terms(torch, self._constants(th), th, jacobian, moments)
 
     def forward(self, theta: Tensor) -> Tensor:
-        g = self.geometry
-        th = theta.to(self.origins.dtype)
-        frames, _, p = self._loads(th)
-        m = th.shape[0]
-        grav = torch.tensor([0.0, 0.0, -1.0], dtype=th.dtype, device=th.device).expand(m, 3)
-        cols = []
-        for k, kind in enumerate(g.joint_types):
-            if kind == "prismatic":
-                cols.append(torch.zeros_like(th[:, 0]))
-                continue
-            fr = frames[k]
-            axis = fr[:, :3, :3] @ g.axes[k]
-            lever = torch.linalg.cross(p - fr[:, :3, 3], grav)
-            cols.append((axis * lever).sum(-1))
-        return torch.stack(cols, dim=1)
+        return self.terms(theta)[0]
 
     def tilt_moments(self, theta: Tensor) -> Tensor:
         """``theta (m, d) -> (m, d, 3)``: the bending part of each joint's gravity moment.
@@ -130,22 +130,9 @@ class GravityLever(nn.Module):
         :meth:`forward`'s lever): the moment the joint's bearing carries. Zero for prismatic
         joints. Float64, nominal kinematics.
         """
-        g = self.geometry
-        th = theta.to(self.origins.dtype)
-        _, after, p = self._loads(th)
-        m = th.shape[0]
-        grav = torch.tensor([0.0, 0.0, -1.0], dtype=th.dtype, device=th.device).expand(m, 3)
-        out = []
-        for k, kind in enumerate(g.joint_types):
-            if kind == "prismatic":
-                out.append(torch.zeros(m, 3, dtype=th.dtype, device=th.device))
-                continue
-            fr = after[k]
-            mom = torch.linalg.cross(p - fr[:, :3, 3], grav)
-            local = (fr[:, :3, :3].mT @ mom[..., None])[..., 0]
-            a = g.axes[k] / g.axes[k].norm()
-            out.append(local - (local @ a)[:, None] * a)
-        return torch.stack(out, dim=1)
+        v = self.terms(theta, moments=True)[2]
+        assert v is not None
+        return v
 
 
 class CompliantModel(nn.Module):
@@ -171,6 +158,7 @@ class CompliantModel(nn.Module):
             raise ValueError(
                 f"compliance: expected {model.n_joints} values, got {self.compliance.numel()}"
             )
+        self._numpy_kin: CompliantNumpyKinematics | None = None
 
     @property
     def n_joints(self) -> int:
@@ -210,25 +198,65 @@ class CompliantModel(nn.Module):
         return out.to(dtype=theta.dtype, device=theta.device)
 
     def forward(self, theta: Tensor) -> Tensor:
-        """``theta (..., d) -> (..., out_features)``."""
+        """``theta (..., d) -> (..., out_features)`` (a small CPU batch without autograd in
+        numpy: :meth:`numpy_kinematics`)."""
         lead = theta.shape[:-1]
         th = theta.reshape(-1, theta.shape[-1])
+        fast = self._small(th, False)
+        if fast is not None:
+            return fast[0].reshape(*lead, -1)
         return self.model(self.corrected(th)).reshape(*lead, -1)
 
+    def numpy_kinematics(self) -> CompliantNumpyKinematics | None:
+        """The value and Jacobian in numpy (``kbmap_torch.ik.NumpyKinematics``): the lever's
+        closed form in front of the wrapped model's own ``numpy_kinematics()``; ``None`` when
+        that model has none (or is off the CPU). A snapshot: take it again after a change."""
+        get = getattr(self.model, "numpy_kinematics", None)
+        inner = get() if get is not None and self.compliance.is_cpu else None
+        if inner is None:
+            return None
+        lever = self.lever.numpy_constants()
+        nk = self._numpy_kin
+        if nk is None or nk.inner is not inner or nk.lever is not lever or nk.key != self._key():
+            nk = CompliantNumpyKinematics(lever, self.compliance.numpy().copy(), inner)
+            nk.key = self._key()
+            self._numpy_kin = nk
+        return nk
+
+    def _key(self) -> tuple[int, int]:
+        c = self.compliance
+        return c.data_ptr(), c._version
+
+    def _small(self, theta: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None] | None:
+        """The numpy path for a small CPU batch ``(B, d)`` without autograd
+        (:func:`~kbmap_torch.tensor_train.numpy_route`, the wrapped model's parameters
+        counted), else ``None``."""
+        like = next(iter(self.model.parameters()), self.compliance)
+        if not numpy_route(theta, like, self.n_joints, tuple(self.model.parameters())):
+            return None
+        nk = self.numpy_kinematics()
+        q = theta.detach().numpy()
+        if nk is None or not nk.valid(q):
+            return None
+        f, j = nk.evaluate(q, jacobian)
+        return torch.from_numpy(f), None if j is None else torch.from_numpy(j)
+
     def forward_and_jacobian(self, theta: Tensor) -> tuple[Tensor, Tensor]:
-        """``theta (B, d) -> (f (B, out), J (B, out, d))`` by the chain rule."""
+        """``theta (B, d) -> (f (B, out), J (B, out, d))``: ``J_f(θ') (I + diag(c) ∂τ/∂θ)``
+        with the lever's closed-form derivative (numpy for a small CPU batch, as
+        :meth:`forward`)."""
         lead = theta.shape[:-1]
         th = theta.reshape(-1, theta.shape[-1])
+        fast = self._small(th, True)
+        if fast is not None and fast[1] is not None:
+            return fast[0].reshape(*lead, -1), fast[1].reshape(*lead, *fast[1].shape[-2:])
         c = self.compliance
         th64 = th.detach().to(dtype=c.dtype, device=c.device)
+        tau, dtau, _, _ = self.lever.terms(th64, jacobian=True)
+        assert dtau is not None
         d = th64.shape[1]
-
-        def one(t: Tensor) -> Tensor:
-            return self.lever(t[None])[0]
-
-        dtau = torch.func.vmap(torch.func.jacfwd(one))(th64)  # (B, d, d)
         dcorr = torch.eye(d, dtype=c.dtype, device=c.device) + c[:, None] * dtau
-        corr = (th64 + self.lever(th64) * c).to(dtype=th.dtype, device=th.device)
+        corr = (th64 + tau * c).to(dtype=th.dtype, device=th.device)
         fj = getattr(self.model, "forward_and_jacobian", None)
         if fj is not None:
             f, jf = fj(corr)

@@ -26,7 +26,8 @@ The frames are not penalised. Levenberg-Marquardt with the forward-mode autograd
 (``≤ 6 d + d + d_p + 12`` parameters): per iteration one batched chain evaluation per
 parameter, O(m · P · d) work, and a ``P × P`` solve. Everything in float64 on the CPU.
 
-The result converts exactly to a :class:`~kbmap_torch.TensorTrainKBMap` (:func:`chain_model`):
+The result (:class:`~kbmap_torch.calibration.chain.ChainFit`) converts exactly to a
+:class:`~kbmap_torch.TensorTrainKBMap` (:func:`~kbmap_torch.calibration.chain.chain_model`):
 the cores of a rigid chain, so the model extrapolates like one.
 """
 
@@ -34,25 +35,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from .. import so3
-from ..tensor_train import ChainGeometry, TensorTrainKBMap
-from .compliance import CompliantModel, GravityLever, _features
+from ..tensor_train import ChainGeometry
+from .chain import ChainFit, Identification, _tilt_matrices
+from .compliance import GravityLever, _features
 from .frames import make_rigid
 
-__all__ = [
-    "ChainFit",
-    "CompliantChain",
-    "Identification",
-    "TWISTS",
-    "chain_model",
-    "chain_predict",
-    "fit_chain",
-]
+# Re-exported until calibration/pipeline.py imports them from .chain (their new module):
+from .chain import CompliantChain as CompliantChain  # noqa: E402
+from .chain import _chain as _chain  # noqa: E402
+from .chain import chain_model as chain_model  # noqa: E402
+from .chain import chain_predict as chain_predict  # noqa: E402
+
+__all__ = ["TWISTS", "fit_chain"]
 
 F64 = torch.float64
 TWISTS = ("none", "offsets", "full")
@@ -63,68 +62,6 @@ def _twist(xi: Tensor) -> Tensor:
     """``(6,) [ω, v] -> (4, 4) [[exp ω, v], [0, 1]]``."""
     return make_rigid(so3.exp(xi[:3]), xi[3:])
 
-
-@dataclass(frozen=True)
-class ChainFit:
-    """One fitted geometric model (float64, CPU).
-
-    Attributes:
-        form: ``"points"`` (tool ``(n, 3)``) or ``"pose"`` (tool ``(4, 4)``).
-        twists: ``"none"``, ``"offsets"`` or ``"full"``.
-        origins: ``(d, 4, 4)`` calibrated joint origins ``O_k Δ_k``.
-        joint_twists: ``(d, 6)`` ``[ω, v]`` per joint.
-        prismatic_scale: ``(d_p,)`` (zeros unless ``twists="full"``).
-        compliance: ``(d,)`` ``c`` or ``None``; lever: the :class:`GravityLever` used.
-        base: ``(4, 4)`` ``Y``; tool: ``(n, 3)`` points or ``(4, 4)`` ``X``.
-        ridge: λ; n_parameters: free numbers; objective: the final objective.
-        x: the solver's parameter vector (a warm start for the next λ).
-        tilt: ``(d,)`` bearing-tilt compliances ``e`` (rad per metre of moment) or ``None``.
-        identification: the :class:`Identification` of the penalised parameters when the fit
-            kept the undetermined directions at the prior (``fit_chain(identify=True)``),
-            else ``None``.
-    """
-
-    form: str
-    twists: str
-    origins: Tensor
-    joint_twists: Tensor
-    prismatic_scale: Tensor
-    compliance: Tensor | None
-    lever: GravityLever | None
-    base: Tensor
-    tool: Tensor
-    ridge: float
-    n_parameters: int
-    objective: float
-    x: Tensor
-    tilt: Tensor | None = None
-    identification: Identification | None = None
-
-
-@dataclass(frozen=True)
-class Identification:
-    """Which combinations of the penalised parameters the data determine (see :func:`fit_chain`).
-
-    Attributes:
-        n_directions: penalised parameters (twists, prismatic scales, compliances, tilts).
-        n_determined: directions estimated from the data; the other ``n_directions -
-            n_determined`` stay at the prior (0: the nominal value).
-        noise_m: the estimated noise ``σ̂`` (m) of one position component (the rotation
-            components of poses are whitened by their own).
-        threshold: ``κ = sqrt(2 ln n_directions)``: a direction is determined when the
-            whitened data's projection on it exceeds ``κ``.
-        singular_values: ``(n_directions,)`` of the whitened identification Jacobian (frames
-            projected out), descending (per unit parameter: rad or m).
-        worst: the least-determined combinations, weakest first, each a text such as
-            ``"0.71 joint 6 origin z - 0.70 joint 7 origin z"`` (largest components).
-    """
-
-    n_directions: int
-    n_determined: int
-    noise_m: float
-    threshold: float
-    singular_values: Tensor
-    worst: tuple[str, ...]
 
 
 class _Problem:
@@ -419,46 +356,6 @@ def _feature_derivatives(g: ChainGeometry, th: Tensor) -> list[Tensor]:
     return out
 
 
-def _chain(
-    g: ChainGeometry,
-    origins: Tensor,
-    scale: Tensor | None,
-    base: Tensor,
-    tool: Tensor,
-    form: str,
-    phis: list[Tensor],
-    tilt_vectors: Tensor | None = None,
-) -> Tensor:
-    """``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of the chain (differentiable);
-    ``tilt_vectors (m, d, 3)``: rotation vectors of the bearing tilts after each joint."""
-    cores = g.cores(origins, scale)
-    if form == "points":
-        right = g.end @ torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=tool.dtype)], 0)
-    else:
-        right = g.end @ tool
-    m = phis[0].shape[0]
-    w = right.expand(m, *right.shape)
-    tilts = _tilt_matrices(tilt_vectors)
-    for k in range(g.n_joints - 1, -1, -1):
-        if tilts is not None:
-            w = tilts[:, k] @ w
-        w = torch.einsum("bj,jac->bac", phis[k], cores[k]) @ w
-    out = base[:3] @ w  # (m, 3, q)
-    return out.transpose(1, 2) if form == "points" else out
-
-
-def _tilt_matrices(vectors: Tensor | None) -> Tensor | None:
-    """``(m, d, 3)`` rotation vectors -> ``(m, d, 4, 4)`` homogeneous rotations (or ``None``)."""
-    if vectors is None:
-        return None
-    m, d = vectors.shape[:2]
-    rot = so3.exp(vectors.reshape(-1, 3)).reshape(m, d, 3, 3)
-    # out of place (vmap / forward-mode autograd of CompliantChain.jacobian)
-    col = torch.zeros(m, d, 3, 1, dtype=rot.dtype, device=rot.device)
-    row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=rot.device)
-    return torch.cat([torch.cat([rot, col], -1), row.expand(m, d, 1, 4)], -2)
-
-
 def _levenberg_marquardt(
     fun: Callable[[Tensor, bool], tuple[Tensor, Tensor | None]],
     x0: Tensor,
@@ -728,175 +625,3 @@ def fit_chain(
     )
 
 
-def chain_predict(geometry: ChainGeometry, fit: ChainFit, theta: Tensor) -> Tensor:
-    """``theta (m, d)`` -> ``(m, n, 3)`` points or ``(m, 3, 4)`` pose blocks of a fit."""
-    th = theta.to(F64)
-    if fit.compliance is not None:
-        assert fit.lever is not None
-        th = th + fit.lever(th) * fit.compliance
-    scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
-    tv = None
-    if fit.tilt is not None:
-        assert fit.lever is not None
-        tv = fit.lever.tilt_moments(theta.to(F64)) * fit.tilt[:, None]
-    with torch.no_grad():
-        return _chain(
-            geometry, fit.origins, scale, fit.base, fit.tool, fit.form, _features(geometry, th), tv
-        )
-
-
-class CompliantChain(nn.Module):
-    r"""A calibrated chain with joint compliance and bearing tilt under gravity.
-
-    ``M(θ) = Y · Π_k (O_k Δ_k J_k(θ'_k) B_k(θ)) · right`` with ``θ' = θ + c ⊙ τ(θ)`` and
-    ``B_k = exp(e_k M⊥_k(θ))`` the tilt of joint ``k``'s bearing under the gravity moment
-    (:class:`~kbmap_torch.calibration.GravityLever`, nominal kinematics). Not a tensor train
-    (the tilt couples the joints), so it is evaluated as the chain product itself:
-    ``d`` small products per sample plus the lever's ``d``; the Jacobian by forward-mode
-    autograd (``d`` columns).
-
-    Args:
-        geometry: the nominal chain (its joint types, axes, end and prismatic limits).
-        fit: a :class:`ChainFit` (origins, prismatic scales, frames, ``compliance``,
-            ``tilt``).
-
-    Shapes: ``theta (..., d) -> (..., out_features)``: ``3 n`` (``[x1, y1, z1, x2, ...]``)
-    for points, 12 (``[x, y, z, R00, ..., R22]``) for a pose; satisfies
-    :class:`~kbmap_torch.IKModel`.
-    """
-
-    origins: Tensor
-    prismatic_scale: Tensor
-    base: Tensor
-    tool: Tensor
-    compliance: Tensor
-    tilt: Tensor
-
-    def __init__(self, geometry: ChainGeometry, fit: ChainFit) -> None:
-        super().__init__()
-        if fit.lever is None:
-            raise ValueError("CompliantChain: the fit has no gravity lever")
-        d = geometry.n_joints
-        self.form = fit.form
-        self.joint_types_ = tuple(geometry.joint_types)
-        self.lever = fit.lever
-        self.register_buffer("origins", fit.origins.detach().to(F64).cpu().clone())
-        self.register_buffer("prismatic_scale", fit.prismatic_scale.detach().to(F64).cpu().clone())
-        self.register_buffer("base", fit.base.detach().to(F64).cpu().clone())
-        self.register_buffer("tool", fit.tool.detach().to(F64).cpu().clone())
-        zero = torch.zeros(d, dtype=F64)
-        for name, v in (("compliance", fit.compliance), ("tilt", fit.tilt)):
-            t = zero if v is None else v.detach().to(F64).cpu().reshape(-1).clone()
-            if t.numel() != d:
-                raise ValueError(f"CompliantChain: {name} has {t.numel()} values, expected {d}")
-            self.register_buffer(name, t)
-
-    @property
-    def n_joints(self) -> int:
-        return len(self.joint_types_)
-
-    @property
-    def joint_types(self) -> tuple[str, ...]:
-        return self.joint_types_
-
-    @property
-    def joint_codes(self) -> str:
-        """``"RRP..."``: one letter per joint (R revolute, P prismatic)."""
-        return "".join("P" if t == "prismatic" else "R" for t in self.joint_types_)
-
-    @property
-    def prismatic_limits(self) -> tuple[tuple[float, float], ...]:
-        """``(lo, hi)`` of each prismatic joint (m), the nominal chain's."""
-        return tuple((float(a), float(b)) for a, b in self.lever.prismatic_limits)
-
-    @property
-    def out_features(self) -> int:
-        return 12 if self.form == "pose" else 3 * int(self.tool.shape[0])
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.origins.dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self.origins.device
-
-    def _flat(self, theta: Tensor) -> Tensor:
-        """``theta (B, d) -> (B, out_features)`` in the buffers' dtype (differentiable)."""
-        g = self.lever.geometry
-        th = theta.to(dtype=self.dtype, device=self.device)
-        corr = th + self.lever(th).to(th) * self.compliance
-        tv = self.lever.tilt_moments(th).to(th) * self.tilt[:, None]
-        scale = self.prismatic_scale if self.prismatic_scale.numel() else None
-        out = _chain(
-            g, self.origins, scale, self.base, self.tool, self.form, _features(g, corr), tv
-        )
-        if self.form == "points":
-            return out.reshape(th.shape[0], -1)
-        return torch.cat([out[:, :, 3], out[:, :, :3].reshape(-1, 9)], dim=1)
-
-    def forward(self, theta: Tensor) -> Tensor:
-        """``theta (..., d) -> (..., out_features)``."""
-        lead = theta.shape[:-1]
-        out = self._flat(theta.reshape(-1, theta.shape[-1]))
-        return out.to(dtype=theta.dtype).reshape(*lead, -1)
-
-    def forward_and_jacobian(self, theta: Tensor) -> tuple[Tensor, Tensor]:
-        """``theta (B, d) -> (f (B, out), J (B, out, d))`` (forward-mode autograd)."""
-        lead = theta.shape[:-1]
-        th = theta.reshape(-1, theta.shape[-1]).detach().to(dtype=self.dtype, device=self.device)
-
-        def one(t: Tensor) -> Tensor:
-            return self._flat(t[None])[0]
-
-        jac = torch.func.vmap(torch.func.jacfwd(one))(th)
-        f = self._flat(th)
-        return (
-            f.to(dtype=theta.dtype).reshape(*lead, -1),
-            jac.to(dtype=theta.dtype).reshape(*lead, *jac.shape[-2:]),
-        )
-
-    def jacobian(self, theta: Tensor) -> Tensor:
-        """``theta (B, d) -> (B, out, d)``."""
-        return self.forward_and_jacobian(theta)[1]
-
-
-def chain_model(
-    geometry: ChainGeometry, fit: ChainFit
-) -> TensorTrainKBMap | CompliantModel | CompliantChain:
-    """The fit as an exact :class:`~kbmap_torch.TensorTrainKBMap` in the measurement frame.
-
-    ``layout="vector"`` (3 outputs) for one point, ``"points"`` (``3 n``) for several,
-    ``"pose"`` (12) for a pose; wrapped in a :class:`CompliantModel` when the fit has
-    compliances; a :class:`CompliantChain` (not a tensor train) when it has bearing tilts.
-    Float64 on the CPU.
-    """
-    if fit.tilt is not None:
-        return CompliantChain(geometry, fit)
-    scale = fit.prismatic_scale if fit.prismatic_scale.numel() else None
-    tt: TensorTrainKBMap
-    if fit.form == "points":
-        pts = fit.tool[0] if fit.tool.shape[0] == 1 else fit.tool
-        tt = TensorTrainKBMap.from_geometry(
-            geometry,
-            left=fit.base[:3],
-            points=pts,
-            origins=fit.origins,
-            prismatic_scale=scale,
-            dtype=F64,
-        )
-    else:
-        tt = TensorTrainKBMap(
-            geometry.joint_types,
-            12,
-            rank=4,
-            prismatic_limits=list(geometry.prismatic_limits) or None,
-            layout="pose",
-            dtype=F64,
-        )
-        cores = geometry.cores(fit.origins, scale)
-        tt._set_params(fit.base[:3], cores, geometry.end @ fit.tool)
-    if fit.compliance is None:
-        return tt
-    assert fit.lever is not None
-    return CompliantModel(tt, fit.lever, fit.compliance)

@@ -45,7 +45,9 @@ free, turns the fit into a calibration method (:func:`kbmap_torch.calibration.ca
 Everything runs in float64.
 
 Modules: :mod:`._model` (the module, conversions), :mod:`._geometry` (rigid chains as cores),
-:mod:`._kernels` (contractions), :mod:`._fit` (Levenberg-Marquardt, :class:`TTFitReport`).
+:mod:`._kernels` (contractions), :mod:`._fit` (Levenberg-Marquardt, :class:`TTFitReport`),
+:mod:`._numpy` (the value and Jacobian in numpy for small batches, :class:`TTNumpyKinematics`,
+and the rule :func:`numpy_route` that sends a small batch there).
 """
 
 from ._fit import TTFitReport as TTFitReport
@@ -53,11 +55,17 @@ from ._geometry import ChainGeometry as ChainGeometry
 from ._geometry import chain_geometry as chain_geometry
 from ._model import LAYOUTS as LAYOUTS
 from ._model import TensorTrainKBMap as TensorTrainKBMap
+from ._numpy import SMALL_BATCH as SMALL_BATCH
+from ._numpy import TTNumpyKinematics as TTNumpyKinematics
+from ._numpy import numpy_route as numpy_route
 
 __all__ = [
     "LAYOUTS",
+    "SMALL_BATCH",
     "ChainGeometry",
     "TTFitReport",
+    "TTNumpyKinematics",
     "TensorTrainKBMap",
     "chain_geometry",
+    "numpy_route",
 ]

@@ -39,6 +39,7 @@ from ..pose import POSE_FEATURES, features_to_pose
 from ._fit import TTFitReport, _fit_starts, _Problem, _single_thread
 from ._geometry import ChainGeometry, chain_geometry
 from ._kernels import _evaluate_fast
+from ._numpy import TTNumpyKinematics, small_batch
 
 __all__ = ["LAYOUTS", "TensorTrainKBMap"]
 
@@ -156,6 +157,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             [nn.Parameter(torch.zeros(n, rank, rank, **kw)) for n in self.sizes]
         )
         self.right = nn.Parameter(torch.zeros(rank, self._q, **kw))
+        self._numpy_kin: TTNumpyKinematics | None = None
 
     # ------------------------------------------------------------------ configuration
     def _parse_limits(self, limits: Any) -> tuple[tuple[float, float], ...]:
@@ -202,6 +204,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         super()._apply(fn, recurse)
         if self.prismatic_center.is_floating_point():
             self._reset_constants()
+        self._numpy_kin = None
         return self
 
     def get_config(self) -> dict[str, Any]:
@@ -283,8 +286,30 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         m[:, self.out_index.to(y.device)] = y
         return m.view(-1, self._p, self._q)
 
+    def _objs(self) -> tuple[Tensor, ...]:
+        """The parameters in train order (left, cores, right): cheaper than ``parameters()``."""
+        return (self.left, *self.cores._parameters.values(), self.right)  # type: ignore[arg-type]
+
+    def numpy_kinematics(self) -> TTNumpyKinematics | None:
+        """The value and Jacobian in numpy (``kbmap_torch.ik.NumpyKinematics``; ``None`` off the
+        CPU): :class:`~kbmap_torch.tensor_train._numpy.TTNumpyKinematics` on views of the
+        parameters, so it stays valid when they change in place. Detached (no autograd)."""
+        if self.left.device.type != "cpu":
+            return None
+        nk = self._numpy_kin
+        if nk is None or nk.torch_dtype is not self.left.dtype or not nk.current(self):
+            nk = self._numpy_kin = TTNumpyKinematics(self)
+        return nk
+
     def forward(self, theta: Tensor) -> Tensor:
-        """``theta (..., n_joints) -> (..., out_features)``: ``d`` small matrix products per sample."""
+        """``theta (..., n_joints) -> (..., out_features)``: ``d`` small matrix products per sample.
+
+        A small CPU batch ``(B, d)`` without an autograd graph to record runs in numpy
+        (:func:`~kbmap_torch.tensor_train._numpy.small_batch`: the same products, fewer
+        dispatches)."""
+        fast = small_batch(self, theta, False)
+        if fast is not None:
+            return fast[0]
         t, batch = self._prepare(theta)
         feats, _ = self._fast_features(t, False)
         value, _ = _evaluate_fast(self.left, list(self.cores), self.right, feats, None)
@@ -300,9 +325,14 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         ``∂f/∂θ_k = L C_1 ⋯ C_{k-1} C_k'(θ_k) C_{k+1} ⋯ C_d R``: the right sweep also forms
         ``C_k' W_{k+1}``, the left sweep the prefixes.
 
+        A small CPU batch without an autograd graph runs in numpy (as :meth:`forward`).
+
         Returns:
             ``(..., out_features)`` and ``(..., out_features, n_joints)``.
         """
+        fast = small_batch(self, theta, True)
+        if fast is not None and fast[1] is not None:
+            return fast[0], fast[1]
         t, batch = self._prepare(theta)
         feats, dfeats = self._fast_features(t, True)
         value, jac = _evaluate_fast(self.left, list(self.cores), self.right, feats, dfeats)
