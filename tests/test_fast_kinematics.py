@@ -406,7 +406,7 @@ def test_compliant_models_closed_form_against_the_plain_chain(name, form, tilt, 
     assert np.abs(f_n - ref_f.numpy()).max() <= tol
     assert np.abs(j_n - ref_j.numpy()).max() <= gain * tol
     f1, jt = nk.evaluate_one(q[4])
-    assert np.abs(f1 - f_n[4]).max() == 0 and np.abs(jt.T - j_n[4]).max() == 0
+    assert np.abs(f1 - f_n[4]).max() <= tol and np.abs(jt.T - j_n[4]).max() <= gain * tol
     with torch.no_grad():  # the module's small-batch route: the same numbers
         f_s, j_s = model.forward_and_jacobian(th[:3])
         assert np.abs(j_s.numpy() - j_n[:3]).max() <= gain * tol

@@ -152,6 +152,23 @@ def _features(xp: Any, th: Any, rev: Any, center: Any, inv_half: Any, deriv: boo
     return xp.stack([zero + 1.0, rev * c + (1 - rev) * sp, rev * s], -1)
 
 
+def _mix(xp: Any, phi: Any, cores: Any) -> Any:
+    """``Σ_j φ_j G_k[j]``: ``phi (B, d, 3)``, ``cores (d, 3, 4, 4)`` -> ``(B, d, 4, 4)`` (one
+    batched product over the joints)."""
+    b, d = phi.shape[0], phi.shape[1]
+    out = phi.swapaxes(0, 1) @ cores.reshape(d, 3, 16)  # (d, B, 16)
+    return out.swapaxes(0, 1).reshape(b, d, 4, 4)
+
+
+def _skew(xp: Any, w: Any) -> Any:
+    """``w (..., 3) -> [w]× (..., 3, 3)``."""
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    o = x * 0.0
+    return xp.stack(
+        [xp.stack([o, -z, y], -1), xp.stack([z, o, -x], -1), xp.stack([-y, x, o], -1)], -2
+    )
+
+
 def _cross(a: Any, b: Any, xp: Any) -> Any:
     """``a × b`` on the last axis (broadcast)."""
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
@@ -166,13 +183,13 @@ def lever_terms(
     ``v (B, d, 3)`` and ``∂v/∂θ (B, d, d, 3)`` (``[b, k, j, :]``); the derivatives only with
     ``jacobian``, the moments only with ``moments`` (else ``None``)."""
     d = th.shape[1]
-    a = xp.einsum("bkj,kjxy->bkxy", _features(xp, th, k.rev, k.center, k.inv_half, False), k.cores)
+    a = _mix(xp, _features(xp, th, k.rev, k.center, k.inv_half, False), k.cores)
     frames = [a[:, 0]]
     for i in range(1, d):
         frames.append(frames[-1] @ a[:, i])
     t = xp.stack(frames, 1)  # (B, d, 4, 4): the frames after each joint's motion
     rot, org = t[..., :3, :3], t[..., :3, 3]
-    z = xp.einsum("bkxy,ky->bkx", rot, k.axes)
+    z = (rot @ k.axes[:, :, None])[..., 0]
     p = t[:, -1, :3] @ k.load  # (B, 3)
     b = p[:, None] - org
     n = _cross(z, b, xp)
@@ -185,7 +202,7 @@ def lever_terms(
         upper = z[:, :, None, 1] * vel[:, None, :, 0] - z[:, :, None, 0] * vel[:, None, :, 1]
         dtau = k.lower_tau * lower + k.upper_tau * upper
     if moments:
-        w = xp.einsum("kxz,bkyz->bkxy", k.proj, rot)  # P⊥_k R_kᵀ
+        w = k.proj @ rot.swapaxes(-1, -2)  # P⊥_k R_kᵀ
         mom = xp.stack([-b[..., 1], b[..., 0], b[..., 0] * 0.0], -1)  # b × g
         v = (w @ mom[..., None])[..., 0]
         if jacobian:
@@ -196,7 +213,7 @@ def lever_terms(
             vx, vy = vel[:, None, :, 0], vel[:, None, :, 1]
             up = xp.stack([-vy, vx, vx * 0.0], -1)
             dw = k.lower_v[..., None] * low + k.upper_v[..., None] * up  # (B, k, j, 3)
-            dv = xp.einsum("bkxy,bkjy->bkjx", w, dw)
+            dv = dw @ w.swapaxes(-1, -2)
     return tau, dtau, v, dv
 
 
@@ -204,8 +221,7 @@ def _rodrigues(xp: Any, w: Any, left_jacobian: bool) -> tuple[Any, Any]:
     """``w (..., 3)`` -> ``exp([w]×) (..., 3, 3)`` and (optionally) ``J_l(w)``; coefficients
     without cancellation near 0 (``sinc`` forms; ``(t - sin t) / t³`` by its series below 0.1)."""
     eye = _to(xp, np.eye(3), w)
-    levi = _to(xp, _LEVI, w)
-    kx = xp.einsum("...m,mxy->...xy", w, levi)
+    kx = _skew(xp, w)
     kx2 = kx @ kx
     t2 = (w * w).sum(-1)[..., None, None]
     pos = t2 > 0  # (sqrt's derivative at 0 is not finite: keep autograd away from it)
@@ -283,9 +299,8 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     lv = k.lever
     tau, dtau, v, dv = lever_terms(xp, lv, th, jacobian, True)
     corr = th + tau * k.compliance
-    a = xp.einsum("bkj,kjxy->bkxy", _features(xp, corr, lv.rev, lv.center, lv.inv_half, False), k.cores)
-    w = v * k.tilt[:, None]
-    rt, jl = _rodrigues(xp, w, jacobian)  # (B, d, 3, 3)
+    a = _mix(xp, _features(xp, corr, lv.rev, lv.center, lv.inv_half, False), k.cores)
+    rt, jl = _rodrigues(xp, v * k.tilt[:, None], jacobian)  # B_k's rotation (B, d, 3, 3)
     ab = xp.concatenate([a[..., :3] @ rt, a[..., 3:]], -1)  # A_k B_k
     sfx = [k.right + 0.0 * th[:, 0, None, None]]  # S_d, then S_k (B, 4, q)
     for i in range(d - 1, -1, -1):
@@ -300,18 +315,24 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     for i in range(d - 1):
         pfx.append(pfx[-1] @ ab[:, i])
     p_k, s_k1 = xp.stack(pfx, 1), xp.stack(sfx[1:], 1)  # (B, d, 3, 4), (B, d, 4, q)
-    da = xp.einsum("bkj,kjxy->bkxy", _features(xp, corr, lv.rev, lv.center, lv.inv_half, True), k.cores)
+    da = _mix(xp, _features(xp, corr, lv.rev, lv.center, lv.inv_half, True), k.cores)
     dab = xp.concatenate([da[..., :3] @ rt, da[..., 3:]], -1)
-    u = p_k @ dab @ s_k1  # (B, d, 3, q): ∂M/∂θ'_k
-    dcorr = k.compliance[:, None] * dtau  # (B, k, i), plus the identity
-    j1 = xp.einsum("bkpq,bki->bpqi", u, dcorr) + xp.einsum("bkpq->bpqk", u)
-    q3 = (p_k @ a)[..., :3]  # (B, d, 3, 3): P_k A_k, rotation columns
-    t3 = rt @ s_k1[..., :3, :]  # (B, d, 3, q): rows 0-2 of B_k S_{k+1}
-    levi = _to(xp, _LEVI, th)
-    x = xp.einsum("bkpx,mxy,bkyq->bkmpq", q3, levi, t3)
-    delta = xp.einsum("bkxy,bkiy->bkix", jl, dv * k.tilt[:, None, None])  # (B, k, i, 3)
-    jac = j1 + xp.einsum("bkmpq,bkim->bpqi", x, delta)
-    return f, jac.reshape(bsz, -1, d)[:, k.index]
+    u = (p_k @ dab @ s_k1).reshape(bsz, d, -1).swapaxes(1, 2)  # (B, 3 q, d): ∂M/∂θ'_k
+    jac = u @ (_to(xp, np.eye(d), th) + k.compliance[:, None] * dtau)  # · ∂θ'/∂θ
+    # the tilts: P_k A_k [δ]× B_k S_{k+1} = [ω]× (M - o_k h) with ω = R_k δ (R_k, o_k: the
+    # rotation and origin of P_k A_k; h the bottom row of S, 1 per point, 0 per rotation column)
+    pa = p_k @ a
+    g = m[:, None] - pa[..., 3, None] * k.right[3]  # (B, d, 3, q)
+    omega = (dv * k.tilt[:, None, None]) @ (pa[..., :3] @ jl).swapaxes(-1, -2)  # (B, k, i, 3)
+    gx, gy, gz = g[:, :, 0], g[:, :, 1], g[:, :, 2]
+    o = gx * 0.0
+    x = xp.stack(  # e_m × g: (B, d, m, 3, q)
+        [xp.stack([o, -gz, gy], 2), xp.stack([gz, o, -gx], 2), xp.stack([-gy, gx, o], 2)], 2
+    )
+    jac = jac + x.reshape(bsz, 3 * d, -1).swapaxes(1, 2) @ omega.swapaxes(2, 3).reshape(
+        bsz, 3 * d, d
+    )
+    return f, jac[:, k.index]
 
 
 class ChainNumpyKinematics:

@@ -281,16 +281,19 @@ class CompliantChain(nn.Module):
                 out = torch.from_numpy(f), None if j is None else torch.from_numpy(j)
         if out is None:
             x = flat.to(dtype=self.dtype, device=self.device)
-            if jacobian:
-                x = x.detach()
-            _, _, on = self._constants()
-            dev = (x.dtype, x.device)
-            if dev not in on:
-                on[dev] = self._constants()[1].on(torch, x)
-            out = chain_terms(torch, on[dev], x, jacobian)
+            out = self._torch_path(x.detach() if jacobian else x, jacobian)
         f, j = out
         f = f.to(dtype=th.dtype).reshape(*lead, -1)
         return f, None if j is None else j.to(dtype=th.dtype).reshape(*lead, *j.shape[-2:])
+
+    def _torch_path(self, x: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        """:func:`~kbmap_torch.calibration._kinematics.chain_terms` in torch on ``x (B, d)``
+        (the buffers' dtype and device; differentiable)."""
+        _, consts, on = self._constants()
+        dev = (x.dtype, x.device)
+        if dev not in on:
+            on[dev] = consts.on(torch, x)
+        return chain_terms(torch, on[dev], x, jacobian)  # type: ignore[no-any-return]
 
     def forward(self, theta: Tensor) -> Tensor:
         """``theta (..., d) -> (..., out_features)``."""

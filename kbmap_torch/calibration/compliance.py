@@ -248,8 +248,13 @@ class CompliantModel(nn.Module):
         lead = theta.shape[:-1]
         th = theta.reshape(-1, theta.shape[-1])
         fast = self._small(th, True)
-        if fast is not None and fast[1] is not None:
-            return fast[0].reshape(*lead, -1), fast[1].reshape(*lead, *fast[1].shape[-2:])
+        if fast is None:
+            fast = self._torch_path(th)
+        assert fast[1] is not None
+        return fast[0].reshape(*lead, -1), fast[1].reshape(*lead, *fast[1].shape[-2:])
+
+    def _torch_path(self, th: Tensor) -> tuple[Tensor, Tensor]:
+        """Value and Jacobian in torch on ``th (B, d)`` (the wrapped model's own path)."""
         c = self.compliance
         th64 = th.detach().to(dtype=c.dtype, device=c.device)
         tau, dtau, _, _ = self.lever.terms(th64, jacobian=True)
@@ -262,8 +267,7 @@ class CompliantModel(nn.Module):
             f, jf = fj(corr)
         else:
             f, jf = self.model(corr), self.model.jacobian(corr)
-        jac = jf @ dcorr.to(dtype=jf.dtype, device=jf.device)
-        return f.reshape(*lead, -1), jac.reshape(*lead, *jac.shape[-2:])
+        return f, jf @ dcorr.to(dtype=jf.dtype, device=jf.device)
 
     def jacobian(self, theta: Tensor) -> Tensor:
         """``theta (B, d) -> (B, out, d)``."""

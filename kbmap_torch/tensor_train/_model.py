@@ -310,10 +310,18 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         fast = small_batch(self, theta, False)
         if fast is not None:
             return fast[0]
+        return self._torch_path(theta, False)[0]
+
+    def _torch_path(self, theta: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        """The torch evaluation (any batch and device, differentiable): the batch-last sweeps
+        of :func:`~kbmap_torch.tensor_train._kernels._evaluate_fast`."""
         t, batch = self._prepare(theta)
-        feats, _ = self._fast_features(t, False)
-        value, _ = _evaluate_fast(self.left, list(self.cores), self.right, feats, None)
-        return unflatten(self._to_out(value.permute(2, 0, 1)), batch)
+        feats, dfeats = self._fast_features(t, jacobian)
+        value, jac = _evaluate_fast(self.left, list(self.cores), self.right, feats, dfeats)
+        out = unflatten(self._to_out(value.permute(2, 0, 1)), batch)
+        if jac is None:
+            return out, None
+        return out, unflatten(self._to_out(jac.permute(3, 1, 2, 0)), batch)
 
     def jacobian(self, theta: Tensor) -> Tensor:
         """Analytic Jacobian: ``theta (..., n_joints) -> (..., out_features, n_joints)``."""
@@ -331,14 +339,10 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             ``(..., out_features)`` and ``(..., out_features, n_joints)``.
         """
         fast = small_batch(self, theta, True)
-        if fast is not None and fast[1] is not None:
-            return fast[0], fast[1]
-        t, batch = self._prepare(theta)
-        feats, dfeats = self._fast_features(t, True)
-        value, jac = _evaluate_fast(self.left, list(self.cores), self.right, feats, dfeats)
-        assert jac is not None
-        out = self._to_out(value.permute(2, 0, 1))
-        return unflatten(out, batch), unflatten(self._to_out(jac.permute(3, 1, 2, 0)), batch)
+        if fast is None:
+            fast = self._torch_path(theta, True)
+        assert fast[1] is not None
+        return fast[0], fast[1]
 
     def pose(self, theta: Tensor, project: bool = True) -> Tensor:
         """For a pose-layout model: ``theta (..., n_joints) -> (..., 4, 4)``."""

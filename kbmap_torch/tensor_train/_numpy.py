@@ -25,14 +25,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._small_eval import numpy_eligible
+from .._small_eval import is_functorch_wrapped
 
 __all__ = ["SMALL_BATCH", "TTNumpyKinematics", "numpy_route", "small_batch"]
 
 # Batches up to this size take the numpy path of TensorTrainKBMap.forward / forward_and_jacobian
 # (no autograd graph, CPU): below it numpy's per-call cost wins, above it torch's batched
 # kernels do (scripts/bench_calibrated_ik.py measures both sides of the rule).
-SMALL_BATCH = 16
+SMALL_BATCH = 256
 
 
 class TTNumpyKinematics:
@@ -177,11 +177,23 @@ def numpy_route(theta: Any, like: Tensor, n_joints: int, params: Any = ()) -> bo
     ``CompliantModel``, ``CompliantChain``): ``theta`` a plain CPU tensor ``(B, n_joints)`` of
     ``like``'s dtype (``like`` on the CPU), ``1 ≤ B ≤ SMALL_BATCH``, no autograd graph to
     record (grad mode off, or neither ``theta``, ``like`` nor any of ``params`` requires
-    grad), not compiled, traced or under a ``torch.func`` transform
-    (:func:`kbmap_torch._small_eval.numpy_eligible`)."""
-    if not numpy_eligible(theta, like, n_joints) or theta.shape[0] > SMALL_BATCH:
+    grad), not compiled, traced or under a ``torch.func`` transform (the conditions of
+    :func:`kbmap_torch._small_eval.numpy_eligible`, with this module's batch limit)."""
+    # (cheapest tests first: this runs on every small call)
+    if type(theta) is not Tensor or theta.dim() != 2:
         return False
-    return not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+    b, d = theta.shape
+    if not (0 < b <= SMALL_BATCH) or d != n_joints:
+        return False
+    if theta.dtype != like.dtype or not (theta.is_cpu and like.is_cpu):
+        return False
+    if torch.is_grad_enabled() and (
+        theta.requires_grad or like.requires_grad or any(p.requires_grad for p in params)
+    ):
+        return False
+    if theta.is_neg() or torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return False
+    return not is_functorch_wrapped(theta)
 
 
 def small_batch(model: Any, theta: Any, jacobian: bool) -> tuple[Tensor, Tensor | None] | None:
