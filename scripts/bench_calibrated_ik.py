@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from bench.timing import compare, format_table
+
 from kbmap_torch import DampedLeastSquaresIK
 from kbmap_torch.calibration import calibrate
 from kbmap_torch.datasets import load_franka_fr3
@@ -101,7 +101,7 @@ def route_gain(tt: Any, quick: bool) -> list[dict[str, Any]]:
         nk = tt.numpy_kinematics()
         t = compare(
             {
-                "numpy": lambda th=th: nk.evaluate(th.numpy(), True),
+                "numpy": lambda th=th, nk=nk: nk.evaluate(th.numpy(), True),
                 "torch": lambda th=th: tt._torch_path(th, True),
             },
             repeats=3 if quick else 7,
@@ -130,7 +130,9 @@ def ik_table(ms: dict[str, Any], robot: Any, quick: bool) -> list[dict[str, Any]
     poses = load_franka_fr3().camera_poses.to(torch.float64)
     n_one = 16 if quick else poses.shape[0]
     solvers = {
-        name: DampedLeastSquaresIK(m, joint_limits=robot, num_restarts=8, pos_tol=1e-3, rot_tol=1e-2)
+        name: DampedLeastSquaresIK(
+            m, joint_limits=robot, num_restarts=8, pos_tol=1e-3, rot_tol=1e-2
+        )
         for name, m in ms.items()
     }
     times: dict[str, list[float]] = {name: [] for name in ms}
@@ -212,7 +214,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="2-fold CV, 16 one-target calls")
     parser.add_argument("--json", metavar="PATH", help="JSON results (default: docs/benchmarks)")
-    parser.add_argument("--txt", metavar="PATH", help="the printed tables (default: docs/benchmarks)")
+    parser.add_argument(
+        "--txt", metavar="PATH", help="the printed tables (default: docs/benchmarks)"
+    )
     args = parser.parse_args(argv)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -26,11 +26,14 @@ import pytest
 import torch
 
 from kbmap_torch.calibration import ChainFit, CompliantChain, CompliantModel, GravityLever
-from kbmap_torch.calibration._kinematics import _LEVI, _rodrigues
+from kbmap_torch.calibration._kinematics import _rodrigues
 from kbmap_torch.robots import load
 from kbmap_torch.tensor_train import SMALL_BATCH, TensorTrainKBMap, chain_geometry, numpy_route
 
 F64 = torch.float64
+LEVI = np.zeros((3, 3, 3))  # LEVI[m] = [e_m]×
+for _m, _x, _y in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    LEVI[_m, _y, _x], LEVI[_m, _x, _y] = 1.0, -1.0
 GRAV = torch.tensor([0.0, 0.0, -1.0], dtype=F64)
 
 
@@ -68,7 +71,12 @@ def central(fn, q: np.ndarray, h: float) -> np.ndarray:
 def random_tt(codes: str, out: int, layout: str, rank: int, seed: int) -> TensorTrainKBMap:
     pri = codes.count("P")
     m = TensorTrainKBMap(
-        codes, out, rank=rank, layout=layout, prismatic_limits=[(-0.2, 0.5)] * pri or None, dtype=F64
+        codes,
+        out,
+        rank=rank,
+        layout=layout,
+        prismatic_limits=[(-0.2, 0.5)] * pri or None,
+        dtype=F64,
     )
     g = gen(seed)
     with torch.no_grad():
@@ -317,7 +325,7 @@ def test_rodrigues_and_left_jacobian_against_mpmath(norm) -> None:
         xp[c] += h
         xm[c] -= h
         dref = np.array(((exp_mp(xp) - exp_mp(xm)) / (2 * h)).tolist(), dtype=float)
-        ours = np.einsum("m,myz,zw->yw", jl[:, c], _LEVI, rot)
+        ours = np.einsum("m,myz,zw->yw", jl[:, c], LEVI, rot)
         assert np.abs(ours - dref).max() <= tol
     # torch: the same formulas, finite gradients at 0 (autograd through the tilt)
     wt = torch.tensor(w, requires_grad=True)
@@ -337,9 +345,14 @@ def _fit(geom, form: str, seed: int, tilt: bool) -> ChainFit:
     d = geom.n_joints
     tw = 5e-3 * torch.randn(d, 6, generator=g, dtype=F64)
     origins = geom.origins @ make_rigid(so3.exp(tw[:, :3]), tw[:, 3:])
-    base = make_rigid(so3.exp(torch.randn(3, generator=g, dtype=F64)), torch.randn(3, generator=g, dtype=F64))
+    base = make_rigid(
+        so3.exp(torch.randn(3, generator=g, dtype=F64)), torch.randn(3, generator=g, dtype=F64)
+    )
     if form == "pose":
-        tool = make_rigid(so3.exp(0.3 * torch.randn(3, generator=g, dtype=F64)), 0.1 * torch.randn(3, generator=g, dtype=F64))
+        tool = make_rigid(
+            so3.exp(0.3 * torch.randn(3, generator=g, dtype=F64)),
+            0.1 * torch.randn(3, generator=g, dtype=F64),
+        )
         point = tool[:3, 3]
     else:
         tool = 0.1 * torch.randn(3, 3, generator=g, dtype=F64)
@@ -414,7 +427,9 @@ def test_compliant_models_closed_form_against_the_plain_chain(name, form, tilt, 
     assert float(np.abs(j_n).max()) > 0.1
     h = 1e-5
     fd = central(lambda x: nk.evaluate(x, False)[0], q[:6], h)
-    bound = numerics.central_difference(gain * (r + base_r), gain**3 * (r + base_r), h, ops=24 * (d + 3))
+    bound = numerics.central_difference(
+        gain * (r + base_r), gain**3 * (r + base_r), h, ops=24 * (d + 3)
+    )
     assert np.abs(fd - j_n[:6]).max() <= bound
 
 

@@ -29,6 +29,11 @@ from typing import Any
 
 import torch
 
+from .chain import ChainFit as ChainFit
+from .chain import CompliantChain as CompliantChain
+from .chain import Identification as Identification
+from .chain import chain_model as chain_model
+from .chain import chain_predict as chain_predict
 from .checks import PlausibilityWarning as PlausibilityWarning
 from .checks import check_joint_origins as check_joint_origins
 from .checks import check_measurements as check_measurements
@@ -50,11 +55,6 @@ from .frames import make_rigid as make_rigid
 from .frames import register_points as register_points
 from .frames import with_base_transform as with_base_transform
 from .frames import with_tool_offset as with_tool_offset
-from .chain import ChainFit as ChainFit
-from .chain import CompliantChain as CompliantChain
-from .chain import Identification as Identification
-from .chain import chain_model as chain_model
-from .chain import chain_predict as chain_predict
 from .geometric import fit_chain as fit_chain
 from .pipeline import CANDIDATES as CANDIDATES
 from .pipeline import Calibration as Calibration

@@ -1,8 +1,8 @@
 r"""Closed-form value and joint Jacobian of the gravity lever and of the compliant chain.
 
 One implementation, written once on an array namespace ``xp`` (``numpy`` or ``torch``: only
-``@``, broadcasting, ``einsum``, ``stack``, ``concatenate``, ``where``, ``cos``, ``sin``,
-``sinc``, ``sqrt`` are used): in torch it is :class:`~.compliance.GravityLever`'s,
+``@``, broadcasting, ``swapaxes``, ``stack``, ``concatenate``, ``where``, ``cos``, ``sin``,
+``sqrt`` are used): in torch it is :class:`~.compliance.GravityLever`'s,
 :class:`~.compliance.CompliantModel`'s and :class:`~.chain.CompliantChain`'s evaluation
 (any batch, any device, differentiable by autograd); in numpy it is their ``numpy_kinematics()``
 (the small-batch capability of the IK, ``kbmap_torch.ik.NumpyKinematics``).
@@ -52,10 +52,13 @@ __all__ = [
 ]
 
 _POSE_INDEX = (3, 7, 11, 0, 1, 2, 4, 5, 6, 8, 9, 10)  # M (3, 4) row-major -> pose features
-# E[m] = [e_m]×: [δ]× = Σ_m δ_m E[m]
-_LEVI = np.zeros((3, 3, 3))
-for _m, _x, _y in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _LEVI[_m, _y, _x], _LEVI[_m, _x, _y] = 1.0, -1.0
+_EPS = np.zeros((3, 3, 3))  # the Levi-Civita symbol ε_pxy
+for _p, _x, _y in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_p, _x, _y], _EPS[_p, _y, _x] = 1.0, -1.0
+_CROSS = _EPS.transpose(1, 2, 0).reshape(9, 3)  # (a ⊗ b) flattened · _CROSS = a × b
+_SKEW = _EPS.transpose(1, 0, 2).reshape(3, 9)  # w · _SKEW = [w]× flattened
+_CROSS_LEFT = _EPS.transpose(2, 0, 1).reshape(3, 9)  # g · _CROSS_LEFT = (-[g]×) as (p, m)
+_GX = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # x · _GX = x × (-e_z)
 
 
 def _to(xp: Any, a: np.ndarray, like: Any) -> Any:
@@ -87,6 +90,7 @@ class LeverConstants:
     upper_tau: Any
     lower_v: Any
     upper_v: Any
+    all_revolute: bool = False
 
     @classmethod
     def build(cls, lever: Any) -> LeverConstants:
@@ -117,13 +121,15 @@ class LeverConstants:
             upper_tau=(jj >= kk) * revf[:, None],
             lower_v=(jj <= kk) * revf[None, :],
             upper_v=(jj > kk) * 1.0,
+            all_revolute=bool(rev.all()),
         )
 
     def on(self, xp: Any, like: Any) -> LeverConstants:
         """The same constants on ``xp``'s side (torch: ``like``'s dtype and device)."""
         if xp is np:
             return self
-        return replace(self, **{k: _to(xp, v, like) for k, v in self.__dict__.items()})
+        arrays = {k: v for k, v in self.__dict__.items() if isinstance(v, np.ndarray)}
+        return replace(self, **{k: _to(xp, v, like) for k, v in arrays.items()})
 
 
 def _prismatic_map(
@@ -141,15 +147,33 @@ def _prismatic_map(
     return center, inv_half
 
 
-def _features(xp: Any, th: Any, rev: Any, center: Any, inv_half: Any, deriv: bool) -> Any:
-    """``th (B, d)`` -> ``(B, d, 3)`` feature rows ``[1, cos, sin]`` / ``[1, s, 0]`` (or their
-    θ-derivatives ``[0, -sin, cos]`` / ``[0, 1 / half, 0]``)."""
+def _features(xp: Any, th: Any, k: LeverConstants, deriv: bool) -> tuple[Any, Any]:
+    """``th (B, d)`` -> the feature rows ``(B, d, 3)`` ``[1, cos, sin]`` / ``[1, s, 0]`` and (with
+    ``deriv``, else ``None``) their θ-derivatives ``[0, -sin, cos]`` / ``[0, 1 / half, 0]``."""
     c, s = xp.cos(th), xp.sin(th)
     zero = th * 0.0
-    if deriv:
-        return xp.stack([zero, rev * -s + (1 - rev) * inv_half, rev * c], -1)
-    sp = (th - center) * inv_half
-    return xp.stack([zero + 1.0, rev * c + (1 - rev) * sp, rev * s], -1)
+    if k.all_revolute:
+        phi = _stack(xp, [zero + 1.0, c, s], -1)
+        return phi, _stack(xp, [zero, -s, c], -1) if deriv else None
+    rev = k.rev
+    sp = (th - k.center) * k.inv_half
+    phi = _stack(xp, [zero + 1.0, rev * c + (1 - rev) * sp, rev * s], -1)
+    if not deriv:
+        return phi, None
+    return phi, _stack(xp, [zero, rev * -s + (1 - rev) * k.inv_half, rev * c], -1)
+
+
+def _stack(xp: Any, arrays: list[Any], axis: int) -> Any:
+    """``xp.stack`` of same-shape arrays; in numpy by assignment into one new array (a
+    tenth of ``np.stack``'s fixed cost, which dominates at the sizes here)."""
+    if xp is not np:
+        return xp.stack(arrays, axis)
+    first = arrays[0]
+    ax = axis % (first.ndim + 1)
+    out = np.empty((len(arrays), *first.shape), dtype=first.dtype)
+    for i, a in enumerate(arrays):
+        out[i] = a
+    return out.transpose((*range(1, ax + 1), 0, *range(ax + 1, first.ndim + 1)))
 
 
 def _mix(xp: Any, phi: Any, cores: Any) -> Any:
@@ -162,18 +186,28 @@ def _mix(xp: Any, phi: Any, cores: Any) -> Any:
 
 def _skew(xp: Any, w: Any) -> Any:
     """``w (..., 3) -> [w]× (..., 3, 3)``."""
-    x, y, z = w[..., 0], w[..., 1], w[..., 2]
-    o = x * 0.0
-    return xp.stack(
-        [xp.stack([o, -z, y], -1), xp.stack([z, o, -x], -1), xp.stack([-y, x, o], -1)], -2
-    )
+    return (w.reshape(-1, 3) @ _to(xp, _SKEW, w)).reshape(*w.shape[:-1], 3, 3)
 
 
-def _cross(a: Any, b: Any, xp: Any) -> Any:
-    """``a × b`` on the last axis (broadcast)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], -1)
+def _lever_blocks(xp: Any, k: LeverConstants, th: Any, jacobian: bool) -> dict[str, Any]:
+    """The nominal chain's per-joint blocks at ``th (B, d)``: ``z`` (world axes), ``b``
+    (``p - o_k``), ``n`` (``z × b``), ``tau``, and with ``jacobian`` ``vel`` (``∂p/∂θ_j``),
+    ``rot`` (the frames' rotations), all ``(B, d, ...)``. Cross products are products with
+    constant matrices (``x × g = x · _GX``, ``a × b = (a ⊗ b) · _CROSS``)."""
+    d = th.shape[1]
+    a = _mix(xp, _features(xp, th, k, False)[0], k.cores)
+    frames = [a[:, 0]]
+    for i in range(1, d):
+        frames.append(frames[-1] @ a[:, i])
+    t = _stack(xp, frames, 1)  # (B, d, 4, 4): the frames after each joint's motion
+    rot = t[..., :3, :3]
+    z = (rot @ k.axes[:, :, None])[..., 0]
+    b = (t[:, -1, :3] @ k.load)[:, None] - t[..., :3, 3]  # p - o_k
+    n = ((z[..., :, None] * b[..., None, :]).reshape(-1, 9) @ _to(xp, _CROSS, th)).reshape(b.shape)
+    out = {"z": z, "b": b, "n": n, "tau": -n[..., 2] * k.rev, "rot": rot}
+    if jacobian:
+        out["vel"] = xp.where(k.rev[:, None] > 0, n, z)  # (B, d, 3): ∂p/∂θ_j
+    return out
 
 
 def lever_terms(
@@ -182,62 +216,69 @@ def lever_terms(
     """``th (B, d)`` (float64) -> ``τ (B, d)``, ``∂τ/∂θ (B, d, d)`` (``[b, k, j]``),
     ``v (B, d, 3)`` and ``∂v/∂θ (B, d, d, 3)`` (``[b, k, j, :]``); the derivatives only with
     ``jacobian``, the moments only with ``moments`` (else ``None``)."""
-    d = th.shape[1]
-    a = _mix(xp, _features(xp, th, k.rev, k.center, k.inv_half, False), k.cores)
-    frames = [a[:, 0]]
-    for i in range(1, d):
-        frames.append(frames[-1] @ a[:, i])
-    t = xp.stack(frames, 1)  # (B, d, 4, 4): the frames after each joint's motion
-    rot, org = t[..., :3, :3], t[..., :3, 3]
-    z = (rot @ k.axes[:, :, None])[..., 0]
-    p = t[:, -1, :3] @ k.load  # (B, 3)
-    b = p[:, None] - org
-    n = _cross(z, b, xp)
-    tau = -n[..., 2] * k.rev
+    blk = _lever_blocks(xp, k, th, jacobian)
+    z, b, n = blk["z"], blk["b"], blk["n"]
+    gx = _to(xp, _GX, th)
     dtau = v = dv = None
-    vel = None
     if jacobian:
-        vel = xp.where(k.rev[:, None] > 0, n, z)  # (B, d, 3): ∂p/∂θ_j
-        lower = n[:, :, None, 0] * z[:, None, :, 1] - n[:, :, None, 1] * z[:, None, :, 0]
-        upper = z[:, :, None, 1] * vel[:, None, :, 0] - z[:, :, None, 0] * vel[:, None, :, 1]
+        vel = blk["vel"]
+        lower = -(n @ (z @ gx).swapaxes(-1, -2))  # g · (z_j × n_k)
+        upper = z @ (vel @ gx).swapaxes(-1, -2)  # g · (z_k × V_j)
         dtau = k.lower_tau * lower + k.upper_tau * upper
     if moments:
-        w = k.proj @ rot.swapaxes(-1, -2)  # P⊥_k R_kᵀ
-        mom = xp.stack([-b[..., 1], b[..., 0], b[..., 0] * 0.0], -1)  # b × g
-        v = (w @ mom[..., None])[..., 0]
+        w = k.proj @ blk["rot"].swapaxes(-1, -2)  # P⊥_k R_kᵀ
+        v = (w @ (b @ gx)[..., None])[..., 0]  # P⊥_k R_kᵀ (b_k × g)
         if jacobian:
-            assert vel is not None
-            bz = b[:, :, None, 2]
-            zx, zy = z[:, None, :, 0], z[:, None, :, 1]
-            low = xp.stack([bz * zx, bz * zy, -(b[:, :, None, 0] * zx + b[:, :, None, 1] * zy)], -1)
-            vx, vy = vel[:, None, :, 0], vel[:, None, :, 1]
-            up = xp.stack([-vy, vx, vx * 0.0], -1)
-            dw = k.lower_v[..., None] * low + k.upper_v[..., None] * up  # (B, k, j, 3)
+            outer = b[:, :, None, :, None] * (z @ gx)[:, None, :, None, :]  # b_k ⊗ (z_j × g)
+            low = -(outer.reshape(*outer.shape[:-2], 9) @ _to(xp, _CROSS, th))
+            dw = k.lower_v[..., None] * low + k.upper_v[..., None] * (blk["vel"] @ gx)[:, None]
             dv = dw @ w.swapaxes(-1, -2)
-    return tau, dtau, v, dv
+    return blk["tau"], dtau, v, dv
+
+
+# Taylor coefficients in t² of sin t / t, (1 - cos t) / t² and (t - sin t) / t³: below
+# t = 0.1 five terms are exact to rounding (the first omitted one is < t^10 / 10! < 3e-17).
+_SERIES = np.array(
+    [
+        [1.0, 1 / 2, 1 / 6],
+        [-1 / 6, -1 / 24, -1 / 120],
+        [1 / 120, 1 / 720, 1 / 5040],
+        [-1 / 5040, -1 / 40320, -1 / 362880],
+        [1 / 362880, 1 / 3628800, 1 / 39916800],
+    ]
+)
+_SMALL2 = 0.01  # t² below which the series is used
+
+
+def _coefficients(xp: Any, t2: Any) -> Any:
+    """``t² (...)`` -> ``(..., 3)``: ``sin t / t``, ``(1 - cos t) / t²``, ``(t - sin t) / t³``
+    without cancellation (the series below ``t = 0.1``, the closed forms above; numpy looks
+    at the data first, torch evaluates both so that ``torch.func`` transforms can trace it)."""
+    t4 = t2 * t2
+    powers = _stack(xp, [t2 * 0.0 + 1.0, t2, t4, t4 * t2, t4 * t4], -1)
+    abc = (powers.reshape(-1, 5) @ _to(xp, _SERIES, t2)).reshape(*t2.shape, 3)
+    if xp is np and not bool((t2 >= _SMALL2).any()):
+        return abc
+    big = t2 >= _SMALL2
+    safe = xp.where(big, t2, t2 * 0.0 + 1.0)  # (keeps autograd away from t = 0)
+    t = xp.sqrt(safe)
+    s, h = xp.sin(t), xp.sin(0.5 * t)
+    direct = _stack(xp, [s / t, 2.0 * h * h / safe, (t - s) / (safe * t)], -1)
+    return xp.where(big[..., None], direct, abc)
 
 
 def _rodrigues(xp: Any, w: Any, left_jacobian: bool) -> tuple[Any, Any]:
-    """``w (..., 3)`` -> ``exp([w]×) (..., 3, 3)`` and (optionally) ``J_l(w)``; coefficients
-    without cancellation near 0 (``sinc`` forms; ``(t - sin t) / t³`` by its series below 0.1)."""
+    """``w (..., 3)`` -> ``exp([w]×) = I + a K + b K²`` ``(..., 3, 3)`` and (optionally) the left
+    Jacobian ``J_l(w) = I + b K + c K²`` (``K = [w]×``; :func:`_coefficients`)."""
     eye = _to(xp, np.eye(3), w)
     kx = _skew(xp, w)
     kx2 = kx @ kx
-    t2 = (w * w).sum(-1)[..., None, None]
-    pos = t2 > 0  # (sqrt's derivative at 0 is not finite: keep autograd away from it)
-    t = xp.where(pos, xp.sqrt(xp.where(pos, t2, t2 * 0.0 + 1.0)), t2 * 0.0)
-    a = xp.sinc(t / np.pi)
-    half = xp.sinc(t / (2 * np.pi))
-    b = 0.5 * half * half  # (1 - cos t) / t²
+    abc = _coefficients(xp, (w * w).sum(-1))[..., None, None, :]
+    a, b = abc[..., 0], abc[..., 1]
     rot = eye + a * kx + b * kx2
     if not left_jacobian:
         return rot, None
-    small = t < 0.1
-    ts = xp.where(small, t * 0.0 + 1.0, t)
-    direct = (ts - xp.sin(ts)) / (ts * ts * ts)
-    series = 1 / 6 - t2 / 120 + t2 * t2 / 5040 - t2 * t2 * t2 / 362880
-    c = xp.where(small, series, direct)
-    return rot, eye + b * kx + c * kx2
+    return rot, eye + b * kx + abc[..., 2] * kx2
 
 
 @dataclass(frozen=True)
@@ -287,7 +328,9 @@ class ChainConstants:
         index stays an integer array)."""
         if xp is np:
             return self
-        fields = {k: _to(xp, v, like) for k, v in self.__dict__.items() if k not in ("index", "lever")}
+        fields = {
+            k: _to(xp, v, like) for k, v in self.__dict__.items() if k not in ("index", "lever")
+        }
         index = torch.as_tensor(self.index, device=like.device)
         return replace(self, **fields, index=index, lever=self.lever.on(xp, like))
 
@@ -297,9 +340,13 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     compliant chain (module docstring)."""
     bsz, d = th.shape
     lv = k.lever
-    tau, dtau, v, dv = lever_terms(xp, lv, th, jacobian, True)
-    corr = th + tau * k.compliance
-    a = _mix(xp, _features(xp, corr, lv.rev, lv.center, lv.inv_half, False), k.cores)
+    blk = _lever_blocks(xp, lv, th, jacobian)
+    w = lv.proj @ blk["rot"].swapaxes(-1, -2)  # P⊥_k R_kᵀ (nominal)
+    gx = _to(xp, _GX, th)
+    v = (w @ (blk["b"] @ gx)[..., None])[..., 0]  # the bearing moments
+    corr = th + blk["tau"] * k.compliance
+    phi, dphi = _features(xp, corr, lv, jacobian)
+    a = _mix(xp, phi, k.cores)
     rt, jl = _rodrigues(xp, v * k.tilt[:, None], jacobian)  # B_k's rotation (B, d, 3, 3)
     ab = xp.concatenate([a[..., :3] @ rt, a[..., 3:]], -1)  # A_k B_k
     sfx = [k.right + 0.0 * th[:, 0, None, None]]  # S_d, then S_k (B, 4, q)
@@ -310,29 +357,48 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     f = m.reshape(bsz, -1)[:, k.index]
     if not jacobian:
         return f, None
-    assert dtau is not None and dv is not None and jl is not None
+    assert jl is not None
     pfx = [k.base + 0.0 * th[:, 0, None, None]]  # P_k (B, 3, 4)
     for i in range(d - 1):
         pfx.append(pfx[-1] @ ab[:, i])
-    p_k, s_k1 = xp.stack(pfx, 1), xp.stack(sfx[1:], 1)  # (B, d, 3, 4), (B, d, 4, q)
-    da = _mix(xp, _features(xp, corr, lv.rev, lv.center, lv.inv_half, True), k.cores)
+    p_k, s_k1 = _stack(xp, pfx, 1), _stack(xp, sfx[1:], 1)  # (B, d, 3, 4), (B, d, 4, q)
+    da = _mix(xp, dphi, k.cores)
     dab = xp.concatenate([da[..., :3] @ rt, da[..., 3:]], -1)
-    u = (p_k @ dab @ s_k1).reshape(bsz, d, -1).swapaxes(1, 2)  # (B, 3 q, d): ∂M/∂θ'_k
-    jac = u @ (_to(xp, np.eye(d), th) + k.compliance[:, None] * dtau)  # · ∂θ'/∂θ
-    # the tilts: P_k A_k [δ]× B_k S_{k+1} = [ω]× (M - o_k h) with ω = R_k δ (R_k, o_k: the
-    # rotation and origin of P_k A_k; h the bottom row of S, 1 per point, 0 per rotation column)
-    pa = p_k @ a
-    g = m[:, None] - pa[..., 3, None] * k.right[3]  # (B, d, 3, q)
-    omega = (dv * k.tilt[:, None, None]) @ (pa[..., :3] @ jl).swapaxes(-1, -2)  # (B, k, i, 3)
-    gx, gy, gz = g[:, :, 0], g[:, :, 1], g[:, :, 2]
-    o = gx * 0.0
-    x = xp.stack(  # e_m × g: (B, d, m, 3, q)
-        [xp.stack([o, -gz, gy], 2), xp.stack([gz, o, -gx], 2), xp.stack([-gy, gx, o], 2)], 2
-    )
-    jac = jac + x.reshape(bsz, 3 * d, -1).swapaxes(1, 2) @ omega.swapaxes(2, 3).reshape(
-        bsz, 3 * d, d
-    )
+    u = (p_k @ dab @ s_k1).reshape(bsz, d, -1)  # (B, d, 3 q): ∂M/∂θ'_k
+    pa = p_k @ a  # (B, d, 3, 4): P_k A_k (rotation R_k, origin o_k)
+    g = m[:, None] - pa[..., 3, None] * k.right[3]  # (B, d, 3, q): M - o_k h
+    # ω × g_c = X_k ω (X_k (3 q, 3)); the tilt's ω_ki = R_k J_l,k e_k W_k dw_ki
+    x = (g.swapaxes(-1, -2).reshape(-1, 3) @ _to(xp, _CROSS_LEFT, th)).reshape(bsz, d, -1, 3, 3)
+    x = x.swapaxes(2, 3).reshape(bsz, d, -1, 3)
+    zt = x @ (pa[..., :3] @ jl @ w) * k.tilt[:, None, None]  # (B, d, 3 q, 3)
+    jac = _lever_chain(xp, lv, blk, u, k.compliance, zt)
     return f, jac[:, k.index]
+
+
+def _lever_chain(xp: Any, lv: LeverConstants, blk: dict[str, Any], u: Any, c: Any, zt: Any) -> Any:
+    """``(B, 3 q, d)``: ``∂M/∂θ`` from ``∂M/∂θ'_k`` (``u (B, d, 3 q)``) and the tilt blocks
+    ``zt`` (``Z_k (B, d, 3 q, 3)``: ``∂M/∂w_k``, ``w_k`` the world-frame moment of joint
+    ``k``), as two batched products over the joints:
+
+        ∂M/∂θ_i = u_i + Σ_k c_k u_k ∂τ_k/∂θ_i
+                  - [i rev] Σ_{k≥i} Z_k [b_k]× (z_i × g) + Σ_{k<i} Z_k (V_i × g)
+
+    (the moment derivatives of the module docstring, contracted with ``Z_k`` before they are
+    formed: only ``d x d`` scalar blocks, no ``(d, d, 3)`` ones)."""
+    gx = _to(xp, _GX, u)
+    z, n, b, vel = blk["z"], blk["n"], blk["b"], blk["vel"]
+    bsz, d = z.shape[0], z.shape[1]
+    zg, vg = z @ gx, vel @ gx  # (B, d, 3): z_i × g, V_i × g
+    dtau = lv.lower_tau * -(n @ zg.swapaxes(-1, -2)) + lv.upper_tau * (z @ vg.swapaxes(-1, -2))
+    ut = u.swapaxes(1, 2)  # (B, 3 q, d)
+    jac = ut + ut @ (c[:, None] * dtau)
+    a = -(zt @ _skew(xp, b))  # -Z_k [b_k]×, (B, d, 3 q, 3)
+    # [k, m] x [i] weights: lower_v[k, i] (z_i × g)_m and upper_v[k, i] (V_i × g)_m
+    h_low = lv.lower_v[None, :, None, :] * zg.swapaxes(1, 2)[:, None]  # (B, d_k, 3, d_i)
+    h_up = lv.upper_v[None, :, None, :] * vg.swapaxes(1, 2)[:, None]
+    lhs = xp.concatenate([a, zt], -1).swapaxes(2, 3).reshape(bsz, 6 * d, -1)  # (B, 6 d, 3 q)
+    rhs = xp.concatenate([h_low, h_up], 2).reshape(bsz, 6 * d, d)
+    return jac + lhs.swapaxes(1, 2) @ rhs
 
 
 class ChainNumpyKinematics:

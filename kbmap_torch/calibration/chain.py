@@ -105,7 +105,6 @@ class Identification:
     worst: tuple[str, ...]
 
 
-
 def _chain(
     g: ChainGeometry,
     origins: Tensor,
@@ -144,7 +143,6 @@ def _tilt_matrices(vectors: Tensor | None) -> Tensor | None:
     col = torch.zeros(m, d, 3, 1, dtype=rot.dtype, device=rot.device)
     row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=rot.device)
     return torch.cat([torch.cat([rot, col], -1), row.expand(m, d, 1, 4)], -2)
-
 
 
 def chain_predict(geometry: ChainGeometry, fit: ChainFit, theta: Tensor) -> Tensor:
@@ -261,7 +259,9 @@ class CompliantChain(nn.Module):
         _, consts, _ = self._constants()
         nk = self._numpy_kin
         if nk is None or nk.constants is not consts or nk.dtype != _np_dtype(self.dtype):
-            nk = self._numpy_kin = ChainNumpyKinematics(consts, _np_dtype(self.dtype), self.n_joints)
+            nk = self._numpy_kin = ChainNumpyKinematics(
+                consts, _np_dtype(self.dtype), self.n_joints
+            )
         return nk
 
     def _evaluate(self, theta: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
@@ -277,8 +277,8 @@ class CompliantChain(nn.Module):
             nk = self.numpy_kinematics()
             q = flat.detach().numpy()
             if nk is not None and nk.valid(q):
-                f, j = nk.evaluate(q, jacobian)
-                out = torch.from_numpy(f), None if j is None else torch.from_numpy(j)
+                fn, jn = nk.evaluate(q, jacobian)
+                out = torch.from_numpy(fn), None if jn is None else torch.from_numpy(jn)
         if out is None:
             x = flat.to(dtype=self.dtype, device=self.device)
             out = self._torch_path(x.detach() if jacobian else x, jacobian)
@@ -350,4 +350,3 @@ def chain_model(
         return tt
     assert fit.lever is not None
     return CompliantModel(tt, fit.lever, fit.compliance)
-

@@ -48,8 +48,8 @@ import torch
 from torch import Tensor
 
 from ..tensor_train import ChainGeometry
-from .compliance import _features
 from .chain import ChainFit, _chain, chain_predict
+from .compliance import _features
 
 __all__ = [
     "DUPLICATE_RTOL",

@@ -42,14 +42,14 @@ from torch import Tensor
 from .. import so3
 from ..tensor_train import ChainGeometry
 from .chain import ChainFit, Identification, _tilt_matrices
-from .compliance import GravityLever, _features
-from .frames import make_rigid
 
 # Re-exported until calibration/pipeline.py imports them from .chain (their new module):
 from .chain import CompliantChain as CompliantChain  # noqa: E402
 from .chain import _chain as _chain  # noqa: E402
 from .chain import chain_model as chain_model  # noqa: E402
 from .chain import chain_predict as chain_predict  # noqa: E402
+from .compliance import GravityLever, _features
+from .frames import make_rigid
 
 __all__ = ["TWISTS", "fit_chain"]
 
@@ -61,7 +61,6 @@ TWISTS = ("none", "offsets", "full")
 def _twist(xi: Tensor) -> Tensor:
     """``(6,) [ω, v] -> (4, 4) [[exp ω, v], [0, 1]]``."""
     return make_rigid(so3.exp(xi[:3]), xi[3:])
-
 
 
 class _Problem:
@@ -623,5 +622,3 @@ def fit_chain(
         tilt=None if (e := prob.tilt_of(x)) is None else e.detach().clone(),
         identification=ident,
     )
-
-

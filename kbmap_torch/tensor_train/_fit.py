@@ -20,7 +20,7 @@ import time
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 from torch import Tensor
@@ -29,8 +29,36 @@ from ..fit import UnderdeterminedFitWarning
 from ._geometry import _joint_cores, _random_rotation
 from ._kernels import _core_design, _evaluate, _states
 
-if TYPE_CHECKING:  # pragma: no cover
-    from ._model import TensorTrainKBMap
+
+class _Train(Protocol):
+    """What the fit reads and writes of a :class:`~kbmap_torch.TensorTrainKBMap` (a protocol,
+    so that this module does not import ``_model``, which imports it)."""
+
+    rank: int
+    out_features: int
+    layout: str
+    sizes: tuple[int, ...]
+    prismatic_center: Tensor
+    prismatic_half: Tensor
+    _p: int
+    _q: int
+
+    @property
+    def n_joints(self) -> int: ...
+
+    @property
+    def num_parameters(self) -> int: ...
+
+    def _from_out(self, y: Tensor) -> Tensor: ...
+
+    def _to_out(self, m: Tensor) -> Tensor: ...
+
+    def _joint_features(self, theta: Tensor, center: Tensor, half: Tensor) -> list[Tensor]: ...
+
+    def _params64(self) -> tuple[Tensor, list[Tensor], Tensor]: ...
+
+    def _set_params(self, left: Tensor, cores: Sequence[Tensor], right: Tensor) -> None: ...
+
 
 __all__ = ["TTFitReport"]
 
@@ -128,7 +156,7 @@ def _single_thread() -> Iterator[None]:
 
 
 def identifiability(
-    model: TensorTrainKBMap, n_samples: int, problem: _Problem | None = None
+    model: _Train, n_samples: int, problem: _Problem | None = None
 ) -> tuple[int, bool]:
     """``(parameters the data must determine, underdetermined)`` for a fit from ``n_samples``.
 
@@ -148,9 +176,9 @@ def identifiability(
 
 
 def _fit_starts(
-    model: TensorTrainKBMap,
+    model: _Train,
     problem: _Problem,
-    prior: TensorTrainKBMap | None,
+    prior: _Train | None,
     init: str,
     restarts: int,
     als_sweeps: int,
@@ -244,7 +272,7 @@ class _Problem:
 
     def __init__(
         self,
-        model: TensorTrainKBMap,
+        model: _Train,
         theta: Tensor,
         target: Tensor,
         sample_weight: Tensor | None,
@@ -297,7 +325,7 @@ class _Problem:
         left = parts[0] * (self.scale if unscale else 1.0)
         return left, parts[1:-1], parts[-1]
 
-    def start_from(self, model: TensorTrainKBMap, boundaries: bool = False) -> Tensor:
+    def start_from(self, model: _Train, boundaries: bool = False) -> Tensor:
         """Start at ``model``'s parameters; with ``boundaries`` (or another output layout) keep
         only its cores and solve the boundaries linearly (a prior's output frame and tool point
         are not this data's)."""

@@ -29,9 +29,11 @@ from .._small_eval import is_functorch_wrapped
 
 __all__ = ["SMALL_BATCH", "TTNumpyKinematics", "numpy_route", "small_batch"]
 
-# Batches up to this size take the numpy path of TensorTrainKBMap.forward / forward_and_jacobian
-# (no autograd graph, CPU): below it numpy's per-call cost wins, above it torch's batched
-# kernels do (scripts/bench_calibrated_ik.py measures both sides of the rule).
+# Batches up to this size take the numpy path of TensorTrainKBMap, CompliantModel and
+# CompliantChain (no autograd graph, CPU): below it numpy's per-call cost wins by several times;
+# above it the two are close for the tensor train, and numpy's largest 2-D products (the
+# compliant chain's) would pass OpenBLAS's threading threshold (its own threads, which on a busy
+# machine cost milliseconds). scripts/bench_calibrated_ik.py measures both sides of the rule.
 SMALL_BATCH = 256
 
 
