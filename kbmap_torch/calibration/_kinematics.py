@@ -28,8 +28,12 @@ velocity of ``p``:
     ∂M/∂θ_i = Σ_k P_k A'_k,θ B_k S_{k+1} D_ki + Σ_k P_k A'_k [δ_ki]× B_k S_{k+1}
 
 where ``δ_ki = J_l(w_k) e_k ∂v_k/∂θ_i`` (``J_l`` the left Jacobian of SO(3): ``d exp([w]×) =
-[J_l(w) dw]× exp([w]×)``). Everything is a product of small per-joint matrices: ``O(d²)``
-work per row, ``O(d)`` array calls whatever the batch. Tested in float64 against the torch
+[J_l(w) dw]× exp([w]×)``); the tilt term is ``[ω_ki]× (M - o_k h)`` with ``ω = R_k δ``
+(``R_k``, ``o_k`` of ``P_k A'_k``, ``h`` the bottom row of ``X``), and the moment derivatives
+are contracted with it before they are formed (:func:`_lever_chain`: ``d x d`` scalar blocks
+only). Everything is a product of small per-joint matrices, ``O(d)`` array calls whatever the
+batch; in numpy the 2-D products stay below OpenBLAS's threading threshold up to
+``kbmap_torch.tensor_train.SMALL_BATCH`` rows. Tested in float64 against the torch
 references (autograd through the pre-existing formulas) and central differences, far outside
 the measured region too (``tests/test_fast_kinematics.py``).
 """

@@ -161,15 +161,17 @@ class _Problem:
             return None
         return self.moments * e[:, None]
 
+    def _right(self, tool: Tensor) -> Tensor:
+        """The right boundary ``T_end X`` ``(4, q)``: the points (homogeneous) or the tool."""
+        if self.form == "points":
+            return self.g.end @ torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
+        return self.g.end @ tool
+
     def structure(self, x: Tensor) -> tuple[Tensor, list[Tensor], Tensor, Tensor]:
         """``x`` -> base rows ``(3, 4)``, cores ``[(n_k, 4, 4)]``, right ``(4, q)``, ``c (d,)``."""
         origins, sc, _, comp, base, tool = self.unpack(x)
         cores = self.g.cores(origins, sc if self.pri else None)
-        if self.form == "points":
-            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
-            right = self.g.end @ hom
-        else:
-            right = self.g.end @ tool
+        right = self._right(tool)
         c = comp if comp is not None else torch.zeros(self.g.n_joints, dtype=F64)
         return base[:3], cores, right, c
 
@@ -251,11 +253,7 @@ class _Problem:
         tilts = _tilt_matrices(tv)  # (m, d, 4, 4): the bearing tilt after joint k's motion
         jtt = jth if tilts is None else jth @ tilts
         cs = od[None] @ jtt  # (m, d, 4, 4)
-        if self.form == "points":
-            hom = torch.cat([tool.T, torch.ones(1, tool.shape[0], dtype=F64)], 0)
-            right = g.end @ hom
-        else:
-            right = g.end @ tool
+        right = self._right(tool)
         q = right.shape[1]
         suffix: list[Tensor] = [right.expand(m, 4, q)] * (d + 1)
         for k in range(d - 1, -1, -1):

@@ -630,6 +630,56 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         return model
 
     # ------------------------------------------------------------------ fitting
+    def _fit_data(
+        self, theta: Any, target: Any, sample_weight: Any
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`fit`'s data, checked: ``theta (m, d)``, ``target (m, out)``, weights ``(m,)``
+        (float64, CPU)."""
+        th = as_float_tensor(theta, "theta").to(F64).cpu()
+        if th.dim() != 2 or th.shape[1] != self.n_joints:
+            raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
+        y = as_float_tensor(target, "target").to(F64).cpu()
+        if y.dim() != 2 or y.shape[1] != self.out_features:
+            raise ValueError(
+                f"target: expected shape (m, {self.out_features}), got {tuple(y.shape)}"
+            )
+        if y.shape[0] != th.shape[0]:
+            raise ValueError(f"theta has {th.shape[0]} samples but target has {y.shape[0]}")
+        if th.shape[0] == 0:
+            raise ValueError("cannot fit from 0 samples")
+        check_finite(th, "theta")
+        check_finite(y, "target")
+        sw = None
+        if sample_weight is not None:
+            sw = as_float_tensor(sample_weight, "sample_weight").to(F64).cpu().reshape(-1)
+            if sw.shape[0] != th.shape[0]:
+                raise ValueError(
+                    f"sample_weight: expected {th.shape[0]} weights, got {sw.shape[0]}"
+                )
+            check_finite(sw, "sample_weight")
+            if bool((sw < 0).any()):
+                raise ValueError("sample_weight: weights must be non-negative")
+            if not bool((sw > 0).any()):
+                raise ValueError("sample_weight: all weights are zero")
+        return th, y, sw
+
+    def _prior_cores(self, prior: Any) -> list[Tensor] | None:
+        """:meth:`fit`'s ``prior``, checked against this model: its cores (float64, CPU)."""
+        if prior is None:
+            return None
+        if not isinstance(prior, TensorTrainKBMap):
+            raise ValueError(f"prior: expected a TensorTrainKBMap, got {type(prior).__name__}")
+        if prior.joint_types != self.joint_types or prior.rank != self.rank:
+            raise ValueError(
+                f"prior has joints {prior.joint_codes!r} / rank {prior.rank}, this model "
+                f"{self.joint_codes!r} / rank {self.rank}"
+            )
+        if prior.prismatic_limits != self.prismatic_limits:
+            raise ValueError(
+                f"prior has prismatic_limits {prior.prismatic_limits}, this model {self.prismatic_limits}"
+            )
+        return [c.detach().to(F64).cpu() for c in prior.cores]
+
     def fit(
         self,
         theta: Tensor,
@@ -689,20 +739,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             A :class:`TTFitReport`.
         """
         t0 = time.perf_counter()
-        th = as_float_tensor(theta, "theta").to(F64).cpu()
-        if th.dim() != 2 or th.shape[1] != self.n_joints:
-            raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
-        y = as_float_tensor(target, "target").to(F64).cpu()
-        if y.dim() != 2 or y.shape[1] != self.out_features:
-            raise ValueError(
-                f"target: expected shape (m, {self.out_features}), got {tuple(y.shape)}"
-            )
-        if y.shape[0] != th.shape[0]:
-            raise ValueError(f"theta has {th.shape[0]} samples but target has {y.shape[0]}")
-        if th.shape[0] == 0:
-            raise ValueError("cannot fit from 0 samples")
-        check_finite(th, "theta")
-        check_finite(y, "target")
+        th, y, sw = self._fit_data(theta, target, sample_weight)
         if not (isinstance(ridge, (int, float)) and not isinstance(ridge, bool)) or not (
             math.isfinite(ridge) and ridge >= 0
         ):
@@ -713,20 +750,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             raise ValueError(f"max_iterations must be an int >= 0, got {max_iterations!r}")
         if not isinstance(als_sweeps, int) or als_sweeps < 0:
             raise ValueError(f"als_sweeps must be an int >= 0, got {als_sweeps!r}")
-        prior_cores: list[Tensor] | None = None
-        if prior is not None:
-            if not isinstance(prior, TensorTrainKBMap):
-                raise ValueError(f"prior: expected a TensorTrainKBMap, got {type(prior).__name__}")
-            if prior.joint_types != self.joint_types or prior.rank != self.rank:
-                raise ValueError(
-                    f"prior has joints {prior.joint_codes!r} / rank {prior.rank}, this model "
-                    f"{self.joint_codes!r} / rank {self.rank}"
-                )
-            if prior.prismatic_limits != self.prismatic_limits:
-                raise ValueError(
-                    f"prior has prismatic_limits {prior.prismatic_limits}, this model {self.prismatic_limits}"
-                )
-            prior_cores = [c.detach().to(F64).cpu() for c in prior.cores]
+        prior_cores = self._prior_cores(prior)
         if init == "auto":
             init = "prior" if prior is not None else "rigid"
         if init == "prior" and prior is None:
@@ -735,18 +759,6 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             restarts = 1 if init in ("prior", "current") else 8
         if not isinstance(restarts, int) or restarts < 1:
             raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
-        sw = None
-        if sample_weight is not None:
-            sw = as_float_tensor(sample_weight, "sample_weight").to(F64).cpu().reshape(-1)
-            if sw.shape[0] != th.shape[0]:
-                raise ValueError(
-                    f"sample_weight: expected {th.shape[0]} weights, got {sw.shape[0]}"
-                )
-            check_finite(sw, "sample_weight")
-            if bool((sw < 0).any()):
-                raise ValueError("sample_weight: weights must be non-negative")
-            if not bool((sw > 0).any()):
-                raise ValueError("sample_weight: all weights are zero")
 
         problem = _Problem(self, th, y, sw, prior_cores, float(ridge))
         tol_eff = float(tol) if tol is not None else 1e-9 * problem.scale
