@@ -122,6 +122,8 @@ def _small_route(model: Any) -> bool:
     """Whether the IK's small numpy route takes ``model`` (8 rows: one target's restarts)."""
     from kbmap_torch.ik import _small
 
+    if hasattr(_small, "kinematics_for"):  # the LM core's capability check
+        return _small.kinematics_for(model, 8) is not None
     return bool(_small._numpy_route(model, 8))
 
 

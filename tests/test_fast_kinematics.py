@@ -168,6 +168,12 @@ def test_tt_small_batches_route_through_numpy_by_one_rule() -> None:
         assert not numpy_route(th, model.left, 7)  # a batch above SMALL_BATCH
         assert not numpy_route(th[:2].float(), model.left, 7)  # another dtype
         assert not numpy_route(th[0], model.left, 7)  # not (B, d)
+        # invalid input leaves the route: the torch path's error names it
+        bad = th[:2].clone()
+        bad[1, 3] = math.nan
+        assert not model.numpy_kinematics().valid(bad.numpy())  # type: ignore[union-attr]
+        with pytest.raises(ValueError, match="theta"):
+            model(bad)
     # with an autograd graph to record: the torch path (a differentiable result)
     assert not numpy_route(th[:2], model.left, 7, model.parameters())
     assert model(th[:2]).requires_grad

@@ -33,7 +33,7 @@ where ``δ_ki = J_l(w_k) e_k ∂v_k/∂θ_i`` (``J_l`` the left Jacobian of SO(3
 are contracted with it before they are formed (:func:`_lever_chain`: ``d x d`` scalar blocks
 only). Everything is a product of small per-joint matrices, ``O(d)`` array calls whatever the
 batch; in numpy the 2-D products stay below OpenBLAS's threading threshold up to
-``kbmap_torch.tensor_train.SMALL_BATCH`` rows. Tested in float64 against the torch
+``kbmap_torch.tensor_train.SMALL_BATCH`` rows (the larger ones are stacked products). Tested in float64 against the torch
 references (autograd through the pre-existing formulas) and central differences, far outside
 the measured region too (``tests/test_fast_kinematics.py``).
 """
@@ -372,7 +372,7 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     pa = p_k @ a  # (B, d, 3, 4): P_k A_k (rotation R_k, origin o_k)
     g = m[:, None] - pa[..., 3, None] * k.right[3]  # (B, d, 3, q): M - o_k h
     # ω × g_c = X_k ω (X_k (3 q, 3)); the tilt's ω_ki = R_k J_l,k e_k W_k dw_ki
-    x = (g.swapaxes(-1, -2).reshape(-1, 3) @ _to(xp, _CROSS_LEFT, th)).reshape(bsz, d, -1, 3, 3)
+    x = (g.swapaxes(-1, -2) @ _to(xp, _CROSS_LEFT, th)).reshape(bsz, d, -1, 3, 3)
     x = x.swapaxes(2, 3).reshape(bsz, d, -1, 3)
     zt = x @ (pa[..., :3] @ jl @ w) * k.tilt[:, None, None]  # (B, d, 3 q, 3)
     jac = _lever_chain(xp, lv, blk, u, k.compliance, zt)

@@ -30,11 +30,11 @@ from .._small_eval import is_functorch_wrapped
 __all__ = ["SMALL_BATCH", "TTNumpyKinematics", "numpy_route", "small_batch"]
 
 # Batches up to this size take the numpy path of TensorTrainKBMap, CompliantModel and
-# CompliantChain (no autograd graph, CPU): below it numpy's per-call cost wins by several times;
-# above it the two are close for the tensor train, and numpy's largest 2-D products (the
-# compliant chain's) would pass OpenBLAS's threading threshold (its own threads, which on a busy
-# machine cost milliseconds). scripts/bench_calibrated_ik.py measures both sides of the rule.
-SMALL_BATCH = 256
+# CompliantChain (no autograd graph, CPU): numpy wins by several times at a few rows and still
+# at the IK's batch (768 rows in flight); the limit keeps numpy's largest 2-D products (B d x 9
+# by 9 x 3) below OpenBLAS's threading threshold (2^18 multiply-adds: its own threads, which on a
+# busy machine cost milliseconds). scripts/bench_calibrated_ik.py measures both sides of it.
+SMALL_BATCH = 1024
 
 
 class TTNumpyKinematics:
