@@ -65,8 +65,8 @@ class TTNumpyKinematics:
         tmpl[pri, 1, 1] = self._inv_half
         self._template = tmpl
         self._sizes = tuple(model.sizes)
-        self._same_sizes = len(set(self._sizes)) == 1
         self._gbuf = np.zeros((d, 3, self._r * self._r), dtype=self.dtype)
+        self._flat = self._gbuf.reshape(3 * d, -1) if set(self._sizes) == {3} else None
         self._objs: tuple[Tensor, ...] = model._objs()
         self._key: tuple[int, ...] | None = None
         self._views: tuple[np.ndarray, list[np.ndarray], np.ndarray] | None = None
@@ -92,8 +92,8 @@ class TTNumpyKinematics:
             self._key = key
         left, cores, right = self._views
         g = self._gbuf
-        if self._same_sizes:
-            np.stack(cores, out=g[:, : self._sizes[0]])
+        if self._flat is not None:  # every joint revolute: one copy into the buffer
+            np.concatenate(cores, axis=0, out=self._flat)
         else:
             for k, c in enumerate(cores):
                 g[k, : c.shape[0]] = c
@@ -138,6 +138,8 @@ class TTNumpyKinematics:
         d, p, q, r = self.n_joints, self._p, self._q, self._r
         feats = self._features(qt, lead).reshape(d, -1, 3)
         cs = (feats @ g).reshape(d, 2, *lead, r, r)  # C_k, C_k'
+        if not lead:  # one row: 2-D products on lists (a third of the calls' fixed cost)
+            return self._sweep_one(left, cs, right, jacobian)
         ws = np.empty((d + 1, *lead, r, q), dtype=self.dtype)  # w_k
         ws[d] = right
         for k in range(d - 1, -1, -1):
@@ -151,9 +153,33 @@ class TTNumpyKinematics:
             np.matmul(ls[k], cs[k, 0], out=ls[k + 1])
         return value, ls @ cs[:, 1] @ ws[1:]
 
+    def _sweep_one(
+        self, left: np.ndarray, cs: np.ndarray, right: np.ndarray, jacobian: bool
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`_sweep` of one row (``cs (d, 2, r, r)``): the same products, 2-D."""
+        d = self.n_joints
+        c0 = list(cs[:, 0])
+        ws = [right]  # w_d, w_{d-1}, ..., w_0
+        for k in range(d - 1, -1, -1):
+            ws.append(c0[k].dot(ws[-1]))
+        value = left.dot(ws[-1])
+        if not jacobian:
+            return value, None
+        ls = [left]
+        for k in range(d - 1):
+            ls.append(ls[-1].dot(c0[k]))
+        ws.reverse()  # w_0 ... w_d
+        return value, np.stack(ls) @ cs[:, 1] @ np.stack(ws[1:])
+
     def evaluate(self, q: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """``q (B, d)`` -> ``f (B, out)`` and ``J (B, out, d)`` (or ``None``)."""
         bsz = q.shape[0]
+        if bsz == 1:
+            value, jac = self._sweep(q[0], (), jacobian)
+            f = self._out(value.reshape(1, -1))
+            if jac is None:
+                return f, None
+            return f, self._out(jac.reshape(self.n_joints, -1).T[None])
         value, jac = self._sweep(q.T, (bsz,), jacobian)
         f = self._out(value.reshape(bsz, -1))
         if jac is None:
@@ -202,7 +228,8 @@ def small_batch(model: Any, theta: Any, jacobian: bool) -> tuple[Tensor, Tensor 
     """A :class:`~kbmap_torch.TensorTrainKBMap`'s small-batch path: ``theta (B, d)`` through
     :class:`TTNumpyKinematics` when :func:`numpy_route` allows (every parameter counted),
     else ``None`` (the torch path, which also raises the errors of invalid input)."""
-    if not numpy_route(theta, model.left, model.n_joints, model._objs()):
+    params = model._objs() if torch.is_grad_enabled() else ()
+    if not numpy_route(theta, model.left, model.n_joints, params):
         return None
     nk = model.numpy_kinematics()
     if nk is None:
