@@ -29,12 +29,13 @@ from .._small_eval import is_functorch_wrapped
 
 __all__ = ["SMALL_BATCH", "TTNumpyKinematics", "numpy_route", "small_batch"]
 
-# Batches up to this size take the numpy path of TensorTrainKBMap, CompliantModel and
-# CompliantChain (no autograd graph, CPU): numpy wins by several times at a few rows and still
-# at the IK's batch (768 rows in flight); the limit keeps numpy's largest 2-D products (B d x 9
-# by 9 x 3) below OpenBLAS's threading threshold (2^18 multiply-adds: its own threads, which on a
-# busy machine cost milliseconds). scripts/bench_calibrated_ik.py measures both sides of it.
 SMALL_BATCH = 1024
+"""Batches up to this size take the numpy path of ``TensorTrainKBMap``, ``CompliantModel`` and
+``CompliantChain`` (CPU, no autograd graph: :func:`numpy_route`). numpy wins by several times
+at a few rows and still at the IK's batch (768 rows in flight); the limit keeps numpy's largest
+2-D products (``B d x 9`` by ``9 x 3``) below OpenBLAS's threading threshold (``2^18``
+multiply-adds: its own threads, which on a busy machine cost milliseconds).
+``scripts/bench_calibrated_ik.py`` measures both sides of it."""
 
 
 class TTNumpyKinematics:
