@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import roma
@@ -51,6 +52,8 @@ __all__ = [
     "polar_newton_schulz_np",
     "log_fast_np",
     "polar_newton_schulz_one",
+    "skew_array",
+    "exp_array",
 ]
 
 
@@ -346,3 +349,74 @@ def _log_one(m: list[float]) -> list[float]:
     else:
         scale = 2.0 / max(qw, 1e-30)
     return [qx * scale, qy * scale, qz * scale]
+
+
+# ---------------------------------------------------------------- numpy or torch, any batch
+# [w]× flattened row-major = w · _SKEW9 (ε_pmr at [m, 3 p + r])
+_SKEW9 = np.zeros((3, 9))
+for _p, _m, _r in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _SKEW9[_m, 3 * _p + _r], _SKEW9[_r, 3 * _p + _m] = 1.0, -1.0
+# Taylor coefficients in t² of sin t / t, (1 - cos t) / t² and (t - sin t) / t³: below
+# t = 0.1 five terms are exact to rounding (the first omitted one is < t^10 / 10! < 3e-17).
+_SERIES = np.array(
+    [
+        [1.0, 1 / 2, 1 / 6],
+        [-1 / 6, -1 / 24, -1 / 120],
+        [1 / 120, 1 / 720, 1 / 5040],
+        [-1 / 5040, -1 / 40320, -1 / 362880],
+        [1 / 362880, 1 / 3628800, 1 / 39916800],
+    ]
+)
+_SMALL2 = 0.01  # t² below which the series is used
+
+
+def _const(a: np.ndarray, like: Any) -> Any:
+    if isinstance(like, (np.ndarray, np.generic)):
+        return a.astype(like.dtype, copy=False)
+    return torch.as_tensor(a, dtype=like.dtype, device=like.device)
+
+
+def skew_array(w: Any) -> Any:
+    """``w (..., 3) -> [w]× (..., 3, 3)`` for a numpy array or a torch tensor (one product with
+    a constant: few calls whatever the batch; differentiable in torch)."""
+    flat = w.reshape(-1, 3) @ _const(_SKEW9, w)
+    return flat.reshape(*w.shape[:-1], 3, 3)
+
+
+def _coefficients(w2: Any, xp: Any) -> Any:
+    """``t² (...)`` -> ``(..., 3)``: ``sin t / t``, ``(1 - cos t) / t²``, ``(t - sin t) / t³``
+    without cancellation (the series below ``t = 0.1``, the closed forms above; numpy looks
+    at the data first, torch evaluates both so that ``torch.func`` transforms can trace it)."""
+    t4 = w2 * w2
+    ones = w2 * 0.0 + 1.0
+    powers = xp.stack([ones, w2, t4, t4 * w2, t4 * t4], -1)
+    abc = (powers.reshape(-1, 5) @ _const(_SERIES, w2)).reshape(*w2.shape, 3)
+    if xp is np and not bool((w2 >= _SMALL2).any()):
+        return abc
+    big = w2 >= _SMALL2
+    safe = xp.where(big, w2, ones)  # (keeps autograd away from t = 0)
+    t = xp.sqrt(safe)
+    s, h = xp.sin(t), xp.sin(0.5 * t)
+    direct = xp.stack([s / t, 2.0 * h * h / safe, (t - s) / (safe * t)], -1)
+    return xp.where(big[..., None], direct, abc)
+
+
+def exp_array(w: Any, left_jacobian: bool = False) -> tuple[Any, Any]:
+    """Rotation vectors ``w (..., 3)`` (numpy or torch) -> ``exp([w]×) = I + a K + b K²``
+    ``(..., 3, 3)`` and, with ``left_jacobian``, ``J_l(w) = I + b K + c K²`` (else ``None``;
+    ``K = [w]×``, ``d exp([w]×) = [J_l(w) dw]× exp([w]×)``).
+
+    The coefficients ``a = sin t / t``, ``b = (1 - cos t) / t²``, ``c = (t - sin t) / t³`` have
+    no cancellation near ``t = 0`` (their series below 0.1 rad), so small rotations (bearing
+    tilts of ~1e-3 rad) are exact to rounding; :func:`exp` (``roma``) is off by ~1e-13 there and
+    its derivative by up to ``|w|`` below 1e-6 rad. Differentiable in torch (finite at 0)."""
+    eye = _const(np.eye(3), w)
+    kx = skew_array(w)
+    kx2 = kx @ kx
+    xp: Any = np if isinstance(w, np.ndarray) else torch
+    w2 = (w * w).sum(-1)
+    abc = _coefficients(np.asarray(w2) if xp is np else w2, xp)[..., None, None, :]
+    rot = eye + abc[..., 0] * kx + abc[..., 1] * kx2
+    if not left_jacobian:
+        return rot, None
+    return rot, eye + abc[..., 1] * kx + abc[..., 2] * kx2

@@ -26,8 +26,8 @@ import pytest
 import torch
 
 from kbmap_torch.calibration import ChainFit, CompliantChain, CompliantModel, GravityLever
-from kbmap_torch.calibration._kinematics import _rodrigues
 from kbmap_torch.robots import load
+from kbmap_torch.so3 import exp_array
 from kbmap_torch.tensor_train import SMALL_BATCH, TensorTrainKBMap, chain_geometry, numpy_route
 
 F64 = torch.float64
@@ -207,7 +207,7 @@ def _homog(rot: torch.Tensor, trans: torch.Tensor) -> torch.Tensor:
 
 def _rot(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rodrigues' ``Rot(a, θ)`` for a unit axis, ``angle (m,)`` -> ``(m, 4, 4)``."""
-    k = _skew(axis / axis.norm())
+    k = skew(axis / axis.norm())
     c, s = torch.cos(angle)[:, None, None], torch.sin(angle)[:, None, None]
     rot = torch.eye(3, dtype=F64) + s * k + (1 - c) * (k @ k)
     return _homog(rot, torch.zeros_like(rot[:, 0]))
@@ -218,7 +218,7 @@ def _trans(axis: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return _homog(eye, u[:, None] * axis)
 
 
-def _skew(w: torch.Tensor) -> torch.Tensor:
+def skew(w: torch.Tensor) -> torch.Tensor:
     z = torch.zeros_like(w[..., 0])
     return torch.stack(
         [
@@ -244,7 +244,7 @@ def _fk(geom, origins, th, tilts=None, scale=None):
         else:
             t = t @ origins[k] @ _rot(geom.axes[k], th[:, k])
         if tilts is not None:
-            rt = torch.linalg.matrix_exp(_skew(tilts[:, k]))
+            rt = torch.linalg.matrix_exp(skew(tilts[:, k]))
             t = t @ _homog(rt, torch.zeros_like(rt[:, 0]))
         after.append(t)
     return after, t @ geom.end
@@ -321,7 +321,7 @@ def test_rodrigues_and_left_jacobian_against_mpmath(norm) -> None:
 
     x = [mpmath.mpf(float(c)) for c in w]
     ref = np.array(exp_mp(x).tolist(), dtype=float)
-    rot, jl = _rodrigues(np, w, True)
+    rot, jl = exp_array(w, True)
     tol = numerics.roundoff(1.0, ops=12)
     assert np.abs(rot - ref).max() <= tol
     # d exp / d w_c = [J_l e_c]× exp(w): against mpmath's central difference (step 1e-20)
@@ -335,7 +335,7 @@ def test_rodrigues_and_left_jacobian_against_mpmath(norm) -> None:
         assert np.abs(ours - dref).max() <= tol
     # torch: the same formulas, finite gradients at 0 (autograd through the tilt)
     wt = torch.tensor(w, requires_grad=True)
-    rt, _ = _rodrigues(torch, wt, False)
+    rt, _ = exp_array(wt)
     (g,) = torch.autograd.grad(rt.sum(), wt)
     assert torch.isfinite(g).all() and np.abs(rt.detach().numpy() - ref).max() <= tol
 

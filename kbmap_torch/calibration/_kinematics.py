@@ -46,6 +46,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..so3 import exp_array, skew_array
+
 __all__ = [
     "ChainConstants",
     "ChainNumpyKinematics",
@@ -60,7 +62,6 @@ _EPS = np.zeros((3, 3, 3))  # the Levi-Civita symbol ε_pxy
 for _p, _x, _y in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
     _EPS[_p, _x, _y], _EPS[_p, _y, _x] = 1.0, -1.0
 _CROSS = _EPS.transpose(1, 2, 0).reshape(9, 3)  # (a ⊗ b) flattened · _CROSS = a × b
-_SKEW = _EPS.transpose(1, 0, 2).reshape(3, 9)  # w · _SKEW = [w]× flattened
 _CROSS_LEFT = _EPS.transpose(2, 0, 1).reshape(3, 9)  # g · _CROSS_LEFT = (-[g]×) as (p, m)
 _GX = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])  # x · _GX = x × (-e_z)
 
@@ -188,11 +189,6 @@ def _mix(xp: Any, phi: Any, cores: Any) -> Any:
     return out.swapaxes(0, 1).reshape(b, d, 4, 4)
 
 
-def _skew(xp: Any, w: Any) -> Any:
-    """``w (..., 3) -> [w]× (..., 3, 3)``."""
-    return (w.reshape(-1, 3) @ _to(xp, _SKEW, w)).reshape(*w.shape[:-1], 3, 3)
-
-
 def _lever_blocks(xp: Any, k: LeverConstants, th: Any, jacobian: bool) -> dict[str, Any]:
     """The nominal chain's per-joint blocks at ``th (B, d)``: ``z`` (world axes), ``b``
     (``p - o_k``), ``n`` (``z × b``), ``tau``, and with ``jacobian`` ``vel`` (``∂p/∂θ_j``),
@@ -238,51 +234,6 @@ def lever_terms(
             dw = k.lower_v[..., None] * low + k.upper_v[..., None] * (blk["vel"] @ gx)[:, None]
             dv = dw @ w.swapaxes(-1, -2)
     return blk["tau"], dtau, v, dv
-
-
-# Taylor coefficients in t² of sin t / t, (1 - cos t) / t² and (t - sin t) / t³: below
-# t = 0.1 five terms are exact to rounding (the first omitted one is < t^10 / 10! < 3e-17).
-_SERIES = np.array(
-    [
-        [1.0, 1 / 2, 1 / 6],
-        [-1 / 6, -1 / 24, -1 / 120],
-        [1 / 120, 1 / 720, 1 / 5040],
-        [-1 / 5040, -1 / 40320, -1 / 362880],
-        [1 / 362880, 1 / 3628800, 1 / 39916800],
-    ]
-)
-_SMALL2 = 0.01  # t² below which the series is used
-
-
-def _coefficients(xp: Any, t2: Any) -> Any:
-    """``t² (...)`` -> ``(..., 3)``: ``sin t / t``, ``(1 - cos t) / t²``, ``(t - sin t) / t³``
-    without cancellation (the series below ``t = 0.1``, the closed forms above; numpy looks
-    at the data first, torch evaluates both so that ``torch.func`` transforms can trace it)."""
-    t4 = t2 * t2
-    powers = _stack(xp, [t2 * 0.0 + 1.0, t2, t4, t4 * t2, t4 * t4], -1)
-    abc = (powers.reshape(-1, 5) @ _to(xp, _SERIES, t2)).reshape(*t2.shape, 3)
-    if xp is np and not bool((t2 >= _SMALL2).any()):
-        return abc
-    big = t2 >= _SMALL2
-    safe = xp.where(big, t2, t2 * 0.0 + 1.0)  # (keeps autograd away from t = 0)
-    t = xp.sqrt(safe)
-    s, h = xp.sin(t), xp.sin(0.5 * t)
-    direct = _stack(xp, [s / t, 2.0 * h * h / safe, (t - s) / (safe * t)], -1)
-    return xp.where(big[..., None], direct, abc)
-
-
-def _rodrigues(xp: Any, w: Any, left_jacobian: bool) -> tuple[Any, Any]:
-    """``w (..., 3)`` -> ``exp([w]×) = I + a K + b K²`` ``(..., 3, 3)`` and (optionally) the left
-    Jacobian ``J_l(w) = I + b K + c K²`` (``K = [w]×``; :func:`_coefficients`)."""
-    eye = _to(xp, np.eye(3), w)
-    kx = _skew(xp, w)
-    kx2 = kx @ kx
-    abc = _coefficients(xp, (w * w).sum(-1))[..., None, None, :]
-    a, b = abc[..., 0], abc[..., 1]
-    rot = eye + a * kx + b * kx2
-    if not left_jacobian:
-        return rot, None
-    return rot, eye + b * kx + abc[..., 2] * kx2
 
 
 @dataclass(frozen=True)
@@ -351,7 +302,7 @@ def chain_terms(xp: Any, k: ChainConstants, th: Any, jacobian: bool) -> tuple[An
     corr = th + blk["tau"] * k.compliance
     phi, dphi = _features(xp, corr, lv, jacobian)
     a = _mix(xp, phi, k.cores)
-    rt, jl = _rodrigues(xp, v * k.tilt[:, None], jacobian)  # B_k's rotation (B, d, 3, 3)
+    rt, jl = exp_array(v * k.tilt[:, None], jacobian)  # B_k's rotation (B, d, 3, 3)
     ab = xp.concatenate([a[..., :3] @ rt, a[..., 3:]], -1)  # A_k B_k
     sfx = [k.right + 0.0 * th[:, 0, None, None]]  # S_d, then S_k (B, 4, q)
     for i in range(d - 1, -1, -1):
@@ -396,7 +347,7 @@ def _lever_chain(xp: Any, lv: LeverConstants, blk: dict[str, Any], u: Any, c: An
     dtau = lv.lower_tau * -(n @ zg.swapaxes(-1, -2)) + lv.upper_tau * (z @ vg.swapaxes(-1, -2))
     ut = u.swapaxes(1, 2)  # (B, 3 q, d)
     jac = ut + ut @ (c[:, None] * dtau)
-    a = -(zt @ _skew(xp, b))  # -Z_k [b_k]×, (B, d, 3 q, 3)
+    a = -(zt @ skew_array(b))  # -Z_k [b_k]×, (B, d, 3 q, 3)
     # [k, m] x [i] weights: lower_v[k, i] (z_i × g)_m and upper_v[k, i] (V_i × g)_m
     h_low = lv.lower_v[None, :, None, :] * zg.swapaxes(1, 2)[:, None]  # (B, d_k, 3, d_i)
     h_up = lv.upper_v[None, :, None, :] * vg.swapaxes(1, 2)[:, None]

@@ -22,8 +22,9 @@ import torch
 from torch import Tensor, nn
 
 from .._batch import as_float_tensor, check_last_dim
+from ..so3 import exp_array
 from ..tensor_train import ChainGeometry, TensorTrainKBMap, numpy_route
-from ._kinematics import ChainConstants, ChainNumpyKinematics, _rodrigues, chain_terms
+from ._kinematics import ChainConstants, ChainNumpyKinematics, chain_terms
 from .compliance import CompliantModel, GravityLever, _features
 
 __all__ = [
@@ -138,7 +139,7 @@ def _tilt_matrices(vectors: Tensor | None) -> Tensor | None:
     if vectors is None:
         return None
     m, d = vectors.shape[:2]
-    rot, _ = _rodrigues(torch, vectors, False)  # exp([w]×), accurate near 0
+    rot, _ = exp_array(vectors)  # exp([w]×), accurate near 0
     # out of place (vmap / forward-mode autograd of CompliantChain.jacobian)
     col = torch.zeros(m, d, 3, 1, dtype=rot.dtype, device=rot.device)
     row = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=rot.dtype, device=rot.device)
