@@ -37,16 +37,9 @@ MAX_FUNCTION_LINES = 100
 # (check, where) -> current size. Checks: "module" (file: lines), "function"
 # (file::qualified name: lines), "private-import" (importer file::imported module.name: 1),
 # "cycle" (the modules of one import cycle, sorted, " | "-joined: their number).
-# Each row is an offender another engineer is fixing now (issue 24); the lead deletes rows as
-# their fixes merge. Do not add a row for new code: fix the code.
-KNOWN_EXCEPTIONS: dict[tuple[str, str], int] = {
-    # the calibration modules (the calibration issues, beside issue 24)
-    ("module", "kbmap_torch/calibration/geometric.py"): 902,
-    ("function", "kbmap_torch/calibration/geometric.py::_Problem.residual_and_jacobian"): 103,
-    # the tensor_train _fit <-> _model circle (issue 24, Why) and TensorTrainKBMap.fit
-    ("cycle", "kbmap_torch.tensor_train._fit | kbmap_torch.tensor_train._model"): 2,
-    ("function", "kbmap_torch/tensor_train/_model.py::TensorTrainKBMap.fit"): 136,
-}  # fmt: skip
+# Empty since issue 24 landed (every rule holds); a row is an offender being fixed elsewhere,
+# deleted when the fix merges. Do not add a row for new code: fix the code.
+KNOWN_EXCEPTIONS: dict[tuple[str, str], int] = {}
 
 
 # ----------------------------------------------------------------------------- the source

@@ -48,8 +48,8 @@ import torch
 from torch import Tensor
 
 from ..tensor_train import ChainGeometry
+from .chain import ChainFit, _chain, chain_predict
 from .compliance import _features
-from .geometric import ChainFit, _chain, chain_predict
 
 __all__ = [
     "DUPLICATE_RTOL",

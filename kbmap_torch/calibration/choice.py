@@ -26,13 +26,9 @@ from .candidates import (
     _Spec,
     _subsample,
 )
+from .chain import ChainFit, chain_model, chain_predict
 from .checks import duplicate_groups, group_folds
 from .compliance import CompliantModel
-from .geometric import (
-    ChainFit,
-    chain_model,
-    chain_predict,
-)
 from .progress import _Progress
 from .registration import _Setup
 from .result import CalibrationCandidate, _row_errors

@@ -1,6 +1,6 @@
 r"""A calibration out of this library: a URDF of its chain, and a plain parameter table.
 
-:func:`export_urdf` writes the calibrated chain (:class:`~.chains.CalibratedChain`) as a URDF
+:func:`export_urdf` writes the calibrated chain (:class:`~.calibrated_chain.CalibratedChain`) as a URDF
 that any URDF reader takes (pytorch-kinematics, pinocchio, MoveIt, Robotics Toolbox):
 
     measurement_frame --(fixed: Y)--> <robot root link> --(joint 1: O'_1, axis)--> <link 1>
@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from ..robots import URDFJoint, rpy_from_matrix, write_urdf
-from .chains import CalibratedChain
+from .calibrated_chain import CalibratedChain
 
 __all__ = ["ExportReport", "export_urdf", "parameter_table", "urdf_text"]
 

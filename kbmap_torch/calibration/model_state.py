@@ -10,12 +10,8 @@ import torch
 from torch import Tensor, nn
 
 from ..tensor_train import ChainGeometry, TensorTrainKBMap
+from .chain import ChainFit, CompliantChain, Identification
 from .compliance import CompliantModel, GravityLever
-from .geometric import (
-    ChainFit,
-    CompliantChain,
-    Identification,
-)
 
 F64 = torch.float64
 

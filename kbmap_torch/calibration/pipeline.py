@@ -78,8 +78,8 @@ from torch import Tensor
 
 from .._batch import as_float_tensor
 from ..tensor_train import ChainGeometry
+from .calibrated_chain import CalibratedChain
 from .candidates import CANDIDATES, _candidate_specs
-from .chains import CalibratedChain
 from .checks import check_joint_origins
 from .choice import (
     _cap_notes,

@@ -11,15 +11,11 @@ from torch import Tensor
 
 from .. import so3
 from ..tensor_train import ChainGeometry, chain_geometry
+from .chain import ChainFit, _chain, chain_predict
 from .checks import check_measurements
 from .compliance import GravityLever, _features
 from .frames import hand_eye, make_rigid, register_points
-from .geometric import (
-    ChainFit,
-    _chain,
-    chain_predict,
-    fit_chain,
-)
+from .geometric import fit_chain
 
 F64 = torch.float64
 

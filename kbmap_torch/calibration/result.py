@@ -15,10 +15,8 @@ from torch import Tensor, nn
 
 from .. import so3
 from ..pose import features_to_pose
-from .chains import CalibratedChain
-from .geometric import (
-    Identification,
-)
+from .calibrated_chain import CalibratedChain
+from .chain import Identification
 from .inputs import _as_model_input, _check_rows, _prepare
 from .model_state import (
     identification_from_state,
@@ -164,7 +162,7 @@ class Calibration:
         online: dict[str, Any] | None = None,
     ) -> None:
         self.model = model
-        #: The chain part (:class:`~.chains.CalibratedChain`: what a URDF holds and what
+        #: The chain part (:class:`~.calibrated_chain.CalibratedChain`: what a URDF holds and what
         #: :meth:`update` moves); ``None`` for files written before it existed.
         self.chain = chain
         #: The online-update state (:mod:`~.update`), plain data; ``None`` before the first.

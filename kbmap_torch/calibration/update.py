@@ -3,7 +3,7 @@ r"""Keep calibrating while the robot works: predict, then update, and notice a c
 :func:`update_calibration` (``Calibration.update``) takes a stream of measurements in the
 calibration's form and measurement frame, row by row:
 
-1. **Predict** the row with the current chain (:class:`~.chains.CalibratedChain`, compliance
+1. **Predict** the row with the current chain (:class:`~.calibrated_chain.CalibratedChain`, compliance
    and tilt included) and record its position error *before* the row is learned (the
    prequential error: what the model would have told the user).
 2. **Detect** a change of the kinematics (a tool knocked, a joint re-zeroed) with a one-sided
@@ -55,8 +55,8 @@ import torch
 from torch import Tensor
 
 from .. import so3
-from .chains import CalibratedChain
-from .geometric import chain_model
+from .calibrated_chain import CalibratedChain
+from .chain import chain_model
 
 __all__ = ["CalibrationUpdate", "cusum_threshold", "update_calibration"]
 

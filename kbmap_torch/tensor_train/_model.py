@@ -39,6 +39,7 @@ from ..pose import POSE_FEATURES, features_to_pose
 from ._fit import TTFitReport, _fit_starts, _Problem, _single_thread
 from ._geometry import ChainGeometry, chain_geometry
 from ._kernels import _evaluate_fast
+from ._numpy import TTNumpyKinematics, small_batch
 
 __all__ = ["LAYOUTS", "TensorTrainKBMap"]
 
@@ -156,6 +157,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             [nn.Parameter(torch.zeros(n, rank, rank, **kw)) for n in self.sizes]
         )
         self.right = nn.Parameter(torch.zeros(rank, self._q, **kw))
+        self._numpy_kin: TTNumpyKinematics | None = None
 
     # ------------------------------------------------------------------ configuration
     def _parse_limits(self, limits: Any) -> tuple[tuple[float, float], ...]:
@@ -202,6 +204,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         super()._apply(fn, recurse)
         if self.prismatic_center.is_floating_point():
             self._reset_constants()
+        self._numpy_kin = None
         return self
 
     def get_config(self) -> dict[str, Any]:
@@ -283,12 +286,42 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         m[:, self.out_index.to(y.device)] = y
         return m.view(-1, self._p, self._q)
 
+    def _objs(self) -> tuple[Tensor, ...]:
+        """The parameters in train order (left, cores, right): cheaper than ``parameters()``."""
+        return (self.left, *self.cores._parameters.values(), self.right)  # type: ignore[arg-type]
+
+    def numpy_kinematics(self) -> TTNumpyKinematics | None:
+        """The value and Jacobian in numpy (``kbmap_torch.ik.NumpyKinematics``; ``None`` off the
+        CPU): :class:`~kbmap_torch.tensor_train._numpy.TTNumpyKinematics` on views of the
+        parameters, so it stays valid when they change in place. Detached (no autograd)."""
+        if self.left.device.type != "cpu":
+            return None
+        nk = self._numpy_kin
+        if nk is None or nk.torch_dtype is not self.left.dtype or not nk.current(self):
+            nk = self._numpy_kin = TTNumpyKinematics(self)
+        return nk
+
     def forward(self, theta: Tensor) -> Tensor:
-        """``theta (..., n_joints) -> (..., out_features)``: ``d`` small matrix products per sample."""
+        """``theta (..., n_joints) -> (..., out_features)``: ``d`` small matrix products per sample.
+
+        A small CPU batch ``(B, d)`` without an autograd graph to record runs in numpy
+        (:func:`~kbmap_torch.tensor_train._numpy.small_batch`: the same products, fewer
+        dispatches)."""
+        fast = small_batch(self, theta, False)
+        if fast is not None:
+            return fast[0]
+        return self._torch_path(theta, False)[0]
+
+    def _torch_path(self, theta: Tensor, jacobian: bool) -> tuple[Tensor, Tensor | None]:
+        """The torch evaluation (any batch and device, differentiable): the batch-last sweeps
+        of :func:`~kbmap_torch.tensor_train._kernels._evaluate_fast`."""
         t, batch = self._prepare(theta)
-        feats, _ = self._fast_features(t, False)
-        value, _ = _evaluate_fast(self.left, list(self.cores), self.right, feats, None)
-        return unflatten(self._to_out(value.permute(2, 0, 1)), batch)
+        feats, dfeats = self._fast_features(t, jacobian)
+        value, jac = _evaluate_fast(self.left, list(self.cores), self.right, feats, dfeats)
+        out = unflatten(self._to_out(value.permute(2, 0, 1)), batch)
+        if jac is None:
+            return out, None
+        return out, unflatten(self._to_out(jac.permute(3, 1, 2, 0)), batch)
 
     def jacobian(self, theta: Tensor) -> Tensor:
         """Analytic Jacobian: ``theta (..., n_joints) -> (..., out_features, n_joints)``."""
@@ -300,15 +333,16 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         ``∂f/∂θ_k = L C_1 ⋯ C_{k-1} C_k'(θ_k) C_{k+1} ⋯ C_d R``: the right sweep also forms
         ``C_k' W_{k+1}``, the left sweep the prefixes.
 
+        A small CPU batch without an autograd graph runs in numpy (as :meth:`forward`).
+
         Returns:
             ``(..., out_features)`` and ``(..., out_features, n_joints)``.
         """
-        t, batch = self._prepare(theta)
-        feats, dfeats = self._fast_features(t, True)
-        value, jac = _evaluate_fast(self.left, list(self.cores), self.right, feats, dfeats)
-        assert jac is not None
-        out = self._to_out(value.permute(2, 0, 1))
-        return unflatten(out, batch), unflatten(self._to_out(jac.permute(3, 1, 2, 0)), batch)
+        fast = small_batch(self, theta, True)
+        if fast is None:
+            fast = self._torch_path(theta, True)
+        assert fast[1] is not None
+        return fast[0], fast[1]
 
     def pose(self, theta: Tensor, project: bool = True) -> Tensor:
         """For a pose-layout model: ``theta (..., n_joints) -> (..., 4, 4)``."""
@@ -596,6 +630,56 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
         return model
 
     # ------------------------------------------------------------------ fitting
+    def _fit_data(
+        self, theta: Any, target: Any, sample_weight: Any
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`fit`'s data, checked: ``theta (m, d)``, ``target (m, out)``, weights ``(m,)``
+        (float64, CPU)."""
+        th = as_float_tensor(theta, "theta").to(F64).cpu()
+        if th.dim() != 2 or th.shape[1] != self.n_joints:
+            raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
+        y = as_float_tensor(target, "target").to(F64).cpu()
+        if y.dim() != 2 or y.shape[1] != self.out_features:
+            raise ValueError(
+                f"target: expected shape (m, {self.out_features}), got {tuple(y.shape)}"
+            )
+        if y.shape[0] != th.shape[0]:
+            raise ValueError(f"theta has {th.shape[0]} samples but target has {y.shape[0]}")
+        if th.shape[0] == 0:
+            raise ValueError("cannot fit from 0 samples")
+        check_finite(th, "theta")
+        check_finite(y, "target")
+        sw = None
+        if sample_weight is not None:
+            sw = as_float_tensor(sample_weight, "sample_weight").to(F64).cpu().reshape(-1)
+            if sw.shape[0] != th.shape[0]:
+                raise ValueError(
+                    f"sample_weight: expected {th.shape[0]} weights, got {sw.shape[0]}"
+                )
+            check_finite(sw, "sample_weight")
+            if bool((sw < 0).any()):
+                raise ValueError("sample_weight: weights must be non-negative")
+            if not bool((sw > 0).any()):
+                raise ValueError("sample_weight: all weights are zero")
+        return th, y, sw
+
+    def _prior_cores(self, prior: Any) -> list[Tensor] | None:
+        """:meth:`fit`'s ``prior``, checked against this model: its cores (float64, CPU)."""
+        if prior is None:
+            return None
+        if not isinstance(prior, TensorTrainKBMap):
+            raise ValueError(f"prior: expected a TensorTrainKBMap, got {type(prior).__name__}")
+        if prior.joint_types != self.joint_types or prior.rank != self.rank:
+            raise ValueError(
+                f"prior has joints {prior.joint_codes!r} / rank {prior.rank}, this model "
+                f"{self.joint_codes!r} / rank {self.rank}"
+            )
+        if prior.prismatic_limits != self.prismatic_limits:
+            raise ValueError(
+                f"prior has prismatic_limits {prior.prismatic_limits}, this model {self.prismatic_limits}"
+            )
+        return [c.detach().to(F64).cpu() for c in prior.cores]
+
     def fit(
         self,
         theta: Tensor,
@@ -655,20 +739,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             A :class:`TTFitReport`.
         """
         t0 = time.perf_counter()
-        th = as_float_tensor(theta, "theta").to(F64).cpu()
-        if th.dim() != 2 or th.shape[1] != self.n_joints:
-            raise ValueError(f"theta: expected shape (m, {self.n_joints}), got {tuple(th.shape)}")
-        y = as_float_tensor(target, "target").to(F64).cpu()
-        if y.dim() != 2 or y.shape[1] != self.out_features:
-            raise ValueError(
-                f"target: expected shape (m, {self.out_features}), got {tuple(y.shape)}"
-            )
-        if y.shape[0] != th.shape[0]:
-            raise ValueError(f"theta has {th.shape[0]} samples but target has {y.shape[0]}")
-        if th.shape[0] == 0:
-            raise ValueError("cannot fit from 0 samples")
-        check_finite(th, "theta")
-        check_finite(y, "target")
+        th, y, sw = self._fit_data(theta, target, sample_weight)
         if not (isinstance(ridge, (int, float)) and not isinstance(ridge, bool)) or not (
             math.isfinite(ridge) and ridge >= 0
         ):
@@ -679,20 +750,7 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             raise ValueError(f"max_iterations must be an int >= 0, got {max_iterations!r}")
         if not isinstance(als_sweeps, int) or als_sweeps < 0:
             raise ValueError(f"als_sweeps must be an int >= 0, got {als_sweeps!r}")
-        prior_cores: list[Tensor] | None = None
-        if prior is not None:
-            if not isinstance(prior, TensorTrainKBMap):
-                raise ValueError(f"prior: expected a TensorTrainKBMap, got {type(prior).__name__}")
-            if prior.joint_types != self.joint_types or prior.rank != self.rank:
-                raise ValueError(
-                    f"prior has joints {prior.joint_codes!r} / rank {prior.rank}, this model "
-                    f"{self.joint_codes!r} / rank {self.rank}"
-                )
-            if prior.prismatic_limits != self.prismatic_limits:
-                raise ValueError(
-                    f"prior has prismatic_limits {prior.prismatic_limits}, this model {self.prismatic_limits}"
-                )
-            prior_cores = [c.detach().to(F64).cpu() for c in prior.cores]
+        prior_cores = self._prior_cores(prior)
         if init == "auto":
             init = "prior" if prior is not None else "rigid"
         if init == "prior" and prior is None:
@@ -701,18 +759,6 @@ class TensorTrainKBMap(JointLayoutMixin, nn.Module):
             restarts = 1 if init in ("prior", "current") else 8
         if not isinstance(restarts, int) or restarts < 1:
             raise ValueError(f"restarts must be an int >= 1, got {restarts!r}")
-        sw = None
-        if sample_weight is not None:
-            sw = as_float_tensor(sample_weight, "sample_weight").to(F64).cpu().reshape(-1)
-            if sw.shape[0] != th.shape[0]:
-                raise ValueError(
-                    f"sample_weight: expected {th.shape[0]} weights, got {sw.shape[0]}"
-                )
-            check_finite(sw, "sample_weight")
-            if bool((sw < 0).any()):
-                raise ValueError("sample_weight: weights must be non-negative")
-            if not bool((sw > 0).any()):
-                raise ValueError("sample_weight: all weights are zero")
 
         problem = _Problem(self, th, y, sw, prior_cores, float(ridge))
         tol_eff = float(tol) if tol is not None else 1e-9 * problem.scale

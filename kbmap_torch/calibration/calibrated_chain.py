@@ -30,9 +30,9 @@ from torch import Tensor
 
 from .. import so3
 from ..tensor_train import ChainGeometry
+from .chain import ChainFit
 from .compliance import GravityLever
 from .frames import make_rigid
-from .geometric import ChainFit
 
 __all__ = ["CalibratedChain"]
 
