@@ -491,7 +491,7 @@ def evaluate_on_data(
     joint_columns: Sequence[str] | str | None = None,
     target_columns: Sequence[str] | str | None = None,
 ) -> list[tuple[str, ErrorStats]]:
-    """Errors of ``model`` on the data file ``path`` (CSV/NPZ, :func:`kbmap_torch.read_data`).
+    """Errors of ``model`` on the data file ``path`` (CSV/NPZ, :func:`kbmap_torch.data_files.read_data`).
 
     Returns ``[("data: NAME", stats)]``, followed by ``("  inside training range", ...)`` and
     ``("  outside training range", ...)`` rows when ``metadata`` records the training joint box
@@ -499,11 +499,11 @@ def evaluate_on_data(
 
     Columns: ``joint_columns`` / ``target_columns`` if given, else the columns the model was
     fitted from (``metadata["joint_columns"]`` ...) if the file has them, else
-    :func:`~kbmap_torch.read_data`'s defaults (joint names from ``robot`` or ``metadata``).
+    :func:`~kbmap_torch.data_files.read_data`'s defaults (joint names from ``robot`` or ``metadata``).
 
     Raises:
         ValueError: ``robot`` does not fit the model (:func:`check_model_for_robot`), or the file
-            is missing columns / malformed (:func:`~kbmap_torch.read_data`).
+            is missing columns / malformed (:func:`~kbmap_torch.data_files.read_data`).
     """
     import torch
 
@@ -564,7 +564,7 @@ def layer_for_data(
 
     Raises:
         ValueError: no ``joint_types`` without a robot, ``joint_types`` disagreeing with the
-            robot, or a missing / malformed file (:func:`~kbmap_torch.read_data`).
+            robot, or a missing / malformed file (:func:`~kbmap_torch.data_files.read_data`).
     """
     import torch
 

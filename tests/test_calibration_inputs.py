@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from kbmap_torch import load_model_file, save_model, so3
+from kbmap_torch import save_model, so3
 from kbmap_torch.calibration import (
     Calibration,
     CompliantChain,
@@ -26,6 +26,7 @@ from kbmap_torch.calibration import (
     read_measurements,
 )
 from kbmap_torch.cli import main
+from kbmap_torch.io import load_model_file
 from kbmap_torch.robots import load, load_urdf
 
 F64 = torch.float64

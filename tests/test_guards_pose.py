@@ -19,8 +19,8 @@ import pytest
 import torch
 from reference import PAPER_2R, box, dh_fk, pose12
 
-from kbmap_torch import KBMapLayer, features_to_pose, so3
-from kbmap_torch.pose import pose_to_features, project_to_so3
+from kbmap_torch import KBMapLayer, so3
+from kbmap_torch.pose import features_to_pose, pose_to_features, project_to_so3
 
 F64 = torch.float64
 C = torch.diag(torch.tensor([1.0, 0.6, -0.3], dtype=F64))

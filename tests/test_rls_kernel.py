@@ -21,8 +21,9 @@ import pytest
 import torch
 from reference import box
 
-from kbmap_torch import KBMapLayer, RecursiveLeastSquares, _blas, compiled_step_available
+from kbmap_torch import KBMapLayer, RecursiveLeastSquares, _blas
 from kbmap_torch import online as online_mod
+from kbmap_torch.online import compiled_step_available
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(not _blas.available(), reason="scipy / threadpoolctl missing")

@@ -105,7 +105,7 @@ def test_installed_wheel_runs_outside_the_checkout(dist: dict[str, Path], tmp_pa
 
     work = tmp_path / "work"
     work.mkdir()
-    where = _run([py, "-c", "import kbmap_torch as k; print(k.compiled_step_available()); print(k.__file__)"], work)  # fmt: skip
+    where = _run([py, "-c", "import kbmap_torch as k; print(k.online.compiled_step_available()); print(k.__file__)"], work)  # fmt: skip
     compiled, path = where.stdout.split()
     assert compiled == "True"  # the wheel's compiled RLS step imports outside the checkout
     installed = Path(path).resolve()

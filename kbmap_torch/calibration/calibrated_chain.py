@@ -22,7 +22,7 @@ scales (``s <- s + δs``), the measurement frame when it was estimated (``Y <- [
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -30,7 +30,7 @@ from torch import Tensor
 
 from .. import so3
 from ..tensor_train import ChainGeometry
-from .chain import ChainFit
+from .chain import ChainFit, _tilt_matrices
 from .compliance import GravityLever
 from .frames import make_rigid
 
@@ -55,9 +55,12 @@ class CalibratedChain:
         fit_base: whether ``Y`` was estimated (else the measurements are in the base frame).
         compliance, tilt: ``(d,)`` or ``None`` (see :mod:`~kbmap_torch.calibration.compliance`).
         lever_point: ``(3,)`` the gravity load point in the end frame, or ``None``.
-        robot_name, joint_names, joint_kinds (URDF types: ``"revolute"``, ``"continuous"``,
-        ``"prismatic"``), link_names (the child link of each movable joint), root_link,
-        end_link, lower, upper, velocity, effort: the robot's, per movable joint.
+        robot_name: the robot's name.
+        joint_names: the movable joints' names.
+        joint_kinds: their URDF types (``"revolute"``, ``"continuous"``, ``"prismatic"``).
+        link_names: the child link of each movable joint.
+        root_link, end_link: the chain's first and last links.
+        lower, upper, velocity, effort: the robot's limits, per movable joint.
     """
 
     geometry: ChainGeometry
@@ -80,6 +83,9 @@ class CalibratedChain:
     upper: tuple[float, ...]
     velocity: tuple[float, ...]
     effort: tuple[float, ...]
+    #: The lever of :attr:`lever`, built once and handed to :meth:`moved` chains (it depends on
+    #: the nominal geometry and the load point only, which a move leaves alone).
+    _lever: GravityLever | None = field(default=None, compare=False, repr=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -123,7 +129,9 @@ class CalibratedChain:
         ``None``."""
         if self.lever_point is None:
             return None
-        return GravityLever(self.geometry, self.lever_point)
+        if self._lever is None:
+            object.__setattr__(self, "_lever", GravityLever(self.geometry, self.lever_point))
+        return self._lever
 
     def to_fit(self) -> ChainFit:
         """A :class:`~kbmap_torch.calibration.ChainFit` of this chain (for
@@ -176,9 +184,9 @@ class CalibratedChain:
                 c, sn = th[:, k].cos()[:, None, None], th[:, k].sin()[:, None, None]
                 out[:, k, :3, :3] = aat + c * (torch.eye(3, dtype=F64) - aat) + sn * so3.skew(a)
         if self.tilt is not None and lever is not None:
-            vec = lever.tilt_moments(theta.to(F64)) * self.tilt[:, None]
-            tl = make_rigid(so3.exp(vec.reshape(-1, 3)).reshape(m, d, 3, 3), vec.new_zeros(m, d, 3))
-            out = out @ tl
+            tl = _tilt_matrices(lever.tilt_moments(theta.to(F64)) * self.tilt[:, None])
+            assert tl is not None
+            out = out @ tl  # the tilt as CompliantChain applies it (one exp, accurate near 0)
         return out
 
     def right(self) -> Tensor:
@@ -237,7 +245,7 @@ class CalibratedChain:
         if self.form == "pose":
             blocks.append(t.reshape(1, 6))
         tw = torch.cat(blocks)
-        moves = make_rigid(_exp(tw[:, :3]), tw[:, 3:])  # one batched exp for every twist
+        moves = make_rigid(so3.exp_array(tw[:, :3])[0], tw[:, 3:])  # one batched exp, every twist
         origins = self.origins @ moves[:d]
         scale = self.prismatic_scale + dl[6 * d : o]
         base = moves[d] @ self.base if self.fit_base else self.base
@@ -245,7 +253,9 @@ class CalibratedChain:
             tool = self.tool @ moves[-1]
         else:
             tool = self.tool + t.reshape(-1, 3)
-        return replace(self, origins=origins, prismatic_scale=scale, base=base, tool=tool)
+        return replace(
+            self, origins=origins, prismatic_scale=scale, base=base, tool=tool, _lever=self.lever()
+        )
 
     def row_jacobian(self, motions: Tensor, theta: Tensor) -> tuple[Tensor, Tensor]:
         """One configuration's prediction and its Jacobian in ``δ`` at ``δ = 0``.
@@ -360,20 +370,11 @@ class CalibratedChain:
             link_names=tuple(st["link_names"]),
             root_link=str(st["root_link"]),
             end_link=str(st["end_link"]),
-            **{k: tuple(float(v) for v in st[k]) for k in ("lower", "upper", "velocity", "effort")},
+            lower=_floats(st["lower"]),
+            upper=_floats(st["upper"]),
+            velocity=_floats(st["velocity"]),
+            effort=_floats(st["effort"]),
         )
-
-
-def _exp(w: Tensor) -> Tensor:
-    """Rodrigues ``(k, 3) -> (k, 3, 3)`` (series near 0); :func:`kbmap_torch.so3.exp`'s value
-    without its per-call overhead, for the online step's small twists."""
-    t2 = w.pow(2).sum(-1)[:, None, None]
-    small = t2 < 1e-8
-    t = t2.clamp_min(1e-300).sqrt()
-    a = torch.where(small, 1.0 - t2 / 6.0, t.sin() / t)
-    b = torch.where(small, 0.5 - t2 / 24.0, (1.0 - t.cos()) / t2.clamp_min(1e-300))
-    k = so3.skew(w)
-    return torch.eye(3, dtype=w.dtype) + a * k + b * (k @ k)
 
 
 def _rotation_columns(rks: Tensor) -> Tensor:
@@ -422,3 +423,7 @@ def _robot_names(robot: Any, d: int) -> dict[str, Any]:
         "velocity": tuple(vel),
         "effort": tuple(eff),
     }
+
+
+def _floats(values: Any) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)

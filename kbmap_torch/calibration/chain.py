@@ -181,7 +181,7 @@ class CompliantChain(nn.Module):
 
     Shapes: ``theta (..., d) -> (..., out_features)``: ``3 n`` (``[x1, y1, z1, x2, ...]``)
     for points, 12 (``[x, y, z, R00, ..., R22]``) for a pose; satisfies
-    :class:`~kbmap_torch.IKModel`.
+    :class:`~kbmap_torch.ik.IKModel`.
     """
 
     origins: Tensor

@@ -92,7 +92,10 @@ class GravityLever(nn.Module):
     def _constants(self, like: Tensor) -> LeverConstants:
         """The nominal chain as arrays on ``like``'s side (torch: its dtype and device), rebuilt
         when a buffer's storage or in-place version changes."""
-        key = tuple((b.data_ptr(), b._version) for b in self.buffers())
+        try:
+            key = tuple((b.data_ptr(), b._version) for b in self.buffers())
+        except RuntimeError:  # storage-less buffers (torch.func transforms): no cache
+            return LeverConstants.build(self).on(torch, like)
         cached = self._cache
         if cached is None or cached[0] != key:
             cached = self._cache = (key, LeverConstants.build(self), {})
@@ -144,7 +147,7 @@ class CompliantModel(nn.Module):
         lever: the :class:`GravityLever` ``τ``.
         compliance: ``(d,)`` ``c`` (rad per metre of lever).
 
-    Shapes: ``theta (..., d) -> (..., out_features)``; satisfies :class:`~kbmap_torch.IKModel`.
+    Shapes: ``theta (..., d) -> (..., out_features)``; satisfies :class:`~kbmap_torch.ik.IKModel`.
     """
 
     compliance: Tensor

@@ -183,7 +183,7 @@ class Robot:
     def pose_features(self, theta: Any) -> Tensor:
         """The 12 pose features ``[x, y, z, R00, R01, R02, R10, ..., R22]`` (rotation row-major).
 
-        ``theta (..., d) -> (..., 12)``; the layout of :func:`kbmap_torch.pose_to_features`.
+        ``theta (..., d) -> (..., 12)``; the layout of :func:`kbmap_torch.pose.pose_to_features`.
         """
         return pose_to_features(self.fk(theta))
 
