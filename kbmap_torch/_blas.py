@@ -56,8 +56,9 @@ def _backend() -> tuple[Any, list[tuple[Any, Any]]] | None:
     for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
         pair = None
         if lib.internal_api == "openblas":
-            # The library's own ctypes entry points (~0.3 µs a call; threadpoolctl's wrappers,
-            # ~3 µs, would be a tenth of a 6-joint RLS step). Resolved by threadpoolctl, which
+            # The library's own ctypes entry points (threadpoolctl's wrappers cost several times
+            # more a call, a visible share of a 6-joint RLS step, which scripts/bench_online.py
+            # times: docs/benchmarks.md, Online learning). Resolved by threadpoolctl, which
             # knows the wheels' symbol prefixes/suffixes; its public methods otherwise.
             try:
                 get = lib._get_symbol("openblas_get_num_threads")
@@ -94,7 +95,8 @@ def capsules(*names: str) -> tuple[Any, ...] | None:
 class blas_threads:
     """Context: every BLAS library threadpoolctl sees runs ``torch.get_num_threads()`` threads.
 
-    Only libraries at another count are changed, and restored on exit (~1 µs each way).
+    Only libraries at another count are changed, and restored on exit (one ctypes call each
+    way; the RLS step it wraps: docs/benchmarks.md, Online learning).
     """
 
     __slots__ = ("_changed",)

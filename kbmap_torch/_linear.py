@@ -121,8 +121,9 @@ class FeatureRow:
         self._twin.validate = False
         self.all_revolute = all(t == "revolute" for t in model.joint_types)
         # φ = [1, cos, sin] @ Mᵀ; numpy copies of the constants: a single row is a few dozen
-        # element-wise ops on vectors of 3 ... N entries, which numpy dispatches ~5x faster
-        # than torch (and with no BLAS call, so no thread pool either).
+        # element-wise ops on vectors of 3 ... N entries, which numpy dispatches at a fraction
+        # of torch's per-operator cost (and with no BLAS call, so no thread pool either; the
+        # step: docs/benchmarks.md, Online learning).
         m = self._twin.basis_matrix.numpy()
         self._m0, self._m1, self._m2 = m[:, 0].copy(), m[:, 1].copy(), m[:, 2].copy()
         self.basis_np = np.ascontiguousarray(m, dtype=np.float64)  # (3, 3): the compiled step's

@@ -3,8 +3,8 @@ r"""The inference fast path of a dense KB-Map at small batches: the few-kernel c
 At ``B ≲ 32`` a ``KBMapLayer`` evaluation is dispatch-bound: its arithmetic (one
 ``(B, 81) @ (81, 324)`` GEMM and a ``(27, 12)`` contraction for 7 joints) is tiny, but each of
 the ~25 torch operators of the few-kernel path (``layer.py``) pays a fixed dispatch cost
-whatever its size, and autograd bookkeeping comes on top; a numpy operator's is several times
-smaller (``scripts/bench_core.py`` measures the B = 1 rows, docs/benchmarks.md).
+whatever its size, and autograd bookkeeping comes on top; a numpy operator's is smaller
+(``scripts/bench_core.py`` measures the B = 1 rows, docs/benchmarks.md).
 So when no autograd graph is needed (grad mode off, or neither ``theta`` nor the control net
 requires grad), on the CPU, outside ``torch.compile`` / ``torch.func`` transforms / tensor
 subclasses, :class:`KBMapLayer` runs the *same* contraction here, on numpy views of its
@@ -21,7 +21,7 @@ computation runs in the module's dtype, as the torch path does (float32 stays fl
 Cost: ~12 numpy calls for the value, ~20 with the Jacobian, whatever ``d``; the ``@ G``
 product runs in numpy below OpenBLAS's single-thread limit (``2^18`` multiply-adds: the value
 up to ``B = 9`` and the Jacobian at ``B = 1`` for 7 joints), else through torch; at ``B = 1``
-the contractions are plain 2-D products (a stacked matmul of one matrix costs ~1 µs more).
+the contractions are plain 2-D products (cheaper than a stacked matmul of one matrix).
 
 Freshness: the control net is read through a numpy view sharing its memory, re-taken when the
 parameter's storage (``data_ptr``) or strides change; nothing derived from its values is
@@ -61,7 +61,8 @@ SMALL_NUMPY_BATCH = 32
 
 # OpenBLAS (numpy's BLAS) runs a GEMM on one thread below 65536 · 4 multiply-adds
 # (``SMP_THRESHOLD_MIN · GEMM_MULTITHREAD_THRESHOLD`` in its gemm interface); such a product
-# costs ~2 µs in numpy against ~4 µs through torch (``from_numpy`` + ``mm`` + ``numpy``).
+# is cheaper in numpy than through torch (``from_numpy`` + ``mm`` + ``numpy``; the numpy path's
+# latency: docs/benchmarks.md, Throughput and latency, B = 1 and 10).
 # Larger ones go through torch, whose GEMM follows ``torch.set_num_threads``.
 NUMPY_GEMM_MACS = 65536 * 4
 
@@ -158,7 +159,7 @@ class SmallEvaluator:
     def _gemm(self, a: np.ndarray, g: Tensor) -> np.ndarray:
         """``a (M, N_a) @ G``: in numpy below OpenBLAS's threading threshold (one thread, no
         torch round trip), else by torch, whose GEMM follows ``torch.set_num_threads`` (numpy's
-        OpenBLAS would start its own threads, which on a busy machine costs milliseconds)."""
+        OpenBLAS would start its own threads, which stall on a busy machine)."""
         g_np = self._g_np
         if g_np is not None and a.shape[0] * a.shape[1] * g_np.shape[1] < NUMPY_GEMM_MACS:
             return a @ g_np
@@ -237,7 +238,7 @@ class SmallEvaluator:
         na, nb, out = self.na, self.nb, self.out
         if not with_jacobian:
             ta = self._gemm(rows[:, :na], g)
-            if bsz == 1:  # plain 2-D products (a batched matmul costs ~1 µs more)
+            if bsz == 1:  # plain 2-D products (cheaper than a batched matmul)
                 return rows[:, na : na + nb] @ ta.reshape(nb, out), None
             return (rows[:, None, na : na + nb] @ ta.reshape(bsz, nb, out))[:, 0], None
         da, db = self.da, self.db

@@ -124,7 +124,8 @@ def _nlms_pass(w: Tensor, p: Tensor, g_t: Tensor, mu0: float, err_out: Tensor | 
     """One sequential NLMS pass over rows of ``w (b, N)``/``p (b, out)``, updating ``g_t`` in place.
 
     ``g_t (out, N)`` is the *transposed* control net (contiguous: the matrix-vector product and
-    the rank-1 update then run over contiguous rows, several times faster than on ``(N, out)``).
+    the rank-1 update then run over contiguous rows, faster than on ``(N, out)``; the NLMS
+    update is timed in docs/benchmarks.md, Online learning).
     ``err_out (b, out)`` receives the a-priori errors ``f(θ_j) - p_j`` if given.
     """
     # μ_j = μ0 / ||w_j||²; a KB-Map feature row sums to 1 (partition of unity), so ||w_j|| > 0.
@@ -295,7 +296,8 @@ class RecursiveLeastSquares:
     L2 of a core; ``N = 2187``: 19 MB, memory bound). ``scripts/bench_online.py`` measures the
     routes against each other (docs/benchmarks.md). On cores shared with other work, prefer
     ``torch.set_num_threads(1)`` in a control loop: OpenMP threads competing with another
-    process make each pass many times slower.
+    process make passes stall (docs/benchmarks.md, Online learning: the p90/max of the
+    2-thread rows).
 
     The learner owns the model's control net while in use: every :meth:`update` overwrites
     ``model.control_net`` with its own float64 state (cast to the model's dtype). If the net is
@@ -564,7 +566,8 @@ class RecursiveLeastSquares:
     # float64 numpy; each checks finiteness, learns the sample, writes the model's net and
     # leaves the a-priori error in ``_en``. Nothing changes if one raises.
     def _check_row(self, tn: np.ndarray, pn: np.ndarray) -> None:
-        # numpy: ~1 µs per check where two torch reductions and a host read-back cost ~10 µs
+        # numpy: a fraction of the cost of two torch reductions and a host read-back (the
+        # step: docs/benchmarks.md, Online learning)
         if not (np.isfinite(tn).all() and np.isfinite(pn).all()):
             raise ValueError("theta/target: contain NaN/inf values")
 
@@ -614,8 +617,9 @@ class RecursiveLeastSquares:
 
     def _write_back_fast(self) -> None:
         """:func:`_write_back` for the single-sample path: a CPU float64 net is written through
-        a numpy view of the parameter's memory (~3 µs instead of ~10-60 µs for ``no_grad`` +
-        ``copy_`` just after the pass over ``P``), with autograd's version counter bumped as
+        a numpy view of the parameter's memory (cheaper than ``no_grad`` + ``copy_`` just
+        after the pass over ``P``; the step: docs/benchmarks.md, Online learning), with
+        autograd's version counter bumped as
         ``copy_`` would (a graph that saved the old net still refuses to backward)."""
         pv = self._param_view()
         if pv is not None:

@@ -5,8 +5,8 @@ each block, the Khatri-Rao features ``F_C (N_C, B)`` of the *other* joints (a pr
 times a suffix product) contract ``G`` permuted to ``(N_C, N_D · out)`` in one GEMM with
 ``K = N_C ≥ 81``; the block's value and derivative rows ``[F_D; F_D'] (1 + |D|, N_D)`` then
 finish value and ``∂f/∂θ_D``. Cost: one ``B · N · out`` GEMM per block (3 for d = 7). The
-few-kernel backend's two GEMMs are fewer flops, but one has ``K = 27`` (d = 7) and runs at about
-half the rate, and its ``(B, 81, out)`` intermediate needs a ``(4, 81, out)``-per-sample
+few-kernel backend's two GEMMs are fewer flops, but one has ``K = 27`` (d = 7) and runs at a
+markedly lower rate, and its ``(B, 81, out)`` intermediate needs a ``(4, 81, out)``-per-sample
 contraction that ``bmm`` runs slowly. The measured gain: ``scripts/bench_core.py``
 ("KB-Map (dense block)" rows, docs/benchmarks.md).
 

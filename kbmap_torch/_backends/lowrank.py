@@ -26,17 +26,18 @@ from ._common import TABLE_COLS, EvalConstants, features_x, kr_t
 
 __all__ = ["LOWRANK_CHUNK", "LOWRANK_JAC_CHUNK", "LowRankCache", "contract_lowrank"]
 
-# Samples per chunk of the value. Measured at B = 10 000 (panda pose, float32, 1 thread, shared
-# machine, load 3.5-7; then the value and Jacobian shared it): 1024 and 2048 within 10 % of each
-# other, 512 up to 24 % and 256 up to 1.8x slower, 3334 and 10 000 15-40 % slower.
+# Samples per chunk of the value, chosen by timing chunk sizes at B = 10 000 (panda pose,
+# float32, 1 thread; then the value and Jacobian shared it): 1024 and 2048 level, smaller and
+# larger chunks (256, 512, 3334, 10 000) slower. The low-rank path's rows:
+# docs/benchmarks.md, Throughput and latency (scripts/bench_core.py).
 LOWRANK_CHUNK = 1024
 # Chunk and sub-chunk of the Jacobian: the Khatri-Rao rows and the sum over joint d_a - 1 run
 # per chunk (fewer, larger element-wise kernels), the GEMMs for M = V_r F_B and T = sᵀ V_r
 # (r · out and N_b · out floats per sample) and the batched product per sub-chunk, so they stay
-# in cache. Measured (panda pose, float32, B = 10 000, 1 thread, CPU time, medians of 21
-# interleaved runs in one process, load 3.5): chunk/sub 2048/256 13.2 ms, 2048/128 14.5,
-# 4096/256 16.5, 1024/256 16.1, 2048/512 14.6 (two products and copies into the outputs
-# instead of one product in place: 15.0-17.2 at 2048/512, 16.2-17.2 at 1024/256).
+# in cache. Chosen by timing the pairs against each other (panda pose, float32, B = 10 000,
+# 1 thread, medians of interleaved runs in one process): chunk/sub 2048/256 was the fastest of
+# 1024-4096 / 128-512, and one product in place beat two products copied into the outputs at
+# the pairs tried. The low-rank path's rows: docs/benchmarks.md, Throughput and latency.
 LOWRANK_JAC_CHUNK = 2048
 _LOWRANK_SUB = 256
 # The factored path is taken when its rank r satisfies r * (cost per rank) < this share of one

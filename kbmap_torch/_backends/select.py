@@ -12,10 +12,12 @@ backend        when                                                        modul
 ``few-kernel`` everything else                                              :mod:`.few_kernel`
 =============  ==========================================================  =====================
 
-The thresholds are measured (``scripts/bench_core.py``; iiwa14 pose model, float32, 1 thread):
-block / few-kernel time 1.2 at ``B = 256`` and 0.53 at 1024 for the Jacobian; the literal
-contraction beat the few-kernel gather for value-only batches at ``B = 4096`` and 10 000 (10.0
-vs 14.3 ms and 13.3 vs 22.9 ms for the pose model).
+The thresholds come from timing the backends against each other (iiwa14 pose model, float32,
+1 thread): for the Jacobian the block backend loses to the few-kernel one at ``B = 256`` and
+wins at 1024; for value-only batches the literal contraction beats the few-kernel gather at
+``B = 4096`` and 10 000. ``scripts/bench_core.py`` times the dispatched call beside the literal
+and block backends (docs/benchmarks.md, Throughput and latency); the crossovers themselves are
+not a committed row.
 ``tests/test_dense_paths.py`` tests :func:`select_backend` case by case.
 """
 

@@ -2,8 +2,9 @@
  * call: feature row, g = P w, checks, net update, pending row, write-back.
  *
  * The Python step runs ~70 numpy calls after its one pass over P; each is a few arithmetic
- * instructions on vectors of N <= 2187 entries, but costs 1-5 us of interpreter and dispatch
- * with the caches cold from that pass. Here they are a few plain loops. The arithmetic is the
+ * instructions on vectors of N <= 2187 entries, but pays a fixed interpreter and dispatch cost
+ * with the caches cold from that pass. Here they are a few plain loops (the gain: "numpy step
+ * ms" against the compiled step in docs/benchmarks.md, Online learning). The arithmetic is the
  * Python step's (kbmap_torch/online.py `_step_cov` and `_finish`, which stays the reference and
  * the fallback when this module is not built); the tests compare the two on every state they
  * reach.

@@ -242,8 +242,8 @@ class Task:
         one: for one CPU target without a graph (a latency or tracking call), its features
             ``y[0]`` and row-major rotation ``rot[0]`` as Python floats (``None`` for a
             position), else ``None``. Then ``y`` and ``rot`` are built on first use only:
-            the numpy small-problem route reads ``one`` and never needs them (~12 µs of torch
-            operators saved per call).
+            the numpy small-problem route reads ``one`` and never needs them (torch operators
+            saved on every latency call: docs/benchmarks.md, Inverse kinematics).
     """
 
     one: tuple[list[float], list[float] | None] | None = None
@@ -412,8 +412,8 @@ def _check_poses(flat: Tensor) -> None:
 
 
 def _one_pose_fine(m: list[list[float]]) -> bool:
-    """:func:`_check_poses`' test for one ``4 x 4`` pose as nested lists (12 µs of torch
-    operators become ~3 µs of float arithmetic): a finite translation, ``max |RᵀR - I|`` and
+    """:func:`_check_poses`' test for one ``4 x 4`` pose as nested lists (float arithmetic
+    in place of torch operators, for one-target calls): a finite translation, ``max |RᵀR - I|`` and
     ``max |bottom row - [0, 0, 0, 1]|`` within ``_ROTATION_TOL``, ``det R > 0``; NaN fails
     every comparison."""
     (a, b, c, x), (d, e, f, y), (g, h, i, z), row = m
@@ -669,7 +669,7 @@ def make_result(
         best = np.zeros(n, dtype=np.int64)  # (no score needed; numpy only: no device wait)
     else:
         score = xp.maximum(ep / pos_tol, er / rot_tol) if task.pose else ep / pos_tol
-        score = xp.where(score == score, score, math.inf)  # NaN: inf (nan_to_num: 4x slower)
+        score = xp.where(score == score, score, math.inf)  # NaN: inf (faster than nan_to_num)
         best = score.argmin(1) if r else xp.zeros(n, dtype=xp.int64)
         if objective is not None and r:
             key = torch.where(conv, torch.nan_to_num(objective, nan=math.inf), math.inf)
@@ -759,7 +759,7 @@ def pose_step_terms(
     r_hat = so3.polar_newton_schulz(f[:, 3:12].reshape(-1, 3, 3), iterations=polar_steps)
     e_r = so3.log_fast(rot_t @ r_hat.mT)
     # ω_a = ½ ε_abc (∂R R̂ᵀ)_cb = ½ Σ_l (R̂_{:,l} × ∂R_{:,l})_a: the columns' cross products
-    # (one elementwise kernel; the batched 3x3 products it replaces cost 2x more in float32)
+    # (one elementwise kernel; the batched 3x3 products it replaces cost more in float32)
     d_rot = jac[:, 3:12].reshape(mrows, 3, 3, d)  # (M, c, l, k) = ∂R_cl/∂q_k
     omega = 0.5 * torch.linalg.cross(r_hat[..., None].expand_as(d_rot), d_rot, dim=1).sum(2)
     e = torch.cat([e_p, e_r], dim=-1)

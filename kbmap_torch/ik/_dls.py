@@ -17,20 +17,21 @@ data-dependent shape (finished slots are masked).
 
 The restart schedule (:meth:`_Context.reschedule`, :meth:`_Context.top_up`) runs on the host
 between iterations: every iteration on the CPU, where an operator returns when its work is done
-and a look at the batch costs a few µs (less than one row of an iteration), else every
+and a look at the batch costs less than one row of an iteration, else every
 :attr:`Batching.compact_every` iterations. It drops the dead slots once a few dozen have
 gathered, and gives every target still running ``max(parallel_restarts, fill_batch //
 running)`` slots, launching its next restarts in order: two per target while most targets
 run, then, as targets converge, the remaining hard ones side by side so that the batch keeps
 about ``fill_batch`` rows. Once every restart is launched and at most ``SMALL_NUMPY_BATCH``
 rows are live, a model offering :class:`~kbmap_torch.ik.NumpyKinematics` finishes in numpy
-(:func:`_np_tail`: the same iterations, a few times cheaper per iteration).
+(:func:`_np_tail`: the same iterations, cheaper per iteration).
 
 Measured (``scripts/bench_ik.py`` protocol, panda, 1000 pose targets, learned float32 model,
 16 restarts, one thread; A/B in one process against the schedule it replaced -- two slots
 per target reloading in place, checks every 4 iterations, all remaining restarts at once below
-256 live rows, the whole table evaluated in ``finish``): 0.69-0.78x the time over three
-restart seeds, the same success per seed; iiwa14 0.72x, position targets 0.72-0.75x.
+256 live rows, the whole table evaluated in ``finish``): less time over three restart seeds
+with the same success per seed, likewise on iiwa14 and for position targets. The times of the
+current schedule: docs/benchmarks.md, Inverse kinematics.
 """
 
 from __future__ import annotations
@@ -279,8 +280,8 @@ class DampedLeastSquaresIK(TaskMixin):
             rules, pos_tol=self.pos_tol - pos_margin, rot_tol=self.rot_tol - rot_margin
         )
         prob = TorchProblem(model, task, lim, polar_steps)
-        # On the CPU an operator returns when its work is done: looking at the batch costs a
-        # few µs, less than one row of an iteration, so the batch is rescheduled every
+        # On the CPU an operator returns when its work is done: looking at the batch costs
+        # less than one row of an iteration, so the batch is rescheduled every
         # iteration; elsewhere a look waits for the device and only every compact_every.
         small = n * big_r <= bt.fill_batch
         check_every = 1 if small or q_init.device.type == "cpu" else bt.compact_every
@@ -290,8 +291,8 @@ class DampedLeastSquaresIK(TaskMixin):
         st, loops = run(st, prob, rules, ctx, max_loops) if st.m else (st, 0)
         if ctx.tail is not None:
             # The last few rows of a large problem: the same iterations in numpy, where an
-            # iteration costs ~0.1 ms against ~1 ms of torch operators (the tail of a batch
-            # is a few hard targets running for tens of iterations).
+            # iteration costs a fraction of its torch operators (the tail of a batch is a few
+            # hard targets running for tens of iterations).
             st, loops = _np_tail(self, st, ctx.tail, task, lim, rules, loops, max_loops)
         failures += st.fails
         ctx.q_all_flat.index_copy_(0, st.fi, st.q)
@@ -299,9 +300,10 @@ class DampedLeastSquaresIK(TaskMixin):
 
 
 # rows x control points below which an iteration evaluates the dense model (a KBMapLayer: only
-# a KBMapLayer has a twin) rather than its TT twin (measured, panda pose model, float32, one
-# thread: forward + Jacobian of the twin ~0.5 ms nearly flat up to 150 rows, the dense model's
-# 36 µs at 1 row, 195 µs at 38, 553 µs at 150)
+# a KBMapLayer has a twin) rather than its TT twin (timed on the panda pose model, float32, one
+# thread: the twin's forward + Jacobian costs nearly the same from 1 to 150 rows, the dense
+# model's grows with the rows and reaches it near 150; the two models' latencies at B = 1, 10,
+# 100: docs/benchmarks.md, Throughput and latency, the KB-Map and TT-KB-Map rows)
 _DENSE_WORK = 128 * 3**7
 
 
@@ -354,8 +356,8 @@ def _np_tail(
 
 
 # Dead slots are dropped once this many have gathered: carrying one dead row through an
-# iteration costs ~3 µs (panda pose, float32, one thread), dropping them all ~15 index_select
-# calls (~0.1-0.2 ms), so a few dozen dead rows pay for a compaction.
+# iteration costs little, dropping them all ~15 index_select calls of fixed cost each (timed on
+# the panda pose model, float32, one thread), so a few dozen dead rows pay for a compaction.
 _COMPACT_DEAD = 48
 
 
@@ -445,7 +447,7 @@ class _Context:
         model = self.solver.model
         if self.prob.model is not model and st.m * model.num_control_points <= _DENSE_WORK:
             # Few rows left: the dense model costs less than the twin (whose evaluation has
-            # a fixed cost of ~0.5 ms); the reduced tolerances are kept (conservative).
+            # a fixed cost: _DENSE_WORK); the reduced tolerances are kept (conservative).
             self.prob.model = model
         if not self.small and self.exhausted and self.prob.model is model:
             self.tail = _tail_kinematics(st, model)

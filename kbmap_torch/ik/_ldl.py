@@ -1,14 +1,15 @@
 r"""The damped step of a large batch in batch-last layout: ``JᵀWJ``, ``JᵀWe`` and an ``LDLᵀ`` solve.
 
 Why: on the CPU, torch's batched ``(m, d, d)`` LU (``linalg.solve_ex``) factors one small
-matrix at a time (~0.3 µs each for ``d = 7``), and the batched ``(m, d, k) @ (m, k, d)`` product
+matrix at a time (a fixed cost per matrix), and the batched ``(m, d, k) @ (m, k, d)`` product
 ``JᵀWJ`` costs about as much again. With the batch as the *last*, contiguous axis, each entry of
 every matrix is one contiguous row of ``m`` numbers, so both become a few dozen vectorised
 elementwise operators whose cost grows with ``m`` at memory speed rather than per matrix.
-Measured on real slots of a 1000-target panda pose solve (``d = 7``, one thread, the whole step
-with its active-set re-solve): 2.8 -> 1.9 ms at 2000 rows in float32 (1.46x), 4.1-4.6 ->
-3.6 ms in float64 (1.14-1.26x); at 256 rows it is ~1.8x *slower* (each operator has a fixed
-cost of a few µs), so the step switches at :data:`BATCH_LAST_ROWS`.
+Timed on real slots of a 1000-target panda pose solve (``d = 7``, one thread, the whole step
+with its active-set re-solve): faster than the per-matrix step at 2000 rows in float32 and, by
+less, in float64; *slower* at 256 rows (each operator has a fixed cost), so the step switches
+at :data:`BATCH_LAST_ROWS`. The IK batch rows run with it (docs/benchmarks.md, Inverse
+kinematics); no committed row isolates it.
 
 Math. ``H = JᵀWJ + diag(λ diag(JᵀWJ) + μ)`` is symmetric positive definite (``μ > 0``), so the
 ``LDLᵀ`` factorisation without pivoting exists and is backward stable (for SPD matrices the

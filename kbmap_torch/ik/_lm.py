@@ -367,8 +367,9 @@ class OneLU:
         return ok
 
 
-# numpy's LAPACK gufunc behind np.linalg.solve, called directly: ~1 µs against the wrapper's
-# ~5-7 µs of Python checks (a singular system gives NaN instead of an exception).
+# numpy's LAPACK gufunc behind np.linalg.solve, called directly: the wrapper's Python checks
+# cost several times the solve of a small system (a singular system gives NaN instead of an
+# exception; the route's latency: docs/benchmarks.md, Inverse kinematics).
 try:
     from numpy.linalg import _umath_linalg
 

@@ -1,6 +1,7 @@
 r"""The numpy side of the IK's small-problem route: the model through a
 :class:`~kbmap_torch.ik.NumpyKinematics` snapshot, the residual, the limits, the restarts and
-the exact errors, in numpy (a numpy call costs ~0.5-1 µs against a torch operator's 2-5 µs).
+the exact errors, in numpy (a numpy call's fixed cost is a fraction of a torch operator's:
+docs/benchmarks.md, Inverse kinematics, the latency rows against the "general loop").
 
 The problems here (:class:`NpProblem` for rows ``(m, d)``, :class:`OneProblem` for the one
 row of a tracking step) are what :mod:`._lm`'s iteration asks of a route; the same rules as
@@ -157,7 +158,7 @@ class NpProblem:
 
     def project(self, q: np.ndarray) -> np.ndarray:
         """:meth:`JointLimits.project` in float64, rounded to the model's dtype."""
-        out = np.minimum(np.maximum(q, self.clamp_lo), self.clamp_hi)  # (np.clip: 2 µs more)
+        out = np.minimum(np.maximum(q, self.clamp_lo), self.clamp_hi)  # (cheaper than np.clip)
         if self.any_wrap:
             wrapped = np.remainder(q - self.wrap_lo, 2.0 * math.pi) + self.wrap_lo
             out = np.where(self.wrap, wrapped, out)
@@ -216,7 +217,7 @@ class NpProblem:
         wx, wy, wz = so3._log_one(rr)
         cost += w[3] * wx * wx + w[4] * wy * wy + w[5] * wz * wz
         er = math.sqrt(wx * wx + wy * wy + wz * wz)
-        # K (12, 6) = _K_MAP · [vec R̂, 1]: one product (72 floats through np.array cost 4x more)
+        # K (12, 6) = _K_MAP · [vec R̂, 1]: one product (72 floats through np.array cost more)
         r1v = np.array((r0, r1, r2, r3, r4, r5, r6, r7, r8, 1.0), dtype=self.dtype)
         k = self.k_map.dot(r1v).reshape(12, 6)
         e = np.array((ex, ey, ez, wx, wy, wz), dtype=self.dtype)
@@ -496,7 +497,8 @@ def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
 
 def _memo(prob: NpProblem) -> _Memo | None:
     """The evaluator's :class:`_Memo`, emptied if the control net changed since (one full
-    comparison: ~4 µs for a 7-joint pose model, against ~25 µs for one evaluation)."""
+    comparison, a fraction of one evaluation; the tracking row of docs/benchmarks.md, Inverse
+    kinematics, runs with the memo)."""
     g = prob.g
     if g is None or g.size > _MEMO_MAX_NET:
         return None

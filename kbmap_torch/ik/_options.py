@@ -94,7 +94,7 @@ class Batching:
 
     Every running restart is one row (a *slot*) of the batch; within an iteration a finished
     slot is masked, so an iteration has no data-dependent shapes and no host synchronisation.
-    Between iterations (every iteration on the CPU, where a look at the batch costs a few µs;
+    Between iterations (every iteration on the CPU, where a look at the batch is cheap;
     every ``compact_every`` iterations on other devices) the solver drops the dead slots once
     a few dozen have gathered and launches the next restarts of the targets still running
     (``ik/_dls.py``).
@@ -108,10 +108,11 @@ class Batching:
     """The rows the targets still running share: each gets ``max(parallel_restarts,
     fill_batch // running)`` slots (as far as its restarts last), so a problem of at most this
     many rows runs every restart at once, and once few targets remain their restarts run side
-    by side (an iteration on a few rows costs its fixed overhead whatever its size). Measured
-    (1000 pose targets, float32, one thread): on panda 768 took ~7 % less time than 1024 on
-    two target draws and ~6 % less than 256 (512 and 1536 within the noise); on iiwa14 512 to
-    1024 were the same."""
+    by side (an iteration on a few rows costs its fixed overhead whatever its size). Chosen by
+    timing 256 ... 1536 (1000 pose targets, float32, one thread): on panda 768 was faster than
+    1024 on two target draws and than 256 (512 and 1536 within the noise); on iiwa14 512 to
+    1024 were level. The IK batch rows at the default: docs/benchmarks.md, Inverse
+    kinematics."""
     compact_every: int = 4
     """Iterations between two host-side reschedules on a device other than the CPU (there a
     look at the batch waits for the device; on the CPU, and for a batch of at most

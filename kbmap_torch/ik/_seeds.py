@@ -15,15 +15,16 @@ places back, the last ``s`` dropped), so the restart set keeps its coverage and 
 seeds do not solve sees the restarts it would have seen without them.
 
 Measured (1000 random reachable pose targets, learned float32 model, 16 restarts, one thread,
-medians of 11 interleaved rounds, loaded machine): against one seed, two seeded restarts cut
-the rows x iterations by 13 % (panda) / 19 % (iiwa14) and the solve time by 16 % / 13 %, with
-the same success; three to six seeds gave the same as two.
+medians of 11 interleaved rounds): against one seed, two seeded restarts cut the rows x
+iterations by 13 % (panda) / 19 % (iiwa14), and the solve time fell with them, with the same
+success; three to six seeds gave the same as two. The IK batch rows run with the default seeds
+(docs/benchmarks.md, Inverse kinematics; no committed row without them).
 
 Cost: ``K`` model evaluations when the bank is (re)built (cached on the solver, rebuilt when the
 model's parameters, dtype, device, the limits or the seed change), then one ``(N, k + 1) @
 (k + 1, K)`` product and a two-stage nearest search (group minima, then ``topk`` inside the
-nearest groups: :func:`_nearest`) per solve, in chunks of targets (1000 targets, ``K = 4096``,
-float32, one thread: ~2.5 ms against ~11 ms for ``addmm`` + ``topk``).
+nearest groups: :func:`_nearest`) per solve, in chunks of targets (several times cheaper than
+``addmm`` + ``topk`` over the whole bank at 1000 targets, ``K = 4096``, float32, one thread).
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def seed_restarts(
     sw = task.weight.sqrt()
     b = f_b[:, : task.k] * sw  # (K, k)
     # ||a - b||² up to the per-target constant ||a||², as one product [a, 1] @ [-2 bᵀ; ||b||²]
-    # (one GEMM: ~4x cheaper than addmm's broadcast bias on the CPU)
+    # (one GEMM: cheaper than addmm's broadcast bias on the CPU)
     b_aug = torch.cat([-2.0 * b.T, (b * b).sum(-1)[None]]).contiguous()  # (k + 1, K)
     ones = b_aug.new_ones(min(task.n, _CHUNK), 1)
     for lo in range(0, task.n, _CHUNK):

@@ -5,7 +5,7 @@ points, ~0.2 MFLOP per row with the Jacobian): in a batch of 1000 targets it is 
 of an IK iteration. The same function written as a tensor train,
 ``f(θ) = L · C_1(θ_1) ⋯ C_d(θ_d) · R`` with ``C_k = Σ_j φ_j(θ_k) G_k[j]`` ``(r x r)``, costs
 ``O(d · 3 · r² · out)`` per row; a rigid chain's KB-Map has TT rank ≤ 4 exactly (MATH.md), so
-:meth:`~kbmap_torch.TensorTrainKBMap.from_dense` (TT-SVD of the control tensor, a few ms)
+:meth:`~kbmap_torch.TensorTrainKBMap.from_dense` (TT-SVD of the control tensor)
 reproduces it to round-off.
 
 :func:`tt_twin` builds that twin and *measures* it: on probe configurations drawn in the joint

@@ -145,7 +145,8 @@ def _single_thread() -> Iterator[None]:
     """Run the fit's small dense algebra on one thread (restored afterwards).
 
     The fit is hundreds of ~(400 x 400) factorisations; with several intra-op threads on a busy
-    machine each one waits on thread synchronisation (measured 0.5 ms -> 15 ms per Cholesky).
+    machine each one waits on thread synchronisation and takes many times longer than on one
+    thread (the fit times on one thread: docs/benchmarks.md, Exactness, ``fit s``).
     """
     n = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -31,11 +31,11 @@ __all__ = ["SMALL_BATCH", "TTNumpyKinematics", "numpy_route", "small_batch"]
 
 SMALL_BATCH = 1024
 """Batches up to this size take the numpy path of ``TensorTrainKBMap``, ``CompliantModel`` and
-``CompliantChain`` (CPU, no autograd graph: :func:`numpy_route`). numpy wins by several times
-at a few rows and still at the IK's batch (768 rows in flight); the limit keeps numpy's largest
-2-D products (``B d x 9`` by ``9 x 3``) below OpenBLAS's threading threshold (``2^18``
-multiply-adds: its own threads, which on a busy machine cost milliseconds).
-``scripts/bench_calibrated_ik.py`` measures both sides of it."""
+``CompliantChain`` (CPU, no autograd graph: :func:`numpy_route`). numpy wins at a few rows and
+still at the IK's batch (768 rows in flight); the limit keeps numpy's largest 2-D products
+(``B d x 9`` by ``9 x 3``) below OpenBLAS's threading threshold (``2^18`` multiply-adds: its own
+threads, which stall on a busy machine). ``scripts/bench_calibrated_ik.py`` measures both sides
+of it (docs/benchmarks.md, IK on calibrated models, the small-batch rule)."""
 
 
 class TTNumpyKinematics:
