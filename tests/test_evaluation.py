@@ -358,7 +358,9 @@ def test_layer_for_data(tmp_path: Path) -> None:
         layer_for_data(path, load("paper_2r"), joint_types="RRP")
 
 
-def test_public_names_are_re_exported() -> None:
+def test_public_names_live_in_evaluation_not_at_the_top_level() -> None:
+    """Since issue 24 the top level exports the ~20 names a user starts from; these stay public
+    in :mod:`kbmap_torch.evaluation`."""
     for name in (
         "RegionSpec",
         "parse_region",
@@ -369,4 +371,4 @@ def test_public_names_are_re_exported() -> None:
         "load_robot",
         "sample_targets",
     ):
-        assert getattr(kbmap_torch, name) is getattr(kbmap_torch.evaluation, name)
+        assert name in kbmap_torch.evaluation.__all__ and name not in kbmap_torch.__all__
