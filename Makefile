@@ -54,7 +54,8 @@ NUMERICS_TESTS := tests/test_basis.py tests/test_layer.py tests/test_dense_paths
 	tests/test_so3.py tests/test_robots.py tests/test_guards_fit.py tests/test_guards_pose.py \
 	tests/test_ik.py tests/test_small_paths.py tests/test_tracking_step.py tests/test_ik_steps.py \
 	tests/test_calibration.py tests/test_calibration_unit.py tests/test_calibration_tilt.py \
-	tests/test_evaluation.py tests/test_psom.py tests/test_tiago.py tests/test_docs.py
+	tests/test_evaluation.py tests/test_psom.py tests/test_tiago.py tests/test_docs.py \
+	tests/test_fast_kinematics.py tests/test_calibration_export.py tests/test_calibration_stages.py
 NUMERICS_SETTINGS := MKL_CBWR=COMPATIBLE MKL_CBWR=AVX2 ATEN_CPU_CAPABILITY=default
 .PHONY: test-numerics
 test-numerics: $(STAMP)
